@@ -1,0 +1,165 @@
+"""Pinhole cameras: the one pixel-centre convention, projection and unprojection.
+
+Pixel-centre convention (used everywhere: renderer, NOCS preparation, RoI
+targets, reprojection loss, RoIAlign, augmentation):
+
+  Image coordinates are continuous. The pixel in row `i`, column `j` covers
+  `[j, j + 1) x [i, i + 1)` and its centre is at `(u, v) = (j + 0.5, i + 0.5)`.
+  A point that projects to `(u, v)` lands in pixel `(floor(v), floor(u))`.
+  A 2D box `(x1, y1, x2, y2)` covering a whole W x H image is `(0, 0, W, H)`.
+
+This is the convention of RoIAlign with `aligned=True` and of half-pixel
+image resizing (OpenCV `INTER_LINEAR`, `tf.image.resize`), so resizing an
+image by a factor `s` scales every continuous coordinate by `s`: the
+intrinsics scale as `fx, fy, cx, cy -> s * (fx, fy, cx, cy)` with no offset.
+Intrinsics read from a release are interpreted in this convention. A map at
+`1/d` of the image resolution (NOCS maps, `nocs_image_downscale = d`) has its
+pixel `(i, j)` centred at image coordinates `(d * (j + 0.5), d * (i + 0.5))`.
+
+Intrinsics are `(..., 4)` vectors `[fx, fy, cx, cy]` in pixels (a dict with
+those keys or a 3x3 matrix is accepted wherever intrinsics are taken).
+Projection: `u = fx * X / Z + cx`, `v = fy * Y / Z + cy` (camera +X right,
++Y down, +Z forward).
+"""
+
+from typing import Any, Mapping
+
+import numpy as np
+
+from nocsformer_jax.geometry._array import array_namespace
+
+# Offset from a pixel's integer index to its centre in continuous coordinates.
+PIXEL_CENTER_OFFSET = 0.5
+
+
+def intrinsics_vector(intrinsics: Any):
+  """Returns intrinsics as a `(..., 4)` `[fx, fy, cx, cy]` array.
+
+  Accepts a `{fx, fy, cx, cy}` mapping, a `(..., 4)` vector or a `(..., 3, 3)`
+  matrix `K`; NumPy or JAX.
+  """
+  if isinstance(intrinsics, Mapping):
+    return np.asarray([intrinsics[k] for k in ("fx", "fy", "cx", "cy")], np.float64)
+  xp = array_namespace(intrinsics)
+  k = xp.asarray(intrinsics)
+  if k.shape[-2:] == (3, 3):
+    return xp.stack([k[..., 0, 0], k[..., 1, 1], k[..., 0, 2], k[..., 1, 2]], axis=-1)
+  if k.shape[-1] != 4:
+    raise ValueError(f"intrinsics must be [fx, fy, cx, cy] or 3x3, got shape {k.shape}")
+  return k
+
+
+def intrinsics_matrix(intrinsics: Any):
+  """Returns the `(..., 3, 3)` camera matrix `K` for the given intrinsics."""
+  k = intrinsics_vector(intrinsics)
+  xp = array_namespace(k)
+  fx, fy, cx, cy = (k[..., i] for i in range(4))
+  zero, one = xp.zeros_like(fx), xp.ones_like(fx)
+  rows = [xp.stack([fx, zero, cx], -1), xp.stack([zero, fy, cy], -1),
+          xp.stack([zero, zero, one], -1)]
+  return xp.stack(rows, axis=-2)
+
+
+def scale_intrinsics(intrinsics: Any, scale_x: float, scale_y: float | None = None):
+  """Intrinsics of the image resized by `(scale_x, scale_y)` (half-pixel resize)."""
+  k = intrinsics_vector(intrinsics)
+  xp = array_namespace(k)
+  scale_y = scale_x if scale_y is None else scale_y
+  return k * xp.asarray([scale_x, scale_y, scale_x, scale_y], dtype=k.dtype)
+
+
+def project(points: Any, intrinsics: Any):
+  """Projects camera-frame points to continuous pixel coordinates.
+
+  Args:
+    points: `(..., N, 3)` camera-frame points (Z > 0 in front of the camera).
+    intrinsics: `(..., 4)` `[fx, fy, cx, cy]` (or a dict / 3x3 matrix).
+
+  Returns:
+    `(..., N, 2)` pixel coordinates `(u, v)`.
+  """
+  k = intrinsics_vector(intrinsics)
+  xp = array_namespace(points, k)
+  points = xp.asarray(points)
+  k = xp.asarray(k)[..., None, :]
+  z = points[..., 2]
+  u = k[..., 0] * points[..., 0] / z + k[..., 2]
+  v = k[..., 1] * points[..., 1] / z + k[..., 3]
+  return xp.stack([u, v], axis=-1)
+
+
+def unproject(pixels: Any, depth: Any, intrinsics: Any):
+  """Lifts pixel coordinates with depth (camera Z) to camera-frame points.
+
+  Args:
+    pixels: `(..., N, 2)` continuous pixel coordinates `(u, v)`.
+    depth: `(..., N)` depth along the camera Z axis (metres).
+    intrinsics: `(..., 4)` `[fx, fy, cx, cy]` (or a dict / 3x3 matrix).
+
+  Returns:
+    `(..., N, 3)` camera-frame points.
+  """
+  k = intrinsics_vector(intrinsics)
+  xp = array_namespace(pixels, depth, k)
+  pixels, depth = xp.asarray(pixels), xp.asarray(depth)
+  k = xp.asarray(k)[..., None, :]
+  x = (pixels[..., 0] - k[..., 2]) / k[..., 0] * depth
+  y = (pixels[..., 1] - k[..., 3]) / k[..., 1] * depth
+  return xp.stack([x, y, depth], axis=-1)
+
+
+def pixel_centers(height: int, width: int, downscale: float = 1.0) -> np.ndarray:
+  """Continuous image coordinates of the pixel centres of an `(h, w)` map.
+
+  Args:
+    height: map height in pixels.
+    width: map width in pixels.
+    downscale: image resolution / map resolution (the map's pixel `(i, j)`
+      covers image pixels `[d*j, d*(j+1)) x [d*i, d*(i+1))`).
+
+  Returns:
+    `(height, width, 2)` float64 array of `(u, v)` in full-image pixels.
+  """
+  u = (np.arange(width, dtype=np.float64) + PIXEL_CENTER_OFFSET) * downscale
+  v = (np.arange(height, dtype=np.float64) + PIXEL_CENTER_OFFSET) * downscale
+  uu, vv = np.meshgrid(u, v)
+  return np.stack([uu, vv], axis=-1)
+
+
+def pixel_index(pixels: Any) -> np.ndarray:
+  """`(..., 2)` continuous `(u, v)` -> `(..., 2)` integer `(row, col)` containing it."""
+  pixels = np.asarray(pixels)
+  return np.stack([np.floor(pixels[..., 1]), np.floor(pixels[..., 0])], -1).astype(np.int64)
+
+
+def intrinsics_from_fov(width: int, height: int, fov_x_degrees: float) -> np.ndarray:
+  """Square-pixel intrinsics with the principal point at the image centre."""
+  fx = 0.5 * width / np.tan(np.deg2rad(fov_x_degrees) / 2)
+  return np.asarray([fx, fx, width / 2.0, height / 2.0], np.float64)
+
+
+def roi_grid_centers(boxes: Any, output_size: int):
+  """Continuous image coordinates of the cell centres of an RoI's output grid.
+
+  The RoI grid convention shared by RoIAlign (`aligned=True`), the per-object
+  training targets, the reprojection loss and the PnP head: an
+  `output_size x output_size` grid over box `(x1, y1, x2, y2)` has cell
+  `(i, j)` centred at `(x1 + (j + 0.5) * (x2 - x1) / S, y1 + (i + 0.5) * (y2 - y1) / S)`.
+
+  Args:
+    boxes: `(..., 4)` boxes `(x1, y1, x2, y2)` in image pixels; NumPy or JAX.
+    output_size: grid side `S`.
+
+  Returns:
+    `(..., S, S, 2)` `(u, v)` of the cell centres.
+  """
+  xp = array_namespace(boxes)
+  boxes = xp.asarray(boxes)
+  steps = (xp.arange(output_size, dtype=boxes.dtype) + PIXEL_CENTER_OFFSET) / output_size
+  x1, y1, x2, y2 = (boxes[..., k, None] for k in range(4))
+  u = x1 + steps * (x2 - x1)  # (..., S)
+  v = y1 + steps * (y2 - y1)
+  shape = boxes.shape[:-1] + (output_size, output_size)
+  uu = xp.broadcast_to(u[..., None, :], shape)
+  vv = xp.broadcast_to(v[..., :, None], shape)
+  return xp.stack([uu, vv], axis=-1)

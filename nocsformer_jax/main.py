@@ -1,0 +1,34 @@
+"""Entry point: `python -m nocsformer_jax.main --config=configs/omninocs.py[:ARG] --workdir=DIR`.
+
+Thin on purpose (flax examples style): parse flags, log where we run, hand
+the config to `train.train_and_evaluate`. Everything else is in the config.
+"""
+
+from absl import app
+from absl import flags
+from absl import logging
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", None, "Experiment config file, e.g. configs/omninocs.py:synthetic.",
+    lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints, metrics and outputs.")
+_MODE = flags.DEFINE_enum("mode", "train_and_eval", ["train", "eval", "train_and_eval"],
+                          "train: train only; eval: evaluate checkpoints as they appear; "
+                          "train_and_eval: train, then evaluate the final model.")
+_EVAL_STEP = flags.DEFINE_integer("eval_step", None,
+                                  "With --mode=eval: evaluate only this checkpoint step.")
+flags.mark_flags_as_required(["config", "workdir"])
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
+  # Imported here so `--help` answers without initialising JAX.
+  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
+  train.run(_CONFIG.value, _WORKDIR.value, mode=_MODE.value, eval_step=_EVAL_STEP.value)
+
+
+if __name__ == "__main__":
+  logging.set_verbosity(logging.INFO)
+  app.run(main)

@@ -1,0 +1,52 @@
+"""nocsformer_jax: NOCSformer on OmniNOCS in JAX/Flax."""
+
+import setuptools
+
+# Ranges are "compatible" ranges: the lower bound is the oldest release whose
+# API we use, the upper bound the next major version we have not tested.
+INSTALL_REQUIRES = [
+    "jax>=0.6.0,<0.11",
+    "flax>=0.10.4,<0.13",
+    "optax>=0.2.4,<0.3",
+    "orbax-checkpoint>=0.11.0,<0.13",
+    "numpy>=1.26,<3",
+    "scipy>=1.11,<2",
+    "opencv-python-headless>=4.9,<6",
+    "tensorflow-cpu>=2.17,<2.22",
+    "tensorflow-datasets>=4.9.6,<5",
+    "ml-collections>=1.0,<2",
+    "absl-py>=2.1,<3",
+    # Metric writers (TensorBoard) and periodic actions (progress, ETA).
+    "clu>=0.0.12,<0.1",
+    "tensorboard>=2.17,<2.22",
+    "etils[epath]>=1.7",
+]
+
+EXTRAS_REQUIRE = {
+    "test": [
+        "pytest>=8,<10",
+        "pytest-xdist>=3.5,<4",
+        # CPU build that lies on local disk; any other spec pulls CUDA.
+        "torch==2.13.0",
+        "transformers>=4.45,<6",
+        "safetensors>=0.4,<1",
+        # Ships real sample photographs for the predict CLI test.
+        "scikit-image>=0.22,<1",
+        "plyfile>=1.0,<2",
+    ],
+    # Accelerator builds of jax; install instead of the CPU default.
+    "tpu": ["jax[tpu]>=0.6.0,<0.11"],
+    "cuda": ["jax[cuda12]>=0.6.0,<0.11"],
+    # Official .pth DINOv2 checkpoints need torch to unpickle.
+    "convert": ["torch==2.13.0", "safetensors>=0.4,<1"],
+}
+
+setuptools.setup(
+    name="nocsformer_jax",
+    version="0.1.0",
+    description="NOCSformer on OmniNOCS: JAX/Flax training, evaluation and inference.",
+    python_requires=">=3.11",
+    packages=setuptools.find_packages(include=["nocsformer_jax", "nocsformer_jax.*"]),
+    install_requires=INSTALL_REQUIRES,
+    extras_require=EXTRAS_REQUIRE,
+)

@@ -1,0 +1,54 @@
+"""The experiment config: paper recipe by default, CPU-sized synthetic variant."""
+
+import pathlib
+
+from ml_collections import config_flags  # noqa: F401  (the loader the CLI uses)
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+
+def load(arg=None):
+  import importlib.util  # pylint: disable=g-import-not-at-top
+  spec = importlib.util.spec_from_file_location("omninocs_config", ROOT / "configs/omninocs.py")
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config(arg)
+
+
+def test_paper_recipe():
+  config = load()
+  # Paper appendix C: B/14 at 896, batch 128, 200k steps, Adam 1e-4, warmup
+  # 1000, wd 1e-6 conv / 1e-4 dense, clip 10, dropout 0.2.
+  assert config.model.backbone.variant == "vitb14"
+  assert config.input.image_size == 896
+  assert config.batch_size == 128
+  assert config.total_steps == 200_000
+  assert config.optim.learning_rate == 1e-4
+  assert config.optim.warmup_steps == 1000
+  assert (config.optim.conv_weight_decay, config.optim.dense_weight_decay) == (1e-6, 1e-4)
+  assert config.optim.grad_clip_norm == 10.0
+  assert config.model.dropout == 0.2
+  assert config.model.nocs_head.num_blocks == 10
+  assert config.model.nocs_head.num_bins == 50
+  assert config.model.roi_size == 28
+  assert config.model.dpt.width == 512
+  for key in ("batch_size", "total_steps", "ckpt_steps", "log_train_steps"):
+    assert key in config
+
+
+def test_synthetic_variant_is_small_and_on_synthetic_data():
+  config = load("synthetic")
+  assert config.data.name == "omninocs/synthetic"
+  assert config.input.image_size % 14 == 0
+  assert config.batch_size <= 16
+  assert config.total_steps < 1000
+
+
+def test_cubeformer_variant():
+  assert load("cubeformer").model.kind == "cubeformer"
+
+
+def test_unknown_variant():
+  with pytest.raises(ValueError, match="synthetic"):
+    load("nope")

@@ -1,0 +1,77 @@
+"""Projection, unprojection and the pixel-centre convention."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nocsformer_jax import geometry
+
+K = np.array([500.0, 400.0, 320.0, 240.0])
+
+
+def test_projected_point_lands_in_the_pixel_the_convention_says():
+  # The centre of pixel (row 10, col 20) is (20.5, 10.5); a point on the ray
+  # through it projects there and lands in that pixel.
+  uv = np.array([[20.5, 10.5]])
+  point = geometry.unproject(uv, np.array([3.0]), K)
+  np.testing.assert_allclose(point, [[(20.5 - 320) / 500 * 3, (10.5 - 240) / 400 * 3, 3]])
+  projected = geometry.project(point, K)
+  np.testing.assert_allclose(projected, uv)
+  np.testing.assert_array_equal(geometry.pixel_index(projected), [[10, 20]])
+  # Pixel edges: u = 21.0 belongs to column 21, not 20.
+  np.testing.assert_array_equal(geometry.pixel_index([[21.0, 10.99]]), [[10, 21]])
+  centers = geometry.pixel_centers(480, 640)
+  np.testing.assert_allclose(centers[10, 20], [20.5, 10.5])
+
+
+def test_project_by_hand():
+  # u = fx X / Z + cx, v = fy Y / Z + cy.
+  np.testing.assert_allclose(geometry.project(np.array([[1.0, -2.0, 4.0]]), K),
+                             [[500 / 4 + 320, -800 / 4 + 240]])
+
+
+def test_round_trip_batched_and_jax():
+  rng = np.random.default_rng(0)
+  points = rng.normal(size=(2, 30, 3)) + [0, 0, 6]
+  ks = np.stack([K, K * 1.5])
+  uv = geometry.project(points, ks)
+  np.testing.assert_allclose(geometry.unproject(uv, points[..., 2], ks), points, atol=1e-10)
+  uv_jax = geometry.project(jnp.asarray(points), jnp.asarray(ks))
+  np.testing.assert_allclose(np.asarray(uv_jax), uv, rtol=1e-5)
+
+
+def test_intrinsics_forms_agree():
+  as_dict = dict(zip(("fx", "fy", "cx", "cy"), K))
+  matrix = geometry.intrinsics_matrix(K)
+  np.testing.assert_allclose(matrix, [[500, 0, 320], [0, 400, 240], [0, 0, 1]])
+  np.testing.assert_allclose(geometry.intrinsics_vector(as_dict), K)
+  np.testing.assert_allclose(geometry.intrinsics_vector(matrix), K)
+  with pytest.raises(ValueError, match="intrinsics"):
+    geometry.intrinsics_vector(np.ones(5))
+
+
+def test_scaled_intrinsics_follow_resized_pixels():
+  # Under the half-pixel convention, pixel (i, j)'s centre at resolution s
+  # times larger is at s * (j + 0.5); a 3D point keeps its relative position.
+  point = np.array([[0.3, -0.2, 2.0]])
+  uv = geometry.project(point, K)
+  uv2 = geometry.project(point, geometry.scale_intrinsics(K, 2.0))
+  np.testing.assert_allclose(uv2, 2 * uv)
+  downscaled = geometry.pixel_centers(2, 3, downscale=4.0)
+  np.testing.assert_allclose(downscaled[1, 2], [4 * 2.5, 4 * 1.5])
+
+
+def test_roi_grid_centers():
+  grid = geometry.roi_grid_centers(np.array([10.0, 20.0, 18.0, 24.0]), 4)
+  assert grid.shape == (4, 4, 2)
+  # Cell (i, j) centre: x1 + (j + .5) * w / S, y1 + (i + .5) * h / S.
+  np.testing.assert_allclose(grid[0, 0], [11.0, 20.5])
+  np.testing.assert_allclose(grid[3, 1], [13.0, 23.5])
+  # A full-image box with S = image size gives exactly the pixel centres.
+  np.testing.assert_allclose(geometry.roi_grid_centers(np.array([0.0, 0.0, 5.0, 5.0]), 5),
+                             geometry.pixel_centers(5, 5))
+
+
+def test_intrinsics_from_fov():
+  k = geometry.intrinsics_from_fov(640, 480, 90.0)
+  np.testing.assert_allclose(k, [320, 320, 320, 240])
