@@ -163,3 +163,57 @@ def roi_grid_centers(boxes: Any, output_size: int):
   uu = xp.broadcast_to(u[..., None, :], shape)
   vv = xp.broadcast_to(v[..., :, None], shape)
   return xp.stack([uu, vv], axis=-1)
+
+
+def paste_roi_map(roi_map: Any, box: Any, height: int, width: int,
+                  downscale: float = 1.0):
+  """Resamples a map on an RoI grid back onto image (or NOCS-map) pixels.
+
+  The inverse of sampling on `roi_grid_centers`: every map pixel whose
+  centre lies inside `box` reads the RoI map bilinearly at its position on
+  the grid (cell centres at `(j + 0.5) * w / S`, edges clamped).
+
+  Args:
+    roi_map: `(S, S)` or `(S, S, C)` values on the RoI grid (NumPy).
+    box: `(4,)` `(x1, y1, x2, y2)` in full-image pixels.
+    height: output map height.
+    width: output map width.
+    downscale: image resolution / output map resolution.
+
+  Returns:
+    `(values, inside)`: `(height, width[, C])` float array (0 outside the
+    box) and `(height, width)` bool, True for pixels whose centre is inside.
+  """
+  roi_map = np.asarray(roi_map, np.float64)
+  squeeze = roi_map.ndim == 2
+  if squeeze:
+    roi_map = roi_map[..., None]
+  size = roi_map.shape[0]
+  x1, y1, x2, y2 = (float(b) for b in box)
+  out = np.zeros((height, width, roi_map.shape[-1]), np.float64)
+  inside = np.zeros((height, width), bool)
+  if x2 <= x1 or y2 <= y1:
+    return (out[..., 0] if squeeze else out), inside
+  # Map pixel rows/cols whose centres fall inside the box.
+  cols = np.arange(width)
+  rows = np.arange(height)
+  u = (cols + PIXEL_CENTER_OFFSET) * downscale
+  v = (rows + PIXEL_CENTER_OFFSET) * downscale
+  cols, u = cols[(u >= x1) & (u < x2)], u[(u >= x1) & (u < x2)]
+  rows, v = rows[(v >= y1) & (v < y2)], v[(v >= y1) & (v < y2)]
+  if not len(cols) or not len(rows):
+    return (out[..., 0] if squeeze else out), inside
+
+  def weights(coords, lo, hi):
+    g = np.clip((coords - lo) / (hi - lo) * size - PIXEL_CENTER_OFFSET, 0, size - 1)
+    i0 = np.floor(g).astype(np.int64)
+    i1 = np.minimum(i0 + 1, size - 1)
+    return i0, i1, g - i0
+
+  c0, c1, fc = weights(u, x1, x2)
+  r0, r1, fr = weights(v, y1, y2)
+  top = roi_map[r0][:, c0] * (1 - fc)[None, :, None] + roi_map[r0][:, c1] * fc[None, :, None]
+  bottom = roi_map[r1][:, c0] * (1 - fc)[None, :, None] + roi_map[r1][:, c1] * fc[None, :, None]
+  out[np.ix_(rows, cols)] = top * (1 - fr)[:, None, None] + bottom * fr[:, None, None]
+  inside[np.ix_(rows, cols)] = True
+  return (out[..., 0] if squeeze else out), inside

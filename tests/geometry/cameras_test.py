@@ -75,3 +75,31 @@ def test_roi_grid_centers():
 def test_intrinsics_from_fov():
   k = geometry.intrinsics_from_fov(640, 480, 90.0)
   np.testing.assert_allclose(k, [320, 320, 320, 240])
+
+
+def test_paste_roi_map_inverts_grid_sampling():
+  # A map that is linear in image coordinates, sampled at the RoI cell
+  # centres, pastes back to the same linear function at pixel centres
+  # (bilinear is exact for linear functions away from the clamped border).
+  box = np.array([4.0, 2.0, 20.0, 14.0])
+  grid = geometry.roi_grid_centers(box, 8)
+  roi_map = np.stack([grid[..., 0] * 0.5, grid[..., 1] * 2.0 + 1.0], -1)
+  values, inside = geometry.paste_roi_map(roi_map, box, 16, 24)
+  centers = geometry.pixel_centers(16, 24)
+  # Pixel centres inside the box: cols 4..19, rows 2..13.
+  assert inside.sum() == 16 * 12
+  assert inside[2, 4] and inside[13, 19] and not inside[1, 4] and not inside[2, 20]
+  interior = inside & (centers[..., 0] > 5) & (centers[..., 0] < 19) & (
+      centers[..., 1] > 3) & (centers[..., 1] < 13)
+  np.testing.assert_allclose(values[interior, 0], centers[interior, 0] * 0.5, atol=1e-12)
+  np.testing.assert_allclose(values[interior, 1], centers[interior, 1] * 2 + 1, atol=1e-12)
+  assert np.all(values[~inside] == 0)
+
+
+def test_paste_roi_map_at_downscale_and_degenerate_box():
+  values, inside = geometry.paste_roi_map(np.ones((4, 4)), [0, 0, 8, 8], 8, 8, downscale=2.0)
+  # At downscale 2 the 8x8 image box covers map pixels 0..3.
+  assert inside[:4, :4].all() and inside.sum() == 16
+  np.testing.assert_allclose(values[inside], 1.0)
+  _, inside = geometry.paste_roi_map(np.ones((4, 4)), [5, 5, 5, 9], 8, 8)
+  assert not inside.any()

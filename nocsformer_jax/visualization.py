@@ -1,0 +1,170 @@
+"""Drawing predictions: NOCS colours, 3D box wireframes, object axes, PLY clouds.
+
+The one visualisation module, used by `predict`, the eval loop and the main
+job's PNGs. Geometry comes from `nocsformer_jax.geometry` (projection, box
+corners, the pixel-centre convention), so a drawn corner lands exactly in the
+pixel `project` names: continuous `(u, v)` is drawn at OpenCV's integer pixel
+`(u - 0.5, v - 0.5)` with sub-pixel precision (`shift` bits).
+"""
+
+import pathlib
+from typing import Any, Iterable, Sequence
+
+import cv2
+import numpy as np
+
+from nocsformer_jax import geometry
+
+# OpenCV's sub-pixel drawing: coordinates are fixed-point with this many bits.
+_SHIFT = 4
+# Axis colours (RGB): object X (front) red, Y (left) green, Z (up) blue.
+AXIS_COLORS = ((255, 0, 0), (0, 255, 0), (0, 0, 255))
+# Front-face edges (corners 4..7, object +X) are drawn in a second colour.
+_FRONT = {4, 5, 6, 7}
+
+
+def nocs_to_rgb(nocs: np.ndarray) -> np.ndarray:
+  """`(..., 3)` NOCS in [0, 1] -> `(..., 3)` uint8 RGB (the usual NOCS colouring)."""
+  return np.clip(np.round(np.asarray(nocs) * 255.0), 0, 255).astype(np.uint8)
+
+
+def _cv_point(uv: np.ndarray) -> tuple[int, int]:
+  scale = 1 << _SHIFT
+  return (int(round((uv[0] - geometry.PIXEL_CENTER_OFFSET) * scale)),
+          int(round((uv[1] - geometry.PIXEL_CENTER_OFFSET) * scale)))
+
+
+def overlay_nocs(image: np.ndarray, nocs: np.ndarray, mask: np.ndarray,
+                 alpha: float = 0.7) -> np.ndarray:
+  """Blends NOCS colours into an image where `mask` is set.
+
+  Args:
+    image: `(H, W, 3)` uint8 RGB.
+    nocs: `(H, W, 3)` NOCS in [0, 1] at image resolution.
+    mask: `(H, W)` bool.
+    alpha: weight of the NOCS colour.
+
+  Returns:
+    `(H, W, 3)` uint8 RGB.
+  """
+  out = image.astype(np.float32)
+  colors = nocs_to_rgb(nocs).astype(np.float32)
+  out[mask] = (1 - alpha) * out[mask] + alpha * colors[mask]
+  return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
+def draw_box(image: np.ndarray, rotation: Any, translation: Any, size: Any,
+             intrinsics: Any, color=(255, 255, 0), front_color=(255, 0, 255),
+             thickness: int = 1, corner_radius: int = 0) -> np.ndarray:
+  """Draws a 3D box's wireframe (front face in `front_color`); returns a copy.
+
+  Boxes with any corner behind the camera are skipped: their projection is
+  not a box.
+  """
+  out = np.ascontiguousarray(image.copy())
+  corners = geometry.box_corners(rotation, translation, size)
+  if np.any(corners[:, 2] <= 1e-6):
+    return out
+  uv = geometry.project(corners, intrinsics)
+  for a, b in geometry.BOX_EDGES:
+    edge_color = front_color if (a in _FRONT and b in _FRONT) else color
+    cv2.line(out, _cv_point(uv[a]), _cv_point(uv[b]), edge_color, thickness, cv2.LINE_8,
+             _SHIFT)
+  if corner_radius:
+    for point in uv:
+      cv2.circle(out, _cv_point(point), corner_radius << _SHIFT, color, -1, cv2.LINE_8, _SHIFT)
+  return out
+
+
+def draw_axes(image: np.ndarray, rotation: Any, translation: Any, length: float,
+              intrinsics: Any, thickness: int = 2) -> np.ndarray:
+  """Draws the object X (red), Y (green), Z (blue) axes from the box centre."""
+  out = np.ascontiguousarray(image.copy())
+  rotation = np.asarray(rotation, np.float64)
+  translation = np.asarray(translation, np.float64)
+  points = np.concatenate([translation[None], translation + length * rotation.T], 0)
+  if np.any(points[:, 2] <= 1e-6):
+    return out
+  uv = geometry.project(points, intrinsics)
+  for axis in range(3):
+    cv2.line(out, _cv_point(uv[0]), _cv_point(uv[axis + 1]), AXIS_COLORS[axis], thickness,
+             cv2.LINE_8, _SHIFT)
+  return out
+
+
+def render_predictions(image: np.ndarray, intrinsics: Any, objects: Sequence[dict],
+                       nocs: np.ndarray | None = None,
+                       mask: np.ndarray | None = None) -> np.ndarray:
+  """The standard overlay: NOCS colours in the masks, box wireframes, axes.
+
+  Args:
+    image: `(H, W, 3)` uint8 RGB.
+    intrinsics: `[fx, fy, cx, cy]` of `image`.
+    objects: dicts with `rotation (3, 3)`, `translation (3,)`, `size (3,)`
+      and optionally `valid` (False: not drawn in 3D).
+    nocs: optional `(H, W, 3)` NOCS image (e.g. pasted predictions).
+    mask: optional `(H, W)` bool union of the instance masks.
+
+  Returns:
+    `(H, W, 3)` uint8 RGB.
+  """
+  out = image
+  if nocs is not None and mask is not None:
+    out = overlay_nocs(out, nocs, mask)
+  for obj in objects:
+    if not obj.get("valid", True):
+      continue
+    out = draw_box(out, obj["rotation"], obj["translation"], obj["size"], intrinsics)
+    out = draw_axes(out, obj["rotation"], obj["translation"],
+                    0.5 * float(np.min(obj["size"])), intrinsics)
+  return out
+
+
+def write_png(path: str | pathlib.Path, image_rgb: np.ndarray) -> None:
+  """Writes an RGB uint8 image as PNG (OpenCV wants BGR)."""
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  if not cv2.imwrite(str(path), cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)):
+    raise OSError(f"could not write {path}")
+
+
+def write_ply(path: str | pathlib.Path, points: np.ndarray, colors: np.ndarray) -> None:
+  """Writes a coloured point cloud as binary little-endian PLY.
+
+  Args:
+    path: output file.
+    points: `(N, 3)` float positions (metres, camera frame).
+    colors: `(N, 3)` uint8 RGB.
+  """
+  points = np.asarray(points, np.float32).reshape(-1, 3)
+  colors = np.asarray(colors, np.uint8).reshape(-1, 3)
+  if len(points) != len(colors):
+    raise ValueError(f"{len(points)} points but {len(colors)} colours")
+  vertex = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                        ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+  vertex["x"], vertex["y"], vertex["z"] = points.T
+  vertex["red"], vertex["green"], vertex["blue"] = colors.T
+  header = ("ply\nformat binary_little_endian 1.0\n"
+            f"element vertex {len(points)}\n"
+            "property float x\nproperty float y\nproperty float z\n"
+            "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+            "end_header\n")
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  with open(path, "wb") as f:
+    f.write(header.encode("ascii"))
+    f.write(vertex.tobytes())
+
+
+def tile(images: Iterable[np.ndarray], columns: int = 4) -> np.ndarray:
+  """Tiles same-size `(H, W, 3)` images into a grid (for summaries)."""
+  images = list(images)
+  if not images:
+    raise ValueError("nothing to tile")
+  h, w, c = images[0].shape
+  rows = -(-len(images) // columns)
+  grid = np.zeros((rows * h, min(columns, len(images)) * w, c), images[0].dtype)
+  for k, img in enumerate(images):
+    r, col = divmod(k, columns)
+    grid[r * h:(r + 1) * h, col * w:(col + 1) * w] = img
+  return grid

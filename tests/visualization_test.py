@@ -1,0 +1,69 @@
+"""The overlay draws where `project` says; PLY files read back with plyfile."""
+
+import numpy as np
+import plyfile
+
+from nocsformer_jax import geometry
+from nocsformer_jax import visualization
+
+K = np.array([300.0, 300.0, 80.0, 60.0])
+
+
+def test_box_corners_land_where_project_says():
+  rotation = geometry.axis_angle_to_matrix([0.2, 1.0, 0.1], 0.6)
+  translation, size = np.array([0.1, -0.05, 3.0]), np.array([0.8, 0.5, 0.6])
+  blank = np.zeros((120, 160, 3), np.uint8)
+  drawn = visualization.draw_box(blank, rotation, translation, size, K, color=(255, 255, 255),
+                                 front_color=(255, 255, 255), corner_radius=0)
+  uv = geometry.project(geometry.box_corners(rotation, translation, size), K)
+  for row, col in geometry.pixel_index(uv):
+    # The pixel containing each projected corner is painted (edges end there).
+    assert drawn[row, col].any(), (row, col)
+  # Far from every edge nothing is drawn.
+  assert not drawn[0:5, 0:5].any()
+
+
+def test_corner_dot_is_centred_on_its_pixel():
+  # A corner whose projection is exactly a pixel centre gets that pixel.
+  rotation, size = np.eye(3), np.array([0.2, 0.2, 0.2])
+  translation = np.array([0.0, 0.0, 3.0])
+  corners = geometry.box_corners(rotation, translation, size)
+  uv0 = geometry.project(corners[:1], K)[0]
+  # Shift the principal point so corner 0 lands on the centre of (40, 50).
+  k = K.copy()
+  k[2] += 50.5 - uv0[0]
+  k[3] += 40.5 - uv0[1]
+  drawn = visualization.draw_box(np.zeros((120, 160, 3), np.uint8), rotation, translation, size,
+                                 k, corner_radius=0)
+  assert drawn[40, 50].any()
+  assert not drawn[38, 48].any()
+
+
+def test_overlay_and_axes():
+  image = np.full((20, 20, 3), 100, np.uint8)
+  nocs = np.zeros((20, 20, 3))
+  nocs[..., 0] = 1.0
+  mask = np.zeros((20, 20), bool)
+  mask[5:10, 5:10] = True
+  out = visualization.overlay_nocs(image, nocs, mask, alpha=1.0)
+  np.testing.assert_array_equal(out[5, 5], [255, 0, 0])
+  np.testing.assert_array_equal(out[0, 0], [100, 100, 100])
+  axes = visualization.draw_axes(np.zeros((120, 160, 3), np.uint8), np.eye(3),
+                                 np.array([0, 0, 3.0]), 0.3, K)
+  # Object +X is camera +X: the red axis runs right from the centre pixel.
+  row, col = geometry.pixel_index(geometry.project(np.array([[0.15, 0, 3.0]]), K))[0]
+  np.testing.assert_array_equal(axes[row, col], [255, 0, 0])
+
+
+def test_write_ply_reads_back(tmp_path):
+  points = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
+  colors = visualization.nocs_to_rgb(np.random.default_rng(1).uniform(size=(50, 3)))
+  visualization.write_ply(tmp_path / "cloud.ply", points, colors)
+  data = plyfile.PlyData.read(str(tmp_path / "cloud.ply"))["vertex"]
+  np.testing.assert_array_equal(np.stack([data["x"], data["y"], data["z"]], -1), points)
+  np.testing.assert_array_equal(np.stack([data["red"], data["green"], data["blue"]], -1), colors)
+
+
+def test_tile():
+  grid = visualization.tile([np.zeros((4, 5, 3), np.uint8)] * 5, columns=2)
+  assert grid.shape == (12, 10, 3)
