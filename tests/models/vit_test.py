@@ -1,0 +1,278 @@
+"""DINOv2 backbone: parity with transformers.Dinov2Model under the official position interpolation.
+
+The reference is a random-weight `transformers.Dinov2Model` (built offline from a Dinov2Config)
+whose `interpolate_pos_encoding` is replaced by the official facebookresearch/dinov2 rule
+(`scale_factor=((gh + 0.1) / 37, (gw + 0.1) / 37)`). The installed transformers (5.x) passes
+`size=(gh, gw)` instead, i.e. source coordinates scaled by in/out rather than 1/scale_factor;
+`test_hf_default_interpolation_differs_from_official` pins that difference. Its weights are
+written in the *official* key layout as .pth, converted by `tools.convert_dinov2` and loaded with
+`vit.load_dinov2`.
+"""
+
+import math
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nocsformer_jax.models import vit
+from nocsformer_jax.tools import convert_dinov2
+
+torch = pytest.importorskip("torch")
+transformers = pytest.importorskip("transformers")
+
+TAPS = (3, 6, 9, 12)
+
+
+def official_interpolate_pos_encoding(self, embeddings, height, width):
+  """facebookresearch/dinov2 `DinoVisionTransformer.interpolate_pos_encoding` (offset 0.1)."""
+  npatch = embeddings.shape[1] - 1
+  n = self.position_embeddings.shape[1] - 1
+  if npatch == n and height == width:
+    return self.position_embeddings
+  pos_embed = self.position_embeddings.float()
+  dim = embeddings.shape[-1]
+  h0, w0 = height // 14, width // 14
+  m = int(math.sqrt(n))
+  patch = torch.nn.functional.interpolate(
+      pos_embed[:, 1:].reshape(1, m, m, dim).permute(0, 3, 1, 2), mode="bicubic",
+      antialias=False, scale_factor=((h0 + 0.1) / m, (w0 + 0.1) / m))
+  assert patch.shape[-2:] == (h0, w0)
+  patch = patch.permute(0, 2, 3, 1).reshape(1, -1, dim)
+  return torch.cat([pos_embed[:, :1], patch], dim=1)
+
+
+def make_hf_model(seed=0, hidden=96, heads=3, layers=12, swiglu=False):
+  """Random-weight Dinov2Model, every parameter randomised away from its default init."""
+  config = transformers.Dinov2Config(
+      hidden_size=hidden, num_hidden_layers=layers, num_attention_heads=heads, mlp_ratio=4,
+      image_size=518, patch_size=14, layerscale_value=1.0, use_swiglu_ffn=swiglu,
+      attn_implementation="eager")
+  torch.manual_seed(seed)
+  model = transformers.Dinov2Model(config).eval()
+  gen = torch.Generator().manual_seed(seed + 1)
+  with torch.no_grad():
+    for name, p in model.named_parameters():
+      noise = torch.randn(p.shape, generator=gen)
+      if "layer_scale" in name:
+        p.copy_(0.2 + 0.6 * torch.rand(p.shape, generator=gen))
+      elif "norm" in name and name.endswith("weight"):
+        p.copy_(1.0 + 0.3 * noise)
+      elif name.endswith("bias"):
+        p.copy_(0.1 * noise)
+      elif "embeddings." in name and p.ndim != 4:  # cls, mask and position tokens.
+        p.copy_(0.5 * noise)
+      else:
+        fan_in = int(np.prod(p.shape[1:]))
+        p.copy_(noise / math.sqrt(fan_in))
+  model.embeddings.interpolate_pos_encoding = types.MethodType(
+      official_interpolate_pos_encoding, model.embeddings)
+  return model
+
+
+def hf_state_to_official(model):
+  """transformers-5 Dinov2Model state dict -> official facebookresearch/dinov2 key layout."""
+  sd = {k: v.detach().clone() for k, v in model.state_dict().items()}
+  out = {
+      "cls_token": sd.pop("embeddings.cls_token"),
+      "mask_token": sd.pop("embeddings.mask_token"),
+      "pos_embed": sd.pop("embeddings.position_embeddings"),
+      "patch_embed.proj.weight": sd.pop("embeddings.patch_embeddings.projection.weight"),
+      "patch_embed.proj.bias": sd.pop("embeddings.patch_embeddings.projection.bias"),
+      "norm.weight": sd.pop("layernorm.weight"),
+      "norm.bias": sd.pop("layernorm.bias"),
+  }
+  for i in range(model.config.num_hidden_layers):
+    h, b = f"encoder.layer.{i}.", f"blocks.{i}."
+    for kind in ("weight", "bias"):
+      out[b + f"attn.qkv.{kind}"] = torch.cat(
+          [sd.pop(h + f"attention.{p}_proj.{kind}") for p in "qkv"], dim=0)
+      out[b + f"attn.proj.{kind}"] = sd.pop(h + f"attention.o_proj.{kind}")
+      out[b + f"norm1.{kind}"] = sd.pop(h + f"norm1.{kind}")
+      out[b + f"norm2.{kind}"] = sd.pop(h + f"norm2.{kind}")
+      if model.config.use_swiglu_ffn:
+        out[b + f"mlp.w12.{kind}"] = torch.cat(
+            [sd.pop(h + f"mlp.gate_proj.{kind}"), sd.pop(h + f"mlp.up_proj.{kind}")], dim=0)
+        out[b + f"mlp.w3.{kind}"] = sd.pop(h + f"mlp.down_proj.{kind}")
+      else:
+        out[b + f"mlp.fc1.{kind}"] = sd.pop(h + f"mlp.fc1.{kind}")
+        out[b + f"mlp.fc2.{kind}"] = sd.pop(h + f"mlp.fc2.{kind}")
+    out[b + "ls1.gamma"] = sd.pop(h + "layer_scale1.lambda1")
+    out[b + "ls2.gamma"] = sd.pop(h + "layer_scale2.lambda1")
+  assert not sd, sorted(sd)
+  return out
+
+
+def hf_reference(model, images_nhwc, taps=TAPS):
+  """(taps [(B, gh, gw, C)], cls (B, C)) of the torch model; taps get the final LayerNorm."""
+  captured = {}
+  hooks = [model.encoder.layer[t - 1].register_forward_hook(
+      lambda mod, args, out, t=t: captured.__setitem__(t, out[0] if isinstance(out, tuple) else out))
+           for t in taps]
+  try:
+    with torch.no_grad():
+      pixels = torch.from_numpy(np.ascontiguousarray(images_nhwc.transpose(0, 3, 1, 2)))
+      out = model(pixel_values=pixels)
+      b, h, w, _ = images_nhwc.shape
+      tap_arrays = [model.layernorm(captured[t])[:, 1:].reshape(b, h // 14, w // 14, -1).numpy()
+                    for t in taps]
+      return tap_arrays, out.last_hidden_state[:, 0].numpy()
+  finally:
+    for hook in hooks:
+      hook.remove()
+
+
+@pytest.fixture(scope="module")
+def converted(tmp_path_factory):
+  """(hf model, module, variables) through official .pth -> converter -> load_dinov2."""
+  model = make_hf_model()
+  tmp = tmp_path_factory.mktemp("dinov2")
+  pth = tmp / "dinov2_tiny_pretrain.pth"
+  torch.save(hf_state_to_official(model), pth)
+  config = convert_dinov2.convert_dinov2(pth, tmp / "converted", num_heads=3)
+  assert config["variant"] == "custom" and config["depth"] == 12 and config["num_heads"] == 3
+  module, variables = vit.load_dinov2(tmp / "converted", tap_blocks=TAPS)
+  return model, module, variables
+
+
+@pytest.mark.parametrize("height,width", [(518, 518), (644, 644), (518, 392)])
+def test_parity_with_transformers(converted, height, width):
+  model, module, variables = converted
+  rng = np.random.default_rng(height * 1000 + width)
+  images = rng.normal(size=(2, height, width, 3)).astype(np.float32)
+  ref_taps, ref_cls = hf_reference(model, images)
+  with jax.default_matmul_precision("highest"):
+    out = jax.jit(module.apply)(variables, jnp.asarray(images))
+  assert len(out["taps"]) == 4
+  diffs = []
+  for got, ref in zip(out["taps"], ref_taps):
+    assert got.shape == (2, height // 14, width // 14, 96)
+    np.testing.assert_allclose(np.asarray(got), ref, atol=1e-4, rtol=1e-4)
+    diffs.append(float(np.max(np.abs(np.asarray(got) - ref))))
+  np.testing.assert_allclose(np.asarray(out["cls_token"]), ref_cls, atol=1e-4, rtol=1e-4)
+  diffs.append(float(np.max(np.abs(np.asarray(out["cls_token"]) - ref_cls))))
+  print(f"{height}x{width}: max |diff| taps {diffs[:4]}, cls {diffs[4]:.2e}")
+  # Taps 12 and cls both come from the last block after the final norm.
+  np.testing.assert_allclose(np.asarray(out["tap_cls_tokens"][3]), np.asarray(out["cls_token"]),
+                             atol=1e-6)
+
+
+def test_swiglu_parity(tmp_path):
+  """ViT-g style fused SwiGLU FFN (w12 = [gate; up], hidden (int(4d * 2/3) + 7) // 8 * 8)."""
+  model = make_hf_model(seed=3, hidden=48, heads=2, layers=3, swiglu=True)
+  official = hf_state_to_official(model)
+  assert official["blocks.0.mlp.w12.weight"].shape[0] == 2 * vit.swiglu_hidden_dim(48)
+  torch.save(official, tmp_path / "swiglu.pth")
+  convert_dinov2.convert_dinov2(tmp_path / "swiglu.pth", tmp_path / "out", num_heads=2)
+  module, variables = vit.load_dinov2(tmp_path / "out", tap_blocks=(1, 3))
+  images = np.random.default_rng(0).normal(size=(1, 182, 238, 3)).astype(np.float32)
+  ref_taps, ref_cls = hf_reference(model, images, taps=(1, 3))
+  with jax.default_matmul_precision("highest"):
+    out = jax.jit(module.apply)(variables, jnp.asarray(images))
+  for got, ref in zip(out["taps"], ref_taps):
+    np.testing.assert_allclose(np.asarray(got), ref, atol=1e-4, rtol=1e-4)
+  np.testing.assert_allclose(np.asarray(out["cls_token"]), ref_cls, atol=1e-4, rtol=1e-4)
+
+
+def test_vitg_swiglu_hidden_matches_official():
+  assert vit.swiglu_hidden_dim(1536) == 4096 == vit.VIT_VARIANTS["vitg14"]["mlp_dim"]
+
+
+@pytest.mark.parametrize("m,out_h,out_w", [(37, 64, 64), (37, 46, 28), (37, 20, 37), (5, 9, 3),
+                                           (4, 4, 7)])
+def test_interpolation_matrices_match_torch(m, out_h, out_w):
+  """float64 rule exactly; the float32 emulation against torch's float32 kernel."""
+  grid = np.random.default_rng(m + out_h).normal(size=(1, 6, m, m))
+  scale = ((out_h + 0.1) / m, (out_w + 0.1) / m)
+  interp = lambda g: torch.nn.functional.interpolate(
+      torch.from_numpy(g), scale_factor=scale, mode="bicubic", align_corners=False,
+      antialias=False).numpy().astype(np.float64)
+  ref64 = interp(grid)
+  assert ref64.shape[-2:] == (out_h, out_w)
+  mats64 = [vit.bicubic_matrix(m, n, s, np.float64) for n, s in zip((out_h, out_w), scale)]
+  np.testing.assert_allclose(np.einsum("hi,wj,bcij->bchw", *mats64, grid), ref64, atol=1e-12)
+  np.testing.assert_allclose(mats64[0].sum(axis=1), 1.0, atol=1e-12)  # Partition of unity.
+  grid32 = grid.astype(np.float32)
+  mats32 = [vit.bicubic_matrix(m, n, s) for n, s in zip((out_h, out_w), scale)]
+  got32 = np.einsum("hi,wj,bcij->bchw", *mats32, grid32.astype(np.float64))
+  np.testing.assert_allclose(got32, interp(grid32), atol=5e-6)
+
+
+def test_interpolate_pos_embed_native_grid_is_identity_and_matches_torch():
+  pos = np.random.default_rng(1).normal(size=(1, 1 + 37 * 37, 8)).astype(np.float32)
+  np.testing.assert_array_equal(np.asarray(vit.interpolate_pos_embed(pos, 37, 37)), pos)
+  got = np.asarray(vit.interpolate_pos_embed(pos, 64, 30))
+  table = torch.from_numpy(pos[:, 1:].reshape(1, 37, 37, 8)).permute(0, 3, 1, 2)
+  ref = torch.nn.functional.interpolate(table, scale_factor=(64.1 / 37, 30.1 / 37), mode="bicubic",
+                                        align_corners=False).permute(0, 2, 3, 1).reshape(1, -1, 8)
+  np.testing.assert_allclose(got[:, 1:], ref.numpy(), atol=5e-6)
+  np.testing.assert_array_equal(got[:, 0], pos[:, 0])
+
+
+def test_hf_default_interpolation_differs_from_official():
+  """transformers 5 interpolates with size=(gh, gw): not the official rule (hence the patch)."""
+  table = torch.from_numpy(np.random.default_rng(2).normal(size=(1, 4, 37, 37)))
+  by_size = torch.nn.functional.interpolate(table, size=(64, 64), mode="bicubic", align_corners=False)
+  by_scale = torch.nn.functional.interpolate(table, scale_factor=(64.1 / 37, 64.1 / 37),
+                                             mode="bicubic", align_corners=False)
+  assert float((by_size - by_scale).abs().max()) > 1e-3
+  # jax.image.resize (antialiased Keys cubic, in/out scaling) differs as well.
+  resized = jax.image.resize(jnp.asarray(table.numpy()), (1, 4, 64, 64), "bicubic")
+  assert float(np.max(np.abs(np.asarray(resized) - by_scale.numpy()))) > 1e-3
+
+
+def test_vitb14_param_count():
+  counts = vit.dinov2_param_count("vitb14")
+  print("vitb14 parameter counts:", counts)
+  # Official ViT-B/14 without the (unused) mask token: 86,579,712.
+  assert counts["total"] == 86_579_712
+  assert counts["pos_embed"] == 1370 * 768 and counts["patch_embed"] == 14 * 14 * 3 * 768 + 768
+  assert sum(v for k, v in counts.items() if k != "total") == counts["total"]
+  assert abs(vit.dinov2_param_count("vitg14")["total"] - 1.1365e9) < 1e6
+
+
+def _tiny(**kw):
+  return vit.DinoV2(variant="custom", embed_dim=32, depth=4, num_heads=2, mlp_dim=64,
+                    ffn_layer="mlp", tap_blocks=(4, 2), **kw)
+
+
+def test_padding_bf16_frozen_and_tap_order():
+  images = jnp.asarray(np.random.default_rng(0).normal(size=(2, 28, 42, 3)), jnp.float32)
+  model = _tiny()
+  variables = model.init(jax.random.PRNGKey(0), images)
+  with jax.default_matmul_precision("highest"):
+    ref = model.apply(variables, images)
+    padded = _tiny(pad_tokens_to=8).apply(variables, images)  # 7 tokens -> 8.
+    un_normed = _tiny(tap_norm=False).apply(variables, images)
+  for a, b in zip(ref["taps"], padded["taps"]):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+  # tap_blocks=(4, 2): the first tap is the last block, so it equals the normed final tokens.
+  np.testing.assert_allclose(np.asarray(ref["tap_cls_tokens"][0]), np.asarray(ref["cls_token"]),
+                             atol=1e-6)
+  assert not np.allclose(np.asarray(un_normed["taps"][0]), np.asarray(ref["taps"][0]), atol=1e-2)
+  bf16 = _tiny(dtype=jnp.bfloat16).apply(variables, images)
+  assert bf16["taps"][0].dtype == jnp.bfloat16
+  np.testing.assert_allclose(np.asarray(bf16["cls_token"], np.float32),
+                             np.asarray(ref["cls_token"]), atol=0.15)
+  grads = jax.grad(lambda v: jnp.sum(model.apply(v, images)["taps"][0]))(variables)
+  assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree_util.tree_leaves(grads))
+
+
+def test_normalize_images():
+  images = jnp.asarray([[[0.485, 0.456, 0.406], [1.0, 0.0, 0.5]]])
+  got = np.asarray(vit.normalize_images(images))
+  np.testing.assert_allclose(got[0, 0], 0.0, atol=1e-6)
+  np.testing.assert_allclose(got[0, 1], [(1 - 0.485) / 0.229, -0.456 / 0.224, (0.5 - 0.406) / 0.225],
+                             rtol=1e-6)
+
+
+def test_bad_inputs():
+  model = _tiny()
+  with pytest.raises(ValueError, match="multiple of the patch size"):
+    model.init(jax.random.PRNGKey(0), jnp.zeros((1, 30, 28, 3)))
+  with pytest.raises(ValueError, match="tap_blocks"):
+    _tiny().clone(tap_blocks=(0, 3)).init(jax.random.PRNGKey(0), jnp.zeros((1, 28, 28, 3)))
+  with pytest.raises(ValueError, match="Unknown DINOv2 variant"):
+    vit.DinoV2(variant="vitx14").init(jax.random.PRNGKey(0), jnp.zeros((1, 14, 14, 3)))
