@@ -1,0 +1,150 @@
+"""The one category vocabulary of the project (paper classes + synthetic ones).
+
+`CATEGORIES` is the ordered tuple of names; a name's position is its index
+everywhere (TFDS `ClassLabel`, `batch["category"]`, evaluation). Extend the
+vocabulary only here, by appending rows to `_TABLE` (appending keeps the
+indices of existing classes stable).
+
+Sources of the rows:
+  * the 75 classes of the paper's per-class NOCS table (appendix,
+    `table:suppl-per-class-nocs`), in the table's order;
+  * classes named elsewhere in the paper: the NOCS-Real275 classes (bottle,
+    bowl, camera, can, laptop, mug), window (canonical-orientation appendix),
+    bicycle ("bikes", outdoor results), bench (park benches, COCO results),
+    shoe (limitations);
+  * synthetic-only classes: none so far, the synthetic generator uses only
+    names of the rows above (see `SYNTHETIC_CATEGORIES`).
+
+Symmetry (used by evaluation to score symmetric objects fairly):
+  * `"z"`: rotationally symmetric about the object +Z (up) axis: any yaw gives
+    the same shape (bottle, can, bowl, cup, ...).
+  * `"z180"`: unchanged by a 180 degree turn about +Z (table, box, books, ...).
+  * `"none"`: a semantic front (+X) is defined.
+"""
+
+import dataclasses
+import re
+
+SYMMETRIES = ("none", "z", "z180")
+
+
+@dataclasses.dataclass(frozen=True)
+class Category:
+  name: str
+  index: int
+  symmetry: str  # One of SYMMETRIES.
+
+
+class UnknownCategoryError(ValueError):
+  """A category name outside the vocabulary."""
+
+
+# (name, symmetry). Order is the index order: append only.
+_TABLE: tuple[tuple[str, str], ...] = (
+    # Paper appendix, per-class NOCS table (75 classes, table order).
+    ("car", "none"), ("blinds", "none"), ("van", "none"), ("monitor", "none"),
+    ("curtain", "none"), ("mirror", "none"), ("toilet", "none"),
+    ("air conditioner", "none"), ("closet", "none"), ("stove", "none"),
+    ("cyclist", "none"), ("board", "none"), ("clothes", "none"),
+    ("pedestrian", "none"), ("toaster", "none"), ("dresser", "none"),
+    ("painting", "none"), ("bookcase", "none"), ("shelves", "none"),
+    ("door", "none"), ("truck", "none"), ("bottle", "z"), ("printer", "none"),
+    ("sofa", "none"), ("computer", "none"), ("fireplace", "none"),
+    ("picture", "none"), ("chair", "none"), ("vase", "z"), ("person", "none"),
+    ("coffee maker", "none"), ("sink", "none"), ("potted plant", "z"),
+    ("drawers", "none"), ("television", "none"), ("bed", "none"),
+    ("keyboard", "none"), ("microwave", "none"), ("machine", "none"),
+    ("plates", "z"), ("lamp", "none"), ("soundsystem", "none"), ("cup", "z"),
+    ("cabinet", "none"), ("refrigerator", "none"), ("night stand", "none"),
+    ("bathtub", "none"), ("fan", "none"), ("rack", "none"), ("tray", "z180"),
+    ("towel", "z180"), ("tissues", "none"), ("pen", "none"), ("bowl", "z"),
+    ("oven", "none"), ("desk", "none"), ("phone", "none"), ("bag", "none"),
+    ("toys", "none"), ("table", "z180"), ("blanket", "z180"), ("bin", "none"),
+    ("cart", "none"), ("fire extinguisher", "none"), ("faucet", "none"),
+    ("kitchen pan", "none"), ("pillow", "z180"), ("stationery", "none"),
+    ("box", "z180"), ("utensils", "none"), ("counter", "none"),
+    ("books", "z180"), ("tram", "none"), ("electronics", "none"),
+    ("projector", "none"),
+    # Named elsewhere in the paper.
+    ("camera", "none"), ("can", "z"), ("laptop", "none"), ("mug", "none"),
+    ("window", "none"), ("bicycle", "none"), ("bench", "none"), ("shoe", "none"),
+)
+
+CATEGORY_TABLE: tuple[Category, ...] = tuple(
+    Category(name, i, sym) for i, (name, sym) in enumerate(_TABLE))
+CATEGORIES: tuple[str, ...] = tuple(c.name for c in CATEGORY_TABLE)
+NUM_CATEGORIES = len(CATEGORIES)
+
+# Alternative spellings found in the source datasets -> vocabulary name.
+ALIASES: dict[str, str] = {
+    "bike": "bicycle", "couch": "sofa", "tv": "television", "bookshelf": "bookcase",
+    "nightstand": "night stand", "fridge": "refrigerator", "book": "books",
+    "plate": "plates", "trash can": "bin", "trash bin": "bin", "pedestrians": "pedestrian",
+    "air conditioning": "air conditioner", "shelf": "shelves",
+}
+
+# Categories the synthetic generator renders (all in the vocabulary above).
+SYNTHETIC_CATEGORIES: tuple[str, ...] = (
+    "chair", "car", "mug", "table", "sofa", "monitor", "books", "box", "bottle",
+    "bowl", "can", "laptop")
+
+_BY_NAME = {c.name: c for c in CATEGORY_TABLE}
+assert len(_BY_NAME) == len(_TABLE), "duplicate category names"
+assert all(c.symmetry in SYMMETRIES for c in CATEGORY_TABLE)
+assert all(v in _BY_NAME for v in ALIASES.values())
+assert all(n in _BY_NAME for n in SYNTHETIC_CATEGORIES)
+
+
+def normalize_name(name: str) -> str:
+  """Lower case, `_`/`-` as spaces, single spaces (`Night_Stand` -> `night stand`)."""
+  return re.sub(r"\s+", " ", re.sub(r"[_\-]", " ", str(name))).strip().lower()
+
+
+def lookup(name: str) -> Category:
+  """The vocabulary row of `name` (case-insensitive; aliases accepted).
+
+  Raises:
+    UnknownCategoryError: naming the unknown category.
+  """
+  key = normalize_name(name)
+  key = ALIASES.get(key, key)
+  try:
+    return _BY_NAME[key]
+  except KeyError:
+    raise UnknownCategoryError(
+        f"unknown category {name!r}: not in the vocabulary of {NUM_CATEGORIES} classes "
+        "(nocsformer_jax.data.categories; extend it there)") from None
+
+
+def category_index(name: str) -> int:
+  """Index of `name` in `CATEGORIES`; raises UnknownCategoryError."""
+  return lookup(name).index
+
+
+def canonical_category(name: str) -> str:
+  """The vocabulary spelling of `name`; raises UnknownCategoryError."""
+  return lookup(name).name
+
+
+def is_known(name: str) -> bool:
+  """Whether `name` (or an alias) is in the vocabulary."""
+  try:
+    lookup(name)
+    return True
+  except UnknownCategoryError:
+    return False
+
+
+def symmetry(name: str) -> str:
+  """`"none"`, `"z"` (any rotation about +Z) or `"z180"` (180 deg about +Z)."""
+  return lookup(name).symmetry
+
+
+def is_z_symmetric(name: str) -> bool:
+  """Rotationally symmetric about the object's +Z axis (yaw is undefined)."""
+  return lookup(name).symmetry == "z"
+
+
+def is_z180_symmetric(name: str) -> bool:
+  """Unchanged by a 180 degree rotation about the object's +Z axis."""
+  return lookup(name).symmetry == "z180"

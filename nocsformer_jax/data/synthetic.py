@@ -1,0 +1,577 @@
+"""Procedural ray-cast scenes in release format: the embedded, no-download dataset.
+
+Each frame is a pinhole camera (horizontal FOV 40-90 degrees, principal point
+jittered) above a ground plane, looking slightly down at 3-6 objects of
+composite shapes with a semantic front. Scenes come in three regimes so object
+sizes stay metric and plausible: `tabletop` (mug, bottle, bowl, can, books,
+laptop, box, monitor), `room` (chair, table, sofa, box) and `street` (car,
+box). Every object is built in its canonical frame (SPEC §2: +X front, +Y
+left, +Z up) from axis-aligned boxes and cylinders whose union exactly fills
+the object's box (so `size` is the tight box):
+
+  chair    seat + 4 legs + back at -X (front = +X)
+  table    top + 4 legs (180-degree symmetric)
+  sofa     base + back at -X + two arms
+  car      body + cabin set back towards -X (hood at +X) + 4 wheels
+  mug      Z cylinder + C-shaped handle on +Y
+  monitor  foot + neck at the back + screen panel, dark display facing +X
+  laptop   base + open lid at -X, keyboard facing +X
+  books    cover block + page block (longest edge Z, shortest X)
+  box      one textured box
+  bottle   body + shoulder + neck cylinders (Z symmetric)
+  bowl     foot + body cylinders (Z symmetric)
+  can      body + rim cylinders (Z symmetric)
+
+Objects get random size, yaw, position on the ground (no interpenetration,
+occlusion between them), some are tilted (resting on a box corner), random
+colours and procedural textures, Lambertian shading under a random light,
+and varied backgrounds (sky gradient or back wall, textured ground).
+
+Rendering is vectorised NumPy ray casting with analytic ray-box and
+ray-cylinder intersections over all pixels at once, giving exact depth (camera
+Z) at every pixel centre. The NOCS and instance maps of the release are NOT
+taken from the renderer: they are computed by `nocs_prep.compute_maps` from the
+rendered depth and the rendered instance ids, the same code that prepares real
+RGB-D data. Objects with fewer than `min_pixels` visible pixels are dropped
+from the annotation and their pixels become unknown (65535).
+
+Output layout of `generate_release(out_dir, ...)` (that of the TFDS builder's
+`manual_dir`):
+
+  out_dir/omninocs/synthetic_<split>_metadata.json      release root (returned)
+  out_dir/omninocs/synthetic/<split>/<index>_nocs.png   ..._instances.png
+  out_dir/images/synthetic/<split>/<index>.png          RGB, uint8
+  out_dir/depth/synthetic/<split>/<index>.png           depth, uint16 millimetres
+                                                        (0 = no depth, e.g. sky)
+
+`image_name` is `<split>/<index>.png`, relative to the images root
+`out_dir/images/synthetic`. Frames are deterministic per `(seed, split,
+index)`, independent of how many frames are generated.
+"""
+
+import dataclasses
+import pathlib
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+
+from nocsformer_jax import geometry
+from nocsformer_jax.data import nocs_prep
+from nocsformer_jax.data import release
+
+SUBSET = "synthetic"
+RELEASE_DIR = "omninocs"
+IMAGES_DIR = "images"
+DEPTH_DIR = "depth"
+DEPTH_UNITS = 0.001  # Metres per depth-PNG unit.
+SPLIT_SEEDS = {"train": 0, "val": 1, "test": 2}
+_EPS = 1e-6
+
+REGIMES = {
+    # name: (probability, camera height m, ground distance m, categories)
+    "tabletop": (0.4, (0.25, 0.6), (0.35, 1.2),
+                 ("mug", "bottle", "bowl", "can", "books", "laptop", "box", "monitor")),
+    "room": (0.35, (1.0, 1.7), (1.6, 5.0), ("chair", "table", "sofa", "box")),
+    "street": (0.25, (1.4, 2.0), (6.0, 22.0), ("car", "car", "box")),
+}
+CATEGORIES = ("chair", "car", "mug", "table", "sofa", "monitor", "books", "box", "bottle",
+              "bowl", "can", "laptop")
+
+
+@dataclasses.dataclass
+class Part:
+  """One primitive in the object frame: an axis-aligned box or a cylinder."""
+  kind: str  # "box" | "cyl".
+  centre: np.ndarray  # (3,)
+  half: np.ndarray  # box: (3,) half extents; cyl: (radius, half length, 0).
+  axis: int = 2  # Cylinder axis (0 = X, 1 = Y, 2 = Z).
+  colour: int = 0  # Index into the object's palette.
+
+
+def _box(lo, hi, colour=0) -> Part:
+  lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+  return Part("box", (lo + hi) / 2, (hi - lo) / 2, colour=colour)
+
+
+def _cyl(centre, radius, half_length, axis=2, colour=0) -> Part:
+  return Part("cyl", np.asarray(centre, np.float64), np.asarray([radius, half_length, 0.0]),
+              axis=axis, colour=colour)
+
+
+# -- Shapes ---------------------------------------------------------------------
+# Each sampler returns (size (3,), parts); parts fill the box [-size/2, size/2].
+
+
+def _u(rng, lo, hi):
+  return float(rng.uniform(lo, hi))
+
+
+def _legs(x, y, z0, z1, t, colour):
+  return [_box([sx * x - (t if sx > 0 else 0), sy * y - (t if sy > 0 else 0), z0],
+               [sx * x + (0 if sx > 0 else t), sy * y + (0 if sy > 0 else t), z1], colour)
+          for sx in (-1, 1) for sy in (-1, 1)]
+
+
+def _chair(rng, regime):
+  s = np.array([_u(rng, .42, .6), _u(rng, .4, .55), _u(rng, .75, 1.0)])
+  x, y, z = s / 2
+  seat0, seat1 = -z + _u(rng, .4, .5) * s[2], -z + _u(rng, .5, .56) * s[2]
+  t = _u(rng, .03, .05)
+  back = _u(rng, .05, .09)
+  return s, ([_box([-x, -y, seat0], [x, y, seat1], 0), _box([-x, -y, seat1], [-x + back, y, z], 0)]
+             + _legs(x, y, -z, seat0, t, 1))
+
+
+def _table(rng, regime):
+  s = np.array([_u(rng, .6, 1.6), _u(rng, .6, 1.0), _u(rng, .65, .8)])
+  x, y, z = s / 2
+  top = _u(rng, .03, .07)
+  return s, [_box([-x, -y, z - top], [x, y, z], 0)] + _legs(x, y, -z, z - top, _u(rng, .04, .08), 1)
+
+
+def _sofa(rng, regime):
+  s = np.array([_u(rng, .8, 1.0), _u(rng, 1.5, 2.2), _u(rng, .75, .95)])
+  x, y, z = s / 2
+  base, back, arm, arm_h = _u(rng, .4, .5) * s[2], _u(rng, .2, .3) * s[0], _u(rng, .1, .2), _u(rng, .6, .7) * s[2]
+  return s, [_box([-x, -y, -z], [x, y, -z + base], 0), _box([-x, -y, -z + base], [-x + back, y, z], 0),
+             _box([-x + back, -y, -z + base], [x, -y + arm, -z + arm_h], 1),
+             _box([-x + back, y - arm, -z + base], [x, y, -z + arm_h], 1)]
+
+
+def _car(rng, regime):
+  s = np.array([_u(rng, 3.8, 4.8), _u(rng, 1.6, 1.9), _u(rng, 1.35, 1.6)])
+  x, y, z = s / 2
+  r = _u(rng, .3, .36)
+  body0, body1 = -z + r * 0.8, -z + _u(rng, .5, .6) * s[2]
+  cab0, cab1 = -x + _u(rng, .12, .2) * s[0], x - _u(rng, .33, .42) * s[0]  # Set back from +X.
+  wheel_w = _u(rng, .18, .24)
+  wheels = [_cyl([sx * (x - _u(rng, .18, .22) * s[0]), sy * (y - wheel_w / 2), -z + r], r, wheel_w / 2,
+                 axis=1, colour=2) for sx in (-1, 1) for sy in (-1, 1)]
+  cabin = _box([cab0, -y + .12, body1], [cab1, y - .12, z], 1)
+  return s, [_box([-x, -y + .02, body0], [x, y - .02, body1], 0), cabin] + wheels
+
+
+def _mug(rng, regime):
+  radius, handle, h = _u(rng, .035, .05), _u(rng, .022, .035), _u(rng, .08, .11)
+  s = np.array([2 * radius, 2 * radius + handle, h])
+  x, y, z = s / 2
+  t, hz = _u(rng, .006, .01), _u(rng, .25, .35) * h
+  cy = -y + radius
+  e = cy + radius * 0.7  # The handle starts inside the body wall.
+  return s, [_cyl([0, cy, 0], radius, z, 2, 0), _box([-t / 2, y - t, -hz], [t / 2, y, hz], 1),
+             _box([-t / 2, e, hz - t], [t / 2, y, hz], 1), _box([-t / 2, e, -hz], [t / 2, y, -hz + t], 1)]
+
+
+def _monitor(rng, regime):
+  s = np.array([_u(rng, .16, .24), _u(rng, .45, .7), _u(rng, .35, .5)])
+  x, y, z = s / 2
+  panel0 = -z + _u(rng, .25, .35) * s[2]
+  px0, px1 = -x + .35 * s[0], -x + .6 * s[0]
+  return s, [_box([-x, -y * .4, -z], [x, y * .4, -z + .015], 1),
+             _box([-x + .2 * s[0], -.03, -z], [-x + .35 * s[0], .03, panel0 + .05], 1),
+             _box([px0, -y, panel0], [px1, y, z], 1),
+             _box([px1, -y * .94, panel0 + .02 * s[2]], [px1 + .01, y * .94, z - .02 * s[2]], 2)]
+
+
+def _laptop(rng, regime):
+  s = np.array([_u(rng, .22, .28), _u(rng, .3, .37), _u(rng, .2, .26)])
+  x, y, z = s / 2
+  t, lid = _u(rng, .015, .025), _u(rng, .008, .012)
+  return s, [_box([-x, -y, -z], [x, y, -z + t], 0), _box([-x, -y, -z + t], [-x + lid, y, z], 0),
+             _box([-x + .3 * s[0], -y * .85, -z + t], [x * .8, y * .85, -z + t + .002], 2)]
+
+
+def _books(rng, regime):
+  s = np.sort(np.array([_u(rng, .02, .06), _u(rng, .13, .2), _u(rng, .2, .3)]))
+  x, y, z = s / 2
+  c = _u(rng, .003, .006)
+  return s, [_box([-x, -y, -z], [x, -y + 2 * c, z], 0), _box([-x + c, -y + 2 * c, -z + c], [x - c, y, z - c], 2),
+             _box([-x, -y, -z], [x, y, -z + c], 0), _box([-x, -y, z - c], [x, y, z], 0)]
+
+
+def _boxobj(rng, regime):
+  lo, hi = {"tabletop": (.06, .3), "room": (.25, .8), "street": (.4, 1.2)}[regime]
+  return rng.uniform(lo, hi, 3), None  # Filled below.
+
+
+def _bottle(rng, regime):
+  radius, h = _u(rng, .03, .045), _u(rng, .2, .32)
+  s = np.array([2 * radius, 2 * radius, h])
+  z = h / 2
+  b1, s1 = -z + _u(rng, .55, .65) * h, -z + _u(rng, .72, .8) * h
+  return s, [_cyl([0, 0, (-z + b1) / 2], radius, (b1 + z) / 2, 2, 0),
+             _cyl([0, 0, (b1 + s1) / 2], .65 * radius, (s1 - b1) / 2, 2, 0),
+             _cyl([0, 0, (s1 + z) / 2], .3 * radius, (z - s1) / 2, 2, 1)]
+
+
+def _bowl(rng, regime):
+  radius, h = _u(rng, .06, .1), _u(rng, .05, .09)
+  z = h / 2
+  f = -z + .25 * h
+  return np.array([2 * radius, 2 * radius, h]), [
+      _cyl([0, 0, (-z + f) / 2], .55 * radius, (f + z) / 2, 2, 1),
+      _cyl([0, 0, (f + z) / 2], radius, (z - f) / 2, 2, 0)]
+
+
+def _can(rng, regime):
+  radius, h = _u(rng, .03, .035), _u(rng, .1, .13)
+  z = h / 2
+  return np.array([2 * radius, 2 * radius, h]), [
+      _cyl([0, 0, -.005], radius, z - .005, 2, 0), _cyl([0, 0, z - .005], .9 * radius, .005, 2, 1)]
+
+
+_SHAPES = {"chair": _chair, "table": _table, "sofa": _sofa, "car": _car, "mug": _mug,
+           "monitor": _monitor, "laptop": _laptop, "books": _books, "box": _boxobj,
+           "bottle": _bottle, "bowl": _bowl, "can": _can}
+
+
+def sample_shape(rng: np.random.Generator, category: str, regime: str = "room"):
+  """`(size (3,), parts)` of a random instance of `category` in its canonical frame."""
+  size, parts = _SHAPES[category](rng, regime)
+  if parts is None:
+    parts = [_box(-size / 2, size / 2, 0)]
+  return np.asarray(size, np.float64), parts
+
+
+# -- Ray casting ------------------------------------------------------------------
+
+
+def _ray_box(o, d, inv_d, centre, half):
+  """Entry distance (M,) (inf = miss) and object-frame normal (M, 3) of rays o + t d."""
+  t1 = (centre - half - o) * inv_d
+  t2 = (centre + half - o) * inv_d
+  tn = np.minimum(t1, t2)
+  tnear, tfar = tn.max(1), np.maximum(t1, t2).min(1)
+  hit = (tfar >= tnear) & (tnear > _EPS)
+  axis = tn.argmax(1)
+  normal = np.zeros_like(d)
+  rows = np.arange(len(d))
+  normal[rows, axis] = -np.sign(d[rows, axis])
+  return np.where(hit, tnear, np.inf), normal
+
+
+def _ray_cyl(o, d, centre, radius, half_length, axis):
+  """Entry distance and normal for a solid cylinder along object `axis`."""
+  b, c = [a for a in range(3) if a != axis]
+  p = o - centre
+  dx, dy, dz = d[:, b], d[:, c], d[:, axis]
+  qa = dx * dx + dy * dy
+  qb = 2 * (p[b] * dx + p[c] * dy)
+  qc = p[b] ** 2 + p[c] ** 2 - radius ** 2
+  disc = qb * qb - 4 * qa * qc
+  with np.errstate(divide="ignore", invalid="ignore"):
+    t_side = (-qb - np.sqrt(np.maximum(disc, 0))) / (2 * qa)
+    side_ok = (disc >= 0) & (qa > 1e-18) & (t_side > _EPS) & (np.abs(p[axis] + t_side * dz) <= half_length)
+    safe_dz = np.where(np.abs(dz) < 1e-18, 1e-18, dz)
+    t_cap = np.minimum((half_length - p[axis]) / safe_dz, (-half_length - p[axis]) / safe_dz)
+  cx, cy = p[b] + t_cap * dx, p[c] + t_cap * dy
+  cap_ok = (t_cap > _EPS) & (cx * cx + cy * cy <= radius ** 2) & (np.abs(dz) >= 1e-18)
+  t_side = np.where(side_ok, t_side, np.inf)
+  t_cap = np.where(cap_ok, t_cap, np.inf)
+  use_side = t_side <= t_cap
+  t = np.minimum(t_side, t_cap)
+  normal = np.zeros_like(d)
+  normal[:, b] = np.where(use_side, (p[b] + t_side * dx) / radius, 0)
+  normal[:, c] = np.where(use_side, (p[c] + t_side * dy) / radius, 0)
+  normal[:, axis] = np.where(use_side, 0, -np.sign(dz))
+  return t, normal
+
+
+def _cast_object(o, d, size, parts):
+  """Nearest hit of rays (object frame) with the object's parts.
+
+  Returns (t (M,), normal (M, 3), part index (M,)); t = inf on a miss.
+  """
+  t_best = np.full(len(d), np.inf)
+  n_best = np.zeros_like(d)
+  part_best = np.zeros(len(d), np.int64)
+  safe = np.where(np.abs(d) < 1e-15, 1e-15, d)
+  inv_d = 1.0 / safe
+  for k, part in enumerate(parts):
+    if part.kind == "box":
+      t, n = _ray_box(o, safe, inv_d, part.centre, part.half)
+    else:
+      t, n = _ray_cyl(o, safe, part.centre, part.half[0], part.half[1], part.axis)
+    closer = t < t_best
+    t_best = np.where(closer, t, t_best)
+    n_best[closer] = n[closer]
+    part_best[closer] = k
+  return t_best, n_best, part_best
+
+
+# -- Scenes -----------------------------------------------------------------------
+
+
+def _rot_z(a):
+  c, s = np.cos(a), np.sin(a)
+  return np.array([[c, -s, 0.], [s, c, 0.], [0., 0., 1.]])
+
+
+def _texture(rng):
+  """Random procedural texture: (kind, frequency, amplitude, axis weights)."""
+  return (int(rng.integers(0, 4)), _u(rng, 6, 30), _u(rng, .08, .3), rng.normal(size=3))
+
+
+def _apply_texture(tex, points):
+  kind, freq, amp, w = tex
+  if kind == 0:
+    return np.ones(len(points))
+  if kind == 1:  # Stripes.
+    pattern = np.sin(freq * points @ (w / np.linalg.norm(w)))
+  elif kind == 2:  # 3D checker.
+    pattern = np.sign(np.sin(freq * points[:, 0]) * np.sin(freq * points[:, 1]) * np.sin(freq * points[:, 2]))
+  else:  # Smooth blotches.
+    pattern = np.sin(freq * points[:, 0] + 2 * np.sin(1.7 * freq * points[:, 1])) * np.cos(freq * points[:, 2])
+  return 1 + amp * pattern
+
+
+def _random_colour(rng, dark=False):
+  hsv = np.array([[[rng.integers(0, 180), rng.integers(40, 255), rng.integers(40, 120) if dark else rng.integers(90, 255)]]], np.uint8)
+  return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0].astype(np.float64) / 255
+
+
+def _sample_scene(rng, image_size, num_objects):
+  height, width = image_size
+  names = list(REGIMES)
+  probs = np.array([REGIMES[n][0] for n in names])
+  regime = names[rng.choice(len(names), p=probs / probs.sum())]
+  _, cam_h_range, dist_range, cats = REGIMES[regime]
+  fov = _u(rng, 40, 90)
+  intr = geometry.intrinsics_from_fov(width, height, fov)
+  intr[2:] += rng.uniform(-0.02, 0.02, 2) * np.array([width, height])
+  cam_h = _u(rng, *cam_h_range)
+  pitch = np.arctan2(cam_h, np.mean(dist_range)) + np.deg2rad(_u(rng, -6, 6))
+  roll = np.deg2rad(_u(rng, -3, 3))
+  fwd = np.array([np.cos(pitch), 0, -np.sin(pitch)])
+  right = np.array([0., -1., 0.])
+  down = np.cross(fwd, right)
+  r_cw = np.stack([right, down, fwd], axis=1) @ geometry.axis_angle_to_matrix([0, 0, 1], roll)
+  r_wc = r_cw.T
+  cam = np.array([0., 0., cam_h])
+  tan_half = np.tan(np.deg2rad(fov) / 2)
+
+  count = int(rng.integers(num_objects[0], num_objects[1] + 1))
+  objects, placed = [], []
+  for _ in range(count):
+    category = cats[rng.integers(len(cats))]
+    size, parts = sample_shape(rng, category, regime)
+    footprint = 0.5 * np.hypot(size[0], size[1])
+    for _ in range(30):
+      dist = _u(rng, *dist_range)
+      lateral = _u(rng, -0.85, 0.85) * dist * tan_half
+      pos = np.array([dist, lateral])
+      if all(np.linalg.norm(pos - q) > footprint + r for q, r in placed):
+        break
+    else:
+      continue
+    placed.append((pos, footprint))
+    r_ow = _rot_z(_u(rng, 0, 2 * np.pi))
+    if rng.random() < 0.2:  # Tilted: rests on a box edge or corner.
+      axis = np.array([*rng.normal(size=2), 0.])
+      r_ow = geometry.axis_angle_to_matrix(axis, np.deg2rad(_u(rng, 8, 30))) @ r_ow
+    lift = np.abs(r_ow[2]) @ size / 2  # Lowest box corner on the ground.
+    t_w = np.array([pos[0], pos[1], lift])
+    palette = [_random_colour(rng), _random_colour(rng), _random_colour(rng, dark=True)]
+    objects.append(dict(category=category, size=size, parts=parts, rotation=r_wc @ r_ow,
+                        translation=r_wc @ (t_w - cam), palette=palette, texture=_texture(rng)))
+  light = np.array([_u(rng, -.6, .6), _u(rng, -1, -.3), _u(rng, -.8, .2)])
+  background = dict(
+      kind=int(rng.integers(0, 2)), sky=(_random_colour(rng), _random_colour(rng)),
+      ground=(_random_colour(rng), _random_colour(rng)), ground_tile=_u(rng, .2, 1.5) * np.mean(dist_range) / 3,
+      ground_kind=int(rng.integers(0, 3)), wall=_random_colour(rng), wall_tex=_texture(rng),
+      wall_dist=_u(rng, 1.3, 2.5) * dist_range[1])
+  return dict(regime=regime, intrinsics=intr, r_cw=r_cw, cam=cam, objects=objects,
+              light=light / np.linalg.norm(light), background=background)
+
+
+def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 256), *,
+                 num_objects: tuple[int, int] = (3, 6), nocs_downscale: float = 1.0,
+                 min_pixels: int | None = None, first_object_id: int | None = None,
+                 normalization: str = "diagonal") -> dict:
+  """Renders one random scene and its release-format maps.
+
+  Args:
+    rng: the frame's generator (all randomness comes from it).
+    image_size: `(H, W)` of the rendered image.
+    num_objects: inclusive range of objects tried per scene (placement may drop some).
+    nocs_downscale: image / NOCS-map resolution.
+    min_pixels: objects with fewer visible pixels are dropped (their pixels
+      become unknown); default `max(10, H * W / 2000)`.
+    first_object_id: ids are `first, first + 1, ...`; default random in
+      [1, 1000] so ids are not always 1..K.
+    normalization: NOCS normalisation for `nocs_prep`.
+
+  Returns:
+    dict with `image` uint8 `(H, W, 3)`, `depth` float32 `(H, W)` metres
+    (0 = no surface), `instance_ids` uint16 `(H, W)` rendered ids (0 sky/ground,
+    65535 dropped objects), `intrinsics` `(4,)`, `objects`
+    (list[release.ObjectAnnotation], canonical boxes), `nocs_raw` uint16
+    `(h, w, 4)` and `instances` uint16 `(h, w)` (from `nocs_prep`),
+    `object_coords` float32 `(H, W, 3)` the renderer's hit points in the
+    object frame (for tests; NaN off objects), `regime` str.
+  """
+  height, width = image_size
+  scene = _sample_scene(rng, image_size, num_objects)
+  intr = scene["intrinsics"]
+  uv = geometry.pixel_centers(height, width).reshape(-1, 2)
+  d = np.stack([(uv[:, 0] - intr[2]) / intr[0], (uv[:, 1] - intr[3]) / intr[1],
+                np.ones(len(uv))], -1)  # d_z = 1: the ray parameter is the depth.
+  n_rays = len(d)
+  depth = np.full(n_rays, np.inf)
+  owner = np.full(n_rays, -1, np.int64)
+  normal = np.zeros((n_rays, 3))
+  colour = np.zeros((n_rays, 3))
+  local = np.full((n_rays, 3), np.nan)
+
+  # Ground (world z = 0) and optional back wall, in world coordinates.
+  r_cw, cam, bg = scene["r_cw"], scene["cam"], scene["background"]
+  d_w = d @ r_cw.T
+  with np.errstate(divide="ignore", invalid="ignore"):
+    t_ground = np.where(d_w[:, 2] < -1e-9, -cam[2] / d_w[:, 2], np.inf)
+    t_wall = np.where((bg["kind"] == 1) & (d_w[:, 0] > 1e-9), bg["wall_dist"] / d_w[:, 0], np.inf)
+  sky_t = np.clip(uv[:, 1] / height + 0.2 * d_w[:, 1], 0, 1)[:, None]
+  colour[:] = (1 - sky_t) * bg["sky"][0] + sky_t * bg["sky"][1]
+  for t_plane, n_w, is_ground in ((t_ground, np.array([0., 0., 1.]), True),
+                                  (t_wall, np.array([-1., 0., 0.]), False)):
+    sel = np.nonzero(t_plane < depth)[0]
+    if not len(sel):
+      continue
+    p_w = cam + t_plane[sel, None] * d_w[sel]
+    depth[sel] = t_plane[sel]
+    normal[sel] = r_cw.T @ n_w
+    if is_ground:
+      q = p_w[:, :2] / bg["ground_tile"]
+      if bg["ground_kind"] == 0:
+        m = ((np.floor(q[:, 0]) + np.floor(q[:, 1])) % 2)[:, None]
+      elif bg["ground_kind"] == 1:
+        m = (0.5 + 0.5 * np.sin(3 * q[:, 0]) * np.cos(2 * q[:, 1]))[:, None]
+      else:
+        m = np.full((len(sel), 1), 0.5)
+      colour[sel] = (1 - m) * bg["ground"][0] + m * bg["ground"][1]
+    else:
+      colour[sel] = bg["wall"] * _apply_texture(bg["wall_tex"], p_w / 3)[:, None]
+
+  # Objects: cull with the object's box, then intersect its parts.
+  for k, obj in enumerate(scene["objects"]):
+    rot, trans = obj["rotation"], obj["translation"]
+    o_obj = -trans @ rot  # R^T (0 - t)
+    d_obj = d @ rot  # R^T d, row-wise.
+    safe = np.where(np.abs(d_obj) < 1e-15, 1e-15, d_obj)
+    t_box, _ = _ray_box(o_obj, safe, 1.0 / safe, np.zeros(3), obj["size"] / 2 + 1e-6)
+    cand = np.nonzero(t_box < depth)[0]
+    if not len(cand):
+      continue
+    t, n, part = _cast_object(o_obj, d_obj[cand], obj["size"], obj["parts"])
+    closer = t < depth[cand]
+    sel, t, n, part = cand[closer], t[closer], n[closer], part[closer]
+    depth[sel] = t
+    owner[sel] = k
+    normal[sel] = n @ rot.T
+    hit = o_obj + t[:, None] * d_obj[sel]
+    local[sel] = hit
+    palette = np.stack(obj["palette"])
+    colour_idx = np.array([p.colour for p in obj["parts"]])[part]
+    colour[sel] = palette[colour_idx] * _apply_texture(obj["texture"], hit)[:, None]
+
+  # Lambertian shading (normals facing the camera).
+  hit_any = np.isfinite(depth)
+  flip = np.sum(normal * d, -1) > 0
+  normal[flip] *= -1
+  lam = np.clip(-(normal @ scene["light"]), 0, 1)
+  shade = np.where(hit_any, 0.35 + 0.65 * lam, 1.0)
+  rgb = colour * shade[:, None] + rng.normal(0, 0.012, colour.shape)
+  image = (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8).reshape(height, width, 3)
+  depth = np.where(hit_any, depth, 0.0).reshape(height, width)
+
+  # Annotations: visible objects only; ids from the rendered owner map.
+  min_pixels = max(10, height * width // 2000) if min_pixels is None else min_pixels
+  first = int(rng.integers(1, 1001)) if first_object_id is None else first_object_id
+  owner = owner.reshape(height, width)
+  instance_ids = np.zeros((height, width), np.uint16)
+  objects = []
+  for k, obj in enumerate(scene["objects"]):
+    pixels = owner == k
+    if pixels.sum() < min_pixels:
+      instance_ids[pixels] = release.UNKNOWN_ID
+      continue
+    object_id = first + len(objects)
+    instance_ids[pixels] = object_id
+    objects.append(release.ObjectAnnotation(
+        object_id=object_id, category=obj["category"], rotation=obj["rotation"],
+        translation=obj["translation"], size=obj["size"]))
+  nocs_raw, instances = nocs_prep.compute_maps(
+      depth, intr, objects, instance_ids, downscale=nocs_downscale, normalization=normalization)
+  return dict(image=image, depth=depth.astype(np.float32), instance_ids=instance_ids,
+              intrinsics=intr, objects=objects, nocs_raw=nocs_raw, instances=instances,
+              object_coords=local.reshape(height, width, 3).astype(np.float32),
+              regime=scene["regime"])
+
+
+def frame_rng(seed: int, split: str, index: int) -> np.random.Generator:
+  """The generator of frame `index` of `split` (independent of the frame count)."""
+  return np.random.default_rng([int(seed), SPLIT_SEEDS[split], int(index)])
+
+
+def frame_names(split: str, index: int) -> tuple[str, str]:
+  """(image_name relative to the images root, omninocs_name)."""
+  return f"{split}/{index:06d}.png", f"{SUBSET}/{split}/{index:06d}"
+
+
+def images_root(out_dir: Any) -> pathlib.Path:
+  """Root that `image_name` is relative to."""
+  return pathlib.Path(out_dir) / IMAGES_DIR / SUBSET
+
+
+def depth_root(out_dir: Any) -> pathlib.Path:
+  """Root of the depth PNGs (same relative names as the images)."""
+  return pathlib.Path(out_dir) / DEPTH_DIR / SUBSET
+
+
+def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
+                     image_size: tuple[int, int] = (256, 256), seed: int = 0, *,
+                     nocs_downscale: float = 1.0, num_objects: tuple[int, int] = (3, 6),
+                     write_depth: bool = True) -> pathlib.Path:
+  """Renders and writes a synthetic release (layout in the module doc).
+
+  Args:
+    out_dir: output folder (created).
+    num_frames_per_split: e.g. `{"train": 64, "val": 16, "test": 16}`.
+    image_size: `(H, W)` rendered image size.
+    seed: dataset seed; frame i of a split is always the same frame.
+    nocs_downscale: image / NOCS-map resolution.
+    num_objects: inclusive range of objects per scene.
+    write_depth: also write the 16-bit millimetre depth PNGs.
+
+  Returns:
+    The release root `out_dir/omninocs`.
+  """
+  out_dir = pathlib.Path(out_dir)
+  root = out_dir / RELEASE_DIR
+  for split, count in num_frames_per_split.items():
+    if split not in release.SPLITS:
+      raise ValueError(f"unknown split {split!r}; expected one of {release.SPLITS}")
+    frames = []
+    for index in range(int(count)):
+      out = render_frame(frame_rng(seed, split, index), image_size, num_objects=num_objects,
+                         nocs_downscale=nocs_downscale)
+      image_name, omninocs_name = frame_names(split, index)
+      frame = release.Frame(image_name=image_name, omninocs_name=omninocs_name,
+                            nocs_image_downscale=float(nocs_downscale),
+                            intrinsics=out["intrinsics"], objects=out["objects"], subset=SUBSET,
+                            split=split, image_size=tuple(image_size))
+      release.write_frame_maps(root, frame, out["nocs_raw"], out["instances"])
+      _write_png(images_root(out_dir) / image_name, cv2.cvtColor(out["image"], cv2.COLOR_RGB2BGR))
+      if write_depth:
+        mm = np.round(out["depth"] / DEPTH_UNITS)
+        _write_png(depth_root(out_dir) / image_name,
+                   np.where(mm < 65535, mm, 0).astype(np.uint16))  # Beyond 65.5 m: no depth.
+      frames.append(frame)
+    release.write_metadata(root, SUBSET, split, frames)
+  return root
+
+
+def _write_png(path: pathlib.Path, image: np.ndarray) -> None:
+  path.parent.mkdir(parents=True, exist_ok=True)
+  if not cv2.imwrite(str(path), image):
+    raise OSError(f"cannot write {path}")

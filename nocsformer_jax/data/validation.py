@@ -1,0 +1,329 @@
+"""Semantic validation of release folders (SPEC §3) and the NOCS convention check.
+
+Every problem is reported as `Problem(where, message)` with `where` the
+frame's `omninocs_name` (or the metadata file for file-level problems), so one
+bad entry never hides the others. Checks, per frame:
+
+  * paths: `omninocs_name` (map prefix, relative to the release root) and
+    `image_name` (relative to the source image root) must be relative and must
+    not climb out of their root;
+  * `nocs_image_downscale` finite and >= 1; intrinsics finite with fx, fy > 0;
+    `image_size` (when present) positive;
+  * objects: rotation orthonormal with det +1 (`geometry.rotation_error`),
+    translation finite, size finite and > 0, object_id in 1..65534 (0 is the
+    background and 65535 the unknown label of the instance map) and unique in
+    the frame, category in the vocabulary (`data.categories`), score / box2d
+    finite when present;
+  * maps (unless `check_maps=False`): both PNGs exist and decode as 16-bit
+    (NOCS with 4 channels, instances with 1), both have the same size, every
+    id in the instance map other than 0 and 65535 is an object of the frame,
+    and the map size matches the image size / downscale:
+
+      - with `image_size = (H, W)` in the metadata: `h` must be
+        `floor(H / d)` or `ceil(H / d)` (same for `w`);
+      - without it, the image size is unknown and is estimated from the
+        principal point, `(2 cy, 2 cx)`: the map must satisfy
+        `|h d - 2 cy| <= 0.25 h d + d` (same for `w` with `cx`). This
+        tolerates off-centre principal points (KITTI's is ~2% off) and still
+        catches a wrong downscale (a factor of 1.5 or more).
+
+  Frames with no objects are valid. Across frames, `omninocs_name` must be
+  unique (the maps would overwrite each other).
+
+NOCS convention: for each object with at least `MIN_CONVENTION_POINTS` valid
+NOCS pixels, under `"diagonal"` its NOCS must lie inside the box
+`0.5 ± s / (2 ||s||)`; under `"per_axis"` it fills `[0, 1]^3`. An object votes
+`"per_axis"` when more than 2% of its valid NOCS lie outside the diagonal box
+by more than `CONVENTION_TOLERANCE` on some axis, else `"diagonal"`. The
+folder's convention is the vote of >= 90% of the objects, `"mixed"` otherwise,
+`"unknown"` with no votes.
+"""
+
+import collections
+import dataclasses
+import json
+import math
+import pathlib
+from typing import Any, Iterable
+
+import numpy as np
+
+from nocsformer_jax import geometry
+from nocsformer_jax.data import categories
+from nocsformer_jax.data import release
+
+MIN_CONVENTION_POINTS = 20
+CONVENTION_TOLERANCE = 0.01  # NOCS units; > uint16 quantisation and resampling noise.
+_OUTSIDE_FRACTION = 0.02
+_MAJORITY = 0.9
+
+
+@dataclasses.dataclass
+class Problem:
+  where: str  # Frame omninocs_name, or metadata file name.
+  message: str
+
+  def __str__(self) -> str:
+    return f"{self.where}: {self.message}"
+
+
+@dataclasses.dataclass
+class ValidationReport:
+  """What `validate_release` found."""
+  root: str
+  metadata_files: list[str] = dataclasses.field(default_factory=list)
+  num_frames: int = 0
+  num_frames_without_objects: int = 0
+  num_objects: int = 0
+  frames_per_file: dict[str, int] = dataclasses.field(default_factory=dict)
+  categories: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+  convention_votes: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+  problems: list[Problem] = dataclasses.field(default_factory=list)
+
+  @property
+  def ok(self) -> bool:
+    return not self.problems
+
+  @property
+  def bad_frames(self) -> set[str]:
+    return {p.where for p in self.problems}
+
+  @property
+  def convention(self) -> str:
+    return convention_from_votes(self.convention_votes)
+
+  def format(self, max_problems: int | None = None) -> str:
+    """Human-readable report."""
+    lines = [f"release root: {self.root}",
+             f"metadata files: {len(self.metadata_files)}"]
+    for name in self.metadata_files:
+      lines.append(f"  {name}: {self.frames_per_file.get(name, 0)} frames")
+    lines.append(f"frames: {self.num_frames} ({self.num_frames_without_objects} without objects)")
+    lines.append(f"objects: {self.num_objects}")
+    lines.append(f"categories: {len(self.categories)}")
+    for name, count in sorted(self.categories.items(), key=lambda kv: (-kv[1], kv[0])):
+      lines.append(f"  {name}: {count}")
+    votes = ", ".join(f"{k} {v}" for k, v in sorted(self.convention_votes.items())) or "no objects with NOCS"
+    lines.append(f"NOCS convention detected: {self.convention} ({votes})")
+    lines.append(f"bad entries: {len(self.problems)}")
+    shown = self.problems if max_problems is None else self.problems[:max_problems]
+    lines.extend(f"  BAD {p}" for p in shown)
+    if len(shown) < len(self.problems):
+      lines.append(f"  ... and {len(self.problems) - len(shown)} more")
+    lines.append("OK" if self.ok else "FAILED")
+    return "\n".join(lines)
+
+
+def convention_from_votes(votes: collections.Counter) -> str:
+  total = sum(votes.values())
+  if total == 0:
+    return "unknown"
+  best, count = max(votes.items(), key=lambda kv: kv[1])
+  return best if count >= _MAJORITY * total else "mixed"
+
+
+def _finite(x: Any) -> bool:
+  return bool(np.all(np.isfinite(np.asarray(x, np.float64))))
+
+
+def check_frame_metadata(frame: release.Frame) -> list[str]:
+  """Problems of one frame's metadata (no disk access)."""
+  out = []
+  for what, path in (("omninocs_name", frame.omninocs_name), ("image_name", frame.image_name)):
+    try:
+      release.resolve(".", path)
+    except release.ReleaseError as e:
+      out.append(f"{what}: {e}")
+  d = frame.nocs_image_downscale
+  if not math.isfinite(d) or d < 1:
+    out.append(f"nocs_image_downscale {d!r} must be finite and >= 1")
+  k = np.asarray(frame.intrinsics, np.float64)
+  if not _finite(k):
+    out.append(f"intrinsics {k.tolist()} contain NaN or Inf")
+  elif k[0] <= 0 or k[1] <= 0:
+    out.append(f"intrinsics fx, fy = {k[0]}, {k[1]} must be > 0")
+  if frame.image_size is not None and min(frame.image_size) <= 0:
+    out.append(f"image_size {frame.image_size} must be positive")
+  seen = set()
+  for obj in frame.objects:
+    tag = f"object {obj.object_id}"
+    if obj.object_id in seen:
+      out.append(f"{tag}: duplicate object_id")
+    seen.add(obj.object_id)
+    if not 0 < obj.object_id < release.UNKNOWN_ID:
+      out.append(f"{tag}: object_id must be in 1..{release.UNKNOWN_ID - 1} "
+                 f"(0 = background, {release.UNKNOWN_ID} = unknown)")
+    if not categories.is_known(obj.category):
+      out.append(f"{tag}: unknown category {obj.category!r}")
+    err = geometry.rotation_error(obj.rotation)
+    if err is not None:
+      out.append(f"{tag}: {err}")
+    if not _finite(obj.translation):
+      out.append(f"{tag}: translation {np.asarray(obj.translation).tolist()} contains NaN or Inf")
+    size = np.asarray(obj.size, np.float64)
+    if not _finite(size):
+      out.append(f"{tag}: size {size.tolist()} contains NaN or Inf")
+    elif np.any(size <= 0):
+      out.append(f"{tag}: size {size.tolist()} must be > 0")
+    if obj.score is not None and not math.isfinite(obj.score):
+      out.append(f"{tag}: score {obj.score} is not finite")
+    if obj.box2d is not None and not _finite(obj.box2d):
+      out.append(f"{tag}: box2d {np.asarray(obj.box2d).tolist()} contains NaN or Inf")
+  return out
+
+
+def expected_map_size_problem(frame: release.Frame, map_hw: tuple[int, int]) -> str | None:
+  """Why a map of size `map_hw` does not fit the frame (the rule in the module doc)."""
+  h, w = map_hw
+  d = frame.nocs_image_downscale
+  if not math.isfinite(d) or d < 1:
+    return None  # Reported by check_frame_metadata.
+  if frame.image_size is not None:
+    big_h, big_w = frame.image_size
+    ok_h = {math.floor(big_h / d + 1e-6), math.ceil(big_h / d - 1e-6)}
+    ok_w = {math.floor(big_w / d + 1e-6), math.ceil(big_w / d - 1e-6)}
+    if h not in ok_h or w not in ok_w:
+      return (f"map size {h}x{w} does not match image_size {big_h}x{big_w} / downscale {d:g} "
+              f"(expected {sorted(ok_h)}x{sorted(ok_w)})")
+    return None
+  _, _, cx, cy = np.asarray(frame.intrinsics, np.float64)
+  if not (math.isfinite(cx) and math.isfinite(cy)):
+    return None
+  for size, centre, axis in ((h, cy, "height"), (w, cx, "width")):
+    if abs(size * d - 2 * centre) > 0.25 * size * d + d:
+      return (f"map {axis} {size} x downscale {d:g} = {size * d:g} px is inconsistent with the "
+              f"intrinsics (2 * c = {2 * centre:g} px); wrong nocs_image_downscale or intrinsics?")
+  return None
+
+
+def object_convention_vote(nocs: np.ndarray, size: np.ndarray) -> str | None:
+  """`"diagonal"` / `"per_axis"` for one object's valid NOCS `(N, 3)`, None if too few."""
+  if len(nocs) < MIN_CONVENTION_POINTS:
+    return None
+  size = np.asarray(size, np.float64)
+  if not _finite(size) or np.any(size <= 0):
+    return None
+  half = size / (2 * np.linalg.norm(size))
+  outside = np.any(np.abs(nocs - 0.5) > half + CONVENTION_TOLERANCE, axis=-1)
+  return "per_axis" if outside.mean() > _OUTSIDE_FRACTION else "diagonal"
+
+
+def check_frame_maps(root: Any, frame: release.Frame) -> tuple[list[str], list[str]]:
+  """(problems, convention votes) of one frame's maps."""
+  try:
+    raw = release.read_nocs_raw(root, frame)
+  except release.ReleaseError as e:
+    raw, problems = None, [_strip_frame(str(e), frame)]
+  else:
+    problems = []
+  try:
+    inst = release.read_instances(root, frame)
+  except release.ReleaseError as e:
+    inst = None
+    problems.append(_strip_frame(str(e), frame))
+  for image, what in ((raw, "NOCS"), (inst, "instances")):
+    if image is not None:
+      err = expected_map_size_problem(frame, image.shape[:2])
+      if err is not None:
+        problems.append(f"{what} {err}")
+  votes = []
+  if raw is not None and inst is not None:
+    if raw.shape[:2] != inst.shape:
+      problems.append(f"NOCS map is {raw.shape[0]}x{raw.shape[1]} but instances map is "
+                      f"{inst.shape[0]}x{inst.shape[1]}")
+      return problems, votes
+    known = {o.object_id for o in frame.objects}
+    ids = set(np.unique(inst).tolist()) - {release.BACKGROUND_ID, release.UNKNOWN_ID}
+    unknown = sorted(ids - known)
+    if unknown:
+      problems.append(f"instances map has object ids {unknown[:10]} not in the metadata")
+    nocs, valid = release.nocs_from_raw(raw)
+    for obj in frame.objects:
+      sel = valid & (inst == obj.object_id)
+      vote = object_convention_vote(nocs[sel], obj.size)
+      if vote is not None:
+        votes.append(vote)
+  return problems, votes
+
+
+def _strip_frame(message: str, frame: release.Frame) -> str:
+  prefix = f"frame {frame.omninocs_name!r}: "
+  return message[len(prefix):] if message.startswith(prefix) else message
+
+
+def validate_frame(root: Any, frame: release.Frame, check_maps: bool = True) -> list[str]:
+  """All problems of one frame (empty list = valid)."""
+  problems = check_frame_metadata(frame)
+  path_ok = not any(p.startswith("omninocs_name:") for p in problems)
+  if check_maps and path_ok:
+    problems += check_frame_maps(root, frame)[0]
+  return problems
+
+
+def _iter_entries(path: pathlib.Path, subset: str, split: str,
+                  report: ValidationReport) -> Iterable[release.Frame]:
+  try:
+    with open(path, "r", encoding="utf-8") as f:
+      entries = json.load(f)
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    report.problems.append(Problem(path.name, f"cannot read metadata: {e}"))
+    return
+  if not isinstance(entries, list):
+    report.problems.append(Problem(path.name, "metadata is not a JSON list of frames"))
+    return
+  for index, entry in enumerate(entries):
+    try:
+      yield release.frame_from_json(entry, subset, split)
+    except release.ReleaseError as e:
+      name = entry.get("omninocs_name") if isinstance(entry, dict) else None
+      where = str(name) if isinstance(name, str) else f"{path.name} entry {index}"
+      report.problems.append(Problem(where, _strip_prefix(str(e))))
+
+
+def _strip_prefix(message: str) -> str:
+  if message.startswith("frame ") and "': " in message:
+    return message.split("': ", 1)[1]
+  return message
+
+
+def validate_release(root: Any, subset: str | None = None, split: str | None = None,
+                     check_maps: bool = True) -> ValidationReport:
+  """Validates every frame of a release folder; never raises on bad entries."""
+  report = ValidationReport(root=str(root))
+  try:
+    files = release.metadata_files(root, subset, split)
+  except release.ReleaseError as e:
+    report.problems.append(Problem(str(root), str(e)))
+    return report
+  if not files:
+    report.problems.append(Problem(str(root), f"no *{release.METADATA_SUFFIX} files found"))
+  names = collections.Counter()
+  for file_subset, file_split, path in files:
+    report.metadata_files.append(path.name)
+    if file_subset not in release.SUBSETS:
+      report.problems.append(Problem(path.name, f"unknown subset {file_subset!r}; expected one "
+                                     f"of {sorted(release.SUBSETS)} (or an alias)"))
+    if file_split not in release.SPLITS:
+      report.problems.append(Problem(path.name, f"unknown split {file_split!r}; expected one of "
+                                     f"{release.SPLITS}"))
+    count = 0
+    for frame in _iter_entries(path, file_subset, file_split, report):
+      count += 1
+      names[frame.omninocs_name] += 1
+      report.num_frames += 1
+      report.num_objects += len(frame.objects)
+      report.num_frames_without_objects += not frame.objects
+      for obj in frame.objects:
+        report.categories[categories.canonical_category(obj.category)
+                          if categories.is_known(obj.category) else obj.category] += 1
+      problems = check_frame_metadata(frame)
+      if check_maps and not any(p.startswith("omninocs_name:") for p in problems):
+        map_problems, votes = check_frame_maps(root, frame)
+        problems += map_problems
+        report.convention_votes.update(votes)
+      report.problems.extend(Problem(frame.omninocs_name, p) for p in problems)
+    report.frames_per_file[path.name] = count
+  for name, count in sorted(names.items()):
+    if count > 1:
+      report.problems.append(Problem(name, f"omninocs_name used by {count} frames"))
+  return report

@@ -1,0 +1,126 @@
+"""Synthetic scenes: exact geometry, determinism, variety, release validity."""
+
+import numpy as np
+import pytest
+
+from nocsformer_jax import geometry
+from nocsformer_jax.data import categories
+from nocsformer_jax.data import release
+from nocsformer_jax.data import synthetic
+from nocsformer_jax.data import validation
+
+
+@pytest.fixture(scope="module")
+def frames():
+  return [synthetic.render_frame(np.random.default_rng(s), (64, 80)) for s in range(6)]
+
+
+def test_nocs_unprojects_to_rendered_depth_within_1mm(frames):
+  checked = 0
+  for out in frames:
+    nocs, valid = release.nocs_from_raw(out["nocs_raw"])
+    uv = geometry.pixel_centers(64, 80)
+    for obj in out["objects"]:
+      sel = valid & (out["instances"] == obj.object_id)
+      if not sel.any():
+        continue
+      points = geometry.camera_from_nocs(nocs[sel][None].astype(np.float64), obj.rotation,
+                                         obj.translation, obj.size)[0]
+      np.testing.assert_allclose(points[:, 2], out["depth"][sel], atol=1e-3)
+      ray = geometry.unproject(uv[sel], out["depth"][sel].astype(np.float64), out["intrinsics"])
+      np.testing.assert_allclose(points, ray, atol=1e-3)
+      checked += sel.sum()
+  assert checked > 500
+
+
+def test_nocs_matches_renderer_object_coordinates(frames):
+  # Independent of nocs_prep: the renderer's own hit points in the object frame.
+  for out in frames:
+    nocs, valid = release.nocs_from_raw(out["nocs_raw"])
+    for obj in out["objects"]:
+      sel = valid & (out["instances"] == obj.object_id)
+      local = geometry.object_from_nocs(nocs[sel][None].astype(np.float64), obj.size)[0]
+      np.testing.assert_allclose(local, out["object_coords"][sel], atol=1e-3)
+
+
+def test_instances_match_rendered_ids_and_nocs_is_dense(frames):
+  for out in frames:
+    np.testing.assert_array_equal(out["instances"], out["instance_ids"])
+    on_object = (out["instances"] != 0) & (out["instances"] != release.UNKNOWN_ID)
+    valid = out["nocs_raw"][..., 3] > 0
+    assert not np.any(valid & ~on_object)
+    assert valid[on_object].mean() > 0.99  # Dense depth: only tolerance-edge pixels may miss.
+    assert out["image"].dtype == np.uint8 and out["image"].shape == (64, 80, 3)
+    for obj in out["objects"]:
+      assert geometry.rotation_error(obj.rotation) is None
+
+
+def test_deterministic_per_seed():
+  a = synthetic.render_frame(np.random.default_rng(3), (32, 32))
+  b = synthetic.render_frame(np.random.default_rng(3), (32, 32))
+  c = synthetic.render_frame(np.random.default_rng(4), (32, 32))
+  for key in ("image", "depth", "nocs_raw", "instances"):
+    np.testing.assert_array_equal(a[key], b[key])
+  assert not np.array_equal(a["image"], c["image"])
+
+
+@pytest.mark.parametrize("category", synthetic.CATEGORIES)
+def test_parts_fill_a_tight_box(category):
+  rng = np.random.default_rng(0)
+  for regime in ("tabletop", "room", "street"):
+    size, parts = synthetic.sample_shape(rng, category, regime)
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for p in parts:
+      if p.kind == "box":
+        ext = p.half
+      else:
+        ext = np.full(3, p.half[0])
+        ext[p.axis] = p.half[1]
+      lo, hi = np.minimum(lo, p.centre - ext), np.maximum(hi, p.centre + ext)
+    np.testing.assert_allclose(lo, -size / 2, atol=1e-9)
+    np.testing.assert_allclose(hi, size / 2, atol=1e-9)
+
+
+def test_semantic_fronts():
+  rng = np.random.default_rng(0)
+  size, parts = synthetic.sample_shape(rng, "chair")
+  back = max(parts, key=lambda p: p.centre[2])  # The highest part is the back ...
+  assert back.centre[0] < -size[0] / 4  # ... at -X: the chair faces +X.
+  size, parts = synthetic.sample_shape(rng, "car")
+  cabin = parts[1]
+  assert cabin.centre[0] < 0  # Cabin set back: the hood is at +X.
+  size, parts = synthetic.sample_shape(rng, "mug")
+  assert max(p.centre[1] for p in parts[1:]) > parts[0].centre[1] + parts[0].half[0] * 0.9  # Handle +Y.
+
+
+def test_scene_variety():
+  rng = np.random.default_rng(0)
+  seen, tilted, fovs = set(), 0, []
+  for _ in range(40):
+    scene = synthetic._sample_scene(rng, (64, 64), (3, 6))
+    fovs.append(2 * np.degrees(np.arctan(32 / scene["intrinsics"][0])))
+    for obj in scene["objects"]:
+      seen.add(obj["category"])
+      up = scene["r_cw"] @ obj["rotation"][:, 2]  # Object +Z in the world.
+      tilted += up[2] < np.cos(np.radians(5))
+  assert len(seen) >= 8 and all(categories.is_known(c) for c in seen)
+  assert tilted > 0
+  assert 40 <= min(fovs) and max(fovs) <= 90 and max(fovs) - min(fovs) > 20
+
+
+def test_generate_release_is_valid_and_deterministic(tmp_path):
+  counts = {"train": 2, "val": 1, "test": 1}
+  root = synthetic.generate_release(tmp_path / "a", counts, image_size=(48, 64), seed=5,
+                                    nocs_downscale=2)
+  report = validation.validate_release(root)
+  assert report.ok, report.format()
+  assert report.num_frames == 4 and report.convention == "diagonal"
+  frames = list(release.read_frames(root, subset="synthetic", split="train"))
+  assert frames[0].image_size == (48, 64) and frames[0].nocs_image_downscale == 2
+  assert release.read_nocs_raw(root, frames[0]).shape == (24, 32, 4)
+  assert (synthetic.images_root(tmp_path / "a") / frames[0].image_name).is_file()
+  assert (synthetic.depth_root(tmp_path / "a") / frames[0].image_name).is_file()
+  again = synthetic.generate_release(tmp_path / "b", {"train": 1}, image_size=(48, 64), seed=5,
+                                     nocs_downscale=2)
+  assert (root / "synthetic" / "train" / "000000_nocs.png").read_bytes() == (
+      again / "synthetic" / "train" / "000000_nocs.png").read_bytes()

@@ -1,0 +1,156 @@
+"""Release validation: every bad entry is reported with its frame; convention detection."""
+
+import json
+
+import numpy as np
+import pytest
+
+from nocsformer_jax import geometry
+from nocsformer_jax.data import release
+from nocsformer_jax.data import validation
+
+
+def _box_frame(name, object_id=5, normalization="diagonal", image_size=(16, 24), downscale=1.0,
+               category="box"):
+  """A frame whose maps hold the NOCS of a box's front face (valid release entry)."""
+  size = np.array([1.0, 2.0, 2.0])
+  # Object +X towards the camera, +Z up (camera -Y), hence +Y along camera +X.
+  rot = np.array([[0., 1., 0.], [0., 0., -1.], [-1., 0., 0.]])
+  trans = np.array([0., 0., 5.])
+  big_h, big_w = image_size
+  h, w = int(big_h / downscale), int(big_w / downscale)
+  intr = np.array([18.0, 18.0, big_w / 2, big_h / 2])  # Face: 8 x 8 pixels.
+  uv = geometry.pixel_centers(h, w, downscale).reshape(-1, 2)
+  points = geometry.unproject(uv, np.full(len(uv), 4.5), intr)
+  nocs = geometry.nocs_from_camera(points, rot, trans, size, normalization)
+  inside = (np.abs(points[:, 0]) <= 1) & (np.abs(points[:, 1]) <= 1)
+  raw = release.raw_from_nocs(nocs.reshape(h, w, 3), inside.reshape(h, w))
+  inst = np.where(inside, object_id, 0).reshape(h, w).astype(np.uint16)
+  frame = release.Frame("img/" + name + ".png", name, downscale, intr,
+                        [release.ObjectAnnotation(object_id, category, rot, trans, size)],
+                        image_size=image_size)
+  return frame, raw, inst
+
+
+def _write(root, items, subset="kitti", split="train"):
+  for frame, raw, inst in items:
+    release.write_frame_maps(root, frame, raw, inst)
+  release.write_metadata(root, subset, split, [f for f, _, _ in items])
+
+
+def test_valid_release_has_no_problems_and_detects_diagonal(tmp_path):
+  empty = release.Frame("img/e.png", "f/empty", 1.0, np.array([9., 9., 12., 8.]), [],
+                        image_size=(16, 24))
+  _write(tmp_path, [_box_frame("f/a"), _box_frame("f/b", downscale=2.0),
+                    (empty, np.zeros((16, 24, 4), np.uint16), np.zeros((16, 24), np.uint16))])
+  report = validation.validate_release(tmp_path)
+  assert report.ok, report.format()
+  assert report.num_frames == 3 and report.num_objects == 2 and report.num_frames_without_objects == 1
+  assert report.convention == "diagonal" and report.convention_votes["diagonal"] >= 1
+  assert report.categories == {"box": 2}
+  assert "NOCS convention detected: diagonal" in report.format()
+
+
+def test_detects_per_axis(tmp_path):
+  _write(tmp_path, [_box_frame("f/a", normalization="per_axis"),
+                    _box_frame("f/b", normalization="per_axis", object_id=2)])
+  report = validation.validate_release(tmp_path)
+  assert report.ok, report.format()
+  assert report.convention == "per_axis"
+
+
+def _bad_rotation(frame):
+  frame.objects[0].rotation = frame.objects[0].rotation * 1.1
+
+
+def _reflection(frame):
+  frame.objects[0].rotation = frame.objects[0].rotation @ np.diag([1., 1., -1.])
+
+
+def _duplicate(frame):
+  frame.objects.append(release.ObjectAnnotation(
+      frame.objects[0].object_id, "chair", np.eye(3), np.array([0., 0., 9.]), np.ones(3)))
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (_bad_rotation, "not orthonormal"),
+    (_reflection, "det -1"),
+    (lambda f: f.objects[0].translation.__setitem__(0, np.nan), "translation .* NaN or Inf"),
+    (lambda f: f.objects[0].size.__setitem__(1, np.inf), "size .* NaN or Inf"),
+    (lambda f: f.objects[0].size.__setitem__(2, 0.0), r"size .* must be > 0"),
+    (_duplicate, "duplicate object_id"),
+    (lambda f: setattr(f.objects[0], "category", "spaceship"), "unknown category 'spaceship'"),
+    (lambda f: setattr(f.objects[0], "object_id", 7), r"object ids \[5\] not in the metadata"),
+    (lambda f: setattr(f, "image_size", (32, 48)), "does not match image_size 32x48"),
+    (lambda f: setattr(f, "image_name", "../../etc/x.png"), "image_name: .*escapes"),
+    (lambda f: setattr(f, "nocs_image_downscale", 0.5), "must be finite and >= 1"),
+    (lambda f: f.intrinsics.__setitem__(0, np.nan), "intrinsics .* NaN"),
+])
+def test_each_bad_metadata_entry_is_reported_with_its_frame(tmp_path, mutate, message):
+  good, bad = _box_frame("f/good", object_id=3), _box_frame("f/bad")
+  mutate(bad[0])
+  _write(tmp_path, [good, bad])
+  report = validation.validate_release(tmp_path)
+  assert not report.ok
+  assert report.bad_frames == {"f/bad"}, report.format()
+  assert any(__import__("re").search(message, p.message) for p in report.problems), report.format()
+
+
+def test_map_size_rule_without_image_size(tmp_path):
+  ok = _box_frame("f/ok")
+  ok[0].image_size = None  # 16 x 24 map, cx, cy = 12, 8: consistent.
+  wrong = _box_frame("f/wrong")
+  wrong[0].image_size = None
+  wrong[0].nocs_image_downscale = 2.0  # 32 x 48 implied image vs 2 cy, 2 cx = 16, 24.
+  _write(tmp_path, [ok, wrong])
+  report = validation.validate_release(tmp_path)
+  assert report.bad_frames == {"f/wrong"}, report.format()
+  assert "inconsistent with the intrinsics" in report.format()
+
+
+def test_missing_undecodable_and_escaping_maps(tmp_path):
+  items = [_box_frame("f/missing"), _box_frame("f/garbage"), _box_frame("f/fine", object_id=2)]
+  _write(tmp_path, items)
+  (tmp_path / "f" / "missing_nocs.png").unlink()
+  (tmp_path / "f" / "garbage_instances.png").write_bytes(b"\x89PNG garbage")
+  path = tmp_path / "kitti_train_metadata.json"
+  entries = json.loads(path.read_text())
+  entries.append(dict(entries[2], omninocs_name="../../escape"))
+  entries.append(dict(entries[2], omninocs_name="/abs/path"))
+  path.write_text(json.dumps(entries))
+  report = validation.validate_release(tmp_path)
+  text = report.format()
+  assert report.bad_frames == {"f/missing", "f/garbage", "../../escape", "/abs/path"}, text
+  assert "BAD f/missing: NOCS map" in text and "is missing" in text
+  assert "BAD f/garbage: instances map" in text and "cannot be decoded" in text
+  assert "BAD ../../escape: omninocs_name:" in text and "escapes the release root" in text
+  assert "is absolute" in text
+
+
+def test_malformed_entries_and_file_names(tmp_path):
+  _write(tmp_path, [_box_frame("f/a")])
+  (tmp_path / "mars_train_metadata.json").write_text("[]")
+  (tmp_path / "kitti_dev_metadata.json").write_text(json.dumps([{"omninocs_name": "x/1"}]))
+  (tmp_path / "waymo_val_metadata.json").write_text("{not json")
+  report = validation.validate_release(tmp_path)
+  wheres = {p.where: p.message for p in report.problems}
+  assert "unknown subset 'mars'" in wheres["mars_train_metadata.json"]
+  assert "unknown split 'dev'" in wheres["kitti_dev_metadata.json"]
+  assert "lacks 'image_name'" in wheres["x/1"]
+  assert "cannot read metadata" in wheres["waymo_val_metadata.json"]
+
+
+def test_duplicate_omninocs_names(tmp_path):
+  a = _box_frame("f/a")
+  _write(tmp_path, [a], split="train")
+  _write(tmp_path, [a], split="val")
+  report = validation.validate_release(tmp_path)
+  assert [str(p) for p in report.problems] == ["f/a: omninocs_name used by 2 frames"]
+
+
+def test_validate_frame_api(tmp_path):
+  frame, raw, inst = _box_frame("f/a")
+  release.write_frame_maps(tmp_path, frame, raw, inst)
+  assert validation.validate_frame(tmp_path, frame) == []
+  frame.objects[0].size[0] = -1
+  assert any("must be > 0" in p for p in validation.validate_frame(tmp_path, frame, check_maps=False))

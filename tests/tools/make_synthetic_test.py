@@ -1,0 +1,32 @@
+"""`python -m nocsformer_jax.tools.make_synthetic` end to end (tiny)."""
+
+import cv2
+import numpy as np
+
+from nocsformer_jax.data import release
+from nocsformer_jax.data import synthetic
+from nocsformer_jax.data import validation
+from nocsformer_jax.tools import make_synthetic
+
+
+def test_split_counts():
+  assert make_synthetic.split_counts(100) == {"train": 80, "val": 10, "test": 10}
+  assert make_synthetic.split_counts(3) == {"train": 1, "val": 1, "test": 1}
+  assert make_synthetic.split_counts(2) == {"train": 2, "val": 0, "test": 0}
+
+
+def test_writes_valid_release_with_images_and_depth(tmp_path):
+  assert make_synthetic.main(["--out", str(tmp_path), "--num_frames", "3", "--image_size", "32x40",
+                              "--seed", "1"]) == 0
+  root = tmp_path / synthetic.RELEASE_DIR
+  report = validation.validate_release(root)
+  assert report.ok, report.format()
+  assert [s for _, s, _ in release.metadata_files(root)] == ["test", "train", "val"]
+  frame = next(release.read_frames(root, split="val"))
+  image = cv2.imread(str(synthetic.images_root(tmp_path) / frame.image_name))
+  depth = cv2.imread(str(synthetic.depth_root(tmp_path) / frame.image_name), cv2.IMREAD_UNCHANGED)
+  assert image.shape == (32, 40, 3) and depth.shape == (32, 40) and depth.dtype == np.uint16
+  expected = synthetic.render_frame(synthetic.frame_rng(1, "val", 0), (32, 40))
+  np.testing.assert_array_equal(image[..., ::-1], expected["image"])
+  mm = np.round(expected["depth"] / synthetic.DEPTH_UNITS)
+  np.testing.assert_array_equal(depth, np.where(mm < 65535, mm, 0))  # Beyond 65.5 m: no depth.

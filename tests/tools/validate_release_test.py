@@ -1,0 +1,34 @@
+"""`python -m nocsformer_jax.tools.validate_release` exit codes and report."""
+
+import subprocess
+import sys
+
+import numpy as np
+
+from nocsformer_jax.data import release
+
+
+def _run(root):
+  return subprocess.run([sys.executable, "-m", "nocsformer_jax.tools.validate_release", str(root)],
+                        capture_output=True, text=True, timeout=120)
+
+
+def _write(root, size):
+  frame = release.Frame("i.png", "s/frame_0", 1.0, np.array([10., 10., 2., 2.]),
+                        [release.ObjectAnnotation(1, "chair", np.eye(3), np.array([0., 0., 3.]),
+                                                  np.asarray(size, float))], image_size=(4, 4))
+  raw = np.zeros((4, 4, 4), np.uint16)
+  inst = np.zeros((4, 4), np.uint16)
+  inst[1:3, 1:3] = 1
+  release.write_frame_maps(root, frame, raw, inst)
+  release.write_metadata(root, "sunrgbd", "test", [frame])
+
+
+def test_exit_codes(tmp_path):
+  _write(tmp_path / "good", [1, 1, 1])
+  _write(tmp_path / "bad", [1, -1, 1])
+  good, bad = _run(tmp_path / "good"), _run(tmp_path / "bad")
+  assert good.returncode == 0, good.stdout + good.stderr
+  assert "frames: 1" in good.stdout and "OK" in good.stdout
+  assert bad.returncode == 1, bad.stdout + bad.stderr
+  assert "BAD s/frame_0: object 1: size [1.0, -1.0, 1.0] must be > 0" in bad.stdout
