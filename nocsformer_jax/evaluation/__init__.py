@@ -1,0 +1,12 @@
+"""Evaluation: NOCS, 3D box and orientation metrics (SPEC §5) and protocols.
+
+Imports only `nocsformer_jax.geometry` and `nocsformer_jax.data` (SPEC §8):
+scoring predictions never builds or loads a model.
+
+  nocs_metrics         NOCS mAE / PSNR, mask IoU
+  box_metrics          pairing, AP (exact and legacy NOCS IoU), mATE/mASE/mAOE
+  orientation_metrics  gravity / heading axis accuracies
+  symmetry             the symmetric-category table
+  evaluator            EvalConfig, FrameMaps, MetricsAccumulator, evaluate_frame, merge
+  protocols            the paper's evaluation protocols
+"""

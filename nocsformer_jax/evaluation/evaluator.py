@@ -1,0 +1,301 @@
+"""Frame-level evaluation: validation, pairing, and the combined accumulator.
+
+This is the entry point both the standalone benchmark (`nocsformer_jax.benchmark`,
+over release-format folders) and the training eval loop (in-memory numpy
+predictions) call:
+
+    acc = evaluator.MetricsAccumulator(config)
+    for each frame:
+      acc.add_frame(gt_objects, pred_objects, gt_maps, pred_maps, frame_name=...)
+    metrics = acc.finalize()            # SPEC §5 keys + "per_category"
+
+Across hosts, each host fills its own accumulator; `merge(a, b)` (or
+`MetricsAccumulator.from_state_dict(config, state)` after a gather of
+`state_dict()`) combines them exactly from sums and counts (AP keeps one
+`(score, true_positive)` per prediction, merged by concatenation).
+"""
+
+import dataclasses
+import math
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from nocsformer_jax import geometry
+from nocsformer_jax.data import categories as categories_lib
+from nocsformer_jax.data.release import ObjectAnnotation, ReleaseError
+from nocsformer_jax.evaluation import box_metrics
+from nocsformer_jax.evaluation import nocs_metrics
+from nocsformer_jax.evaluation import orientation_metrics
+from nocsformer_jax.evaluation.sums import CategorySums
+from nocsformer_jax.evaluation.symmetry import SymmetryTable
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+  """What to compute.
+
+  symmetry: the symmetric-category table (default: the vocabulary's marks).
+  categories: classes averaged over (a protocol's class list); None = every
+    category that has data. Per-category values are reported for these only.
+  ap_thresholds: AP key suffix -> IoU threshold (strictly above).
+  symmetric_iou_steps: rotations about +Z tried for Z-symmetric categories
+    when computing 3D IoU (NOCS-Real275 protocol); 0 or 1 disables.
+  yaw_only: score query-mode predictions with the GT rotation turned by the
+    predicted yaw (IoU and errors see only the yaw component).
+  evaluate_nocs: compute the NOCS/mask metrics when maps are given.
+  """
+  symmetry: SymmetryTable = dataclasses.field(default_factory=SymmetryTable.from_vocabulary)
+  categories: tuple[str, ...] | None = None
+  ap_thresholds: tuple[tuple[str, float], ...] = tuple(box_metrics.AP_THRESHOLDS.items())
+  symmetric_iou_steps: int = box_metrics.SYMMETRIC_IOU_STEPS
+  yaw_only: bool = False
+  evaluate_nocs: bool = True
+
+  @property
+  def thresholds(self) -> dict[str, float]:
+    return dict(self.ap_thresholds)
+
+  def category_set(self) -> set[str] | None:
+    if self.categories is None:
+      return None
+    return {categories_lib.canonical_category(c) if categories_lib.is_known(c) else c
+            for c in self.categories}
+
+
+@dataclasses.dataclass
+class FrameMaps:
+  """One frame's maps at NOCS resolution.
+
+  nocs: `(h, w, 3)` float in [0, 1] (None: mask metrics only).
+  valid: `(h, w)` bool NOCS-valid (GT; ignored for predictions).
+  instances: `(h, w)` uint16 object ids (0 background, 65535 unknown; for
+    predictions the ids of the predicted objects).
+  has_masks: whether the GT masks are annotations (mask IoU is only computed
+    for frames with GT masks).
+  """
+  nocs: np.ndarray | None
+  valid: np.ndarray | None
+  instances: np.ndarray
+  has_masks: bool = True
+
+  @property
+  def shape(self) -> tuple[int, int]:
+    return tuple(np.shape(self.instances)[:2])
+
+
+def validate_objects(objects: Sequence[ObjectAnnotation], frame_name: str, *,
+                     predictions: bool, require_score: bool = False) -> list[ObjectAnnotation]:
+  """Checked copies with canonical category names.
+
+  Raises:
+    ReleaseError: naming the frame and object: unknown category, invalid
+      rotation (`geometry.rotation_error`), non-finite translation, size not
+      finite and positive, duplicate object_id, missing / non-finite score.
+  """
+  what = "prediction" if predictions else "ground truth"
+  seen = set()
+  out = []
+  for obj in objects:
+    where = f"frame {frame_name!r}: {what} object {obj.object_id}"
+    if obj.object_id in seen:
+      raise ReleaseError(f"{where}: duplicate object_id")
+    seen.add(obj.object_id)
+    if not categories_lib.is_known(obj.category):
+      raise ReleaseError(f"{where}: unknown category {obj.category!r} (not in the vocabulary of "
+                         "nocsformer_jax.data.categories)")
+    err = geometry.rotation_error(obj.rotation)
+    if err is not None:
+      raise ReleaseError(f"{where}: invalid rotation: {err}")
+    t = np.asarray(obj.translation, np.float64)
+    s = np.asarray(obj.size, np.float64)
+    if t.shape != (3,) or not np.all(np.isfinite(t)):
+      raise ReleaseError(f"{where}: translation {t.tolist()} is not 3 finite numbers")
+    if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+      raise ReleaseError(f"{where}: size {s.tolist()} is not 3 finite positive numbers")
+    score = obj.score
+    if predictions:
+      if score is None and require_score:
+        raise ReleaseError(f"{where}: lacks a score")
+      if score is not None and not math.isfinite(score):
+        raise ReleaseError(f"{where}: score {score!r} is not finite")
+    out.append(dataclasses.replace(
+        obj, category=categories_lib.canonical_category(obj.category),
+        rotation=np.asarray(obj.rotation, np.float64), translation=t, size=s,
+        score=(1.0 if score is None else float(score)) if predictions else score))
+  return out
+
+
+def _check_query_categories(gt, pred, frame_name):
+  gt_cat = {g.object_id: g.category for g in gt}
+  for p in pred:
+    if p.object_id in gt_cat and gt_cat[p.object_id] != p.category:
+      raise ReleaseError(
+          f"frame {frame_name!r}: prediction object {p.object_id} has category {p.category!r} "
+          f"but the GT object with that id is {gt_cat[p.object_id]!r}")
+
+
+def _check_maps(gt_maps: FrameMaps, pred_maps: FrameMaps, frame_name: str) -> None:
+  for name, maps in (("ground truth", gt_maps), ("prediction", pred_maps)):
+    shape = maps.shape
+    if maps.nocs is not None and tuple(np.shape(maps.nocs)) != shape + (3,):
+      raise ReleaseError(f"frame {frame_name!r}: {name} NOCS map has shape "
+                         f"{tuple(np.shape(maps.nocs))}, instances map {shape}")
+  if gt_maps.shape != pred_maps.shape:
+    raise ReleaseError(f"frame {frame_name!r}: prediction maps are {pred_maps.shape} "
+                       f"but ground-truth maps are {gt_maps.shape} (h, w)")
+
+
+@dataclasses.dataclass
+class MetricsAccumulator:
+  """All metric families of a run; mergeable (`merge`) and serialisable."""
+  config: EvalConfig = dataclasses.field(default_factory=EvalConfig)
+  nocs: nocs_metrics.NocsAccumulator = dataclasses.field(
+      default_factory=nocs_metrics.NocsAccumulator)
+  boxes: box_metrics.BoxAccumulator = dataclasses.field(
+      default_factory=box_metrics.BoxAccumulator)
+  orientation: orientation_metrics.OrientationAccumulator = dataclasses.field(
+      default_factory=orientation_metrics.OrientationAccumulator)
+  num_frames: int = 0
+
+  def add_frame(self, gt_objects: Sequence[ObjectAnnotation],
+                pred_objects: Sequence[ObjectAnnotation],
+                gt_maps: FrameMaps | None = None, pred_maps: FrameMaps | None = None, *,
+                frame_name: str = "", require_score: bool = False) -> box_metrics.FrameMatches:
+    """Scores one frame (objects and, optionally, its maps).
+
+    Args:
+      gt_objects: the frame's GT objects.
+      pred_objects: the predictions (`score` None counts as 1.0 unless
+        `require_score`). Query mode: the same `object_id` as its GT object.
+      gt_maps, pred_maps: the frame's maps (both or neither); predicted
+        instance ids are prediction object ids.
+      frame_name: names the frame in errors (omninocs_name).
+      require_score: raise on predictions without a score.
+
+    Returns:
+      The frame's pairing (`box_metrics.FrameMatches`).
+
+    Raises:
+      ReleaseError: invalid objects or mismatched maps, naming the frame.
+    """
+    config = self.config
+    gt = validate_objects(gt_objects, frame_name, predictions=False)
+    pred = validate_objects(pred_objects, frame_name, predictions=True,
+                            require_score=require_score)
+    _check_query_categories(gt, pred, frame_name)
+    if config.yaw_only:
+      gt_by_id = {g.object_id: g for g in gt}
+      pred = [dataclasses.replace(p, rotation=box_metrics.yaw_only_rotation(
+          p.rotation, gt_by_id[p.object_id].rotation)) if p.object_id in gt_by_id else p
+              for p in pred]
+    matches = box_metrics.match_frame(gt, pred, config.symmetry, config.thresholds,
+                                      config.symmetric_iou_steps)
+    self.boxes.add_frame(gt, pred, matches, config.symmetry)
+    self.orientation.add_frame(gt, pred, matches.pairs, config.symmetry)
+    if (gt_maps is None) != (pred_maps is None):
+      raise ReleaseError(f"frame {frame_name!r}: maps given for only one of ground truth and "
+                         "prediction")
+    if config.evaluate_nocs and gt_maps is not None:
+      _check_maps(gt_maps, pred_maps, frame_name)
+      if gt_maps.nocs is None or gt_maps.valid is None:
+        raise ReleaseError(f"frame {frame_name!r}: ground-truth maps lack NOCS / valid")
+      paired = {gi: pred[pi].object_id for gi, pi in matches.pairs}
+      self.nocs.add_frame(
+          gt_maps.nocs, gt_maps.valid, gt_maps.instances, pred_maps.nocs, pred_maps.instances,
+          [(g.object_id, paired.get(gi), g.category) for gi, g in enumerate(gt)],
+          has_gt_mask=gt_maps.has_masks)
+    self.num_frames += 1
+    return matches
+
+  def merge(self, other: "MetricsAccumulator") -> "MetricsAccumulator":
+    """A new accumulator holding both (configs must be equal)."""
+    if other.config != self.config:
+      raise ValueError("cannot merge accumulators built with different EvalConfigs")
+    return MetricsAccumulator(self.config, self.nocs.merge(other.nocs),
+                              self.boxes.merge(other.boxes),
+                              self.orientation.merge(other.orientation),
+                              self.num_frames + other.num_frames)
+
+  def update(self, other: "MetricsAccumulator") -> None:
+    """In-place merge."""
+    if other.config != self.config:
+      raise ValueError("cannot merge accumulators built with different EvalConfigs")
+    self.nocs.update(other.nocs)
+    self.boxes.update(other.boxes)
+    self.orientation.update(other.orientation)
+    self.num_frames += other.num_frames
+
+  def state_dict(self) -> dict:
+    """Plain-Python state (for a host gather); see `from_state_dict`."""
+    return {
+        "num_frames": self.num_frames,
+        "nocs": self.nocs.sums.state_dict(),
+        "boxes": self.boxes.sums.state_dict(),
+        "orientation": self.orientation.sums.state_dict(),
+        "ap_records": {k: {c: [[float(s), bool(t)] for s, t in r] for c, r in v.items()}
+                       for k, v in self.boxes.ap_records.items()},
+    }
+
+  @classmethod
+  def from_state_dict(cls, config: EvalConfig, state: dict) -> "MetricsAccumulator":
+    acc = cls(config)
+    acc.num_frames = int(state["num_frames"])
+    acc.nocs.sums = CategorySums.from_state_dict(state["nocs"])
+    acc.boxes.sums = CategorySums.from_state_dict(state["boxes"])
+    acc.orientation.sums = CategorySums.from_state_dict(state["orientation"])
+    acc.boxes.ap_records = {k: {c: [(float(s), bool(t)) for s, t in r] for c, r in v.items()}
+                            for k, v in state["ap_records"].items()}
+    return acc
+
+  def finalize(self) -> dict:
+    """`metrics.json` content: SPEC §5 keys at top level plus `per_category`.
+
+    Metrics without data are None. Counts: `num_frames`, `num_gt`,
+    `num_pred`, `num_pairs` (all over the evaluated categories).
+    """
+    cats = self.config.category_set()
+    parts = (self.nocs.finalize(cats), self.boxes.finalize(cats, self.config.thresholds),
+             self.orientation.finalize(cats))
+    out, per = {}, {}
+    for part in parts:
+      for key, value in part.items():
+        if key == "per_category":
+          for c, row in value.items():
+            per.setdefault(c, {}).update(row)
+        else:
+          out[key] = value
+    rows = [per[c] for c in per]
+    out["num_frames"] = self.num_frames
+    out["num_gt"] = int(sum(r.get("num_gt", 0) for r in rows))
+    out["num_pred"] = int(sum(r.get("num_pred", 0) for r in rows))
+    out["num_pairs"] = int(sum(r.get("num_pairs", 0) for r in rows))
+    out["per_category"] = {c: per[c] for c in sorted(per)}
+    return out
+
+
+def evaluate_frame(gt_objects: Sequence[ObjectAnnotation],
+                   pred_objects: Sequence[ObjectAnnotation],
+                   gt_maps: FrameMaps | None = None, pred_maps: FrameMaps | None = None,
+                   config: EvalConfig | None = None, *, frame_name: str = "",
+                   require_score: bool = False) -> MetricsAccumulator:
+  """A one-frame accumulator (merge it into a running one with `merge`/`update`)."""
+  acc = MetricsAccumulator(config if config is not None else EvalConfig())
+  acc.add_frame(gt_objects, pred_objects, gt_maps, pred_maps, frame_name=frame_name,
+                require_score=require_score)
+  return acc
+
+
+def merge(a: MetricsAccumulator, b: MetricsAccumulator) -> MetricsAccumulator:
+  """`a.merge(b)`: exact combination of two (host / shard) accumulators."""
+  return a.merge(b)
+
+
+def merge_all(accumulators: Iterable[MetricsAccumulator]) -> MetricsAccumulator:
+  accumulators = list(accumulators)
+  if not accumulators:
+    raise ValueError("merge_all needs at least one accumulator")
+  out = MetricsAccumulator(accumulators[0].config)
+  for acc in accumulators:
+    out.update(acc)
+  return out

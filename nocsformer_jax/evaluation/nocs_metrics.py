@@ -1,0 +1,145 @@
+"""NOCS map and instance mask metrics (SPEC §5; paper §5.1).
+
+Per instance, over `M = GT mask & predicted mask & GT NOCS valid`, minus
+unknown pixels (instance id 65535):
+
+  * `nocs_mae`  = mean over M and the 3 channels of |p - g|;
+  * `nocs_psnr` = 10 log10(1 / MSE) over the same pixels and channels (peak
+    1.0, MSE floored at 1e-10, so a perfect prediction scores 100 dB);
+  * `mask_iou`  = |P & G| / |P | G| of the predicted and GT masks with unknown
+    pixels excluded, only for objects that have a GT mask.
+
+An instance with empty M is counted in `skipped` and left out of mae/psnr
+(its mask IoU still counts: mask IoU is what penalises missing or
+under-segmented predictions). Values are averaged over the instances of a
+category, then over categories (`NocsAccumulator.finalize`).
+"""
+
+import dataclasses
+from typing import Iterable
+
+import numpy as np
+
+from nocsformer_jax.data.release import UNKNOWN_ID
+from nocsformer_jax.evaluation.sums import CategorySums
+
+MSE_FLOOR = 1e-10
+PSNR_PEAK = 1.0
+METRICS = ("nocs_mae", "nocs_psnr", "mask_iou")
+
+
+@dataclasses.dataclass(frozen=True)
+class InstanceNocsResult:
+  """Per-instance values; None where not defined."""
+  num_pixels: int  # |M|
+  mae: float | None
+  mse: float | None
+  psnr: float | None
+  mask_iou: float | None
+
+
+def psnr_from_mse(mse: float) -> float:
+  """`10 log10(peak^2 / max(mse, 1e-10))`."""
+  return float(10.0 * np.log10(PSNR_PEAK ** 2 / max(float(mse), MSE_FLOOR)))
+
+
+def instance_nocs_metrics(gt_nocs: np.ndarray, gt_valid: np.ndarray, gt_mask: np.ndarray,
+                          pred_nocs: np.ndarray | None, pred_mask: np.ndarray,
+                          known: np.ndarray | None = None,
+                          has_gt_mask: bool = True) -> InstanceNocsResult:
+  """Metrics of one instance.
+
+  Args:
+    gt_nocs: `(h, w, 3)` GT NOCS in [0, 1].
+    gt_valid: `(h, w)` bool, GT NOCS valid.
+    gt_mask: `(h, w)` bool, GT instance mask of this object.
+    pred_nocs: `(h, w, 3)` predicted NOCS (None: only the mask IoU).
+    pred_mask: `(h, w)` bool, predicted mask of this object.
+    known: `(h, w)` bool, False on unknown pixels (default: all known).
+    has_gt_mask: False when the frame/object has no GT mask annotation: no
+      mask IoU (the NOCS metrics still use `gt_mask`, e.g. LiDAR points).
+
+  Returns:
+    `InstanceNocsResult`; `mae`/`mse`/`psnr` are None when M is empty.
+  """
+  gt_mask = np.asarray(gt_mask, bool)
+  pred_mask = np.asarray(pred_mask, bool)
+  if known is None:
+    known = np.ones_like(gt_mask)
+  known = np.asarray(known, bool)
+  g, p = gt_mask & known, pred_mask & known
+  iou = None
+  if has_gt_mask and g.any():
+    iou = float(np.count_nonzero(g & p)) / float(np.count_nonzero(g | p))
+  mae = mse = psnr = None
+  n = 0
+  if pred_nocs is not None:
+    m = g & p & np.asarray(gt_valid, bool)
+    n = int(np.count_nonzero(m))
+    if n:
+      diff = np.asarray(pred_nocs, np.float64)[m] - np.asarray(gt_nocs, np.float64)[m]
+      mae = float(np.abs(diff).mean())
+      mse = float(np.square(diff).mean())
+      psnr = psnr_from_mse(mse)
+  return InstanceNocsResult(n, mae, mse, psnr, iou)
+
+
+@dataclasses.dataclass
+class NocsAccumulator:
+  """Per-category sums of instance mae/psnr/mask IoU and the skipped counts."""
+  sums: CategorySums = dataclasses.field(default_factory=CategorySums)
+
+  def add(self, category: str, result: InstanceNocsResult, evaluate_nocs: bool = True) -> None:
+    if evaluate_nocs:
+      if result.mae is None:
+        self.sums.add("skipped", category, 0.0, 1)
+      else:
+        self.sums.add("nocs_mae", category, result.mae)
+        self.sums.add("nocs_psnr", category, result.psnr)
+    if result.mask_iou is not None:
+      self.sums.add("mask_iou", category, result.mask_iou)
+
+  def add_frame(self, gt_nocs: np.ndarray, gt_valid: np.ndarray, gt_instances: np.ndarray,
+                pred_nocs: np.ndarray | None, pred_instances: np.ndarray,
+                pairs: Iterable[tuple[int, int | None, str]], has_gt_mask: bool = True) -> None:
+    """All instances of one frame.
+
+    Args:
+      gt_nocs, gt_valid, gt_instances: GT maps `(h, w, 3)`, `(h, w)`, `(h, w)` uint16.
+      pred_nocs, pred_instances: predicted maps of the same size (pred_nocs
+        None: mask IoU only).
+      pairs: `(gt_object_id, pred_object_id or None, category)` per GT object.
+      has_gt_mask: whether this frame's GT masks are annotations (mask IoU).
+    """
+    gt_instances = np.asarray(gt_instances)
+    pred_instances = np.asarray(pred_instances)
+    known = gt_instances != UNKNOWN_ID
+    for gt_id, pred_id, category in pairs:
+      pred_mask = (pred_instances == pred_id) if pred_id is not None else np.zeros_like(known)
+      result = instance_nocs_metrics(gt_nocs, gt_valid, gt_instances == gt_id, pred_nocs,
+                                     pred_mask, known, has_gt_mask)
+      self.add(category, result, evaluate_nocs=pred_nocs is not None)
+
+  def merge(self, other: "NocsAccumulator") -> "NocsAccumulator":
+    return NocsAccumulator(self.sums.merge(other.sums))
+
+  def update(self, other: "NocsAccumulator") -> None:
+    self.sums.update(other.sums)
+
+  def finalize(self, categories: Iterable[str] | None = None) -> dict:
+    """`{"nocs_mae", "nocs_psnr", "mask_iou", "skipped", "per_category"}`."""
+    cats = None if categories is None else set(categories)
+    out = {m: self.sums.mean_of_means(m, cats) for m in METRICS}
+    skipped = self.sums.counts.get("skipped", {})
+    out["skipped"] = int(sum(n for k, n in skipped.items() if cats is None or k in cats))
+    per = {}
+    for category in sorted(self.sums.categories()):
+      if cats is not None and category not in cats:
+        continue
+      row = {m: self.sums.category_means(m).get(category) for m in METRICS}
+      row["skipped"] = self.sums.count("skipped", category)
+      row["num_nocs_instances"] = self.sums.count("nocs_mae", category)
+      row["num_mask_instances"] = self.sums.count("mask_iou", category)
+      per[category] = row
+    out["per_category"] = per
+    return out

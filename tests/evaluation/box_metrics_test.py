@@ -1,0 +1,239 @@
+"""Box metrics: AP (hand-derived, NOCS reference), IoUs (exact, legacy), errors."""
+
+import math
+
+import numpy as np
+import pytest
+
+from nocsformer_jax import geometry
+from nocsformer_jax.data.release import ObjectAnnotation
+from nocsformer_jax.evaluation import box_metrics
+from nocsformer_jax.evaluation.symmetry import SymmetryTable
+
+I3 = np.eye(3)
+
+
+def _rz(deg):
+  return geometry.axis_angle_to_matrix([0, 0, 1], math.radians(deg))
+
+
+# -- AP ----------------------------------------------------------------------------
+
+
+def test_voc_ap_hand_derived():
+  # Sorted by score: TP FP TP FP TP, 4 GT objects.
+  # precision: 1/1, 1/2, 2/3, 2/4, 3/5; recall: .25, .25, .5, .5, .75.
+  # Monotone (max to the right) precision at the recall steps:
+  #   r=.25 -> 1, r=.5 -> max(2/3, 1/2, 3/5) = 2/3, r=.75 -> 3/5, r=1 -> 0.
+  # AP = .25 * 1 + .25 * 2/3 + .25 * 3/5 = 0.5666...
+  scores = [0.5, 0.9, 0.6, 0.8, 0.7]  # Given unsorted on purpose.
+  tps = [True, True, False, False, True]
+  assert box_metrics.voc_ap(scores, tps, 4) == pytest.approx(0.25 + 0.25 * 2 / 3 + 0.25 * 3 / 5)
+
+
+def test_voc_ap_edge_cases():
+  assert box_metrics.voc_ap([], [], 0) is None
+  assert box_metrics.voc_ap([], [], 3) == 0.0
+  assert box_metrics.voc_ap([1.0, 1.0], [True, True], 2) == 1.0
+  assert box_metrics.voc_ap([0.9], [False], 1) == 0.0
+
+
+def _nocs_reference_ap(pred_match, pred_scores, num_gt):
+  """Transcription of compute_ap_from_matches_scores (hughw19/NOCS_CVPR2019 utils.py)."""
+  idx = np.argsort(pred_scores)[::-1]
+  pred_match = pred_match[idx]
+  precisions = np.cumsum(pred_match > -1) / (np.arange(len(pred_match)) + 1)
+  recalls = np.cumsum(pred_match > -1).astype(np.float32) / num_gt
+  precisions = np.concatenate([[0], precisions, [0]])
+  recalls = np.concatenate([[0], recalls, [1]])
+  for i in range(len(precisions) - 2, -1, -1):
+    precisions[i] = np.maximum(precisions[i], precisions[i + 1])
+  indices = np.where(recalls[:-1] != recalls[1:])[0] + 1
+  return np.sum((recalls[indices] - recalls[indices - 1]) * precisions[indices])
+
+
+def test_voc_ap_matches_nocs_reference_without_ties():
+  rng = np.random.default_rng(0)
+  for _ in range(20):
+    n = int(rng.integers(1, 30))
+    scores = rng.permutation(n) / n + 0.01
+    tps = rng.uniform(size=n) < 0.6
+    num_gt = int(tps.sum() + rng.integers(0, 4)) or 1
+    ref = _nocs_reference_ap(np.where(tps, 0, -1), scores, num_gt)
+    assert box_metrics.voc_ap(scores, tps, num_gt) == pytest.approx(ref, abs=1e-6)
+
+
+def test_voc_ap_ties_do_not_depend_on_order():
+  scores = [0.9, 0.5, 0.5, 0.5, 0.2]
+  tps = [True, True, False, False, True]
+  a = box_metrics.voc_ap(scores, tps, 3)
+  b = box_metrics.voc_ap(scores[::-1], tps[::-1], 3)
+  assert a == b
+  # Group at 0.5 evaluated once: (r, p) = (1/3, 1), (2/3, 2/4), (1, 3/5) -> 1/3 + 1/3 * 3/5 * 2.
+  assert a == pytest.approx(1 / 3 + 2 / 3 * 3 / 5)
+
+
+def test_greedy_match_by_score_then_iou():
+  iou = np.array([[0.6, 0.8],    # low score: wants GT 1
+                  [0.7, 0.9]])   # high score: takes GT 1 first
+  match = box_metrics.greedy_match(iou, [0.1, 0.9], 0.5)
+  assert match.tolist() == [0, 1]
+  assert box_metrics.greedy_match(iou, [0.1, 0.9], 0.85).tolist() == [-1, 1]
+  # Strictly above the threshold.
+  assert box_metrics.greedy_match(np.array([[0.5]]), [1.0], 0.5).tolist() == [-1]
+
+
+# -- IoUs ------------------------------------------------------------------------
+
+
+def test_iou_of_offset_unit_cubes():
+  for offset, expected in ((0.0, 1.0), (0.5, 0.5 / 1.5), (0.75, 0.25 / 1.75), (1.0, 0.0)):
+    value = box_metrics.exact_iou_3d(I3, [0, 0, 5], [1, 1, 1], I3, [offset, 0, 5], [1, 1, 1])
+    assert value == pytest.approx(expected, abs=1e-12)
+  # Diagonal offset (0.5, 0.5, 0.5): intersection 1/8, union 2 - 1/8.
+  value = box_metrics.exact_iou_3d(I3, [0, 0, 5], [1, 1, 1], I3, [0.5, 0.5, 5.5], [1, 1, 1])
+  assert value == pytest.approx((1 / 8) / (2 - 1 / 8))
+
+
+def _nocs_legacy_reference(rt_1, rt_2, scales_1, scales_2):
+  """Transcription of asymmetric_3d_iou in compute_3d_iou_new (NOCS_CVPR2019 utils.py)."""
+  def get_3d_bbox(s):
+    b = np.array([[s[0] / 2, +s[1] / 2, s[2] / 2], [s[0] / 2, +s[1] / 2, -s[2] / 2],
+                  [-s[0] / 2, +s[1] / 2, s[2] / 2], [-s[0] / 2, +s[1] / 2, -s[2] / 2],
+                  [+s[0] / 2, -s[1] / 2, s[2] / 2], [+s[0] / 2, -s[1] / 2, -s[2] / 2],
+                  [-s[0] / 2, -s[1] / 2, s[2] / 2], [-s[0] / 2, -s[1] / 2, -s[2] / 2]])
+    return b.transpose()
+
+  def transform(coords, rt):
+    coords = np.vstack([coords, np.ones((1, coords.shape[1]), dtype=np.float32)])
+    new = rt @ coords
+    return new[:3, :] / new[3, :]
+
+  b1 = transform(get_3d_bbox(scales_1), rt_1)
+  b2 = transform(get_3d_bbox(scales_2), rt_2)
+  max1, min1 = np.amax(b1, axis=0), np.amin(b1, axis=0)
+  max2, min2 = np.amax(b2, axis=0), np.amin(b2, axis=0)
+  omin, omax = np.maximum(min1, min2), np.minimum(max1, max2)
+  inter = 0 if np.amin(omax - omin) < 0 else np.prod(omax - omin)
+  return inter / (np.prod(max1 - min1) + np.prod(max2 - min2) - inter)
+
+
+def _rt(r, t, scale=1.0):
+  out = np.eye(4)
+  out[:3, :3] = scale * np.asarray(r)
+  out[:3, 3] = t
+  return out
+
+
+def test_legacy_iou_reproduces_nocs_code():
+  rng = np.random.default_rng(3)
+  rots = geometry.random_rotations(rng, 10)
+  for k in range(10):
+    size_a, size_b = rng.uniform(0.2, 1.0, 3), rng.uniform(0.2, 1.0, 3)
+    t_a = rng.uniform(-0.3, 0.3, 3) + [0, 0, 1.5]
+    t_b = t_a + rng.uniform(-0.2, 0.2, 3)
+    r_b = rots[k]
+    ours = box_metrics.legacy_iou_3d(I3, t_a, size_a, r_b, t_b, size_b)
+    # NOCS stores sRT (scale = |size|) with unit-diagonal "scales"; same corners.
+    s_a, s_b = np.linalg.norm(size_a), np.linalg.norm(size_b)
+    ref = _nocs_legacy_reference(_rt(I3, t_a, s_a), _rt(r_b, t_b, s_b), size_a / s_a,
+                                 size_b / s_b)
+    assert ours == pytest.approx(ref, rel=1e-9, abs=1e-12)
+
+
+def test_legacy_iou_differs_from_exact_in_the_documented_way():
+  # Unit cube vs the same cube turned 45 degrees about the vertical axis.
+  r45 = _rz(45)
+  t = [0.0, 0.0, 3.0]
+  exact = box_metrics.exact_iou_3d(I3, t, [1, 1, 1], r45, t, [1, 1, 1])
+  # Octagon of area 2 (sqrt 2 - 1) x height 1: IoU = 0.828 / (2 - 0.828) = 1 / sqrt 2.
+  assert exact == pytest.approx(1 / math.sqrt(2))
+  legacy = box_metrics.legacy_iou_3d(I3, t, [1, 1, 1], r45, t, [1, 1, 1])
+  assert legacy == pytest.approx(_nocs_legacy_reference(_rt(I3, t), _rt(r45, t), [1, 1, 1],
+                                                        [1, 1, 1]))
+  assert abs(legacy - exact) > 0.1
+  # The later axis=1 fix is the IoU of the corners' axis-aligned boxes:
+  # unit cube vs a sqrt2 x sqrt2 x 1 box -> 1 / (1 + 2 - 1) = 0.5.
+  assert box_metrics.legacy_iou_3d(I3, t, [1, 1, 1], r45, t, [1, 1, 1],
+                                   axis_fixed=True) == pytest.approx(0.5)
+  # Per-corner reduction over x, y, z: moving both boxes together changes the
+  # legacy value, never the exact one.
+  shift = np.array([2.0, -1.0, 4.0])
+  assert box_metrics.exact_iou_3d(I3, t + shift, [1, 1, 1], r45, t + shift, [1, 1, 1]) == (
+      pytest.approx(exact))
+  moved = box_metrics.legacy_iou_3d(I3, t + shift, [1, 1, 1], r45, t + shift, [1, 1, 1])
+  assert abs(moved - legacy) > 0.01
+  # Offset unit cubes (exact 1/3): the legacy value is not 1/3 either.
+  offset = box_metrics.legacy_iou_3d(I3, [0, 0, 3], [1, 1, 1], I3, [0.5, 0, 3], [1, 1, 1])
+  assert abs(offset - 1 / 3) > 0.1
+  # Identical boxes are 1 in both.
+  assert box_metrics.legacy_iou_3d(r45, t, [1, 2, 3], r45, t, [1, 2, 3]) == pytest.approx(1.0)
+
+
+def test_symmetric_iou_for_z_symmetric_categories():
+  size = [1.0, 2.0, 1.0]  # Non-square footprint: a yaw error lowers the IoU.
+  t = [0, 0, 4]
+  plain = box_metrics.exact_iou_3d(_rz(36), t, size, I3, t, size)
+  assert plain < 0.9
+  # 20 steps of 18 degrees include -36 degrees.
+  best = box_metrics.symmetric_iou(box_metrics.exact_iou_3d, _rz(36), t, size, I3, t, size, 20)
+  assert best == pytest.approx(1.0)
+
+
+# -- Errors ------------------------------------------------------------------------
+
+
+def test_size_iou_and_ase():
+  assert box_metrics.size_iou([1, 1, 1], [2, 1, 1]) == pytest.approx(0.5)
+  # min = (1, 1, 0.5): 0.5 / (2 + 0.5 - 0.5) = 0.25.
+  assert box_metrics.size_iou([2, 1, 1], [1, 1, 0.5]) == pytest.approx(0.25)
+
+
+def test_yaw_error():
+  r = geometry.random_rotations(np.random.default_rng(5), 1)[0]
+  assert box_metrics.yaw_error(r @ _rz(30), r) == pytest.approx(math.radians(30))
+  assert box_metrics.yaw_error(r @ _rz(-150), r) == pytest.approx(math.radians(150))
+  # Period pi (180-degree symmetric): 170 degrees is 10 degrees off.
+  assert box_metrics.yaw_error(r @ _rz(170), r, period=math.pi) == pytest.approx(
+      math.radians(10))
+  # A tilt about the GT X axis does not change the heading of +X.
+  tilt = geometry.axis_angle_to_matrix([1, 0, 0], 0.4)
+  assert box_metrics.yaw_error(r @ tilt, r) == pytest.approx(0.0, abs=1e-12)
+  # yaw_only_rotation keeps the GT gravity and the predicted yaw.
+  pred = r @ _rz(25) @ geometry.axis_angle_to_matrix([0, 1, 0], 0.3)
+  yo = box_metrics.yaw_only_rotation(pred, r)
+  assert np.allclose(yo[:, 2], r[:, 2])
+  assert box_metrics.yaw_error(yo, r) == pytest.approx(box_metrics.yaw_error(pred, r))
+
+
+def _obj(i, cat, t, size=(1, 1, 1), rot=I3, score=None):
+  return ObjectAnnotation(i, cat, np.asarray(rot, float), np.asarray(t, float),
+                          np.asarray(size, float), score)
+
+
+def test_match_frame_query_and_detection_modes():
+  sym = SymmetryTable.from_vocabulary()
+  gt = [_obj(1, "car", [0, 0, 5]), _obj(2, "car", [3, 0, 5]), _obj(3, "chair", [6, 0, 5])]
+  pred = [
+      _obj(1, "car", [0.5, 0, 5], score=0.9),    # query pair with GT 1, IoU 1/3
+      _obj(70, "car", [3.2, 0, 5], score=0.8),   # detection: GT 2, IoU 0.8/1.2
+      _obj(71, "car", [3.0, 0, 5], score=0.1),   # detection duplicate: GT 2 taken -> FP
+      _obj(72, "chair", [30, 0, 5], score=0.5),  # detection miss
+  ]
+  m = box_metrics.match_frame(gt, pred, sym)
+  assert sorted(m.pairs) == [(0, 0), (1, 1)]
+  assert m.num_gt == {"car": 2, "chair": 1}
+  recs = {key: sorted(r) for key, r in m.ap_records.items()}
+  assert recs["ap3d@25"] == [("car", 0.1, False), ("car", 0.8, True), ("car", 0.9, True),
+                             ("chair", 0.5, False)]
+  assert recs["ap3d@50"] == [("car", 0.1, False), ("car", 0.8, True), ("car", 0.9, False),
+                             ("chair", 0.5, False)]
+  acc = box_metrics.BoxAccumulator()
+  acc.add_frame(gt, pred, m, sym)
+  out = acc.finalize()
+  # car @25: TP(.9) TP(.8) FP(.1), 2 GT -> AP 1; chair: 0 -> mean 0.5.
+  assert out["ap3d@25"] == pytest.approx(0.5)
+  assert out["per_category"]["car"]["mATE"] == pytest.approx((0.5 + 0.2) / 2)
+  assert out["per_category"]["car"]["iou3d_mean"] == pytest.approx((1 / 3 + 0.8 / 1.2) / 2)
+  assert out["mAOE"] == pytest.approx(0.0)
+  assert "chair" not in out["per_category"] or "mATE" not in out["per_category"]["chair"]
