@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Train NOCSformer on a Cloud TPU VM pod slice (one process per TPU VM host).
+#
+# Usage:
+#   launch/tpu_pod.sh TPU_NAME ZONE WORKDIR [CONFIG] [extra --config.* flags...]
+# e.g.
+#   launch/tpu_pod.sh my-v4-32 us-central2-b gs://bucket/runs/nocsformer \
+#       configs/omninocs.py --config.batch_size=128
+#
+# Runs the same command on every worker (`--worker=all`); each host calls
+# jax.distributed.initialize() (auto-detected on Cloud TPU) because of
+# --config.multihost=True, feeds its slice of the global batch, and all hosts
+# write the same Orbax checkpoint directory (WORKDIR must be shared, e.g. GCS).
+# Assumes the repository is checked out at ~/nocsformer_jax on every worker
+# with `pip install -e .[tpu]` done (set REPO_DIR / PYTHON to override).
+# Re-running the same command resumes from the latest checkpoint.
+set -euo pipefail
+
+if [[ $# -lt 3 ]]; then
+  sed -n '2,17p' "$0"
+  exit 2
+fi
+TPU_NAME=$1
+ZONE=$2
+WORKDIR=$3
+CONFIG=${4:-configs/omninocs.py}
+shift $(( $# >= 4 ? 4 : 3 ))
+REPO_DIR=${REPO_DIR:-'~/nocsformer_jax'}  # Expanded on the workers.
+PYTHON=${PYTHON:-python3}
+EXTRA=""
+if (( $# )); then EXTRA=$(printf ' %q' "$@"); fi
+
+gcloud compute tpus tpu-vm ssh "${TPU_NAME}" --zone="${ZONE}" --worker=all --command="\
+  cd ${REPO_DIR} && \
+  ${PYTHON} -m nocsformer_jax.main --config=${CONFIG} --workdir=${WORKDIR} \
+    --config.multihost=True ${EXTRA}"

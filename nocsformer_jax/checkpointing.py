@@ -1,0 +1,193 @@
+"""Self-resuming Orbax checkpoints of the train state and the input position.
+
+Layout: `workdir/checkpoints/<step>/{state,input}` — `state` is the
+`TrainState` (params incl. the frozen backbone, optimizer state, step, RNG)
+and `input` a small JSON dict (the input iterator position, e.g.
+`{"examples_seen": n}` or whatever the input pipeline needs to resume).
+
+* Saving is asynchronous (the train loop continues while the arrays are
+  written); `keep` most recent checkpoints are kept; `save(step, ...)` saves
+  when `step % save_every == 0` or `force=True` (the final step).
+* Orbax writes each step into a temporary directory and renames it into
+  place once every item (and every host) is done, so a process killed
+  mid-save leaves no partially-written step in `all_steps()`; leftover
+  temporary directories are removed when the manager is next opened.
+* `restore(abstract_state)` restores the latest (or a given) step onto the
+  shardings carried by `abstract_state` (`ShapeDtypeStruct`s with
+  `.sharding`, e.g. from `sharding.abstract_with_shardings`): a checkpoint
+  written on one mesh restores onto any other mesh / device count.
+* `load_backbone_params` is the `init_from` hook: it replaces the backbone
+  sub-tree of fresh params by converted DINOv2 weights.
+"""
+
+import os
+from typing import Any, Callable, Mapping
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from etils import epath
+
+STATE = "state"
+INPUT = "input"
+
+
+class Checkpointer:
+  """Wrapper around `ocp.CheckpointManager` for `TrainState` + input position.
+
+  Usage:
+    ckpt = Checkpointer(workdir, save_every=config.ckpt_steps,
+                        keep=config.keep_checkpoints)
+    restored = ckpt.restore(abstract_state)   # None on a fresh workdir.
+    ...
+    ckpt.save(step, state, {"examples_seen": n})          # every save_every
+    ckpt.save(final_step, state, {...}, force=True)
+    ckpt.close()                                           # waits for writes
+  """
+
+  def __init__(self, workdir: str | os.PathLike, *, save_every: int = 1, keep: int | None = 3,
+               async_save: bool = True, subdir: str = "checkpoints"):
+    self.directory = epath.Path(workdir) / subdir
+    self.save_every = int(save_every)
+    options = ocp.CheckpointManagerOptions(
+        save_interval_steps=1,  # `save` decides; Orbax must not skip forced saves.
+        max_to_keep=keep,
+        create=True,
+        cleanup_tmp_directories=True,
+        enable_async_checkpointing=async_save,
+    )
+    self.manager = ocp.CheckpointManager(self.directory, options=options,
+                                         item_names=(STATE, INPUT))
+
+  def all_steps(self) -> list[int]:
+    """Finalized steps on disk, ascending (re-read from the directory)."""
+    self.manager.reload()
+    return sorted(self.manager.all_steps())
+
+  def latest_step(self) -> int | None:
+    self.manager.reload()
+    return self.manager.latest_step()
+
+  def should_save(self, step: int) -> bool:
+    return self.save_every > 0 and step % self.save_every == 0
+
+  def save(self, step: int, state: Any, input_state: Mapping[str, Any] | None = None,
+           force: bool = False) -> bool:
+    """Starts an async save of `state` (+ JSON `input_state`) at `step`.
+
+    Returns whether a save was started (`False` when `step` is not a multiple
+    of `save_every` and not forced, or when `step` is already saved).
+    """
+    step = int(step)
+    if not (force or self.should_save(step)):
+      return False
+    if step in self.manager.all_steps():
+      return False
+    input_state = _jsonable(dict(input_state or {}))
+    return self.manager.save(
+        step,
+        args=ocp.args.Composite(**{STATE: ocp.args.StandardSave(state),
+                                   INPUT: ocp.args.JsonSave(input_state)}),
+        force=True)
+
+  def restore(self, abstract_state: Any, step: int | None = None
+              ) -> tuple[Any, dict[str, Any]] | None:
+    """Restores `(state, input_state)` of `step` (default latest), or None if none.
+
+    Args:
+      abstract_state: the state's structure as `jax.ShapeDtypeStruct`s (with
+        `.sharding` for the target mesh) or concrete arrays (their shardings
+        are used).
+      step: a saved step; default the latest.
+    """
+    step = self.latest_step() if step is None else int(step)
+    if step is None:
+      return None
+    target = jax.tree.map(_abstract, abstract_state)
+    restored = self.manager.restore(
+        step,
+        args=ocp.args.Composite(**{STATE: ocp.args.StandardRestore(target),
+                                   INPUT: ocp.args.JsonRestore()}))
+    return restored[STATE], dict(restored[INPUT] or {})
+
+  def wait_until_finished(self) -> None:
+    self.manager.wait_until_finished()
+
+  def close(self) -> None:
+    """Waits for pending writes and releases the manager."""
+    self.manager.wait_until_finished()
+    self.manager.close()
+
+
+def _abstract(x):
+  if isinstance(x, jax.ShapeDtypeStruct):
+    return x
+  return jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=getattr(x, "sharding", None))
+
+
+def _jsonable(value):
+  if isinstance(value, Mapping):
+    return {str(k): _jsonable(v) for k, v in value.items()}
+  if isinstance(value, (list, tuple)):
+    return [_jsonable(v) for v in value]
+  if isinstance(value, (np.generic, np.ndarray)) or hasattr(value, "tolist"):
+    return np.asarray(value).tolist()
+  return value
+
+
+def load_backbone_params(params: Mapping[str, Any], path: str, *, backbone_key: str = "backbone",
+                         loader: Callable[[str], Any] | None = None) -> dict[str, Any]:
+  """`init_from`: returns `params` with `params[backbone_key]` loaded from `path`.
+
+  The loaded tree must have exactly the structure and shapes of the fresh
+  backbone params (a different ViT variant or a bad conversion fails here,
+  naming the first mismatching parameter). Dtypes follow the fresh params.
+  Loaded values are placed with the fresh leaves' shardings.
+
+  Args:
+    params: the model's params (a dict with a `backbone_key` sub-tree).
+    path: converted DINOv2 weights (as read by `loader`).
+    backbone_key: name of the backbone sub-tree in `params`.
+    loader: `path -> params tree`; default
+      `nocsformer_jax.models.vit.load_dinov2_params`.
+  """
+  if backbone_key not in params:
+    raise KeyError(f"init_from {path}: params have no {backbone_key!r} sub-tree; top-level "
+                   f"keys are {sorted(params)}")
+  if loader is None:
+    from nocsformer_jax.models import vit  # pylint: disable=g-import-not-at-top
+    loader = vit.load_dinov2_params
+  loaded = loader(path)
+  if isinstance(loaded, Mapping) and "params" in loaded and backbone_key not in loaded \
+      and len(loaded) == 1:
+    loaded = loaded["params"]
+  fresh = params[backbone_key]
+  fresh_flat = {_keystr(p): v for p, v in jax.tree_util.tree_flatten_with_path(fresh)[0]}
+  loaded_flat = {_keystr(p): v for p, v in jax.tree_util.tree_flatten_with_path(loaded)[0]}
+  missing = sorted(set(fresh_flat) - set(loaded_flat))
+  extra = sorted(set(loaded_flat) - set(fresh_flat))
+  if missing or extra:
+    raise ValueError(f"init_from {path}: backbone params do not match the model: missing "
+                     f"{missing[:5]}{'...' if len(missing) > 5 else ''}, unexpected "
+                     f"{extra[:5]}{'...' if len(extra) > 5 else ''}")
+  for name, value in fresh_flat.items():
+    if tuple(np.shape(loaded_flat[name])) != tuple(np.shape(value)):
+      raise ValueError(f"init_from {path}: backbone param {name} has shape "
+                       f"{tuple(np.shape(loaded_flat[name]))}, the model expects "
+                       f"{tuple(np.shape(value))}")
+
+  def place(path, value):
+    name = _keystr(path)
+    new = np.asarray(loaded_flat[name]).astype(value.dtype)
+    sharding = getattr(value, "sharding", None)
+    return jax.device_put(new, sharding) if sharding is not None else jax.numpy.asarray(new)
+
+  new_backbone = jax.tree_util.tree_map_with_path(place, fresh)
+  out = dict(params)
+  out[backbone_key] = new_backbone
+  return out
+
+
+def _keystr(path) -> str:
+  from nocsformer_jax.optim import path_to_str  # pylint: disable=g-import-not-at-top
+  return path_to_str(path)

@@ -1,0 +1,396 @@
+"""Training losses of NOCSformer (paper §4.3, appendix C.3) and Cubeformer (C.2).
+
+Entry point: `compute_losses(outputs, batch, config) -> (total, terms)`, where
+`outputs` is the model output dict and `batch` the input-pipeline batch dict
+(both as in CONTRACTS.md), and `terms` maps term names to scalars (the
+weighted parts and their unweighted pieces, plus `num_instances`).
+
+Reduction (every term): a per-instance value is computed first (a mean over
+that instance's supervised RoI-grid cells where the term is dense), then
+averaged over the instances that carry supervision for that term across the
+*global* batch: `sum_i valid_i * l_i / max(sum_i valid_i, 1)`. An instance is
+valid when `box_valid & image_valid`; dense terms additionally need at least
+one supervised cell (e.g. the mask term skips objects without a GT mask).
+Invalid instances are replaced by harmless inputs *before* any division or
+log, so a batch without a valid instance gives an exactly zero, finite loss
+and finite (zero) gradients.
+
+Choices the paper leaves open (documented here, one place):
+  * "L2" mask loss = mean squared error of `sigmoid(mask_logits)` against the
+    {0,1} GT mask, over `mask_valid` cells.
+  * NOCS: per cell, the CE over bins and the L1 on the decoded value are summed
+    over the 3 coordinates (`||n - n_gt||_1` is the L1 norm of the 3-vector),
+    then averaged over `nocs_valid` cells. Target bin `floor(n * num_bins)`
+    clipped to `[0, num_bins - 1]` (non-overlapping bins on [0, 1]). With
+    `num_bins == 0` (continuous-regression ablation) only the L1 term exists.
+  * Reprojection (C.3): predicted NOCS -> object points with the GT size
+    (`geometry.object_from_nocs`, the release's normalisation) -> camera
+    frame with the GT *egocentric* pose -> pixels with `K`. The residual to
+    the RoI grid cell centre (`geometry.roi_grid_centers`) is divided per axis
+    by the query box width / height before the L2 norm, i.e. it is measured in
+    box units (the same units as the centroid loss), so the term does not
+    grow with the object's image size or the input resolution. The per-cell
+    distance is averaged with weights `stop_gradient(sigmoid(mask_logits))`
+    (the predicted mask probability, so the mask gets no gradient from it);
+    the normaliser is `max(sum of weights, 1)` (one cell) so a near-empty
+    mask does not blow the term up. Cells whose point lands behind the
+    camera (z < `_MIN_DEPTH`) are dropped.
+  * Size: CE over log-size bins (uniform over `model.size_head.log_size_range`
+    in log metres, `model.size_head.num_bins` bins; see `size_bin_index`) +
+    `|s - s_gt| / s_gt`, both summed over the 3 extents.
+  * Rotation: L1 (entry-wise, summed over the 9 entries) between the
+    predicted and GT *allocentric* matrices (`rotation_allo`) — the output
+    space of the learned PnP head.
+  * Centroid: Euclidean (not squared) distance between the predicted
+    `centroid_offset` and the GT offset `(centroid_2d - box_centre) / (w, h)`
+    — box units from the box centre, the PnP head's output space.
+  * total = w_size L_size + w_mask L_mask + w_nocs L_nocs + w_ss L_ss
+    + w_pnp (L_rot + L_centroid).
+
+Cubeformer (`config.model.kind == "cubeformer"`): L1 on the allocentric 6D
+rotation, L2 (Euclidean) on the centroid offset (box units), L1 on log depth
+(camera Z of the box centre), L1 on log size (summed over the 3 extents);
+total = w_pnp (L_rot6d + L_centroid) + w_depth L_depth + w_size L_size.
+"""
+
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+
+from nocsformer_jax import geometry
+
+# Camera-frame depth (metres) below which a reprojected NOCS point is ignored.
+_MIN_DEPTH = 1e-3
+# Smallest box side (pixels) used as a divisor: padding boxes may be empty.
+_MIN_BOX_SIDE = 1e-3
+
+
+def _safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
+  """Euclidean norm with a zero (not NaN) gradient at the origin."""
+  sq = jnp.sum(jnp.square(x), axis=axis)
+  positive = sq > 0
+  return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def _instance_mean(per_instance: jax.Array, valid: jax.Array) -> jax.Array:
+  """`(B, R)` values, `(B, R)` bool -> mean over valid entries (0 if none)."""
+  valid = valid.astype(per_instance.dtype)
+  per_instance = jnp.where(valid > 0, per_instance, 0.0)
+  return jnp.sum(per_instance * valid) / jnp.maximum(jnp.sum(valid), 1.0)
+
+
+def _cell_mean(per_cell: jax.Array, weight: jax.Array, min_weight: float = 0.0):
+  """`(B, R, S, S)` values & weights -> `(B, R)` weighted means, `(B, R)` has-any."""
+  weight = weight.astype(per_cell.dtype)
+  per_cell = jnp.where(weight > 0, per_cell, 0.0)
+  total = jnp.sum(weight, axis=(-2, -1))
+  mean = jnp.sum(per_cell * weight, axis=(-2, -1)) / jnp.maximum(total, max(min_weight, 1e-12))
+  return mean, total > 0
+
+
+def instance_valid(batch: Mapping[str, Any]) -> jax.Array:
+  """`(B, R)` bool: a real box of a real (non-padding) image."""
+  valid = jnp.asarray(batch["box_valid"], bool)
+  if "image_valid" in batch:
+    valid = valid & jnp.asarray(batch["image_valid"], bool)[:, None]
+  return valid
+
+
+def _safe_boxes(boxes: jax.Array, valid: jax.Array) -> jax.Array:
+  """Boxes with padding entries replaced by a unit box (positive extents)."""
+  unit = jnp.asarray([0.0, 0.0, 1.0, 1.0], boxes.dtype)
+  return jnp.where(valid[..., None], boxes, unit)
+
+
+def _box_center_extent(boxes: jax.Array):
+  center = 0.5 * (boxes[..., :2] + boxes[..., 2:])
+  extent = jnp.maximum(boxes[..., 2:] - boxes[..., :2], _MIN_BOX_SIDE)
+  return center, extent
+
+
+def centroid_offset_target(batch: Mapping[str, Any], valid: jax.Array) -> jax.Array:
+  """`(B, R, 2)` GT projected centre in box units from the box centre."""
+  boxes = _safe_boxes(jnp.asarray(batch["boxes"], jnp.float32), valid)
+  center, extent = _box_center_extent(boxes)
+  return (jnp.asarray(batch["centroid_2d"], jnp.float32) - center) / extent
+
+
+# ----------------------------------------------------------------------------
+# Individual NOCSformer terms. Each returns a `(B, R)` per-instance value and a
+# `(B, R)` bool saying which instances it supervises.
+# ----------------------------------------------------------------------------
+
+
+def mask_loss(mask_logits, gt_mask, mask_valid, valid):
+  """Mean squared error of sigmoid(mask_logits) vs the GT mask over mask_valid.
+
+  Args:
+    mask_logits: `(B, R, S, S)`.
+    gt_mask: `(B, R, S, S)` {0, 1}.
+    mask_valid: `(B, R, S, S)` bool.
+    valid: `(B, R)` bool instance validity.
+
+  Returns:
+    `(B, R)` per-instance loss, `(B, R)` bool supervised.
+  """
+  prob = jax.nn.sigmoid(mask_logits.astype(jnp.float32))
+  per_cell = jnp.square(prob - gt_mask.astype(jnp.float32))
+  weight = jnp.asarray(mask_valid, bool) & valid[..., None, None]
+  return _cell_mean(per_cell, weight)
+
+
+def nocs_bin_index(nocs: jax.Array, num_bins: int) -> jax.Array:
+  """GT NOCS value in [0, 1] -> target bin `floor(n * num_bins)` in [0, num_bins)."""
+  return jnp.clip(jnp.floor(nocs * num_bins), 0, num_bins - 1).astype(jnp.int32)
+
+
+def nocs_loss(nocs_logits, nocs_pred, gt_nocs, nocs_valid, valid):
+  """Binned softmax CE + L1 on the decoded value, only where GT NOCS is valid.
+
+  Args:
+    nocs_logits: `(B, R, S, S, 3, num_bins)` or None (continuous ablation).
+    nocs_pred: `(B, R, S, S, 3)` decoded NOCS.
+    gt_nocs: `(B, R, S, S, 3)` in [0, 1].
+    nocs_valid: `(B, R, S, S)` bool.
+    valid: `(B, R)` bool.
+
+  Returns:
+    dict `ce`, `l1` of `(B, R)` per-instance values (`ce` is zeros without
+    logits) and `(B, R)` bool supervised.
+  """
+  weight = jnp.asarray(nocs_valid, bool) & valid[..., None, None]
+  gt_nocs = jnp.where(weight[..., None], gt_nocs.astype(jnp.float32), 0.5)
+  l1_cell = jnp.sum(jnp.abs(nocs_pred.astype(jnp.float32) - gt_nocs), axis=-1)
+  l1, supervised = _cell_mean(l1_cell, weight)
+  if nocs_logits is None:
+    ce = jnp.zeros_like(l1)
+  else:
+    num_bins = nocs_logits.shape[-1]
+    target = nocs_bin_index(gt_nocs, num_bins)
+    logp = jax.nn.log_softmax(nocs_logits.astype(jnp.float32), axis=-1)
+    ce_coord = -jnp.take_along_axis(logp, target[..., None], axis=-1)[..., 0]
+    ce, _ = _cell_mean(jnp.sum(ce_coord, axis=-1), weight)
+  return {"ce": ce, "l1": l1}, supervised
+
+
+def reprojection_loss(nocs_pred, mask_logits, boxes, intrinsics, rotation, translation,
+                      size, valid, normalization="diagonal"):
+  """Self-supervised NOCS reprojection error (appendix C.3), in box units.
+
+  Args:
+    nocs_pred: `(B, R, S, S, 3)` predicted NOCS.
+    mask_logits: `(B, R, S, S)`; used only as `stop_gradient` weights.
+    boxes: `(B, R, 4)` query boxes (model-input pixels).
+    intrinsics: `(B, 4)` `[fx, fy, cx, cy]` of the model input.
+    rotation: `(B, R, 3, 3)` GT egocentric rotation (object -> camera).
+    translation: `(B, R, 3)` GT box centre (camera frame, metres).
+    size: `(B, R, 3)` GT extents (metres).
+    valid: `(B, R)` bool.
+    normalization: NOCS normalisation of the data (`geometry.NORMALIZATIONS`).
+
+  Returns:
+    `(B, R)` per-instance loss, `(B, R)` bool supervised.
+  """
+  b, r, s = nocs_pred.shape[0], nocs_pred.shape[1], nocs_pred.shape[2]
+  f32 = jnp.float32
+  # Harmless stand-ins for padding instances (an object 1 m in front, unit
+  # size, identity pose) so no NaN/inf appears even in discarded branches.
+  size = jnp.where(valid[..., None], size.astype(f32), 1.0)
+  rotation = jnp.where(valid[..., None, None], rotation.astype(f32), jnp.eye(3, dtype=f32))
+  translation = jnp.where(valid[..., None], translation.astype(f32),
+                          jnp.asarray([0.0, 0.0, 1.0], f32))
+  boxes = _safe_boxes(boxes.astype(f32), valid)
+
+  nocs = nocs_pred.astype(f32).reshape(b, r, s * s, 3)
+  obj = geometry.object_from_nocs(nocs, size, normalization)  # (B, R, S*S, 3)
+  cam = obj @ jnp.swapaxes(rotation, -1, -2) + translation[..., None, :]
+  in_front = cam[..., 2] > _MIN_DEPTH
+  cam = cam.at[..., 2].set(jnp.where(in_front, cam[..., 2], 1.0))
+  k = jnp.broadcast_to(intrinsics.astype(f32)[:, None, :], (b, r, 4))
+  pixels = geometry.project(cam, k)  # (B, R, S*S, 2)
+  target = geometry.roi_grid_centers(boxes, s).reshape(b, r, s * s, 2)
+  _, extent = _box_center_extent(boxes)
+  dist = _safe_norm((pixels - target) / extent[..., None, :]).reshape(b, r, s, s)
+
+  weight = jax.lax.stop_gradient(jax.nn.sigmoid(mask_logits.astype(f32)))
+  weight = weight * (in_front.reshape(b, r, s, s) & valid[..., None, None])
+  per_instance, _ = _cell_mean(dist, weight, min_weight=1.0)
+  return per_instance, valid
+
+
+def size_bin_index(size: jax.Array, num_bins: int, log_size_range) -> jax.Array:
+  """Metric size -> log-size bin in [0, num_bins): uniform bins over the range.
+
+  Bin `k` covers `log s` in `[lo + k w, lo + (k + 1) w)`, `w = (hi - lo) / num_bins`.
+  """
+  lo, hi = log_size_range
+  t = (jnp.log(size) - lo) / (hi - lo)
+  return jnp.clip(jnp.floor(t * num_bins), 0, num_bins - 1).astype(jnp.int32)
+
+
+def size_loss(size_logits, size_pred, gt_size, valid, log_size_range):
+  """Log-size bin CE + |s - s_gt| / s_gt, both summed over the 3 extents.
+
+  Args:
+    size_logits: `(B, R, 3, size_bins)` or None.
+    size_pred: `(B, R, 3)` metres.
+    gt_size: `(B, R, 3)` metres.
+    valid: `(B, R)` bool.
+    log_size_range: `(lo, hi)` log metres of the bins.
+
+  Returns:
+    dict `ce`, `l1` of `(B, R)` values, `(B, R)` bool supervised.
+  """
+  valid = valid & jnp.all(gt_size > 0, axis=-1)
+  gt = jnp.where(valid[..., None], gt_size.astype(jnp.float32), 1.0)
+  l1 = jnp.sum(jnp.abs(size_pred.astype(jnp.float32) - gt) / gt, axis=-1)
+  if size_logits is None:
+    ce = jnp.zeros_like(l1)
+  else:
+    target = size_bin_index(gt, size_logits.shape[-1], log_size_range)
+    logp = jax.nn.log_softmax(size_logits.astype(jnp.float32), axis=-1)
+    ce = -jnp.sum(jnp.take_along_axis(logp, target[..., None], axis=-1)[..., 0], axis=-1)
+  return {"ce": ce, "l1": l1}, valid
+
+
+def rotation_loss(rotation_pred, rotation_gt, valid):
+  """Entry-wise L1 `||R_pred - R_gt||_{1,1}`: `(B, R, 3, 3)` x2 -> `(B, R)`."""
+  rotation_gt = jnp.where(valid[..., None, None], rotation_gt.astype(jnp.float32), 0.0)
+  diff = jnp.abs(rotation_pred.astype(jnp.float32) - rotation_gt)
+  return jnp.sum(diff, axis=(-2, -1)), valid
+
+
+def centroid_loss(offset_pred, offset_gt, valid):
+  """Euclidean distance in box units: `(B, R, 2)` x2 -> `(B, R)`."""
+  offset_gt = jnp.where(valid[..., None], offset_gt, 0.0)
+  return _safe_norm(offset_pred.astype(jnp.float32) - offset_gt), valid
+
+
+# ----------------------------------------------------------------------------
+# Totals.
+# ----------------------------------------------------------------------------
+
+
+def _require(mapping, keys, what):
+  missing = [k for k in keys if k not in mapping]
+  if missing:
+    raise KeyError(f"losses: {what} is missing {missing}; has {sorted(mapping)}")
+
+
+def nocsformer_losses(outputs, batch, config):
+  """NOCSformer total loss; see the module docstring. Returns (total, terms)."""
+  _require(outputs, ("mask_logits", "nocs", "size", "rotation_allo", "centroid_offset"),
+           "model output")
+  _require(batch, ("boxes", "box_valid", "intrinsics", "nocs", "nocs_valid", "mask",
+                   "mask_valid", "size", "rotation", "rotation_allo", "translation",
+                   "centroid_2d"), "batch")
+  num_bins = config.model.nocs_head.num_bins
+  nocs_logits = outputs.get("nocs_logits")
+  if num_bins > 0 and nocs_logits is None:
+    raise KeyError(f"losses: model.nocs_head.num_bins={num_bins} but the model output "
+                   "has no 'nocs_logits'")
+  if num_bins == 0:
+    nocs_logits = None  # Continuous-regression ablation: L1 only.
+  lw = config.loss
+  valid = instance_valid(batch)
+  f32 = jnp.float32
+
+  l_mask, v_mask = mask_loss(outputs["mask_logits"], jnp.asarray(batch["mask"]),
+                             batch["mask_valid"], valid)
+  nocs_terms, v_nocs = nocs_loss(nocs_logits, outputs["nocs"], jnp.asarray(batch["nocs"]),
+                                 batch["nocs_valid"], valid)
+  l_ss, v_ss = reprojection_loss(
+      outputs["nocs"], outputs["mask_logits"], jnp.asarray(batch["boxes"]),
+      jnp.asarray(batch["intrinsics"]), jnp.asarray(batch["rotation"]),
+      jnp.asarray(batch["translation"]), jnp.asarray(batch["size"]), valid,
+      normalization=config.data.nocs_normalization)
+  size_terms, v_size = size_loss(outputs.get("size_logits"), outputs["size"],
+                                 jnp.asarray(batch["size"]), valid,
+                                 tuple(config.model.size_head.log_size_range))
+  l_rot, v_rot = rotation_loss(outputs["rotation_allo"], jnp.asarray(batch["rotation_allo"]),
+                               valid)
+  l_cen, v_cen = centroid_loss(outputs["centroid_offset"],
+                               centroid_offset_target(batch, valid), valid)
+
+  terms = {
+      "mask": _instance_mean(l_mask, v_mask),
+      "nocs_ce": _instance_mean(nocs_terms["ce"], v_nocs),
+      "nocs_l1": _instance_mean(nocs_terms["l1"], v_nocs),
+      "ss": _instance_mean(l_ss, v_ss),
+      "size_ce": _instance_mean(size_terms["ce"], v_size),
+      "size_l1": _instance_mean(size_terms["l1"], v_size),
+      "rot": _instance_mean(l_rot, v_rot),
+      "centroid": _instance_mean(l_cen, v_cen),
+  }
+  terms["nocs"] = terms["nocs_ce"] + terms["nocs_l1"]
+  terms["size"] = terms["size_ce"] + terms["size_l1"]
+  terms["pnp"] = terms["rot"] + terms["centroid"]
+  total = (lw.w_size * terms["size"] + lw.w_mask * terms["mask"] + lw.w_nocs * terms["nocs"]
+           + lw.w_ss * terms["ss"] + lw.w_pnp * terms["pnp"])
+  terms["num_instances"] = jnp.sum(valid.astype(f32))
+  return total, terms
+
+
+def cubeformer_losses(outputs, batch, config):
+  """Cubeformer total loss (direct box regression). Returns (total, terms).
+
+  Reads `rotation_6d_allo (B, R, 6)`, `centroid_offset (B, R, 2)`, `depth (B, R)`
+  (or `log_depth`), `size (B, R, 3)` (or `log_size`) from the model output.
+  """
+  _require(outputs, ("rotation_6d_allo", "centroid_offset"), "cubeformer output")
+  if "log_depth" not in outputs and "depth" not in outputs:
+    raise KeyError("losses: cubeformer output needs 'depth' or 'log_depth'")
+  if "log_size" not in outputs and "size" not in outputs:
+    raise KeyError("losses: cubeformer output needs 'size' or 'log_size'")
+  lw = config.loss
+  f32 = jnp.float32
+  valid = instance_valid(batch)
+
+  rot6_gt = geometry.matrix_to_rotation_6d(jnp.asarray(batch["rotation_allo"], f32))
+  rot6_gt = jnp.where(valid[..., None], rot6_gt, 0.0)
+  l_rot = jnp.sum(jnp.abs(outputs["rotation_6d_allo"].astype(f32) - rot6_gt), axis=-1)
+  l_cen, _ = centroid_loss(outputs["centroid_offset"], centroid_offset_target(batch, valid),
+                           valid)
+
+  depth_gt = jnp.asarray(batch["translation"], f32)[..., 2]
+  v_depth = valid & (depth_gt > 0)
+  log_depth_gt = jnp.log(jnp.where(v_depth, depth_gt, 1.0))
+  if "log_depth" in outputs:
+    log_depth = outputs["log_depth"].astype(f32)
+  else:
+    depth = outputs["depth"].astype(f32)
+    log_depth = jnp.log(jnp.where(v_depth, jnp.maximum(depth, 1e-6), 1.0))
+  l_depth = jnp.abs(log_depth - log_depth_gt)
+
+  size_gt = jnp.asarray(batch["size"], f32)
+  v_size = valid & jnp.all(size_gt > 0, axis=-1)
+  log_size_gt = jnp.log(jnp.where(v_size[..., None], size_gt, 1.0))
+  if "log_size" in outputs:
+    log_size = outputs["log_size"].astype(f32)
+  else:
+    log_size = jnp.log(jnp.where(v_size[..., None], jnp.maximum(outputs["size"].astype(f32),
+                                                                1e-6), 1.0))
+  l_size = jnp.sum(jnp.abs(log_size - log_size_gt), axis=-1)
+
+  terms = {
+      "rot": _instance_mean(l_rot, valid),
+      "centroid": _instance_mean(l_cen, valid),
+      "depth": _instance_mean(l_depth, v_depth),
+      "size": _instance_mean(l_size, v_size),
+  }
+  terms["pnp"] = terms["rot"] + terms["centroid"]
+  total = lw.w_pnp * terms["pnp"] + lw.w_depth * terms["depth"] + lw.w_size * terms["size"]
+  terms["num_instances"] = jnp.sum(valid.astype(f32))
+  return total, terms
+
+
+def compute_losses(outputs: Mapping[str, jax.Array], batch: Mapping[str, Any],
+                   config) -> tuple[jax.Array, dict[str, jax.Array]]:
+  """The training loss of `config.model.kind`: `(total scalar, {term: scalar})`."""
+  kind = config.model.kind
+  if kind == "nocsformer":
+    return nocsformer_losses(outputs, batch, config)
+  if kind == "cubeformer":
+    return cubeformer_losses(outputs, batch, config)
+  raise ValueError(f"losses: unknown config.model.kind {kind!r}; expected nocsformer|cubeformer")

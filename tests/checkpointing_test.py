@@ -1,0 +1,132 @@
+"""Tests of nocsformer_jax.checkpointing (Orbax manager wrapper, init_from hook)."""
+
+import functools
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.sharding import NamedSharding, PartitionSpec as P
+
+from nocsformer_jax import checkpointing
+from nocsformer_jax import optim
+from nocsformer_jax import sharding
+from nocsformer_jax import train_state
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+import sharding_test  # pylint: disable=g-import-not-at-top,wrong-import-position
+import tiny_sharded_worker  # pylint: disable=g-import-not-at-top,wrong-import-position
+
+
+def _state():
+  tx, _ = optim.make_optimizer(tiny_sharded_worker.config())
+  params = tiny_sharded_worker.TinyModel().init(jax.random.PRNGKey(0), jnp.zeros((1, 6)))
+  return train_state.create_train_state(params["params"], tx, jax.random.PRNGKey(3)), tx
+
+
+def _assert_trees_equal(a, b):
+  assert jax.tree.structure(a) == jax.tree.structure(b)
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_round_trip_keep_n_and_resume_latest(tmp_path):
+  state, tx = _state()
+  grads = jax.tree.map(jnp.ones_like, state.params)
+  step_fn = jax.jit(functools.partial(train_state.apply_gradients, tx=tx))
+  ckpt = checkpointing.Checkpointer(tmp_path, save_every=2, keep=2)
+  assert ckpt.restore(jax.eval_shape(lambda: state)) is None  # Fresh workdir.
+  saved = {}
+  for step in range(1, 8):
+    state = step_fn(state, grads)
+    if ckpt.save(step, state, {"examples_seen": np.int64(16 * step)}):
+      saved[step] = state
+  assert sorted(saved) == [2, 4, 6]
+  assert ckpt.save(7, state, {"examples_seen": 112}, force=True)  # The final step.
+  saved[7] = state
+  assert not ckpt.save(7, state, force=True)  # Already there.
+  ckpt.close()
+  assert (tmp_path / "checkpoints").is_dir()
+
+  # A new manager on the same workdir resumes from the latest step by itself.
+  ckpt = checkpointing.Checkpointer(tmp_path, save_every=2, keep=2)
+  assert ckpt.all_steps() == [6, 7]  # keep = 2.
+  abstract = jax.eval_shape(lambda: state)
+  restored, input_state = ckpt.restore(abstract)
+  _assert_trees_equal(restored, saved[7])
+  assert isinstance(restored, train_state.TrainState) and int(restored.step) == 7
+  assert input_state == {"examples_seen": 112}
+  restored, input_state = ckpt.restore(abstract, step=6)
+  _assert_trees_equal(restored, saved[6])
+  assert input_state == {"examples_seen": 96}
+  ckpt.close()
+
+
+def test_killed_save_leaves_only_finalized_steps(tmp_path):
+  proc = subprocess.run([sys.executable, str(sharding_test.WORKER), "save_and_die",
+                         str(tmp_path)], env=sharding_test.worker_env(1), cwd=ROOT,
+                        capture_output=True, text=True, timeout=180)
+  assert proc.returncode == -9, proc.stderr[-3000:]  # SIGKILL.
+  ckpt_dir = tmp_path / "checkpoints"
+  # The kill came while step 2 was being written (or, at worst, just after).
+  assert (ckpt_dir / "2.orbax-checkpoint-tmp").exists() or (ckpt_dir / "2").exists()
+  # A leftover of a save interrupted earlier, as Orbax names its temporary dirs.
+  junk = tmp_path / "checkpoints" / "3.orbax-checkpoint-tmp"
+  junk.mkdir(parents=True)
+  (junk / "garbage").write_text("partial")
+  ckpt = checkpointing.Checkpointer(tmp_path, save_every=1, keep=5)
+  steps = ckpt.all_steps()
+  assert 1 in steps and 3 not in steps and set(steps) <= {1, 2}
+  assert not junk.exists()  # Temporary dirs are cleaned up when the manager opens.
+  small = {"w": jax.ShapeDtypeStruct((4,), jnp.float32)}
+  restored, input_state = ckpt.restore(small, step=1)
+  np.testing.assert_array_equal(restored["w"], np.ones(4))
+  assert input_state == {"pos": 1}
+  if 2 in steps:  # Only if the write had finished before the kill: then it is whole.
+    big = dict(small, big=jax.ShapeDtypeStruct((16, 1024, 1024), jnp.float32))
+    assert float(ckpt.restore(big, step=2)[0]["big"].sum()) == 16 * 1024 * 1024
+  ckpt.close()
+
+
+def test_restore_on_one_device_a_checkpoint_saved_on_16(tmp_path):
+  values = tmp_path / "saved.npz"
+  sharding_test.run_worker(["save", str(tmp_path), str(values),
+                            '[["data", 4], ["model", 4]]',
+                            '[["Dense_0/kernel$", [null, "model"]]]'])
+  saved = dict(np.load(values))
+  mesh = sharding.make_mesh([("data", 1)], devices=jax.devices()[:1])
+  abstract, _ = sharding.sharded_abstract(lambda: _state()[0], mesh=mesh)
+  ckpt = checkpointing.Checkpointer(tmp_path)
+  restored, input_state = ckpt.restore(abstract)
+  ckpt.close()
+  assert input_state == {"examples_seen": 32}
+  flat = {optim.path_to_str(p): x for p, x in jax.tree_util.tree_flatten_with_path(restored)[0]}
+  assert set(flat) == set(saved)
+  for name, x in flat.items():
+    assert x.sharding.device_set == {jax.devices()[0]}, name
+    np.testing.assert_array_equal(np.asarray(x), saved[name], err_msg=name)
+  assert int(restored.step) == 2
+
+
+def test_load_backbone_params_replaces_only_the_backbone():
+  mesh = sharding.make_mesh([("data", 1)], devices=jax.devices()[:1])
+  params = {"backbone": {"blocks_0": {"kernel": jnp.zeros((2, 3)), "bias": jnp.zeros((3,))}},
+            "head": {"kernel": jnp.ones((3, 1))}}
+  params = jax.device_put(params, NamedSharding(mesh, P()))
+  loaded = {"blocks_0": {"kernel": np.full((2, 3), 2.0, np.float64), "bias": np.ones(3)}}
+  out = checkpointing.load_backbone_params(params, "dinov2.npz", loader=lambda p: loaded)
+  np.testing.assert_array_equal(out["backbone"]["blocks_0"]["kernel"], np.full((2, 3), 2.0))
+  assert out["backbone"]["blocks_0"]["kernel"].dtype == jnp.float32
+  np.testing.assert_array_equal(out["head"]["kernel"], params["head"]["kernel"])
+  bad = {"blocks_0": {"kernel": np.zeros((3, 3)), "bias": np.ones(3)}}
+  with pytest.raises(ValueError, match="blocks_0/kernel has shape"):
+    checkpointing.load_backbone_params(params, "x.npz", loader=lambda p: bad)
+  with pytest.raises(ValueError, match="missing.*blocks_0/bias"):
+    checkpointing.load_backbone_params(params, "x.npz",
+                                       loader=lambda p: {"blocks_0": {"kernel": np.zeros((2, 3))}})
+  with pytest.raises(KeyError, match="no 'backbone'"):
+    checkpointing.load_backbone_params({"head": {}}, "x.npz", loader=lambda p: loaded)

@@ -1,0 +1,311 @@
+"""Tests of nocsformer_jax.losses against hand computations (tiny arrays)."""
+
+import importlib.util
+import math
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nocsformer_jax import losses
+
+_ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+LN3 = math.log(3.0)
+SQRT2 = math.sqrt(2.0)
+ROT_Z90 = np.asarray([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], np.float32)
+
+
+def _get_config():
+  spec = importlib.util.spec_from_file_location("omninocs_config", _ROOT / "configs/omninocs.py")
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config()
+
+
+def _config(num_bins=2, kind="nocsformer"):
+  config = _get_config()
+  config.model.kind = kind
+  config.model.nocs_head.num_bins = num_bins
+  config.model.size_head.num_bins = 4
+  config.model.size_head.log_size_range = (-2.0, 2.0)  # Bins of width 1 in log metres.
+  config.data.nocs_normalization = "diagonal"
+  return config
+
+
+def _example():
+  """B=1, R=3, S=2. Instance 0 and 1 valid, instance 2 padding (garbage inputs)."""
+  b, r, s = 1, 3, 2
+  batch = {
+      "image_valid": np.ones((b,), bool),
+      "box_valid": np.asarray([[True, True, False]]),
+      "boxes": np.asarray([[[40, 40, 60, 60], [0, 0, 100, 100], [0, 0, 0, 0]]], np.float32),
+      "intrinsics": np.asarray([[100.0, 100.0, 50.0, 50.0]], np.float32),
+      "mask": np.zeros((b, r, s, s), np.float32),
+      "mask_valid": np.zeros((b, r, s, s), bool),
+      "nocs": np.full((b, r, s, s, 3), 0.5, np.float32),
+      "nocs_valid": np.zeros((b, r, s, s), bool),
+      # Diagonal of (1, 2, 2) is 3: object coordinates are 3 * (n - 0.5).
+      "size": np.asarray([[[1, 2, 2], [1, 2, 2], [0, 0, 0]]], np.float32),
+      "rotation": np.broadcast_to(np.eye(3, dtype=np.float32), (b, r, 3, 3)).copy(),
+      "rotation_allo": np.stack([ROT_Z90, np.eye(3), np.eye(3)])[None].astype(np.float32),
+      "translation": np.asarray([[[0, 0, 2], [0, 0, 4], [0, 0, 0]]], np.float32),
+      "centroid_2d": np.asarray([[[55, 40], [50, 50], [0, 0]]], np.float32),
+  }
+  batch["mask"][0, 0] = [[1, 1], [0, 0]]
+  batch["mask_valid"][0, 0] = [[True, True], [True, False]]  # Instance 1: no GT mask.
+  batch["nocs_valid"][0, 0, 0, 0] = True
+  batch["nocs"][0, 0, 0, 0] = [0.2, 0.6, 1.0]  # Target bins 0, 1, 2 -> clipped to 1.
+  batch["nocs_valid"][0, 1, 1, 1] = True  # GT (0.5, 0.5, 0.5) -> bins 1, 1, 1.
+
+  mask_logits = np.zeros((b, r, s, s), np.float32)
+  mask_logits[0, 0] = [[0.0, LN3], [-LN3, 0.0]]  # Probabilities [[.5, .75], [.25, .5]].
+  mask_logits[0, 2] = 50.0
+  nocs_logits = np.zeros((b, r, s, s, 3, 2), np.float32)
+  nocs_logits[0, 0, 0, 0, 1] = [0.0, LN3]  # p(bin 1) = 3/4.
+  nocs_logits[0, 0, 0, 0, 2] = [LN3, 0.0]  # p(bin 1) = 1/4.
+  nocs = np.full((b, r, s, s, 3), 0.5, np.float32)
+  # Instance 0 (box 40..60, S=2: cell centres 45, 55), K = [100, 100, 50, 50]:
+  #   (0,0): n=(.5,.5,.5)      -> cam (0, 0, 2)     -> (50, 50); centre (45, 45)
+  #   (0,1): n=(.5+1/30,.5,.5) -> cam (.1, 0, 2)    -> (55, 50); centre (55, 45)
+  #   (1,0): n=(.5,.5,.5+1/3)  -> cam (0, 0, 3)     -> (50, 50); centre (45, 55)
+  #   (1,1): n=(.5+1/30,)*2,.5 -> cam (.1, .1, 2)   -> (55, 55); centre (55, 55)
+  nocs[0, 0, 0, 0] = [0.25, 0.5, 0.9]  # Overridden below for the reprojection; see test.
+  nocs[0, 0, 0, 1] = [0.5 + 1 / 30, 0.5, 0.5]
+  nocs[0, 0, 1, 0] = [0.5, 0.5, 0.5 + 1 / 3]
+  nocs[0, 0, 1, 1] = [0.5 + 1 / 30, 0.5 + 1 / 30, 0.5]
+  nocs[0, 2] = 7.0
+  outputs = {
+      "mask_logits": mask_logits,
+      "nocs_logits": nocs_logits,
+      "nocs": nocs,
+      "size_logits": np.zeros((b, r, 3, 4), np.float32),
+      "size": np.asarray([[[1.5, 2, 2], [1, 1, 1], [5, 5, 5]]], np.float32),
+      "rotation_allo": np.stack([np.eye(3), np.eye(3), 3 * np.eye(3)])[None].astype(np.float32),
+      "centroid_offset": np.asarray([[[-0.05, -0.1], [0, 0], [9, 9]]], np.float32),
+  }
+  # Size instance 1: GT 2 m -> log 0.693 -> bin 2; logits give p(bin 2) = 2/5.
+  outputs["size_logits"][0, 1, :, 2] = math.log(2.0)
+  return outputs, batch
+
+
+def _jnp(tree):
+  return jax.tree.map(jnp.asarray, tree)
+
+
+def test_mask_loss_hand_computed():
+  outputs, batch = _example()
+  valid = losses.instance_valid(_jnp(batch))
+  per, sup = losses.mask_loss(jnp.asarray(outputs["mask_logits"]), jnp.asarray(batch["mask"]),
+                              jnp.asarray(batch["mask_valid"]), valid)
+  # Instance 0: probs .5, .75, .25 vs GT 1, 1, 0 on the 3 valid cells:
+  # (.25 + .0625 + .0625) / 3 = 0.125. Instance 1 has no GT mask.
+  np.testing.assert_allclose(per[0, 0], 0.125, rtol=1e-6)
+  np.testing.assert_array_equal(sup, [[True, False, False]])
+
+
+def test_nocs_bins():
+  np.testing.assert_array_equal(
+      losses.nocs_bin_index(jnp.asarray([0.0, 0.019, 0.02, 0.5, 0.999, 1.0, -0.1]), 50),
+      [0, 0, 1, 25, 49, 49, 0])
+
+
+def test_nocs_loss_hand_computed():
+  outputs, batch = _example()
+  valid = losses.instance_valid(_jnp(batch))
+  terms, sup = losses.nocs_loss(jnp.asarray(outputs["nocs_logits"]), jnp.asarray(outputs["nocs"]),
+                                jnp.asarray(batch["nocs"]), jnp.asarray(batch["nocs_valid"]),
+                                valid)
+  # Instance 0, cell (0,0): CE = ln 2 + (-ln 3/4) + (-ln 1/4) = ln(32/3);
+  # L1 = |.25-.2| + |.5-.6| + |.9-1| = 0.25.
+  np.testing.assert_allclose(terms["ce"][0, 0], math.log(32 / 3), rtol=1e-6)
+  np.testing.assert_allclose(terms["l1"][0, 0], 0.25, rtol=1e-6)
+  # Instance 1, cell (1,1): uniform logits over 2 bins: 3 ln 2; exact value: 0.
+  np.testing.assert_allclose(terms["ce"][0, 1], 3 * math.log(2), rtol=1e-6)
+  np.testing.assert_allclose(terms["l1"][0, 1], 0.0, atol=1e-7)
+  np.testing.assert_array_equal(sup, [[True, True, False]])
+
+
+def test_reprojection_loss_hand_computed():
+  outputs, batch = _example()
+  nocs = outputs["nocs"].copy()
+  nocs[0, 0, 0, 0] = 0.5  # Projects to the principal point (50, 50).
+  per, sup = losses.reprojection_loss(
+      jnp.asarray(nocs), jnp.asarray(outputs["mask_logits"]), jnp.asarray(batch["boxes"]),
+      jnp.asarray(batch["intrinsics"]), jnp.asarray(batch["rotation"]),
+      jnp.asarray(batch["translation"]), jnp.asarray(batch["size"]),
+      losses.instance_valid(_jnp(batch)))
+  # Instance 0 residuals / box extent (20, 20): (.25, .25), (0, -.25), (.25, -.25), 0;
+  # distances .25*sqrt2, .25, .25*sqrt2, 0 with mask weights .5, .75, .25, .5 (sum 2):
+  # (.125 sqrt2 + .1875 + .0625 sqrt2) / 2 = .09375 (1 + sqrt2).
+  np.testing.assert_allclose(per[0, 0], 0.09375 * (1 + SQRT2), rtol=1e-5)
+  # Instance 1: all NOCS at the centre -> pixel (50, 50); cell centres (25|75, 25|75),
+  # box extent 100: every distance .25 sqrt2, equal weights.
+  np.testing.assert_allclose(per[0, 1], 0.25 * SQRT2, rtol=1e-5)
+  np.testing.assert_array_equal(sup, [[True, True, False]])
+
+
+def test_reprojection_applies_rotation_and_normalization():
+  # n = (1, .5, .5), size 2 per axis -> object (1, 0, 0); R = Rz(90) -> camera
+  # (0, 1, 0) + t (0, 0, 2) = (0, 1, 2) -> pixel (50, 100). One cell (S=1) at the centre
+  # of box (50, 80, 70, 120) = (60, 100): residual (-10, 0) / (20, 40) -> 0.5.
+  nocs = jnp.asarray([1.0, 0.5, 0.5]).reshape(1, 1, 1, 1, 3)
+  args = dict(mask_logits=jnp.full((1, 1, 1, 1), 30.0),
+              boxes=jnp.asarray([[[50.0, 80, 70, 120]]]),
+              intrinsics=jnp.asarray([[100.0, 100, 50, 50]]),
+              rotation=jnp.asarray(ROT_Z90)[None, None], translation=jnp.asarray([[[0.0, 0, 2]]]),
+              size=jnp.full((1, 1, 3), 2.0), valid=jnp.ones((1, 1), bool))
+  per, _ = losses.reprojection_loss(nocs, normalization="per_axis", **args)
+  np.testing.assert_allclose(per[0, 0], 0.5, rtol=1e-6)
+  # Diagonal normalisation of a (2, 2, 2) box scales by 2 sqrt3 instead of 2:
+  # object x = .5 * 2 sqrt3 = sqrt3 -> v = 50 + 100 sqrt3 / 2.
+  per, _ = losses.reprojection_loss(nocs, normalization="diagonal", **args)
+  expected = math.hypot(-10 / 20, (50 + 50 * math.sqrt(3) - 100) / 40)
+  np.testing.assert_allclose(per[0, 0], expected, rtol=1e-6)
+
+
+def test_size_loss_hand_computed():
+  # Bins of width 1 over log-size [-2, 2): log 1 = 0 -> bin 2, 1.5 -> 3, -3 -> clipped 0.
+  np.testing.assert_array_equal(
+      losses.size_bin_index(jnp.exp(jnp.asarray([0.0, 1.5, -3.0, 5.0, -1.0])), 4, (-2, 2)),
+      [2, 3, 0, 3, 1])
+  logits = jnp.zeros((1, 2, 3, 4)).at[0, 1, :, 2].set(math.log(2.0))
+  terms, sup = losses.size_loss(
+      logits, jnp.asarray([[[1.5, math.exp(1.5), 2 * math.exp(-3)], [1, 1, 1]]]),
+      jnp.asarray([[[1.0, math.exp(1.5), math.exp(-3)], [2, 2, 2]]]),
+      jnp.ones((1, 2), bool), (-2.0, 2.0))
+  # Instance 0: uniform logits -> 3 ln 4; relative L1 .5/1 + 0 + e^-3/e^-3 = 1.5.
+  # Instance 1: p(bin 2) = 2 / (3 + 2) -> 3 ln(5/2); L1 3 * |1 - 2| / 2 = 1.5.
+  np.testing.assert_allclose(terms["ce"][0], [3 * math.log(4), 3 * math.log(2.5)], rtol=1e-6)
+  np.testing.assert_allclose(terms["l1"][0], [1.5, 1.5], rtol=1e-6)
+  assert bool(jnp.all(sup))
+
+
+def test_total_hand_computed():
+  outputs, batch = _example()
+  config = _config()
+  total, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  # Instance 0's cell (0,0) NOCS (.25, .5, .9) -> cam (-.75, 0, 2+1.2) = (-.75, 0, 3.2)
+  # -> pixel (50 - 100 * .75 / 3.2, 50) = (26.5625, 50); centre (45, 45): residual
+  # (-18.4375, 5) / 20.
+  d00 = math.hypot(-18.4375 / 20, 5 / 20)
+  ss0 = (0.5 * d00 + 0.75 * 0.25 + 0.25 * 0.25 * SQRT2) / 2.0
+  expected = {
+      "mask": 0.125,  # Only instance 0 has a GT mask.
+      "nocs_ce": (math.log(32 / 3) + 3 * math.log(2)) / 2,
+      "nocs_l1": 0.25 / 2,
+      "ss": (ss0 + 0.25 * SQRT2) / 2,
+      # Instance 0: GT (1, 2, 2) -> bins 2, 2, 2 uniform logits: 3 ln 4; L1 .5.
+      # Instance 1: GT (1, 2, 2), logits ln2 on bin 2: 3 ln(5/2); L1 0 + .5 + .5 = 1.
+      "size_ce": (3 * math.log(4) + 3 * math.log(2.5)) / 2,
+      "size_l1": (0.5 + 1.0) / 2,
+      # |I - Rz90|_{1,1} = 4 (instance 0), 0 (instance 1).
+      "rot": 2.0,
+      # Instance 0: GT offset ((55, 40) - 50) / 20 = (.25, -.5); pred (-.05, -.1):
+      # distance |(-.3, .4)| = .5. Instance 1: 0.
+      "centroid": 0.25,
+      "num_instances": 2.0,
+  }
+  for k, v in expected.items():
+    np.testing.assert_allclose(terms[k], v, rtol=1e-5, err_msg=k)
+  want_total = (expected["size_ce"] + expected["size_l1"] + expected["mask"]
+                + expected["nocs_ce"] + expected["nocs_l1"] + 0.01 * expected["ss"]
+                + expected["rot"] + expected["centroid"])
+  np.testing.assert_allclose(total, want_total, rtol=1e-5)
+  # Weights are read from the config.
+  config.loss.w_ss = 2.0
+  config.loss.w_mask = 0.0
+  total2, _ = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  np.testing.assert_allclose(total2, want_total - expected["mask"] + 1.99 * expected["ss"],
+                             rtol=1e-5)
+
+
+def test_image_valid_masks_instances():
+  outputs, batch = _example()
+  batch["image_valid"] = np.zeros((1,), bool)
+  total, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), _config())
+  assert float(total) == 0.0
+  assert float(terms["num_instances"]) == 0.0
+
+
+def test_continuous_regression_variant():
+  outputs, batch = _example()
+  del outputs["nocs_logits"]
+  _, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), _config(num_bins=0))
+  assert float(terms["nocs_ce"]) == 0.0
+  np.testing.assert_allclose(terms["nocs"], 0.125, rtol=1e-6)
+  with pytest.raises(KeyError, match="nocs_logits"):
+    losses.compute_losses(_jnp(outputs), _jnp(batch), _config(num_bins=2))
+
+
+def test_no_valid_instance_is_zero_with_finite_gradients():
+  outputs, batch = _example()
+  batch["box_valid"][:] = False
+  config = _config()
+  outputs = _jnp(outputs)
+
+  def f(out):
+    return losses.compute_losses(out, _jnp(batch), config)
+
+  (total, terms), grads = jax.value_and_grad(f, has_aux=True)(outputs)
+  assert float(total) == 0.0
+  for k, v in terms.items():
+    assert float(v) == 0.0, k
+  for g in jax.tree.leaves(grads):
+    assert bool(jnp.all(g == 0.0))
+
+
+def test_padding_instances_get_no_gradient_and_stay_finite():
+  outputs, batch = _example()
+  config = _config()
+  grads = jax.grad(lambda o: losses.compute_losses(o, _jnp(batch), config)[0])(_jnp(outputs))
+  for name, g in grads.items():
+    assert bool(jnp.all(jnp.isfinite(g))), name
+    assert bool(jnp.all(g[:, 2] == 0.0)), name  # Instance 2 is padding.
+  # NOCS gets gradient only from valid-NOCS cells (L1) and the reprojection (any cell
+  # of a valid instance); its logits only from valid-NOCS cells.
+  g_logits = np.asarray(grads["nocs_logits"])
+  assert np.all(g_logits[0, 0, 0, 0] != 0) and np.all(g_logits[0, 0, 0, 1] == 0)
+  # The mask gets gradient only where mask_valid (its own L2; none from the reprojection).
+  g_mask = np.asarray(grads["mask_logits"])
+  np.testing.assert_array_equal(g_mask[0, 0] != 0, batch["mask_valid"][0, 0])
+  assert np.all(g_mask[0, 1] == 0)
+
+
+def test_reprojection_sends_no_gradient_to_the_mask():
+  outputs, batch = _example()
+  args = [jnp.asarray(batch[k]) for k in ("boxes", "intrinsics", "rotation", "translation",
+                                          "size")]
+  valid = losses.instance_valid(_jnp(batch))
+
+  def ss(nocs, mask_logits):
+    per, sup = losses.reprojection_loss(nocs, mask_logits, *args, valid)
+    return jnp.sum(per * sup)
+
+  g_nocs, g_mask = jax.grad(ss, argnums=(0, 1))(jnp.asarray(outputs["nocs"]),
+                                              jnp.asarray(outputs["mask_logits"]))
+  assert bool(jnp.all(g_mask == 0.0))
+  assert float(jnp.abs(g_nocs[0, 0]).sum()) > 0
+
+
+def test_cubeformer_losses_hand_computed():
+  _, batch = _example()
+  config = _config(kind="cubeformer")
+  config.loss.w_depth = 0.5
+  rot6 = np.zeros((1, 3, 6), np.float32)
+  rot6[0, 0] = [1, 0, 0, 0, 1, 0]  # Identity; GT Rz90 6D = (0,1,0, -1,0,0): L1 = 4.
+  rot6[0, 1] = [1, 0, 0, 0, 1, 0]  # Exactly the GT identity: 0.
+  outputs = {
+      "rotation_6d_allo": rot6,
+      "centroid_offset": np.asarray([[[-0.05, -0.1], [0.3, 0.4], [0, 0]]], np.float32),
+      "depth": np.asarray([[2 * math.e, 4.0, 0.0]], np.float32),  # |log| error 1, 0.
+      "size": np.asarray([[[1, 2, 2], [math.e, 2, 2 / math.e], [0, 0, 0]]], np.float32),
+  }
+  total, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  np.testing.assert_allclose(terms["rot"], 2.0, rtol=1e-6)
+  np.testing.assert_allclose(terms["centroid"], 0.5, rtol=1e-6)  # (.5 + .5) / 2.
+  np.testing.assert_allclose(terms["depth"], 0.5, rtol=1e-6)  # (1 + 0) / 2.
+  np.testing.assert_allclose(terms["size"], 1.0, rtol=1e-6)  # (0 + (1 + 0 + 1)) / 2.
+  np.testing.assert_allclose(total, 2.5 + 0.5 * 0.5 + 1.0, rtol=1e-6)
