@@ -20,6 +20,10 @@ INSTALL_REQUIRES = [
     "clu>=0.0.12,<0.1",
     "tensorboard>=2.17,<2.22",
     "etils[epath]>=1.7",
+    # `tfds build` (TFDS 4.9.x) imports both at start-up; Beam also runs the
+    # large-subset builds (`--beam_pipeline_options`).
+    "apache-beam>=2.60,<3",
+    "mlcroissant>=1.0,<2",
 ]
 
 EXTRAS_REQUIRE = {
@@ -33,6 +37,8 @@ EXTRAS_REQUIRE = {
         # Ships real sample photographs for the predict CLI test.
         "scikit-image>=0.22,<1",
         "plyfile>=1.0,<2",
+        # tfds.testing.DatasetBuilderTestCase imports it.
+        "dill>=0.3.8",
     ],
     # Accelerator builds of jax; install instead of the CPU default.
     "tpu": ["jax[tpu]>=0.6.0,<0.11"],

@@ -1,0 +1,180 @@
+"""Input-pipeline throughput: examples/s at the model resolution vs raw PNG decode.
+
+  python bench/data_pipeline.py [--data_dir=D --name=omninocs/synthetic] [--image_size=896]
+                                [--batch_size=8 --num_batches=12] [--json=FILE]
+
+Without `--data_dir` a small synthetic dataset (`--frames` train frames at
+`--source_size`) is built in a temporary folder first (in-process TFDS
+builder, no download). Rows of the table:
+
+  raw_png_decode        tf.data reading the same TFDS records and decoding the
+                        image, NOCS and instance PNGs (nothing else), parallel map
+  pipeline_train        `input_pipeline.create_train_iterator` (decode, random
+                        scale/crop, photometric + box jitter, resize/pad to
+                        image_size, targets in TF ops), batched, NumPy out
+  pipeline_train_numpy  the same with `config.input.targets_impl = "numpy"`
+                        (targets through tf.numpy_function)
+  pipeline_eval         `create_eval_iterator` (no augmentation), TF targets
+  pipeline_eval_numpy   the same with NumPy targets
+  targets_numpy         `compute_targets` alone, one thread, per example
+  synthetic_render      `data.synthetic.render_frame` frames/s at source_size
+
+`ratio` = pipeline_train examples/s / raw_png_decode examples/s. Rates are
+measured after two warm-up batches, on whatever CPU cores tf.data gets; the
+CPU ms/item column (process CPU time over all threads / items) is the steadier
+number on a shared machine.
+"""
+
+import argparse
+import importlib.util
+import json
+import pathlib
+import sys
+import tempfile
+import time
+
+import numpy as np
+import tensorflow as tf
+import tensorflow_datasets as tfds
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "datasets"))
+
+from nocsformer_jax import input_pipeline as ip  # pylint: disable=wrong-import-position
+from nocsformer_jax.data import synthetic  # pylint: disable=wrong-import-position
+
+
+def _config(name: str, data_dir: str, image_size: int, batch_size: int, impl: str = "tf"):
+  spec = importlib.util.spec_from_file_location("omninocs_config", REPO / "configs" / "omninocs.py")
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  config = module.get_config()  # Paper settings: roi_size 28 (S = 56), 16 instances.
+  config.data.name = name
+  config.data.data_dir = data_dir
+  config.input.image_size = image_size
+  config.input.photometric_jitter = True
+  config.input.box_jitter = 0.05
+  config.input.shuffle_buffer = 64
+  config.input.targets_impl = impl
+  config.batch_size = batch_size
+  config.eval.batch_size = batch_size
+  return config
+
+
+def _rate(iterator, batch_size: int, num_batches: int) -> tuple[float, float]:
+  """(examples/s wall, CPU ms/example over all threads of this process)."""
+  next(iterator)  # Warm-up (graph tracing, buffers).
+  next(iterator)
+  wall, cpu = time.perf_counter(), time.process_time()
+  for _ in range(num_batches):
+    next(iterator)
+  wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+  n = batch_size * num_batches
+  return n / wall, 1000 * cpu / n
+
+
+def _raw_decode_rate(config, batch_size: int, num_batches: int) -> float:
+  builder = tfds.builder(config.data.name, data_dir=config.data.data_dir)
+  ds = builder.as_dataset(split=config.data.train_split, decoders=ip._decoders())  # pylint: disable=protected-access
+
+  def decode(ex):
+    return (tf.image.decode_image(ex["image"], channels=3, expand_animations=False),
+            tf.io.decode_png(ex["nocs"], channels=4, dtype=tf.uint16),
+            tf.io.decode_png(ex["instances"], channels=1, dtype=tf.uint16))
+
+  ds = ds.repeat().map(decode, num_parallel_calls=tf.data.AUTOTUNE)
+  ds = ds.map(lambda a, b, c: tf.reduce_sum(tf.cast(a[:1, :1], tf.int32)))  # Keep the work.
+  ds = ds.batch(batch_size).prefetch(2)
+  return _rate(iter(tfds.as_numpy(ds)), batch_size, num_batches)
+
+
+def _targets_rate(config, n: int = 16) -> tuple[float, float]:
+  params = ip.Params.from_config(config)
+  builder = tfds.builder(config.data.name, data_dir=config.data.data_dir)
+  examples = list(tfds.as_numpy(builder.as_dataset(split=config.data.train_split).take(n)))
+  wall, cpu = time.perf_counter(), time.process_time()
+  for ex in examples:
+    objs = ex["objects"]
+    h, w = ex["image"].shape[:2]
+    s = config.input.image_size / max(h, w)
+    ip.compute_targets(
+        intrinsics=ex["intrinsics"], downscale=ex["nocs_image_downscale"], nocs_raw=ex["nocs"],
+        instances=ex["instances"], category=objs["category"], object_id=objs["object_id"],
+        rotation=objs["rotation"], translation=objs["translation"], size=objs["size"],
+        box2d=objs["box2d"], has_mask=objs["has_mask"], scale=(s, s), offset=(0, 0),
+        visible=(round(s * w), round(s * h)), box_noise=np.zeros((len(objs["object_id"]), 4)),
+        params=params)
+  wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+  return len(examples) / wall, 1000 * cpu / len(examples)
+
+
+def _render_rate(size: tuple[int, int], n: int = 8) -> tuple[float, float]:
+  wall, cpu = time.perf_counter(), time.process_time()
+  for i in range(n):
+    synthetic.render_frame(synthetic.frame_rng(0, "train", i), size)
+  wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+  return n / wall, 1000 * cpu / n
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("--data_dir", default=None, help="prepared TFDS data_dir")
+  parser.add_argument("--name", default="omninocs/synthetic")
+  parser.add_argument("--image_size", type=int, default=896)
+  parser.add_argument("--batch_size", type=int, default=8)
+  parser.add_argument("--num_batches", type=int, default=12)
+  parser.add_argument("--frames", type=int, default=48, help="train frames if building")
+  parser.add_argument("--source_size", type=int, nargs=2, default=(192, 256), help="H W")
+  parser.add_argument("--json", default=None, help="also write the numbers here")
+  args = parser.parse_args()
+
+  tmp = None
+  data_dir, name = args.data_dir, args.name
+  if data_dir is None:
+    from omninocs import omninocs_dataset_builder as ob  # pylint: disable=g-import-not-at-top
+    tmp = tempfile.TemporaryDirectory()
+    data_dir, name = tmp.name, "omninocs/bench"
+    config = ob.OmniNocsConfig(name="bench", synthetic=True,
+                               synthetic_frames={"train": args.frames, "val": 4},
+                               synthetic_image_size=tuple(args.source_size))
+    ob.Builder(config=config, data_dir=data_dir).download_and_prepare()
+  config = _config(name, data_dir, args.image_size, args.batch_size)
+  numpy_config = _config(name, data_dir, args.image_size, args.batch_size, impl="numpy")
+  b, n = args.batch_size, args.num_batches
+
+  def eval_rate(cfg):
+    it = ip.create_eval_iterator(cfg, split="train")
+    if it.num_steps < 4:
+      return float("nan"), float("nan")
+    return _rate(it, b, min(n, it.num_steps - 2))
+
+  rows = {
+      "raw_png_decode": _raw_decode_rate(config, b, n),
+      "pipeline_train": _rate(ip.create_train_iterator(config), b, n),
+      "pipeline_train_numpy": _rate(ip.create_train_iterator(numpy_config), b, n),
+      "pipeline_eval": eval_rate(config),
+      "pipeline_eval_numpy": eval_rate(numpy_config),
+      "targets_numpy": _targets_rate(config),
+      "synthetic_render": _render_rate(tuple(args.source_size)),
+  }
+  ratio = rows["pipeline_train"][0] / rows["raw_png_decode"][0]
+  units = {"synthetic_render": "frames/s"}
+  print(f"input pipeline at {args.image_size}x{args.image_size}, batch {b}, {n} batches, "
+        f"dataset {name} ({data_dir})")
+  print(f"{'measure':<22}{'rate':>10}  {'unit':<11}{'CPU ms/item':>12}")
+  for key, (rate, cpu) in rows.items():
+    print(f"{key:<22}{rate:>10.2f}  {units.get(key, 'examples/s'):<11}{cpu:>12.2f}")
+  print(f"{'ratio train/raw':<22}{ratio:>10.3f}")
+  if args.json:
+    meta = {"image_size": args.image_size, "batch_size": b, "num_batches": n, "dataset": name,
+            "source_size": list(args.source_size)}
+    result = {key: {"rate": rate, "cpu_ms_per_item": cpu} for key, (rate, cpu) in rows.items()}
+    pathlib.Path(args.json).write_text(
+        json.dumps({**meta, **result, "ratio": ratio}, indent=2) + "\n")
+  if tmp is not None:
+    tmp.cleanup()
+
+
+if __name__ == "__main__":
+  main()

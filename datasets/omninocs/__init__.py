@@ -1,0 +1,1 @@
+"""OmniNOCS TFDS dataset (folder-based builder: `tfds build datasets/omninocs`)."""

@@ -1,0 +1,412 @@
+"""TFDS builder for OmniNOCS (folder-based: `tfds build datasets/omninocs`).
+
+Configs (one `OmniNocsConfig` each):
+
+  * one per release subset (`release.SUBSETS`: `kitti`, `vkitti`, ...,
+    `synthetic`): the frames of that subset from the manual release;
+  * `all`: every subset found in the manual release;
+  * `synthetic`: generates the embedded synthetic scenes in-process (`nocsformer_jax.data.synthetic`) and needs no manual
+    data. Its size (`SYNTHETIC_FRAMES` at `SYNTHETIC_IMAGE_SIZE`) builds in
+    about a minute on one CPU core.
+
+Every config reads the release through `nocsformer_jax.data.release` and
+checks each frame with `nocsformer_jax.data.validation.validate_frame`. A bad
+frame (malformed entry, failed validation, missing or undecodable image,
+image size that does not fit the maps) is skipped, counted and named in the
+build log; with `strict=True` the first one aborts the build with its error.
+
+Large subsets: with `use_beam=True` in the config (a custom config needs a
+name of its own, e.g.
+`--config='{"name": "waymo_beam", "subsets": ["waymo"], "use_beam": true}'`)
+`_generate_examples` returns an Apache Beam transform and the build runs
+on the `--beam_pipeline_options` runner (see README.md).
+
+The library never imports this module (SPEC §8): it reads prepared datasets
+by name and `data_dir`.
+"""
+
+import dataclasses
+import json
+import logging
+import math
+import pathlib
+from typing import Any, Iterator
+
+from etils import epath
+import numpy as np
+import tensorflow_datasets as tfds
+
+from nocsformer_jax import geometry
+from nocsformer_jax.data import categories
+from nocsformer_jax.data import release
+from nocsformer_jax.data import validation
+
+_LOG = logging.getLogger("omninocs")
+
+DATASET_VERSION = "1.0.0"
+
+# The `synthetic` config (see README): frames per split and (H, W).
+# 416 frames at 192x256 build in about a minute on one CPU core (rendering
+# ~85 ms/frame, validation + encoding the rest).
+SYNTHETIC_FRAMES = {"train": 320, "val": 48, "test": 48}
+SYNTHETIC_IMAGE_SIZE = (192, 256)
+SYNTHETIC_SEED = 0
+
+# Near plane (metres) used to clip a 3D box before projecting it, so boxes that
+# reach behind the camera still give a correct 2D extent.
+_NEAR = 1e-2
+
+_MANUAL = """\
+Download the OmniNOCS annotation release and the images of each source dataset,
+then lay them out under `manual_dir` (default `<data_dir>/downloads/manual/`):
+
+  <manual_dir>/omninocs/                       the annotation release as downloaded:
+      <subset>_<split>_metadata.json           (kitti_train_metadata.json, ...)
+      <omninocs_name>_nocs.png, <omninocs_name>_instances.png
+  <manual_dir>/images/<subset>/<image_name>    each source dataset's RGB images, at the
+                                               path given by `image_name` in the metadata
+
+`<subset>` is the canonical subset name (kitti, vkitti, nuscenes, waymo, cityscapes,
+hypersim, Objectron, ARKitScenes, NOCSreal275, sunrgbd). E.g. for KITTI, link the
+KITTI object-detection root so that `images/kitti/<image_name>` resolves. The
+`synthetic` config needs no manual data.
+"""
+
+
+@dataclasses.dataclass(eq=False)
+class OmniNocsConfig(tfds.core.BuilderConfig):
+  """One OmniNOCS configuration.
+
+  Attributes:
+    subsets: canonical subset names to read from the manual release; empty =
+      every subset found there.
+    synthetic: generate the synthetic scenes in-process instead of reading a
+      manual release.
+    synthetic_frames: frames per split for `synthetic`.
+    synthetic_image_size: `(H, W)` of the synthetic images.
+    synthetic_seed: seed of the synthetic generator.
+    strict: a bad frame aborts the build (default: skipped and logged).
+    use_beam: generate with Apache Beam (large subsets).
+  """
+  subsets: tuple[str, ...] = ()
+  synthetic: bool = False
+  synthetic_frames: dict[str, int] = dataclasses.field(
+      default_factory=lambda: dict(SYNTHETIC_FRAMES))
+  synthetic_image_size: tuple[int, int] = SYNTHETIC_IMAGE_SIZE
+  synthetic_seed: int = SYNTHETIC_SEED
+  strict: bool = False
+  use_beam: bool = False
+
+  def __post_init__(self):
+    # JSON configs (`tfds build --config='{...}'`) give lists: normalise.
+    self.subsets = tuple(release.canonical_subset(s) for s in self.subsets)
+    self.synthetic_image_size = tuple(int(v) for v in self.synthetic_image_size)
+    self.synthetic_frames = {str(k): int(v) for k, v in dict(self.synthetic_frames).items()}
+    if self.version is None:
+      self.version = DATASET_VERSION
+
+
+def _configs() -> list[OmniNocsConfig]:
+  out = [OmniNocsConfig(name=name, subsets=(name,),
+                        description=f"The {name} subset of the OmniNOCS release (manual data).")
+         for name in release.SUBSETS if name != "synthetic"]
+  out.append(OmniNocsConfig(name="all", description="Every subset of the manual release."))
+  out.append(OmniNocsConfig(
+      name="synthetic", synthetic=True,
+      description="Procedural ray-cast scenes generated in-process (no download)."))
+  return out
+
+
+class BadFrame(ValueError):
+  """A frame that cannot become an example; the message names it."""
+
+
+def _features() -> tfds.features.FeaturesDict:
+  return tfds.features.FeaturesDict({
+      "frame_id": tfds.features.Text(doc="omninocs_name of the frame."),
+      "subset": tfds.features.Text(doc="Canonical subset name."),
+      "image_name": tfds.features.Text(doc="Image path inside the source dataset."),
+      "image": tfds.features.Image(shape=(None, None, 3), dtype=np.uint8,
+                                   encoding_format="png"),
+      "intrinsics": tfds.features.Tensor(shape=(4,), dtype=np.float32,
+                                         doc="[fx, fy, cx, cy] of the full-res image."),
+      "nocs_image_downscale": tfds.features.Scalar(dtype=np.float32),
+      "nocs": tfds.features.Image(shape=(None, None, 4), dtype=np.uint16,
+                                  encoding_format="png",
+                                  doc="As released: X, Y, Z, valid; value / 65535 = NOCS."),
+      "instances": tfds.features.Image(shape=(None, None, 1), dtype=np.uint16,
+                                       encoding_format="png",
+                                       doc="object_id, 0 background, 65535 unknown."),
+      "objects": tfds.features.Sequence({
+          "category": tfds.features.ClassLabel(names=list(categories.CATEGORIES)),
+          "object_id": tfds.features.Scalar(dtype=np.int32),
+          "rotation": tfds.features.Tensor(shape=(3, 3), dtype=np.float32),
+          "translation": tfds.features.Tensor(shape=(3,), dtype=np.float32),
+          "size": tfds.features.Tensor(shape=(3,), dtype=np.float32),
+          "box2d": tfds.features.Tensor(shape=(4,), dtype=np.float32,
+                                        doc="x1, y1, x2, y2 in full-res image pixels."),
+          "has_mask": tfds.features.Scalar(dtype=np.bool_),
+      }),
+  })
+
+
+# -- Per-frame processing (module level so Beam can pickle it) ---------------
+
+
+def projected_box(rotation: np.ndarray, translation: np.ndarray, size: np.ndarray,
+                  intrinsics: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+  """2D extent of the projected 3D box, clipped to the image; `(4,)` x1, y1, x2, y2.
+
+  The box's edges are clipped to the plane `Z = _NEAR` first, so a box that
+  reaches behind the camera projects correctly. A box entirely behind the
+  camera or outside the image gives a degenerate (zero-area) box.
+  """
+  corners = geometry.box_corners(rotation, translation, size)
+  points = [c for c in corners if c[2] >= _NEAR]
+  for a, b in geometry.BOX_EDGES:
+    za, zb = corners[a, 2], corners[b, 2]
+    if (za - _NEAR) * (zb - _NEAR) < 0:
+      t = (_NEAR - za) / (zb - za)
+      points.append(corners[a] + t * (corners[b] - corners[a]))
+  h, w = image_hw
+  if not points:
+    return np.zeros(4, np.float32)
+  uv = geometry.project(np.stack(points), intrinsics)
+  x1, y1 = np.clip(uv.min(0), 0, [w, h])
+  x2, y2 = np.clip(uv.max(0), 0, [w, h])
+  return np.asarray([x1, y1, max(x1, x2), max(y1, y2)], np.float32)
+
+
+def mask_box(instances: np.ndarray, object_id: int, downscale: float,
+             image_hw: tuple[int, int]) -> np.ndarray | None:
+  """Box covering the object's instance-map pixels (image pixels), or None if absent.
+
+  Map pixel `(i, j)` covers image `[d j, d (j + 1)) x [d i, d (i + 1))`.
+  """
+  rows = np.flatnonzero(np.any(instances == object_id, axis=1))
+  if rows.size == 0:
+    return None
+  cols = np.flatnonzero(np.any(instances == object_id, axis=0))
+  h, w = image_hw
+  d = downscale
+  return np.asarray([min(d * cols[0], w), min(d * rows[0], h),
+                     min(d * (cols[-1] + 1), w), min(d * (rows[-1] + 1), h)], np.float32)
+
+
+def _read_image(path: pathlib.Path, name: str):
+  """(PNG path or decoded RGB array, (H, W)) for the TFDS Image feature."""
+  from PIL import Image  # pylint: disable=g-import-not-at-top
+  if not path.is_file():
+    raise BadFrame(f"frame {name!r}: image {str(path)!r} is missing")
+  try:
+    with Image.open(path) as im:
+      im.load()  # Decode fully: catches truncated files at build time.
+      hw = (im.height, im.width)
+      if im.format == "PNG" and im.mode == "RGB":
+        return path, hw  # Stored byte for byte.
+      return np.asarray(im.convert("RGB"), np.uint8), hw
+  except (OSError, ValueError) as e:
+    raise BadFrame(f"frame {name!r}: image {str(path)!r} cannot be decoded: {e}") from None
+
+
+def process_frame(entry: dict, subset: str, split: str, release_root: str,
+                  images_root: str) -> tuple[str, dict]:
+  """One metadata entry -> (key, TFDS example); raises BadFrame naming the frame."""
+  try:
+    frame = release.frame_from_json(entry, subset, split)
+  except release.ReleaseError as e:
+    raise BadFrame(str(e)) from None
+  name = frame.omninocs_name
+  problems = validation.validate_frame(release_root, frame, check_maps=True)
+  if problems:
+    raise BadFrame(f"frame {name!r}: " + "; ".join(problems))
+  try:
+    image_path = release.resolve(pathlib.Path(images_root) / subset, frame.image_name,
+                                 frame_name=name)
+  except release.ReleaseError as e:
+    raise BadFrame(str(e)) from None
+  image, image_hw = _read_image(image_path, name)
+  if frame.image_size is not None and tuple(frame.image_size) != image_hw:
+    raise BadFrame(f"frame {name!r}: image {str(image_path)!r} is {image_hw[0]}x{image_hw[1]} "
+                   f"but the metadata image_size is {frame.image_size[0]}x{frame.image_size[1]}")
+  instances = release.read_instances(release_root, frame)
+  d = frame.nocs_image_downscale
+  h, w = instances.shape
+  ok_h = {math.floor(image_hw[0] / d + 1e-6), math.ceil(image_hw[0] / d - 1e-6)}
+  ok_w = {math.floor(image_hw[1] / d + 1e-6), math.ceil(image_hw[1] / d - 1e-6)}
+  if h not in ok_h or w not in ok_w:
+    raise BadFrame(f"frame {name!r}: image {image_hw[0]}x{image_hw[1]} / downscale {d:g} does "
+                   f"not fit the {h}x{w} maps")
+  objects = []
+  for obj in frame.objects:
+    box = mask_box(instances, obj.object_id, d, image_hw)
+    has_mask = box is not None
+    if box is None:
+      box = projected_box(obj.rotation, obj.translation, obj.size, frame.intrinsics, image_hw)
+    objects.append({
+        "category": categories.canonical_category(obj.category),
+        "object_id": int(obj.object_id),
+        "rotation": obj.rotation.astype(np.float32),
+        "translation": obj.translation.astype(np.float32),
+        "size": obj.size.astype(np.float32),
+        "box2d": box,
+        "has_mask": has_mask,
+    })
+  example = {
+      "frame_id": name,
+      "subset": subset,
+      "image_name": frame.image_name,
+      "image": image,
+      "intrinsics": frame.intrinsics.astype(np.float32),
+      "nocs_image_downscale": np.float32(d),
+      "nocs": release.nocs_path(release_root, frame),  # Bytes as released.
+      "instances": release.instances_path(release_root, frame),
+      "objects": objects,
+  }
+  return f"{subset}/{name}", example
+
+
+def read_entries(subset: str, split: str, path: pathlib.Path) -> list[tuple[str, str, Any]]:
+  """`(subset, split, raw JSON entry)` of one metadata file (parsed per entry later)."""
+  try:
+    with open(path, "r", encoding="utf-8") as f:
+      entries = json.load(f)
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise release.ReleaseError(f"{path}: cannot read metadata: {e}") from None
+  if not isinstance(entries, list):
+    raise release.ReleaseError(f"{path}: metadata is not a JSON list of frames")
+  return [(subset, split, e) for e in entries]
+
+
+def _entry_name(entry: Any, fallback: str) -> str:
+  name = entry.get("omninocs_name") if isinstance(entry, dict) else None
+  return name if isinstance(name, str) else fallback
+
+
+def _beam_process(item, release_root: str, images_root: str, strict: bool):
+  """Beam FlatMap body: yields (key, example) or nothing for a bad frame."""
+  beam = tfds.core.lazy_imports.apache_beam
+  subset, split, entry = item
+  try:
+    yield process_frame(entry, subset, split, release_root, images_root)
+  except (BadFrame, release.ReleaseError) as e:
+    if strict:
+      raise
+    beam.metrics.Metrics.counter("omninocs", f"bad_frames_{split}").inc()
+    _LOG.warning("skipping bad frame: %s", e)
+
+
+class Builder(tfds.core.GeneratorBasedBuilder):
+  """OmniNOCS: images, NOCS maps, instance masks and 3D boxes."""
+
+  VERSION = tfds.core.Version(DATASET_VERSION)
+  RELEASE_NOTES = {DATASET_VERSION: "Initial release."}
+  BUILDER_CONFIGS = _configs()
+  builder_config_cls = OmniNocsConfig
+  MANUAL_DOWNLOAD_INSTRUCTIONS = _MANUAL
+
+  # TFDS 4.9.x resolves `code_path` through `importlib_resources` (a package it
+  # only requires on Python < 3.9), so on a fresh 3.11 install the default
+  # crashes for any builder that lives in a package. This file is the code path.
+  @tfds.core.utils.classproperty
+  @classmethod
+  def code_path(cls) -> epath.Path:  # pylint: disable=invalid-overridden-method
+    return epath.Path(__file__)
+
+  def _info(self) -> tfds.core.DatasetInfo:
+    return self.dataset_info_from_configs(
+        features=_features(),
+        supervised_keys=None,
+        homepage="https://omninocs.github.io",
+        disable_shuffling=False,
+    )
+
+  # -- Sources ----------------------------------------------------------------
+
+  def _synthetic_source(self, dl_manager) -> tuple[pathlib.Path, pathlib.Path]:
+    """Generates (once) the synthetic release; returns (release root, images root)."""
+    from nocsformer_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+    config = self.builder_config
+    h, w = config.synthetic_image_size
+    frames = "_".join(f"{k}{v}" for k, v in sorted(config.synthetic_frames.items()))
+    out = pathlib.Path(dl_manager.download_dir) / (
+        f"omninocs_synthetic_v{DATASET_VERSION}_s{config.synthetic_seed}_{h}x{w}_{frames}")
+    done = out / "DONE"
+    if not done.exists():
+      _LOG.info("generating synthetic scenes into %s", out)
+      synthetic.generate_release(out, config.synthetic_frames, (h, w), config.synthetic_seed)
+      done.write_text("ok\n")
+    return synthetic_layout(out)
+
+  def _manual_source(self, dl_manager) -> tuple[pathlib.Path, pathlib.Path]:
+    manual = pathlib.Path(dl_manager.manual_dir)
+    root, images = manual / "omninocs", manual / "images"
+    if not root.is_dir():
+      raise release.ReleaseError(
+          f"OmniNOCS config {self.builder_config.name!r}: {str(root)!r} does not exist.\n"
+          + _MANUAL)
+    return root, images
+
+  def _split_generators(self, dl_manager):
+    config = self.builder_config
+    if config.synthetic:
+      root, images = self._synthetic_source(dl_manager)
+      subsets = ("synthetic",)
+    else:
+      root, images = self._manual_source(dl_manager)
+      subsets = config.subsets or None
+    files = [f for f in release.metadata_files(root)
+             if subsets is None or f[0] in subsets]
+    by_split: dict[str, list] = {}
+    for subset, split, path in files:
+      if split not in release.SPLITS:
+        _LOG.warning("ignoring %s: unknown split %r", path, split)
+        continue
+      by_split.setdefault(split, []).extend(read_entries(subset, split, path))
+    if not by_split:
+      raise release.ReleaseError(
+          f"OmniNOCS config {config.name!r}: no metadata files for subsets "
+          f"{list(subsets) if subsets else 'any'} under {str(root)!r}")
+    return {split: self._generate_examples(entries, str(root), str(images), split)
+            for split, entries in sorted(by_split.items())}
+
+  def _generate_examples(self, entries, release_root: str, images_root: str, split: str):
+    config = self.builder_config
+    if config.use_beam:
+      try:
+        beam = tfds.core.lazy_imports.apache_beam
+        beam.Create  # pylint: disable=pointless-statement  (forces the lazy import)
+      except ImportError as e:
+        raise ImportError(f"OmniNOCS config {config.name!r} has use_beam=True but apache_beam "
+                          f"is not installed (pip install apache-beam): {e}") from None
+      return (beam.Create(entries)
+              | beam.FlatMap(_beam_process, release_root=release_root,
+                             images_root=images_root, strict=config.strict))
+    return self._generate_local(entries, release_root, images_root, split)
+
+  def _generate_local(self, entries, release_root: str, images_root: str,
+                      split: str) -> Iterator[tuple[str, dict]]:
+    config = self.builder_config
+    bad, seen = [], set()
+    for index, (subset, _, entry) in enumerate(entries):
+      try:
+        key, example = process_frame(entry, subset, split, release_root, images_root)
+        if key in seen:  # Its maps would be those of the first frame of that name.
+          raise BadFrame(f"frame {example['frame_id']!r}: omninocs_name used by several frames")
+        seen.add(key)
+        yield key, example
+      except (BadFrame, release.ReleaseError) as e:
+        if config.strict:
+          raise BadFrame(f"{config.name}/{split} (strict): {e}") from None
+        bad.append((_entry_name(entry, f"{subset} entry {index}"), str(e)))
+        _LOG.warning("skipping bad frame: %s", e)
+    if bad:
+      _LOG.warning("%s/%s: skipped %d bad frame(s) of %d: %s", config.name, split, len(bad),
+                   len(entries), ", ".join(name for name, _ in bad))
+    else:
+      _LOG.info("%s/%s: %d frames, none bad", config.name, split, len(entries))
+
+
+def synthetic_layout(out: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path]:
+  """(release root, images root) of a folder written by `synthetic.generate_release`."""
+  return out / "omninocs", out / "images"

@@ -1,0 +1,185 @@
+"""Tests of the OmniNOCS TFDS builder; `dummy_data/` (see make_dummy_data.py) is the manual_dir.
+
+Run: `pytest datasets/omninocs -x -q`.
+"""
+
+import importlib.util
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import tensorflow_datasets as tfds
+
+from nocsformer_jax import geometry
+from nocsformer_jax.data import categories
+from nocsformer_jax.data import release
+
+from . import make_dummy_data
+from . import omninocs_dataset_builder as ob
+
+HERE = pathlib.Path(__file__).resolve().parent
+DUMMY = HERE / "dummy_data"
+REPO = HERE.parent.parent
+TFDS_CLI = pathlib.Path(sys.executable).with_name("tfds")
+HAS_BEAM = importlib.util.find_spec("apache_beam") is not None
+HAS_CLI_DEPS = HAS_BEAM and importlib.util.find_spec("mlcroissant") is not None
+# `tfds.testing` imports `dill` (TFDS's own test dependency, not pulled in by
+# tensorflow-datasets itself): the DatasetBuilderTestCase tests need it.
+HAS_TFDS_TESTING = importlib.util.find_spec("dill") is not None
+
+if HAS_TFDS_TESTING:
+
+  class OmniNocsAllTest(tfds.testing.DatasetBuilderTestCase):
+    """Config `all`: both dummy subsets; the bad kitti frame is skipped."""
+    DATASET_CLASS = ob.Builder
+    BUILDER_CONFIG_NAMES_TO_TEST = ["all"]
+    SPLITS = make_dummy_data.EXPECTED["all"]
+    DUMMY_DATA = str(DUMMY)
+
+  class OmniNocsKittiTest(tfds.testing.DatasetBuilderTestCase):
+    """A per-subset config reads only its subset."""
+    DATASET_CLASS = ob.Builder
+    BUILDER_CONFIG_NAMES_TO_TEST = ["kitti"]
+    SPLITS = make_dummy_data.EXPECTED["kitti"]
+    DUMMY_DATA = str(DUMMY)
+
+else:
+
+  @pytest.mark.skip(reason="tfds.testing.DatasetBuilderTestCase needs `dill` (pip install dill)")
+  def test_dataset_builder_test_case():
+    raise AssertionError("unreachable")
+
+
+def _prepare(config, data_dir, manual_dir=DUMMY):
+  builder = ob.Builder(config=config, data_dir=str(data_dir))
+  builder.download_and_prepare(
+      download_config=tfds.download.DownloadConfig(manual_dir=str(manual_dir)))
+  return builder
+
+
+def test_configs_cover_every_subset():
+  names = {c.name for c in ob.Builder.BUILDER_CONFIGS}
+  assert names == set(release.SUBSETS) | {"all"}
+  synthetic = ob.Builder.builder_configs["synthetic"]
+  assert synthetic.synthetic and not ob.Builder.builder_configs["kitti"].synthetic
+  assert ob.Builder.builder_configs["kitti"].subsets == ("kitti",)
+
+
+def test_dummy_data_is_what_the_writer_writes(tmp_path):
+  out = make_dummy_data.write_dummy_data(tmp_path / "dummy")
+  ours = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
+  committed = sorted(p.relative_to(DUMMY) for p in DUMMY.rglob("*") if p.is_file())
+  assert ours == committed
+  for rel in ours:
+    assert (out / rel).read_bytes() == (DUMMY / rel).read_bytes(), rel
+
+
+def test_examples_match_the_release(tmp_path):
+  builder = _prepare("kitti", tmp_path)
+  examples = {ex["frame_id"].decode(): ex
+              for ex in tfds.as_numpy(builder.as_dataset(split="train"))}
+  root = DUMMY / "omninocs"
+  frames = {f.omninocs_name: f for f in release.read_frames(root, "kitti", "train")}
+  assert set(examples) == set(frames) - {make_dummy_data.BAD_FRAME}
+  for name, ex in examples.items():
+    frame = frames[name]
+    np.testing.assert_array_equal(ex["nocs"], release.read_nocs_raw(root, frame))
+    inst = release.read_instances(root, frame)
+    np.testing.assert_array_equal(ex["instances"][..., 0], inst)
+    np.testing.assert_allclose(ex["intrinsics"], frame.intrinsics, rtol=1e-6)
+    assert ex["image"].shape == frame.image_size + (3,)
+    assert ex["nocs_image_downscale"] == frame.nocs_image_downscale
+    assert len(ex["objects"]["object_id"]) == len(frame.objects)
+    d = frame.nocs_image_downscale
+    for k, obj in enumerate(frame.objects):
+      objs = ex["objects"]
+      assert objs["object_id"][k] == obj.object_id
+      assert categories.CATEGORIES[objs["category"][k]] == categories.canonical_category(
+          obj.category)
+      np.testing.assert_allclose(objs["rotation"][k], obj.rotation, atol=1e-6)
+      rows, cols = np.nonzero(inst == obj.object_id)
+      assert objs["has_mask"][k] == (rows.size > 0)
+      if rows.size:  # Map pixel (i, j) covers image [d j, d (j + 1)).
+        expected = [d * cols.min(), d * rows.min(), d * (cols.max() + 1), d * (rows.max() + 1)]
+        np.testing.assert_allclose(objs["box2d"][k], expected)
+  assert any(len(ex["objects"]["object_id"]) == 0 for ex in examples.values())
+
+
+def test_strict_makes_a_bad_frame_fatal(tmp_path):
+  config = ob.OmniNocsConfig(name="kitti_strict", subsets=("kitti",), strict=True)
+  with pytest.raises(ob.BadFrame, match="bad_missing_image.*missing"):
+    _prepare(config, tmp_path)
+
+
+def test_missing_manual_dir_explains_the_layout(tmp_path):
+  # TFDS itself refuses a missing manual_dir (AssertionError with our instructions).
+  with pytest.raises((AssertionError, release.ReleaseError), match=r"images/<subset>/<image_name>"):
+    _prepare("kitti", tmp_path / "data", manual_dir=tmp_path / "nothing")
+
+
+def test_projected_box_hand_values():
+  k = np.array([100.0, 100.0, 50.0, 50.0])
+  # Unit cube 5 m ahead: nearest face at z = 4.5 spans x = +-0.5 -> u = 50 +- 100 * 0.5 / 4.5.
+  box = ob.projected_box(np.eye(3), [0.0, 0.0, 5.0], [1.0, 1.0, 1.0], k, (100, 100))
+  np.testing.assert_allclose(box, [50 - 100 / 9, 50 - 100 / 9, 50 + 100 / 9, 50 + 100 / 9],
+                             rtol=1e-6)
+  # A box reaching behind the camera is clipped at the near plane: covers the image.
+  box = ob.projected_box(np.eye(3), [0.0, 0.0, 0.5], [2.0, 2.0, 2.0], k, (100, 120))
+  np.testing.assert_allclose(box, [0, 0, 120, 100])
+  # Entirely behind the camera: degenerate.
+  box = ob.projected_box(np.eye(3), [0.0, 0.0, -3.0], [1.0, 1.0, 1.0], k, (100, 100))
+  assert box[2] - box[0] == 0 or box[3] - box[1] == 0
+  # Consistent with geometry.project for a rotated box fully in view.
+  r = geometry.axis_angle_to_matrix([0.3, 1.0, 0.2], 0.7)
+  corners = geometry.box_corners(r, [0.2, -0.1, 4.0], [0.5, 0.8, 0.3])
+  uv = geometry.project(corners, k)
+  box = ob.projected_box(r, [0.2, -0.1, 4.0], [0.5, 0.8, 0.3], k, (100, 100))
+  np.testing.assert_allclose(box, np.concatenate([uv.min(0), uv.max(0)]), rtol=1e-5)
+
+
+def test_synthetic_config_generates_in_process(tmp_path):
+  config = ob.OmniNocsConfig(name="synthetic_tiny", synthetic=True,
+                             synthetic_frames={"train": 2, "val": 1},
+                             synthetic_image_size=(32, 48))
+  builder = ob.Builder(config=config, data_dir=str(tmp_path))
+  builder.download_and_prepare()  # No manual data.
+  assert {k: v.num_examples for k, v in builder.info.splits.items()} == {"train": 2, "val": 1}
+  ex = next(iter(tfds.as_numpy(builder.as_dataset(split="train"))))
+  assert ex["image"].shape == (32, 48, 3) and ex["frame_id"].startswith(b"synthetic/train/")
+
+
+_TINY = json.dumps({"name": "synthetic_cli", "synthetic": True,
+                    "synthetic_frames": {"train": 2, "val": 1}, "synthetic_image_size": [32, 48]})
+
+
+@pytest.mark.skipif(not HAS_CLI_DEPS, reason="the tfds 4.9.10 CLI imports apache_beam and "
+                    "mlcroissant at start-up (scripts/cli/convert_format_utils.py, croissant.py); "
+                    "not installed")
+@pytest.mark.parametrize("cwd,target", [(REPO, "datasets/omninocs"), (REPO / "datasets", "omninocs")])
+def test_tfds_build_cli(tmp_path, cwd, target):
+  env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3", CUDA_VISIBLE_DEVICES="")
+  result = subprocess.run(
+      [str(TFDS_CLI), "build", target, f"--config={_TINY}", f"--data_dir={tmp_path}"],
+      cwd=cwd, env=env, capture_output=True, text=True, timeout=300, check=False)
+  assert result.returncode == 0, result.stderr[-3000:]
+  builder = tfds.builder_from_directory(str(tmp_path / "omninocs" / "synthetic_cli" /
+                                            ob.DATASET_VERSION))
+  assert {k: v.num_examples for k, v in builder.info.splits.items()} == {"train": 2, "val": 1}
+
+
+@pytest.mark.skipif(not HAS_BEAM, reason="apache_beam not installed")
+def test_beam_direct_runner_matches_local(tmp_path):
+  beam = tfds.core.lazy_imports.apache_beam
+  local = _prepare("kitti", tmp_path / "local")
+  config = ob.OmniNocsConfig(name="kitti_beam", subsets=("kitti",), use_beam=True)
+  builder = ob.Builder(config=config, data_dir=str(tmp_path / "beam"))
+  builder.download_and_prepare(download_config=tfds.download.DownloadConfig(
+      manual_dir=str(DUMMY), beam_options=beam.options.pipeline_options.PipelineOptions(
+          flags=["--runner=DirectRunner"])))
+  def frames(b):
+    return {ex["frame_id"]: ex["nocs"].tobytes() for ex in tfds.as_numpy(b.as_dataset("train"))}
+  assert frames(builder) == frames(local)

@@ -1,0 +1,340 @@
+"""Tests of nocsformer_jax.input_pipeline on the builder's dummy data (tiny, CPU)."""
+
+import importlib.util
+import math
+import pathlib
+import sys
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+import tensorflow as tf
+import tensorflow_datasets as tfds
+
+from nocsformer_jax import geometry
+from nocsformer_jax import input_pipeline as ip
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+DUMMY = REPO / "datasets" / "omninocs" / "dummy_data"
+sys.path.insert(0, str(REPO / "datasets"))
+from omninocs import omninocs_dataset_builder  # pylint: disable=g-import-not-at-top,wrong-import-position
+
+_spec = importlib.util.spec_from_file_location("omninocs_config", REPO / "configs" / "omninocs.py")
+omninocs_config = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(omninocs_config)
+
+S_ROI = 4  # config.model.roi_size -> S = 8.
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> str:
+  """`omninocs/all` prepared from dummy_data: train 6 frames (one without objects), val 2."""
+  out = tmp_path_factory.mktemp("tfds")
+  builder = omninocs_dataset_builder.Builder(config="all", data_dir=str(out))
+  builder.download_and_prepare(
+      download_config=tfds.download.DownloadConfig(manual_dir=str(DUMMY)))
+  return str(out)
+
+
+def _config(data_dir: str, **input_overrides) -> ml_collections.ConfigDict:
+  config = omninocs_config.get_config("synthetic")
+  config.data.name = "omninocs/all"
+  config.data.data_dir = data_dir
+  config.batch_size = 2
+  config.eval.batch_size = 4
+  config.model.roi_size = S_ROI
+  config.input.image_size = 64
+  config.input.max_instances = 4
+  config.input.shuffle_buffer = 8
+  for key, value in input_overrides.items():
+    config.input[key] = value
+  return config
+
+
+def _decoded(data_dir: str, split: str = "train") -> dict[bytes, dict]:
+  builder = tfds.builder("omninocs/all", data_dir=data_dir)
+  return {ex["frame_id"]: ex for ex in tfds.as_numpy(builder.as_dataset(split=split))}
+
+
+def _raw(data_dir: str, split: str = "train") -> list[dict]:
+  builder = tfds.builder("omninocs/all", data_dir=data_dir)
+  return list(builder.as_dataset(split=split, decoders=ip._decoders()))  # pylint: disable=protected-access
+
+
+# -- Targets against a direct per-cell computation ------------------------------
+
+
+def _direct_cell(nocs_raw, inst, oid, has_mask, d, u, v, resample):
+  """One RoI cell, written out by hand (image point (u, v) in full-res pixels)."""
+  h, w = inst.shape
+  xm, ym = u / d, v / d
+  c, r = math.floor(xm), math.floor(ym)
+  inside = 0 <= c < w and 0 <= r < h
+  label = int(inst[r, c]) if inside else -1
+  mask = inside and label == oid
+  mask_valid = inside and label != 65535 and has_mask
+  nocs_valid = mask and nocs_raw[r, c, 3] != 0
+  value = np.zeros(3)
+  if nocs_valid and resample == "nearest":
+    value = nocs_raw[r, c, :3] / 65535.0
+  elif nocs_valid:
+    num, den = np.zeros(3), 0.0
+    for rr in (math.floor(ym - 0.5), math.floor(ym - 0.5) + 1):
+      for cc in (math.floor(xm - 0.5), math.floor(xm - 0.5) + 1):
+        wgt = (1 - abs(xm - 0.5 - cc)) * (1 - abs(ym - 0.5 - rr))
+        if (0 <= cc < w and 0 <= rr < h and inst[rr, cc] == oid and nocs_raw[rr, cc, 3] != 0):
+          num += wgt * nocs_raw[rr, cc, :3]
+          den += wgt
+    value = num / den / 65535.0
+  return value, nocs_valid, float(mask), mask_valid
+
+
+@pytest.mark.parametrize("resample", ["bilinear", "nearest"])
+def test_targets_match_a_direct_computation(data_dir, resample):
+  params = ip.Params.from_config(_config(data_dir, nocs_resample=resample))
+  s = params.roi_output_size
+  sx, sy, ox, oy = 1.31, 1.27, 5, 3
+  checked = 0
+  for name, ex in _decoded(data_dir).items():
+    objs = ex["objects"]
+    n = len(objs["object_id"])
+    out = ip.compute_targets(
+        intrinsics=ex["intrinsics"], downscale=ex["nocs_image_downscale"], nocs_raw=ex["nocs"],
+        instances=ex["instances"], category=objs["category"], object_id=objs["object_id"],
+        rotation=objs["rotation"], translation=objs["translation"], size=objs["size"],
+        box2d=objs["box2d"], has_mask=objs["has_mask"], scale=(sx, sy), offset=(ox, oy),
+        visible=(200, 200), box_noise=np.zeros((n, 4)), params=params)
+    fx, fy, cx, cy = ex["intrinsics"].astype(np.float64)
+    np.testing.assert_allclose(out["intrinsics"], [fx * sx, fy * sy, cx * sx - ox, cy * sy - oy],
+                               rtol=1e-6)
+    inst, d = ex["instances"][..., 0], float(ex["nocs_image_downscale"])
+    m = int(out["box_valid"].sum())
+    assert m == min(n, params.max_instances) and not out["box_valid"][m:].any()
+    for k in range(m):
+      x1, y1, x2, y2 = objs["box2d"][k].astype(np.float64)
+      box = np.clip([sx * x1 - ox, sy * y1 - oy, sx * x2 - ox, sy * y2 - oy], 0, 200)
+      np.testing.assert_allclose(out["boxes"][k], box, rtol=1e-5, atol=1e-4)
+      tx, ty, tz = objs["translation"][k].astype(np.float64)
+      np.testing.assert_allclose(out["centroid_2d"][k], [fx * sx * tx / tz + cx * sx - ox,
+                                                         fy * sy * ty / tz + cy * sy - oy],
+                                 rtol=1e-5, atol=1e-3)
+      np.testing.assert_allclose(
+          geometry.allocentric_to_egocentric(out["rotation_allo"][k], objs["translation"][k]),
+          objs["rotation"][k], atol=1e-5)
+      assert out["object_id"][k] == objs["object_id"][k]
+      for i in range(s):
+        for j in range(s):
+          u = box[0] + (j + 0.5) * (box[2] - box[0]) / s  # Model-input pixels ...
+          v = box[1] + (i + 0.5) * (box[3] - box[1]) / s
+          value, nv, mask, mv = _direct_cell(ex["nocs"], inst, int(objs["object_id"][k]),
+                                             bool(objs["has_mask"][k]), d, (u + ox) / sx,
+                                             (v + oy) / sy, resample)  # ... -> image pixels.
+          assert out["nocs_valid"][k, i, j] == nv, (name, k, i, j)
+          assert out["mask"][k, i, j] == mask and out["mask_valid"][k, i, j] == mv
+          np.testing.assert_allclose(out["nocs"][k, i, j], value, atol=2e-6)
+          checked += nv
+  assert checked > 50  # The comparison saw real NOCS.
+
+
+def test_degenerate_boxes_are_dropped_and_truncation_counted(data_dir):
+  params = ip.Params.from_config(_config(data_dir, max_instances=1, min_box_size=2.0))
+  one = dict(category=[3, 4, 5], object_id=[1, 2, 3], rotation=np.tile(np.eye(3), (3, 1, 1)),
+             translation=[[0, 0, 2.0], [0, 0, 2.0], [0, 0, -1.0]], size=np.ones((3, 3)),
+             box2d=[[10, 10, 13, 30], [40, 40, 44, 44], [10, 10, 30, 30]],
+             has_mask=[False] * 3)
+  # At scale 0.5 box 0 is 1.5 px wide (< 2): dropped; box 2 is behind the camera.
+  out = ip.compute_targets(intrinsics=[50, 50, 32, 32], downscale=1.0,
+                           nocs_raw=np.zeros((64, 64, 4), np.uint16),
+                           instances=np.zeros((64, 64), np.uint16), scale=(0.5, 0.5),
+                           offset=(0, 0), visible=(32, 32), box_noise=np.zeros((3, 4)),
+                           params=params, **one)
+  assert out["num_dropped"] == 2 and out["num_truncated"] == 0
+  assert out["box_valid"].tolist() == [True] and out["object_id"][0] == 2
+  assert not out["mask_valid"].any()  # has_mask False: never supervise the mask.
+  # Two valid objects and max_instances = 1: one truncated.
+  one["box2d"][0] = [10, 10, 20, 30]
+  one["translation"][2] = [0, 0, 3.0]
+  out = ip.compute_targets(intrinsics=[50, 50, 32, 32], downscale=1.0,
+                           nocs_raw=np.zeros((64, 64, 4), np.uint16),
+                           instances=np.zeros((64, 64), np.uint16), scale=(0.5, 0.5),
+                           offset=(0, 0), visible=(32, 32), box_noise=np.zeros((3, 4)),
+                           params=params, **one)
+  assert out["num_dropped"] == 0 and out["num_truncated"] == 2
+
+
+# -- Augmentation keeps the geometry exact --------------------------------------
+
+
+def _ramp_png(h: int, w: int) -> tf.Tensor:
+  """R = column ramp, G = row ramp (linear, so resampling preserves it)."""
+  u = (np.arange(w) + 0.5) / w
+  v = (np.arange(h) + 0.5) / h
+  image = np.zeros((h, w, 3), np.uint8)
+  image[..., 0] = np.round(255 * u)[None, :]
+  image[..., 1] = np.round(255 * v)[:, None]
+  return tf.io.encode_png(image)
+
+
+def test_scale_augmentation_keeps_boxes_centres_and_intrinsics_exact(data_dir):
+  params = ip.Params.from_config(_config(data_dir, scale_range=(0.5, 1.5)))
+  decoded = _decoded(data_dir)
+  seen_crop = seen_shrink = 0
+  for raw in _raw(data_dir):
+    ex = decoded[raw["frame_id"].numpy()]
+    h, w = ex["image"].shape[:2]
+    k0 = ex["intrinsics"].astype(np.float64)
+    raw = dict(raw, image=_ramp_png(h, w))
+    for index in range(4):
+      out = tfds.as_numpy(ip.prepare_example(tf.constant(index, tf.int64), raw, params, True))
+      k = out["intrinsics"].astype(np.float64)
+      sx, sy = k[0] / k0[0], k[1] / k0[1]
+      ox, oy = sx * k0[2] - k[2], sy * k0[3] - k[3]
+      assert 0.5 * 64 / w - 1e-3 < sx < 1.5 * 64 / w + 0.05
+      np.testing.assert_allclose([ox, oy], np.round([ox, oy]), atol=1e-3)  # Integer crop.
+      seen_crop += (ox > 0.5) or (oy > 0.5)
+      seen_shrink += sx * w < 64
+      # The image moved exactly as the intrinsics say: model pixel centre (j+.5, i+.5)
+      # shows the source point ((j+.5+ox)/sx, (i+.5+oy)/sy) (interior, away from borders).
+      vw, vh = min(round(sx * w - ox), 64), min(round(sy * h - oy), 64)
+      jj, ii = np.meshgrid(np.arange(2, vw - 2), np.arange(2, vh - 2))
+      u_src = (jj + 0.5 + ox) / sx
+      v_src = (ii + 0.5 + oy) / sy
+      ok = (u_src > 2) & (u_src < w - 2) & (v_src > 2) & (v_src < h - 2)
+      np.testing.assert_allclose(out["image"][ii, jj, 0][ok], (u_src / w)[ok], atol=3 / 255)
+      np.testing.assert_allclose(out["image"][ii, jj, 1][ok], (v_src / h)[ok], atol=3 / 255)
+      assert not out["image"][vh:].any() and not out["image"][:, vw:].any()  # Zero padding.
+      # GT 3D points reproject to the same (transformed) pixels.
+      objs = ex["objects"]
+      for kk in np.flatnonzero(out["box_valid"]):
+        t = out["translation"][kk].astype(np.float64)
+        before = geometry.project(t[None], k0)[0]
+        after = geometry.project(t[None], k)[0]
+        np.testing.assert_allclose(after, before * [sx, sy] - [ox, oy], atol=1e-3)
+        np.testing.assert_allclose(out["centroid_2d"][kk], after, atol=1e-3)
+        x1, y1, x2, y2 = out["boxes"][kk]
+        orig = objs["box2d"][list(objs["object_id"]).index(out["object_id"][kk])]
+        centre_in_view = 0 <= after[0] <= vw and 0 <= after[1] <= vh
+        if centre_in_view and orig[0] <= before[0] <= orig[2] and orig[1] <= before[1] <= orig[3]:
+          assert x1 - 1e-3 <= after[0] <= x2 + 1e-3 and y1 - 1e-3 <= after[1] <= y2 + 1e-3
+        # NOCS targets lift (with the GT pose) to points that project into their cells.
+        valid = out["nocs_valid"][kk]
+        if valid.any():
+          pts = geometry.camera_from_nocs(out["nocs"][kk][valid].astype(np.float64),
+                                          out["rotation"][kk], t, out["size"][kk])
+          uv = geometry.project(pts, k)
+          cells = geometry.roi_grid_centers(out["boxes"][kk].astype(np.float64),
+                                            params.roi_output_size)[valid]
+          px = float(ex["nocs_image_downscale"]) * max(sx, sy)  # One map pixel, model px.
+          assert np.max(np.abs(uv - cells)) < 1.5 * px + 0.5
+  assert seen_crop and seen_shrink  # Both regimes exercised.
+
+
+def test_frame_without_objects_flows_through(data_dir):
+  params = ip.Params.from_config(_config(data_dir, photometric_jitter=True, box_jitter=0.1))
+  raw = {r["frame_id"].numpy(): r for r in _raw(data_dir)}[b"kitti/train/000001"]
+  for train in (True, False):
+    out = tfds.as_numpy(ip.prepare_example(tf.constant(3, tf.int64), raw, params, train))
+    assert not out["box_valid"].any() and out["num_dropped"] == 0
+    assert out["image"].shape == (64, 64, 3) and out["image"].max() > 0
+    assert out["nocs"].shape == (4, 8, 8, 3) and out["image_valid"]
+
+
+# -- Iterators -----------------------------------------------------------------
+
+
+def test_resume_gives_the_same_next_batch(data_dir):
+  config = _config(data_dir, photometric_jitter=True, box_jitter=0.05)
+  it = ip.create_train_iterator(config)
+  seen = [next(it) for _ in range(4)]  # 8 examples: crosses the 6-example epoch.
+  state = it.get_state()
+  assert state == {"examples": 8}
+  expected = next(it)
+  resumed = ip.create_train_iterator(config)
+  resumed.set_state(state)
+  got = next(resumed)
+  for key in expected:
+    np.testing.assert_array_equal(got[key], expected[key], err_msg=key)
+  fresh = ip.create_train_iterator(config)  # Same stream from scratch.
+  np.testing.assert_array_equal(next(fresh)["image"], seen[0]["image"])
+  names = np.concatenate([b["frame_id"] for b in seen[:3]])
+  assert sorted(names) == sorted(_decoded(data_dir))  # First epoch = every frame once.
+  assert {"dropped_objects", "truncated_objects"} <= set(it.stats)
+
+
+def test_eval_batches_are_padded_and_equal_across_processes(data_dir):
+  config = _config(data_dir)
+  # 6 train frames over 4 processes: 2, 2, 1, 1 examples; local batch 1 -> 2 steps each.
+  names, steps = [], set()
+  for pi in range(4):
+    it = ip.create_eval_iterator(config, split="train", process_index=pi, process_count=4)
+    batches = list(it)
+    assert len(batches) == it.num_steps
+    steps.add(it.num_steps)
+    valid = np.concatenate([b["image_valid"] for b in batches])
+    assert valid.tolist() == ([True, True] if pi < 2 else [True, False])
+    for b in batches:
+      assert b["image"].shape == (1, 64, 64, 3)
+      pad = ~b["image_valid"]
+      assert not b["image"][pad].any() and not b["box_valid"][pad].any()
+      assert (b["frame_id"][pad] == b"").all()
+      names.extend(b["frame_id"][b["image_valid"]])
+  assert steps == {2}
+  assert sorted(names) == sorted(_decoded(data_dir))
+  # Raw examples read with eval_read_config come in eval-batch order (eval_loop relies on it).
+  builder = tfds.builder("omninocs/all", data_dir=data_dir)
+  for pi in range(4):
+    split, _, _ = ip.process_split(builder, "train", pi, 4)
+    raw = builder.as_dataset(split=split, shuffle_files=False,
+                             read_config=ip.eval_read_config(config.seed))
+    want = [ex["frame_id"] for ex in tfds.as_numpy(raw)]
+    got = [n for b in ip.create_eval_iterator(config, split="train", process_index=pi,
+                                              process_count=4)
+           for n, v in zip(b["frame_id"], b["image_valid"]) if v]
+    assert got == want
+  # Deterministic order, no augmentation.
+  a = list(ip.create_eval_iterator(config, split="val"))
+  b = list(ip.create_eval_iterator(config, split="val"))
+  assert len(a) == 1 and a[0]["image_valid"].tolist() == [True, True, False, False]
+  np.testing.assert_array_equal(a[0]["image"], b[0]["image"])
+  np.testing.assert_allclose(a[0]["intrinsics"][:2, :2],
+                             np.stack([e["intrinsics"][:2] for e in
+                                       [_decoded(data_dir, "val")[n] for n in a[0]["frame_id"][:2]]])
+                             * 64 / 64, rtol=1e-6)
+
+
+def test_make_global_keeps_values_and_host_keys(data_dir):
+  batch = next(ip.create_train_iterator(_config(data_dir)))
+  mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
+  sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+  out = ip.make_global(batch, sharding)
+  assert isinstance(out["frame_id"], np.ndarray)
+  for key in batch:
+    if key != "frame_id":
+      assert isinstance(out[key], jax.Array) and out[key].sharding == sharding
+      np.testing.assert_array_equal(np.asarray(out[key]), batch[key])
+
+
+@pytest.mark.parametrize("resample", ["bilinear", "nearest"])
+def test_tf_and_numpy_targets_agree(data_dir, resample):
+  params = ip.Params.from_config(_config(data_dir, nocs_resample=resample, box_jitter=0.1,
+                                         max_instances=2))
+  rng = np.random.default_rng(0)
+  for ex in _decoded(data_dir).values():
+    objs = ex["objects"]
+    n = len(objs["object_id"])
+    args = dict(intrinsics=ex["intrinsics"], downscale=ex["nocs_image_downscale"],
+                nocs_raw=ex["nocs"], instances=ex["instances"], category=objs["category"],
+                object_id=objs["object_id"], rotation=objs["rotation"],
+                translation=objs["translation"], size=objs["size"], box2d=objs["box2d"],
+                has_mask=objs["has_mask"], scale=np.array([0.83, 0.79]),
+                offset=np.array([2, 0], np.int32), visible=np.array([40, 30], np.int32),
+                box_noise=rng.normal(size=(n, 4)))
+    want = ip.compute_targets(params=params, **args)
+    got = ip.compute_targets_tf(params=params, **{k: tf.constant(v) for k, v in args.items()})
+    assert set(got) == set(want)
+    for key, value in want.items():
+      if value.dtype == bool or np.issubdtype(value.dtype, np.integer):
+        np.testing.assert_array_equal(got[key].numpy(), value, err_msg=key)
+      else:
+        np.testing.assert_allclose(got[key].numpy(), value, atol=1e-5, err_msg=key)
