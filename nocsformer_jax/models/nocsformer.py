@@ -1,0 +1,229 @@
+"""NOCSformer (paper §4, appendix C): DINOv2 (frozen) -> DPT -> RoIAlign -> heads -> pose.
+
+    images (B, H, W, 3) in [0, 1] --normalize_images--> DinoV2 (stop_gradient)
+      -> 4 taps (B, H/14, W/14, C) + per-tap cls tokens
+      -> DPT neck (B, 8H/14, 8W/14, dpt.width)
+      -> RoIAlign of each box (aligned, roi_size x roi_size, roi_sampling_ratio)
+      -> NOCS head: mask logits + NOCS (B, R, S, S[, 3, bins]), S = 2 * roi_size
+      -> size head: log-size bins + size (B, R, 3)
+      -> learned PnP head on [NOCS, mask prob, normalised pixel coords]
+         -> allocentric 6D rotation + centroid offset (box units)
+      -> centroid_2d = box centre + offset * (box w, h); R_ego = R_ray R_allo
+      -> closed-form depth along K^-1 [centroid_2d, 1] (models.localization)
+
+No class-specific parameters. Params are float32; compute runs in
+`config.dtype`. Parameter tree: `backbone` (DinoV2; converted weights go in
+with `checkpointing.load_backbone_params`), `dpt`, `nocs_head`, `size_head`,
+`pnp_head`.
+Invalid boxes (`box_valid` False, or non-finite coordinates) are replaced by the
+whole image before RoIAlign so that every output is finite; their
+`pose_valid` is False.
+"""
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from nocsformer_jax import geometry
+from nocsformer_jax.models import dpt as dpt_lib
+from nocsformer_jax.models import heads
+from nocsformer_jax.models import localization
+from nocsformer_jax.models import roi_align as roi_align_lib
+from nocsformer_jax.models import vit
+
+MODEL_KINDS = ("nocsformer", "cubeformer")
+
+
+def compute_dtype(config) -> Any:
+  """`config.dtype` ("float32" | "bfloat16" | ...) as a jnp dtype."""
+  try:
+    return jnp.dtype(config.dtype)
+  except TypeError as e:
+    raise ValueError(f"config.model.dtype {config.dtype!r} is not a dtype name") from e
+
+
+def sanitize_boxes(boxes: jax.Array, box_valid: jax.Array, height: int, width: int) -> jax.Array:
+  """Replaces invalid or non-finite boxes by the whole image `(0, 0, W, H)`. `(B, R, 4)`."""
+  ok = box_valid & jnp.all(jnp.isfinite(boxes), axis=-1)
+  whole = jnp.asarray([0.0, 0.0, width, height], boxes.dtype)
+  return jnp.where(ok[..., None], boxes, whole)
+
+
+def box_center_and_extent(boxes: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """`(..., 4)` -> centre `(..., 2)` and extent `(w, h)` `(..., 2)` (pixels)."""
+  center = 0.5 * (boxes[..., :2] + boxes[..., 2:])
+  return center, boxes[..., 2:] - boxes[..., :2]
+
+
+def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax.Array:
+  """Shared feature path (call inside a compact module): images in [0, 1] ->
+  `(B, R, roi_size, roi_size, dpt.width)` RoI features. Creates the submodules
+  `backbone` and `dpt` in the calling module."""
+  _, height, width, _ = images.shape
+  if height % vit.PATCH_SIZE or width % vit.PATCH_SIZE:
+    raise ValueError(f"image size {height}x{width} must be a multiple of {vit.PATCH_SIZE}")
+  backbone = vit.DinoV2(variant=config.backbone.variant,
+                        tap_blocks=tuple(config.backbone.tap_blocks),
+                        tap_norm=bool(config.dpt.tap_norm), frozen=True, dtype=dtype,
+                        embed_dim=config.backbone.embed_dim, depth=config.backbone.depth,
+                        num_heads=config.backbone.num_heads, mlp_dim=config.backbone.mlp_dim,
+                        name="backbone")
+  feats = backbone(vit.normalize_images(images))
+  fused = dpt_lib.DPT(width=config.dpt.width,
+                      reassemble_widths=tuple(config.dpt.reassemble_widths),
+                      readout=config.dpt.readout, dtype=dtype,
+                      name="dpt")(feats["taps"], feats["tap_cls_tokens"])
+  # Both axes scale by 8 / 14 (the neck output is exactly 8x the patch grid).
+  spatial_scale = fused.shape[1] / height
+  return roi_align_lib.roi_align(fused, boxes, config.roi_size, spatial_scale,
+                                 int(config.roi_sampling_ratio), precision=None)
+
+
+class NOCSformer(nn.Module):
+  """NOCSformer. `config` = `config.model` (a FrozenConfigDict; see `build_model`)."""
+  config: Any
+
+  @nn.compact
+  def __call__(self, images: jax.Array, boxes: jax.Array, box_valid: jax.Array,
+               intrinsics: jax.Array, train: bool = False) -> dict:
+    """Predicts per box.
+
+    Args:
+      images: `(B, H, W, 3)` float in [0, 1]; H, W multiples of 14.
+      boxes: `(B, R, 4)` x1, y1, x2, y2 in input pixels.
+      box_valid: `(B, R)` bool.
+      intrinsics: `(B, 4)` `[fx, fy, cx, cy]` of the input.
+      train: enables dropout (needs a "dropout" rng).
+
+    Returns:
+      dict (float32; S = 2 * roi_size):
+        mask_logits (B, R, S, S); nocs_logits (B, R, S, S, 3, num_bins) unless
+        num_bins == 0; nocs (B, R, S, S, 3) in [0, 1];
+        size_logits (B, R, 3, size_bins); log_size (B, R, 3); size (B, R, 3) m;
+        rotation_6d_allo (B, R, 6); rotation_allo, rotation (B, R, 3, 3);
+        centroid_offset (B, R, 2); centroid_2d (B, R, 2) px;
+        depth (B, R); translation (B, R, 3); pose_valid (B, R) bool.
+    """
+    cfg = self.config
+    dtype = compute_dtype(cfg)
+    batch, height, width, _ = images.shape
+    num_boxes = boxes.shape[1]
+    boxes = sanitize_boxes(boxes.astype(jnp.float32), box_valid, height, width)
+    intrinsics = intrinsics.astype(jnp.float32)
+    rois = roi_features(cfg, images, boxes, dtype)
+    s = cfg.roi_size
+    rois = rois.reshape(batch * num_boxes, s, s, rois.shape[-1])
+    unflat = lambda x: x.reshape(batch, num_boxes, *x.shape[1:])
+
+    nh = cfg.nocs_head
+    nocs_out = heads.NOCSHead(kind=nh.kind, width=nh.width, num_blocks=nh.num_blocks,
+                              num_heads=nh.num_heads, num_bins=nh.num_bins,
+                              mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout,
+                              hourglass_depth=nh.hourglass_depth, dtype=dtype,
+                              name="nocs_head")(rois, train)
+    sh = cfg.size_head
+    size_out = heads.SizeHead(width=sh.width, num_blocks=sh.num_blocks, num_heads=sh.num_heads,
+                              num_bins=sh.num_bins, log_size_range=tuple(sh.log_size_range),
+                              mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout, dtype=dtype,
+                              name="size_head")(rois, train)
+    out = {k: unflat(v) for k, v in {**nocs_out, **size_out}.items()}
+
+    # Learned PnP on the NOCS head's output grid.
+    grid = out["nocs"].shape[2]
+    mask_prob = jax.nn.sigmoid(out["mask_logits"])
+    coords = heads.normalized_grid_coordinates(boxes, intrinsics, grid)
+    pnp_in = jnp.concatenate([out["nocs"], mask_prob[..., None]], axis=-1)
+    if cfg.pnp_head.stop_gradient:
+      pnp_in = jax.lax.stop_gradient(pnp_in)
+    pnp_in = jnp.concatenate([pnp_in, coords], axis=-1).reshape(batch * num_boxes, grid, grid, 6)
+    ph = cfg.pnp_head
+    pnp_out = heads.PnPHead(width=ph.width, num_convs=ph.num_convs, mlp_dims=tuple(ph.mlp_dims),
+                            dropout=cfg.dropout, dtype=dtype, name="pnp_head")(pnp_in, train)
+    out.update({k: unflat(v) for k, v in pnp_out.items()})
+    out.update(decode_pose(out["rotation_6d_allo"], out["centroid_offset"], boxes, intrinsics))
+
+    # Closed-form depth from the masked NOCS cells (mask binarised, no gradient
+    # through the selection).
+    weights = jax.lax.stop_gradient(
+        (mask_prob > cfg.localization.mask_threshold).astype(jnp.float32))
+    pixels = geometry.roi_grid_centers(boxes, grid)
+    n = grid * grid
+    loc = localization.solve_depth(
+        out["nocs"].reshape(batch, num_boxes, n, 3), weights.reshape(batch, num_boxes, n),
+        pixels.reshape(batch, num_boxes, n, 2), out["size"], out["rotation"],
+        out["centroid_2d"], jnp.broadcast_to(intrinsics[:, None], (batch, num_boxes, 4)), boxes,
+        normalization=cfg.nocs_normalization, min_points=cfg.localization.min_points)
+    out["depth"] = loc["depth"]
+    out["translation"] = loc["translation"]
+    out["pose_valid"] = loc["pose_valid"] & box_valid
+    return out
+
+
+def decode_pose(rotation_6d_allo: jax.Array, centroid_offset: jax.Array, boxes: jax.Array,
+                intrinsics: jax.Array) -> dict:
+  """Allocentric 6D + centroid offset -> rotation_allo, centroid_2d, rotation (egocentric).
+
+  `centroid_2d = box centre + offset * (box w, h)`; `rotation = R_ray @ R_allo`
+  with the ray `K^-1 [centroid_2d, 1]` (SPEC §2). Shapes `(B, R, ...)`, intrinsics `(B, 4)`.
+  """
+  center, extent = box_center_and_extent(boxes)
+  centroid_2d = center + centroid_offset * extent
+  rotation_allo = geometry.rotation_6d_to_matrix(rotation_6d_allo)
+  ray = localization.centroid_ray(centroid_2d, intrinsics[:, None, :])
+  return {"rotation_allo": rotation_allo, "centroid_2d": centroid_2d,
+          "rotation": geometry.allocentric_to_egocentric(rotation_allo, ray)}
+
+
+def build_model(model_config: ml_collections.ConfigDict) -> nn.Module:
+  """`config.model` -> NOCSformer or Cubeformer (dispatch on `kind`)."""
+  frozen = ml_collections.FrozenConfigDict(model_config)
+  if frozen.kind == "nocsformer":
+    return NOCSformer(frozen)
+  if frozen.kind == "cubeformer":
+    from nocsformer_jax.models import cubeformer  # pylint: disable=g-import-not-at-top
+    return cubeformer.Cubeformer(frozen)
+  raise ValueError(f"config.model.kind must be one of {MODEL_KINDS}, got {frozen.kind!r}")
+
+
+def model_inputs_spec(batch_size: int, image_size: int, max_instances: int) -> dict:
+  """`jax.ShapeDtypeStruct`s of the model inputs (for `jax.eval_shape` / init)."""
+  return {
+      "images": jax.ShapeDtypeStruct((batch_size, image_size, image_size, 3), jnp.float32),
+      "boxes": jax.ShapeDtypeStruct((batch_size, max_instances, 4), jnp.float32),
+      "box_valid": jax.ShapeDtypeStruct((batch_size, max_instances), jnp.bool_),
+      "intrinsics": jax.ShapeDtypeStruct((batch_size, 4), jnp.float32),
+  }
+
+
+def dummy_inputs(batch_size: int, image_size: int, max_instances: int) -> dict:
+  """Concrete small inputs matching `model_inputs_spec` (for `init`)."""
+  boxes = np.tile(np.asarray([0.0, 0.0, image_size, image_size], np.float32),
+                  (batch_size, max_instances, 1))
+  f = float(image_size)
+  return {
+      "images": jnp.zeros((batch_size, image_size, image_size, 3), jnp.float32),
+      "boxes": jnp.asarray(boxes),
+      "box_valid": jnp.ones((batch_size, max_instances), bool),
+      "intrinsics": jnp.tile(jnp.asarray([[f, f, f / 2, f / 2]], jnp.float32), (batch_size, 1)),
+  }
+
+
+def init_variables(model: nn.Module, rng: jax.Array, batch_size: int, image_size: int,
+                   max_instances: int) -> dict:
+  """Random-init variables (`{"params": ...}`)."""
+  inputs = dummy_inputs(batch_size, image_size, max_instances)
+  params_rng, dropout_rng = jax.random.split(rng)
+  return model.init({"params": params_rng, "dropout": dropout_rng}, **inputs, train=False)
+
+
+def param_counts(params: Any) -> dict:
+  """Parameter count per top-level part (+ "total"); works on arrays or ShapeDtypeStructs."""
+  size = lambda tree: sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(tree))
+  counts = {k: size(v) for k, v in params.items()}
+  counts["total"] = sum(counts.values())
+  return counts
+

@@ -1,0 +1,85 @@
+"""Shared builders of the model tests: the project config, a tiny model config, tiny inputs."""
+
+import importlib.util
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+# XLA CPU backend optimisation dominates the cost of these tiny models (tens of
+# seconds of compile for milliseconds of compute); level 0 computes the same
+# function and compiles ~3x faster.
+_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def run_fast(fn, *args):
+  """`jax.jit(fn)(*args)`, compiled with the cheap CPU options above."""
+  return jax.jit(fn).lower(*args).compile(compiler_options=_FAST_COMPILE)(*args)
+
+_CONFIG = pathlib.Path(__file__).resolve().parents[2] / "configs" / "omninocs.py"
+
+
+def get_config(arg=None):
+  spec = importlib.util.spec_from_file_location("omninocs_config", _CONFIG)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config(arg)
+
+
+def _tiny_model_config(kind="nocsformer"):
+  """Paper structure at toy sizes: a 2-block 16-wide backbone tapped twice per block
+  (4 taps, as DPT needs), 28 px input (2x2 patches)."""
+  c = get_config("synthetic").model
+  c.kind = kind
+  c.backbone.variant = "vits14"  # overridden below (MLP FFN)
+  c.backbone.embed_dim, c.backbone.depth, c.backbone.num_heads, c.backbone.mlp_dim = 16, 2, 2, 32
+  c.backbone.tap_blocks = (1, 1, 2, 2)
+  c.dpt.width, c.dpt.reassemble_widths = 16, (8, 8, 16, 16)
+  c.roi_size = 4
+  for head in (c.nocs_head, c.size_head, c.cube_head):
+    head.width, head.num_heads, head.num_blocks = 16, 2, 1
+  c.nocs_head.num_bins = 5
+  c.size_head.num_bins = 7
+  c.pnp_head.width, c.pnp_head.mlp_dims = 8, (16,)
+  c.dropout = 0.0  # train=True == eval here (dropout itself is tested in heads_test)
+  c.localization.min_points = 1
+  return c
+
+
+def _tiny_inputs():
+  rng = np.random.default_rng(0)
+  return {
+      "images": jnp.asarray(rng.uniform(size=(2, 28, 28, 3)), jnp.float32),
+      "boxes": jnp.asarray([[[2.0, 3.0, 20.0, 25.0], [0.0, 0.0, 28.0, 28.0], [5, 5, 9, 7]],
+                            [[1.0, 1.0, 10.0, 12.0], [np.nan, 0.0, 1e9, -3.0], [0, 0, 0, 0]]],
+                           jnp.float32),
+      "box_valid": jnp.asarray([[True, True, True], [True, False, False]]),
+      "intrinsics": jnp.asarray([[30.0, 30.0, 14.0, 14.0], [25.0, 28.0, 13.0, 15.0]]),
+  }
+
+
+
+@pytest.fixture(name="get_config", scope="session")
+def get_config_fixture():
+  """`get_config(arg=None)` of configs/omninocs.py."""
+  return get_config
+
+
+@pytest.fixture(name="run_fast", scope="session")
+def run_fast_fixture():
+  """`run_fast(fn, *args)`: jit + run with fast CPU compilation."""
+  return run_fast
+
+
+@pytest.fixture(name="tiny_model_config", scope="session")
+def tiny_model_config_fixture():
+  """`tiny_model_config(kind="nocsformer")` -> a fresh tiny `config.model`."""
+  return _tiny_model_config
+
+
+@pytest.fixture(name="tiny_inputs", scope="session")
+def tiny_inputs_fixture():
+  """Model inputs: 2 images of 28 x 28, 3 boxes each (valid, whole image, tiny / NaN, zero)."""
+  return _tiny_inputs()

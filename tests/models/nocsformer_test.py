@@ -1,0 +1,122 @@
+"""NOCSformer end to end at a tiny size; paper-config parameter counts via eval_shape."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nocsformer_jax import geometry
+from nocsformer_jax.models import localization
+from nocsformer_jax.models import nocsformer
+
+
+def _loss(out):
+  return (jnp.sum(out["mask_logits"] ** 2) + jnp.sum(out["nocs"]) + jnp.sum(out["size"])
+          + jnp.sum(out["rotation_allo"]) + jnp.sum(out["centroid_offset"]))
+
+
+@pytest.fixture(name="tiny", scope="module")
+def tiny_fixture(tiny_model_config, tiny_inputs, run_fast):
+  """One compiled forward + backward (train=True) serves every test below (CPU time)."""
+  model = nocsformer.build_model(tiny_model_config())
+  variables = run_fast(lambda rng: nocsformer.init_variables(model, rng, 1, 28, 1),
+                       jax.random.key(0))
+  inputs = tiny_inputs
+
+  def loss(params, x):
+    out = model.apply({"params": params}, **x, train=True, rngs={"dropout": jax.random.key(1)})
+    return _loss(out), out
+
+  (_, out), grads = run_fast(jax.value_and_grad(loss, has_aux=True), variables["params"], inputs)
+  return model, variables, inputs, out, grads
+
+
+def test_forward_shapes_and_finiteness(tiny):
+  model, _, _, out, _ = tiny
+  assert isinstance(model, nocsformer.NOCSformer)
+  b, r, s = 2, 3, 8
+  want = {
+      "mask_logits": (b, r, s, s), "nocs_logits": (b, r, s, s, 3, 5), "nocs": (b, r, s, s, 3),
+      "size_logits": (b, r, 3, 7), "log_size": (b, r, 3), "size": (b, r, 3),
+      "rotation_6d_allo": (b, r, 6), "rotation_allo": (b, r, 3, 3), "rotation": (b, r, 3, 3),
+      "centroid_offset": (b, r, 2), "centroid_2d": (b, r, 2), "depth": (b, r),
+      "translation": (b, r, 3), "pose_valid": (b, r),
+  }
+  assert {k: tuple(v.shape) for k, v in out.items()} == want
+  for k, v in out.items():
+    if k != "pose_valid":
+      assert v.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(v))), k
+  # Invalid boxes (incl. NaN coordinates) are never pose-valid.
+  assert not bool(out["pose_valid"][1, 1]) and not bool(out["pose_valid"][1, 2])
+  assert bool(jnp.all((out["nocs"] >= 0) & (out["nocs"] <= 1)))
+
+
+def test_pose_decoding_is_consistent(tiny, tiny_model_config):
+  _, _, inputs, out, _ = tiny
+  boxes, k = np.asarray(inputs["boxes"][0]), np.asarray(inputs["intrinsics"][0])
+  center, extent = (boxes[:, :2] + boxes[:, 2:]) / 2, boxes[:, 2:] - boxes[:, :2]
+  np.testing.assert_allclose(out["centroid_2d"][0], center + out["centroid_offset"][0] * extent,
+                             rtol=1e-5, atol=1e-4)
+  ray = np.concatenate([(out["centroid_2d"][0] - k[2:]) / k[:2], np.ones((3, 1))], -1)
+  np.testing.assert_allclose(out["rotation"][0],
+                             geometry.allocentric_to_egocentric(np.asarray(out["rotation_allo"][0]),
+                                                                ray), atol=1e-5)
+  np.testing.assert_allclose(out["rotation_allo"][0],
+                             geometry.rotation_6d_to_matrix(np.asarray(out["rotation_6d_allo"][0])),
+                             atol=1e-5)
+  # The translation lies on the centroid ray at the returned depth.
+  np.testing.assert_allclose(out["translation"][0], out["depth"][0][:, None] * ray, rtol=1e-5)
+  # And it is the closed-form solution for the head's NOCS / mask / size.
+  cfg = tiny_model_config()
+  weights = (jax.nn.sigmoid(out["mask_logits"][0]) > cfg.localization.mask_threshold)
+  loc = localization.solve_depth(
+      out["nocs"][0].reshape(3, -1, 3), weights.reshape(3, -1).astype(jnp.float32),
+      geometry.roi_grid_centers(inputs["boxes"][0], 8).reshape(3, -1, 2), out["size"][0],
+      out["rotation"][0], out["centroid_2d"][0], jnp.broadcast_to(inputs["intrinsics"][0], (3, 4)),
+      inputs["boxes"][0], min_points=cfg.localization.min_points)
+  np.testing.assert_allclose(out["depth"][0], loc["depth"], rtol=1e-4)
+
+
+def test_backbone_gets_zero_gradient_and_heads_do_not(tiny):
+  *_, grads = tiny
+  norms = {k: float(sum(np.abs(np.asarray(g)).sum() for g in jax.tree.leaves(v)))
+           for k, v in grads.items()}
+  assert set(norms) == {"backbone", "dpt", "nocs_head", "size_head", "pnp_head"}
+  assert norms["backbone"] == 0.0
+  assert all(norms[k] > 0 for k in ("dpt", "nocs_head", "size_head", "pnp_head")), norms
+  assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
+
+
+def test_paper_config_parameter_counts(get_config):
+  """eval_shape of the paper model (B/14 at 896, DPT 512, 10 NOCS blocks): counts per part."""
+  config = get_config()
+  model = nocsformer.build_model(config.model)
+  spec = nocsformer.model_inputs_spec(1, config.input.image_size, 1)
+  shapes = jax.eval_shape(lambda x: model.init(jax.random.key(0), **x, train=False), spec)
+  counts = nocsformer.param_counts(shapes["params"])
+  print("\nNOCSformer paper-config parameters:")
+  for part, n in counts.items():
+    print(f"  {part:10s} {n:>12,d}  ({n / 1e6:.2f} M)")
+  # Official dinov2_vitb14 has 86,580,480 parameters including the 768-entry
+  # `mask_token` (used only for iBOT pretraining, not by this model):
+  # 86,579,712 = patch 452,352 + cls 768 + pos 1,052,160 + 12 x 7,089,408 + norm 1,536.
+  assert counts["backbone"] == 86_579_712
+  assert abs(counts["backbone"] - 86.58e6) / 86.58e6 < 1e-3
+  out = jax.eval_shape(lambda v, x: model.apply(v, **x), shapes, spec)
+  assert out["nocs_logits"].shape == (1, 1, 56, 56, 3, 50)
+  assert out["size_logits"].shape == (1, 1, 3, 64)
+
+
+def test_bf16_compute_keeps_fp32_params_and_outputs(tiny_model_config):
+  cfg = tiny_model_config()
+  cfg.dtype = "bfloat16"
+  model = nocsformer.build_model(cfg)
+  spec = nocsformer.model_inputs_spec(2, 28, 3)
+  variables = jax.eval_shape(lambda x: model.init(jax.random.key(0), **x), spec)
+  assert {p.dtype for p in jax.tree.leaves(variables)} == {jnp.dtype(jnp.float32)}
+  out = jax.eval_shape(lambda v, x: model.apply(v, **x), variables, spec)
+  assert {k: v.dtype for k, v in out.items() if k != "pose_valid"} == {
+      k: jnp.dtype(jnp.float32) for k in out if k != "pose_valid"}
+  # The compute itself runs in bf16 (e.g. the DPT convolutions).
+  jaxpr = jax.make_jaxpr(lambda v, x: model.apply(v, **x))(variables, spec)
+  assert "bf16" in str(jaxpr)
