@@ -30,6 +30,9 @@ from etils import epath
 
 STATE = "state"
 INPUT = "input"
+# The run's full config (JSON), written into the workdir by the training loop;
+# the eval loop and the predictor rebuild the model from it.
+CONFIG_FILE = "config.json"
 
 
 class Checkpointer:
@@ -46,14 +49,17 @@ class Checkpointer:
   """
 
   def __init__(self, workdir: str | os.PathLike, *, save_every: int = 1, keep: int | None = 3,
-               async_save: bool = True, subdir: str = "checkpoints"):
+               async_save: bool = True, subdir: str = "checkpoints", read_only: bool = False):
+    """`read_only=True` (eval loop, predictor): never writes or cleans up, so a
+    training job saving into the same workdir is not disturbed."""
     self.directory = epath.Path(workdir) / subdir
     self.save_every = int(save_every)
     options = ocp.CheckpointManagerOptions(
         save_interval_steps=1,  # `save` decides; Orbax must not skip forced saves.
         max_to_keep=keep,
-        create=True,
-        cleanup_tmp_directories=True,
+        create=not read_only,
+        read_only=read_only,
+        cleanup_tmp_directories=not read_only,
         enable_async_checkpointing=async_save,
     )
     self.manager = ocp.CheckpointManager(self.directory, options=options,

@@ -73,7 +73,7 @@ def test_killed_save_leaves_only_finalized_steps(tmp_path):
   assert proc.returncode == -9, proc.stderr[-3000:]  # SIGKILL.
   ckpt_dir = tmp_path / "checkpoints"
   # The kill came while step 2 was being written (or, at worst, just after).
-  assert (ckpt_dir / "2.orbax-checkpoint-tmp").exists() or (ckpt_dir / "2").exists()
+  assert any(p.name.startswith("2") for p in ckpt_dir.iterdir()), list(ckpt_dir.iterdir())
   # A leftover of a save interrupted earlier, as Orbax names its temporary dirs.
   junk = tmp_path / "checkpoints" / "3.orbax-checkpoint-tmp"
   junk.mkdir(parents=True)

@@ -11,8 +11,10 @@ donated train step with explicit shardings. Not a test module itself.
 
 import json
 import os
+import pathlib
 import signal
 import sys
+import time
 
 import flax.linen as nn
 import jax
@@ -143,6 +145,12 @@ def main(argv):
     ckpt.wait_until_finished()
     big = {"w": jnp.ones((4,)), "big": jnp.ones((16, 1024, 1024), jnp.float32)}
     ckpt.save(2, big, {"pos": 2})
+    # Kill only once the write has visibly started (its temporary directory
+    # exists), so the test does not depend on how loaded the machine is.
+    deadline = time.time() + 30
+    while time.time() < deadline and not any(
+        p.name.startswith("2") for p in pathlib.Path(argv[2], "checkpoints").iterdir()):
+      time.sleep(0.001)
     os.kill(os.getpid(), signal.SIGKILL)
   else:
     raise SystemExit(f"unknown mode {mode!r}")

@@ -14,6 +14,7 @@ from nocsformer_jax.geometry.cameras import intrinsics_from_fov
 from nocsformer_jax.geometry.cameras import intrinsics_matrix
 from nocsformer_jax.geometry.cameras import intrinsics_vector
 from nocsformer_jax.geometry.cameras import pixel_centers
+from nocsformer_jax.geometry.cameras import paste_instances
 from nocsformer_jax.geometry.cameras import paste_roi_map
 from nocsformer_jax.geometry.cameras import pixel_index
 from nocsformer_jax.geometry.cameras import project

@@ -217,3 +217,38 @@ def paste_roi_map(roi_map: Any, box: Any, height: int, width: int,
   out[np.ix_(rows, cols)] = top * (1 - fr)[:, None, None] + bottom * fr[:, None, None]
   inside[np.ix_(rows, cols)] = True
   return (out[..., 0] if squeeze else out), inside
+
+
+def paste_instances(mask_probs: Any, nocs: Any, boxes: Any, object_ids: Any, height: int,
+                    width: int, downscale: float = 1.0, mask_threshold: float = 0.5):
+  """Per-box RoI predictions -> one image's NOCS and instance maps.
+
+  Each box's mask probability and NOCS are pasted with `paste_roi_map`; a
+  pixel belongs to the box with the highest probability above
+  `mask_threshold` (the rule of the eval loop, `predict` and the release
+  folders they write).
+
+  Args:
+    mask_probs: `(R, S, S)` mask probabilities on the RoI grids.
+    nocs: `(R, S, S, 3)` NOCS on the RoI grids.
+    boxes: `(R, 4)` boxes in full-image pixels.
+    object_ids: `(R,)` ids written into the instance map (1..65534).
+    height: output map height.
+    width: output map width.
+    downscale: image resolution / map resolution.
+    mask_threshold: minimum probability for a pixel to be foreground.
+
+  Returns:
+    `(nocs (h, w, 3) float64, instances (h, w) uint16)`, 0 = background.
+  """
+  best = np.full((height, width), float(mask_threshold))
+  nocs_map = np.zeros((height, width, 3))
+  instances = np.zeros((height, width), np.uint16)
+  for prob_roi, nocs_roi, box, object_id in zip(mask_probs, nocs, boxes, object_ids):
+    prob, inside = paste_roi_map(prob_roi, box, height, width, downscale)
+    values, _ = paste_roi_map(nocs_roi, box, height, width, downscale)
+    wins = inside & (prob > best)
+    best[wins] = prob[wins]
+    nocs_map[wins] = values[wins]
+    instances[wins] = int(object_id)
+  return nocs_map, instances

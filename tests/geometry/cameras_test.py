@@ -103,3 +103,17 @@ def test_paste_roi_map_at_downscale_and_degenerate_box():
   np.testing.assert_allclose(values[inside], 1.0)
   _, inside = geometry.paste_roi_map(np.ones((4, 4)), [5, 5, 5, 9], 8, 8)
   assert not inside.any()
+
+
+def test_paste_instances_highest_probability_wins():
+  # Two overlapping boxes with constant probabilities 0.9 and 0.7 and
+  # constant NOCS: the overlap goes to the first, pixels below 0.5 stay 0.
+  probs = np.stack([np.full((4, 4), 0.9), np.full((4, 4), 0.7), np.full((4, 4), 0.4)])
+  nocs = np.stack([np.full((4, 4, 3), 0.1), np.full((4, 4, 3), 0.2), np.full((4, 4, 3), 0.3)])
+  boxes = np.array([[0, 0, 6, 6], [4, 4, 10, 10], [0, 8, 2, 10]], np.float64)
+  values, ids = geometry.paste_instances(probs, nocs, boxes, [5, 7, 9], 10, 10)
+  assert ids[5, 5] == 5 and ids[7, 7] == 7 and ids[0, 0] == 5
+  assert ids[9, 0] == 0 and ids[9, 9] == 7  # Box 3 is below the threshold.
+  np.testing.assert_allclose(values[5, 5], 0.1)
+  np.testing.assert_allclose(values[7, 7], 0.2)
+  assert (ids == 0).sum() == 100 - 36 - 36 + 4
