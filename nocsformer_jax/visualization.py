@@ -76,6 +76,24 @@ def draw_box(image: np.ndarray, rotation: Any, translation: Any, size: Any,
   return out
 
 
+def draw_box2d(image: np.ndarray, box: Any, color=(160, 160, 160),
+               thickness: int = 1) -> np.ndarray:
+  """Draws a 2D box `(x1, y1, x2, y2)` (continuous pixels); returns a copy.
+
+  The outline runs through the outermost pixels inside the box: columns
+  `floor(x1)` and `ceil(x2) - 1`, rows `floor(y1)` and `ceil(y2) - 1` (the
+  pixels containing the box's edges under the pixel-centre convention).
+  """
+  out = np.ascontiguousarray(image.copy())
+  x1, y1, x2, y2 = (float(v) for v in box)
+  if not all(np.isfinite([x1, y1, x2, y2])) or x2 <= x1 or y2 <= y1:
+    return out
+  c1, r1 = int(np.floor(x1)), int(np.floor(y1))
+  c2, r2 = max(int(np.ceil(x2)) - 1, c1), max(int(np.ceil(y2)) - 1, r1)
+  cv2.rectangle(out, (c1, r1), (c2, r2), color, thickness, cv2.LINE_8)
+  return out
+
+
 def draw_axes(image: np.ndarray, rotation: Any, translation: Any, length: float,
               intrinsics: Any, thickness: int = 2) -> np.ndarray:
   """Draws the object X (red), Y (green), Z (blue) axes from the box centre."""

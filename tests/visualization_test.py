@@ -67,3 +67,23 @@ def test_write_ply_reads_back(tmp_path):
 def test_tile():
   grid = visualization.tile([np.zeros((4, 5, 3), np.uint8)] * 5, columns=2)
   assert grid.shape == (12, 10, 3)
+
+
+def test_draw_box2d_outlines_the_pixels_containing_the_edges():
+  blank = np.zeros((60, 80, 3), np.uint8)
+  drawn = visualization.draw_box2d(blank, [10.3, 20.0, 50.0, 40.7], color=(1, 2, 3))
+  # Edges at x = 10.3 (pixel col 10), x = 50.0 (last col inside: 49), y = 20.0 (row 20),
+  # y = 40.7 (row 40).
+  painted = np.argwhere(drawn.any(-1))
+  assert set(painted[:, 1]) == set(range(10, 50))
+  assert set(painted[:, 0]) == set(range(20, 41))
+  for row, col in ((20, 30), (40, 30), (30, 10), (30, 49), (20, 10), (40, 49)):
+    np.testing.assert_array_equal(drawn[row, col], [1, 2, 3])
+  assert not drawn[21:40, 11:49].any()  # Inside stays untouched.
+  # The whole-image box (0, 0, W, H) outlines the border pixels.
+  full = visualization.draw_box2d(blank, [0, 0, 80, 60], color=(9, 9, 9))
+  assert full[0].all() and full[59].all() and full[:, 0].all() and full[:, 79].all()
+  assert not full[1:59, 1:79].any()
+  # Degenerate and non-finite boxes draw nothing.
+  assert not visualization.draw_box2d(blank, [5, 5, 5, 9]).any()
+  assert not visualization.draw_box2d(blank, [np.nan, 5, 9, 9]).any()

@@ -1,0 +1,457 @@
+"""nocsformer_jax.predict: the Python API, the pose solvers and the CLI end to end.
+
+The checkpoint is a tiny random-weight NOCSformer created and saved exactly as a
+training run does (`train.create_train_state` + `checkpointing.Checkpointer`,
+`config.json` from `config.to_json_best_effort`). The CLI runs on real
+photographs shipped with scikit-image.
+"""
+
+import importlib.util
+import json
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import plyfile
+import pytest
+import skimage.data
+
+from nocsformer_jax import geometry
+from nocsformer_jax import predict
+from nocsformer_jax import visualization
+from nocsformer_jax.data import release
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+STEP = 7
+
+
+def tiny_config():
+  """configs/omninocs.py:synthetic shrunk to a 56 px input and 16-wide layers."""
+  spec = importlib.util.spec_from_file_location("omninocs_config", ROOT / "configs" / "omninocs.py")
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  c = module.get_config("synthetic")
+  c.input.image_size = 56
+  c.input.max_instances = 4
+  m = c.model
+  m.backbone.embed_dim, m.backbone.depth, m.backbone.num_heads, m.backbone.mlp_dim = 16, 4, 2, 32
+  m.backbone.tap_blocks = (1, 2, 3, 4)
+  m.dpt.width, m.dpt.reassemble_widths = 16, (8, 8, 16, 16)
+  m.roi_size = 7  # S = 14.
+  for head in (m.nocs_head, m.size_head, m.cube_head):
+    head.width, head.num_heads, head.num_blocks = 16, 2, 1
+  m.nocs_head.num_bins = 5
+  m.size_head.num_bins = 7
+  m.pnp_head.width, m.pnp_head.mlp_dims = 8, (16,)
+  m.localization.min_points = 1
+  return c
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+  """A workdir as a training run leaves it: config.json + checkpoints/<STEP>."""
+  from nocsformer_jax import checkpointing  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import optim  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import sharding  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import nocsformer  # pylint: disable=g-import-not-at-top
+  config = tiny_config()
+  path = tmp_path_factory.mktemp("workdir")
+  model = nocsformer.build_model(config.model)
+  tx, _ = optim.make_optimizer(config)
+  state, _ = train.create_train_state(config, model, tx, sharding.make_mesh(config.mesh))
+  (path / checkpointing.CONFIG_FILE).write_text(config.to_json_best_effort(indent=2))
+  ckpt = checkpointing.Checkpointer(path, save_every=1)
+  assert ckpt.save(STEP, state, {"examples_seen": 0}, force=True)
+  ckpt.close()
+  return path, state
+
+
+@pytest.fixture(scope="module")
+def predictor(workdir):
+  return predict.NOCSformerPredictor.from_checkpoint(workdir[0] / "checkpoints" / str(STEP))
+
+
+def _photos(tmp_path):
+  """Two real photographs of different sizes (451x300 cat, 512x512 astronaut) as PNGs."""
+  folder = tmp_path / "images"
+  folder.mkdir()
+  cat, astronaut = skimage.data.chelsea(), skimage.data.astronaut()
+  visualization.write_png(folder / "000001.png", cat)
+  visualization.write_png(folder / "astronaut.png", astronaut)
+  return folder, cat, astronaut
+
+
+# -- API -----------------------------------------------------------------------------
+
+
+def test_restored_params_equal_the_saved_ones(workdir, predictor):
+  _, state = workdir
+  import jax  # pylint: disable=g-import-not-at-top
+  saved, restored = jax.tree.leaves(state.params), jax.tree.leaves(predictor.params)
+  assert len(saved) == len(restored)
+  for a, b in zip(saved, restored):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  assert predictor.step == STEP
+  # The workdir itself resolves to its latest step.
+  assert predict.resolve_checkpoint(workdir[0]) == (workdir[0], None)
+
+
+def test_predict_outputs_are_consistent_and_compiled_once_per_bucket(predictor):
+  image = skimage.data.chelsea()
+  height, width = image.shape[:2]
+  boxes = np.array([[100.0, 20.0, 300.0, 280.0], [250.5, 50.0, 440.0, 290.0]])
+  k = np.array([400.0, 410.0, 220.0, 150.0])
+  results = predictor.predict(image, boxes, k, box_scores=[0.5, 1.0])
+  assert len(results) == 2
+  s = 14
+  for r, box, box_score in zip(results, boxes, (0.5, 1.0)):
+    assert r.nocs.shape == (s, s, 3) and r.mask_prob.shape == (s, s)
+    assert np.all((r.nocs >= 0) & (r.nocs <= 1))
+    np.testing.assert_array_equal(r.mask, r.mask_prob > 0.5)
+    assert r.image_nocs.shape == (height, width, 3) and r.image_mask.shape == (height, width)
+    # The pasted mask lives inside the box (pixel centres inside it).
+    rows, cols = np.nonzero(r.image_mask)
+    assert np.all(cols + 0.5 >= box[0]) and np.all(cols + 0.5 < box[2])
+    assert np.all(rows + 0.5 >= box[1]) and np.all(rows + 0.5 < box[3])
+    np.testing.assert_allclose(r.corners, geometry.box_corners(r.rotation, r.translation, r.size))
+    assert geometry.rotation_error(r.rotation) is None and np.all(r.size > 0)
+    want_points = geometry.camera_from_nocs(r.nocs[r.mask], r.rotation, r.translation, r.size)
+    np.testing.assert_allclose(r.points, want_points)
+    np.testing.assert_array_equal(r.colors, visualization.nocs_to_rgb(r.nocs[r.mask]))
+    assert r.mask_score == pytest.approx(r.mask_prob.mean())
+    assert r.score == pytest.approx(box_score * r.mask_prob.mean())
+    np.testing.assert_array_equal(r.box2d, box)
+    np.testing.assert_array_equal(r.intrinsics, k)
+    assert r.pose_source == "learned"
+  counts = dict(predictor.trace_counts)
+  assert counts["model"] >= 1
+  # Same box bucket (3 <= max_instances = 4), another image size, default intrinsics:
+  # the model is not traced again (only the new image size's resize is).
+  other = skimage.data.astronaut()[:300, :200]
+  again = predictor.predict(other, boxes[:1].tolist() * 3)
+  assert predictor.trace_counts["model"] == counts["model"]
+  assert predictor.trace_counts["resize"] == counts["resize"] + 1
+  np.testing.assert_allclose(again[0].intrinsics, geometry.intrinsics_from_fov(200, 300, 60.0))
+  # The same image again: nothing is traced; the outputs are deterministic.
+  repeat = predictor.predict(image, boxes, k, box_scores=[0.5, 1.0])
+  assert predictor.trace_counts["model"] == counts["model"]
+  assert predictor.trace_counts["resize"] == counts["resize"] + 1
+  np.testing.assert_allclose(repeat[0].nocs, results[0].nocs, atol=1e-6)
+  # A box's prediction does not depend on the padding or on the other boxes.
+  alone = predictor.predict(image, boxes[1:], k)
+  np.testing.assert_allclose(alone[0].nocs, results[1].nocs, atol=1e-5)
+  np.testing.assert_allclose(alone[0].size, results[1].size, rtol=1e-5)
+
+
+def test_model_input_matches_the_eval_input_pipeline(predictor):
+  import tensorflow as tf  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import input_pipeline  # pylint: disable=g-import-not-at-top
+  params = input_pipeline.Params.from_config(predictor.config)
+  for height, width in ((300, 451), (512, 512), (37, 100), (101, 33)):
+    aug = input_pipeline.augmentation_params(tf.constant(0, tf.int64), tf.constant(height),
+                                             tf.constant(width), params, train=False)
+    nh, nw, sx, sy = predict.model_input_scale(height, width, 56)
+    assert (nh, nw) == tuple(aug["size"].numpy())
+    np.testing.assert_allclose((sx, sy), aug["scale"].numpy())
+  image = skimage.data.chelsea()
+  nh, nw, _, _ = predict.model_input_scale(*image.shape[:2], 56)
+  want = tf.image.resize(tf.cast(image, tf.float32) / 255.0, (nh, nw), method="bilinear",
+                         antialias=True)
+  want = tf.image.pad_to_bounding_box(tf.clip_by_value(want, 0.0, 1.0), 0, 0, 56, 56).numpy()
+  resize = predictor._resize_fn(*image.shape[:2])  # pylint: disable=protected-access
+  got = np.asarray(resize(image))[0]
+  np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_predict_rejects_bad_inputs(predictor):
+  image = np.zeros((40, 60, 3), np.uint8)
+  with pytest.raises(predict.PredictError, match="outside"):
+    predictor.predict(image, [[70.0, 5.0, 90.0, 20.0]])
+  with pytest.raises(predict.PredictError, match="degenerate"):
+    predictor.predict(image, [[10.0, 5.0, 10.0, 20.0]])
+  with pytest.raises(predict.PredictError, match="NaN"):
+    predictor.predict(image, [[np.nan, 5.0, 10.0, 20.0]])
+  with pytest.raises(predict.PredictError, match=r"\(N, 4\)"):
+    predictor.predict(image, [[1.0, 2.0, 3.0]])
+  with pytest.raises(predict.PredictError, match="uint8"):
+    predictor.predict(image.astype(np.float32), [[1.0, 2.0, 30.0, 20.0]])
+  with pytest.raises(predict.PredictError, match="fx, fy > 0"):
+    predictor.predict(image, [[1.0, 2.0, 30.0, 20.0]], intrinsics=[0.0, 1.0, 2.0, 3.0])
+  with pytest.raises(predict.PredictError, match="depth"):
+    predictor.predict(image, [[1.0, 2.0, 30.0, 20.0]], pose_solver="umeyama")
+  assert predictor.predict(image, np.zeros((0, 4))) == []
+  # Boxes reaching past the border are clipped.
+  clipped, was = predict.check_boxes([[-5.0, 2.0, 30.0, 50.0], [1, 2, 3, 4]], 40, 60)
+  np.testing.assert_array_equal(clipped, [[0.0, 2.0, 30.0, 40.0], [1, 2, 3, 4]])
+  np.testing.assert_array_equal(was, [True, False])
+
+
+def _exact_object(rng):
+  """A known pose and an RoI whose NOCS are exact: cells back-projected onto a curved surface."""
+  rotation = geometry.axis_angle_to_matrix([0.3, -1.0, 0.2], 0.7)
+  translation, size = np.array([0.2, -0.1, 3.0]), np.array([0.9, 0.6, 0.5])
+  k = np.array([500.0, 480.0, 160.0, 120.0])
+  # 10 px cells whose centres are pixel centres, so the depth map sampled at the
+  # pixel containing a cell centre is exact there.
+  box = np.array([100.5, 60.5, 240.5, 200.5])
+  s = 14
+  pixels = geometry.roi_grid_centers(box, s)
+  depth_of = lambda uv: 3.0 + 0.2 * np.sin(uv[..., 0] / 20.0) + 0.1 * np.cos(uv[..., 1] / 15.0)
+  points = geometry.unproject(pixels.reshape(-1, 2), depth_of(pixels.reshape(-1, 2)), k)
+  nocs = geometry.nocs_from_camera(points, rotation, translation, size).reshape(s, s, 3)
+  mask = rng.uniform(size=(s, s)) < 0.8
+  depth = depth_of(geometry.pixel_centers(240, 320))
+  return rotation, translation, size, k, box, nocs, mask, depth
+
+
+def test_solve_pose_pnp_and_umeyama_recover_an_exact_pose():
+  rotation, translation, size, k, box, nocs, mask, depth = _exact_object(
+      np.random.default_rng(0))
+  learned = {"rotation": np.eye(3), "translation": np.array([0.0, 0.0, 1.0]),
+             "size": size, "pose_valid": True}
+  pose = predict.solve_pose("learned", nocs, mask, box, learned, k)
+  np.testing.assert_array_equal(pose["rotation"], np.eye(3))
+  pnp = predict.solve_pose("pnp", nocs, mask, box, learned, k)
+  assert pnp["pose_valid"] and pnp["pose_source"] == "pnp"
+  np.testing.assert_allclose(pnp["rotation"], rotation, atol=1e-6)
+  np.testing.assert_allclose(pnp["translation"], translation, atol=1e-6)
+  # Umeyama also corrects a wrong size (the similarity's scale).
+  wrong = {**learned, "size": 1.5 * size}
+  ume = predict.solve_pose("umeyama", nocs, mask, box, wrong, k, depth=depth)
+  assert ume["pose_valid"] and ume["pose_source"] == "umeyama"
+  np.testing.assert_allclose(ume["rotation"], rotation, atol=1e-6)
+  np.testing.assert_allclose(ume["translation"], translation, atol=1e-6)
+  np.testing.assert_allclose(ume["size"], size, atol=1e-6)
+  # Too few cells: the solver fails and the learned pose is kept, flagged invalid.
+  few = np.zeros_like(mask)
+  few[0, :3] = True
+  failed = predict.solve_pose("pnp", nocs, few, box, learned, k)
+  assert not failed["pose_valid"] and failed["pose_source"] == "learned (pnp failed)"
+  np.testing.assert_array_equal(failed["rotation"], np.eye(3))
+  failed = predict.solve_pose("umeyama", nocs, mask, box, learned, k, depth=np.zeros_like(depth))
+  assert not failed["pose_valid"] and failed["pose_source"] == "learned (umeyama failed)"
+
+
+def test_compose_maps_gives_each_pixel_to_the_most_probable_box():
+  s = 4
+  def box_prediction(box, prob, value):
+    return predict.BoxPrediction(
+        box2d=np.asarray(box, np.float64), nocs=np.full((s, s, 3), value),
+        mask_prob=np.full((s, s), prob), mask=np.full((s, s), prob > 0.5), image_nocs=None,
+        image_mask=None, size=np.ones(3), rotation=np.eye(3), translation=np.array([0, 0, 3.0]),
+        corners=np.zeros((8, 3)), points=np.zeros((0, 3)), colors=np.zeros((0, 3), np.uint8),
+        pose_valid=True, pose_source="learned", score=prob, mask_score=prob, box_score=1.0,
+        centroid_2d=np.zeros(2), intrinsics=np.ones(4))
+  preds = [box_prediction([0, 0, 6, 6], 0.7, 0.25), box_prediction([4, 4, 10, 8], 0.9, 0.75),
+           box_prediction([0, 6, 3, 10], 0.4, 0.5)]  # Below the threshold: no pixels.
+  nocs, instances = predict.compose_maps(preds, 10, 12)
+  assert instances.dtype == np.uint16 and instances.shape == (10, 12)
+  assert set(np.unique(instances)) == {0, 1, 2}
+  assert np.all(instances[:4, :6] == 1) and np.all(instances[4:8, 4:10] == 2)  # 2 wins overlap.
+  assert np.all(instances[6:, :3] == 0)
+  np.testing.assert_allclose(nocs[instances == 1], 0.25)
+  np.testing.assert_allclose(nocs[instances == 2], 0.75)
+
+
+# -- Box files --------------------------------------------------------------------------
+
+
+def _write(path, data):
+  path.write_text(json.dumps(data))
+  return path
+
+
+def test_box_file_formats(tmp_path):
+  box2d = _write(tmp_path / "a.json", [{"box2d": [1, 2, 30, 40], "category": "Mug", "score": 0.9},
+                                       [5, 6, 7, 8]])
+  queries, _ = predict.load_boxes(box2d)
+  np.testing.assert_array_equal(queries[0].box2d, [1, 2, 30, 40])
+  assert (queries[0].category, queries[0].score) == ("Mug", 0.9)
+  np.testing.assert_array_equal(queries[1].box2d, [5, 6, 7, 8])
+  assert queries[1].category is None and queries[1].score is None
+  coco = _write(tmp_path / "b.json", [{"bbox": [10, 20, 5, 6], "image_id": 42, "category_id": 3,
+                                       "score": 0.5}])
+  queries, _ = predict.load_boxes(coco)
+  np.testing.assert_array_equal(queries[0].box2d, [10, 20, 15, 26])  # xywh -> xyxy.
+  assert queries[0].image_key == 42 and queries[0].category is None
+  dataset = _write(tmp_path / "c.json", {
+      "images": [{"id": 7, "file_name": "dir/cat.jpg"}],
+      "categories": [{"id": 3, "name": "laptop"}],
+      "annotations": [{"bbox": [0, 0, 4, 4], "image_id": 7, "category_id": 3}]})
+  queries, names = predict.load_boxes(dataset)
+  assert queries[0].category == "laptop" and names == {7: "dir/cat.jpg"}
+  # Matching to a folder of images: file_name via the COCO images table, numeric stems.
+  images = [tmp_path / "cat.jpg", tmp_path / "000042.png"]
+  per_image = predict.assign_boxes(queries, images, tmp_path, names, single=False)
+  assert len(per_image[images[0]]) == 1 and not per_image[images[1]]
+  per_image = predict.assign_boxes(predict.load_boxes(coco)[0], images, tmp_path, {}, False)
+  assert len(per_image[images[1]]) == 1
+  mapping = _write(tmp_path / "d.json", {"cat": [[1, 1, 3, 3]], "000042.png": [[2, 2, 4, 4]]})
+  queries, names = predict.load_boxes(mapping)
+  per_image = predict.assign_boxes(queries, images, tmp_path, names, single=False)
+  assert [len(v) for v in per_image.values()] == [1, 1]
+  with pytest.raises(predict.PredictError, match="match no|no image key"):
+    predict.assign_boxes(predict.load_boxes(coco)[0], images[:1], tmp_path, {}, single=False)
+  # A single image takes every box of a file with one (or no) image id.
+  per_image = predict.assign_boxes(predict.load_boxes(coco)[0], images[:1], tmp_path, {}, True)
+  assert len(per_image[images[0]]) == 1
+
+
+@pytest.mark.parametrize("content, message", [
+    ([], "no boxes"),
+    ({"annotations": []}, "no boxes"),
+    ([[1, 2, 3]], "expected 4 numbers"),
+    ([{"box": [1, 2, 3, 4]}], "neither"),
+    ([{"box2d": [1, 2, 3, "x"]}], "expected 4 numbers"),
+    ([{"box2d": [1, 2, 3, 4], "score": "high"}], "score"),
+    ("boxes", "expected a JSON list"),
+])
+def test_malformed_box_files_are_refused(tmp_path, content, message):
+  with pytest.raises(predict.PredictError, match=message):
+    predict.load_boxes(_write(tmp_path / "boxes.json", content))
+  bad = tmp_path / "bad.json"
+  bad.write_text("[[1, 2, 3, 4]")
+  with pytest.raises(predict.PredictError, match="not valid JSON"):
+    predict.load_boxes(bad)
+
+
+# -- CLI -------------------------------------------------------------------------------------
+
+
+def _run(*args, timeout=240):
+  return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True,
+                        cwd=ROOT, timeout=timeout, check=False)
+
+
+def test_cli_end_to_end_on_real_photographs(workdir, tmp_path):
+  folder, cat, astronaut = _photos(tmp_path)
+  # COCO detections; image_id 1 matches the numeric stem 000001, "astronaut" the stem.
+  boxes = _write(tmp_path / "boxes.json", [
+      {"bbox": [120, 30, 200, 240], "image_id": 1, "category": "chair", "score": 0.8},
+      {"bbox": [-10, 100, 130, 190], "image_id": 1},  # Reaches past the border: clipped.
+      {"bbox": [150, 20, 200, 230], "image_id": "astronaut", "category": "zebra"},
+  ])
+  depth = tmp_path / "depth"
+  depth.mkdir()
+  for name, image in (("000001", cat), ("astronaut", astronaut)):
+    rows = np.arange(image.shape[0], dtype=np.float64)[:, None]
+    np.save(depth / f"{name}.npy", np.broadcast_to(2.5 + 0.002 * rows, image.shape[:2]))
+  out = tmp_path / "out"
+  result = _run("nocsformer_jax.predict", f"--checkpoint={workdir[0]}", f"--image={folder}",
+                f"--boxes={boxes}", f"--out={out}", "--pose_solver=umeyama", f"--depth={depth}")
+  assert result.returncode == 0, result.stderr[-3000:]
+  # The assumed camera is printed; clipping and the unknown category are warned about.
+  assert "assuming a horizontal field of view of 60 degrees" in result.stdout
+  assert "clipped" in result.stderr and "'zebra' is not in the vocabulary" in result.stderr
+
+  summary = json.loads((out / "summary.json").read_text())
+  assert summary["step"] == STEP and summary["pose_solver"] == "umeyama"
+  # Two images of different sizes, both in the bucket of 4 boxes: one model compilation.
+  assert summary["trace_counts"] == {"model": 1, "resize": 2}
+  by_name = {im["omninocs_name"]: im for im in summary["images"]}
+  assert sorted(by_name) == ["000001", "astronaut"]
+  assert [o["category"] for o in by_name["000001"]["objects"]] == ["chair", "box"]
+  assert [o["category"] for o in by_name["astronaut"]["objects"]] == ["box"]
+  assert by_name["astronaut"]["objects"][0]["input_category"] == "zebra"
+  np.testing.assert_allclose(by_name["000001"]["objects"][1]["box2d"], [0, 100, 120, 290])
+  np.testing.assert_allclose(by_name["000001"]["intrinsics"],
+                             geometry.intrinsics_from_fov(451, 300, 60.0))
+
+  # Release-format predictions pass the validator and read back.
+  check = _run("nocsformer_jax.tools.validate_release", str(out / "release"))
+  assert check.returncode == 0, check.stdout + check.stderr
+  frames = {f.omninocs_name: f for f in release.read_frames(out / "release")}
+  assert set(frames) == {"000001", "astronaut"}
+  cat_frame = frames["000001"]
+  assert cat_frame.subset == "synthetic" and cat_frame.split == "test"
+  assert cat_frame.image_size == (300, 451) and cat_frame.nocs_image_downscale == 1.0
+  assert [o.object_id for o in cat_frame.objects] == [1, 2]
+  assert cat_frame.objects[0].score == pytest.approx(by_name["000001"]["objects"][0]["score"])
+  instances = release.read_instances(out / "release", cat_frame)
+  nocs, valid = release.read_nocs(out / "release", cat_frame)
+  assert instances.shape == (300, 451) and nocs.shape == (300, 451, 3)
+  np.testing.assert_array_equal(valid, instances > 0)
+  assert set(np.unique(instances)) <= {0, 1, 2} and (instances > 0).any()
+
+  checked = 0
+  for name, image in (("000001", cat), ("astronaut", astronaut)):
+    entry = by_name[name]
+    # PLY clouds load with plyfile; the per-image cloud is the union of the objects'.
+    total = 0
+    for obj in entry["objects"]:
+      vertex = plyfile.PlyData.read(str(out / obj["point_cloud"]))["vertex"]
+      assert len(vertex) == obj["num_points"] > 0
+      total += len(vertex)
+      points = np.stack([vertex["x"], vertex["y"], vertex["z"]], -1)
+      assert np.all(np.isfinite(points)) and np.all(points[:, 2] > 0)  # Metric, in front.
+    assert len(plyfile.PlyData.read(str(out / entry["point_cloud"]))["vertex"]) == total
+    # Drawn box corners land where geometry.project says.
+    overlay = release.cv2.cvtColor(release.cv2.imread(str(out / entry["overlay"])),
+                                   release.cv2.COLOR_BGR2RGB)
+    assert overlay.shape == image.shape
+    k = np.asarray(entry["intrinsics"])
+    for obj in entry["objects"]:
+      corners = np.asarray(obj["corners"])
+      np.testing.assert_allclose(corners, geometry.box_corners(
+          np.asarray(obj["rotation"]), np.asarray(obj["translation"]), np.asarray(obj["size"])))
+      assert obj["pose_valid"] and obj["pose_source"] == "umeyama"
+      if np.any(corners[:, 2] <= 0):
+        continue  # Random weights can put a box around the camera: not drawn.
+      for row, col in geometry.pixel_index(geometry.project(corners, k)):
+        if 0 <= row < image.shape[0] and 0 <= col < image.shape[1]:
+          color = tuple(int(c) for c in overlay[row, col])
+          assert color in {(255, 255, 0), (255, 0, 255), *visualization.AXIS_COLORS}, (row, col)
+          checked += 1
+  assert checked >= 8  # At least one whole box was checked.
+
+
+def _cli(tmp_path, capsys, **flags):
+  args = [f"--{k}={v}" for k, v in flags.items()]
+  status = predict.main(args)
+  return status, capsys.readouterr().err
+
+
+def test_cli_bad_inputs_exit_nonzero_naming_the_problem(workdir, tmp_path, capsys):
+  folder, _, _ = _photos(tmp_path)
+  image = folder / "000001.png"  # 451 x 300.
+  good = _write(tmp_path / "good.json", [[10, 10, 100, 100]])
+  ckpt = workdir[0]
+  base = {"checkpoint": ckpt, "image": image, "boxes": good, "out": tmp_path / "out"}
+  cases = [
+      (dict(image=tmp_path / "missing.png"), "missing.png' does not exist"),
+      (dict(boxes=_write(tmp_path / "outside.json", [[500, 10, 600, 100]])),
+       "outside the 451x300 image"),
+      (dict(boxes=_write(tmp_path / "degenerate.json", [[50, 10, 20, 100]])), "degenerate"),
+      (dict(boxes=_write(tmp_path / "empty.json", [])), "has no boxes"),
+      (dict(boxes=_write(tmp_path / "malformed.json", [{"bbox": [1, 2]}])),
+       "malformed.json entry 0 bbox: expected 4 numbers"),
+      (dict(boxes=tmp_path / "nothere.json"), "nothere.json' does not exist"),
+      (dict(checkpoint=tmp_path / "no_such_workdir"), "no_such_workdir' does not exist"),
+      (dict(checkpoint=ckpt / "checkpoints" / "123"), "123' does not exist"),
+      (dict(checkpoint=tmp_path), "no config.json"),
+      (dict(intrinsics="400,400,abc"), "bad --intrinsics '400,400,abc'"),
+      (dict(intrinsics="400,400,200"), "expected fx,fy,cx,cy"),
+      (dict(intrinsics="-1,400,200,150"), "fx, fy > 0"),
+      (dict(pose_solver="umeyama"), "needs --depth"),
+      (dict(depth=tmp_path / "d.npy", pose_solver="umeyama"), "d.npy' does not exist"),
+      (dict(subset="mydata"), "unknown subset 'mydata'"),
+      (dict(default_category="thing"), "--default_category 'thing'"),
+  ]
+  for override, message in cases:
+    status, err = _cli(tmp_path, capsys, **{**base, **override})
+    assert status == 2, (override, err)
+    assert message in err, (override, err)
+  assert not (tmp_path / "out").exists()  # Nothing is written for bad input.
+  # The real process exits non-zero with the message too.
+  result = _run("nocsformer_jax.predict", f"--checkpoint={ckpt}",
+                f"--image={tmp_path / 'missing.png'}", f"--boxes={good}",
+                f"--out={tmp_path / 'out'}", timeout=120)
+  assert result.returncode == 2 and "missing.png' does not exist" in result.stderr
+
+
+def test_config_file_name_matches_the_training_loop():
+  # predict keeps its own copy of the name so `--help` loads no JAX.
+  from nocsformer_jax import checkpointing  # pylint: disable=g-import-not-at-top
+  assert predict.CONFIG_FILE == checkpointing.CONFIG_FILE
