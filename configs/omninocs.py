@@ -7,6 +7,8 @@ devices, 200k steps, Adam 1e-4). Variants, selected as
   synthetic   CPU-sized end-to-end run on the embedded synthetic scenes
               (ViT-S-sized random backbone, small heads, a few hundred steps).
   cubeformer  the paper's Cubeformer baseline (direct box regression).
+  tiny        `synthetic` shrunk to a 56 px input and 16-wide layers: the
+              same code paths in about a second per step (tests).
 
 Override any field on the command line: `--config.total_steps=6`.
 """
@@ -33,6 +35,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.data.train_split = "train"
   config.data.eval_split = "val"
   config.data.nocs_normalization = "diagonal"  # SPEC §2: "diagonal" | "per_axis".
+  # Absent dataset: build it with `tfds build` (only `synthetic` needs no manual data).
+  config.data.build_if_missing = True
+  config.data.builder_dir = ml_collections.config_dict.placeholder(str)  # None: datasets/omninocs.
+  config.data.manual_dir = ml_collections.config_dict.placeholder(str)  # tfds --manual_dir.
 
   # -- Input pipeline ------------------------------------------------------
   config.input = ml_collections.ConfigDict()
@@ -43,6 +49,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.input.box_jitter = 0.0  # Fraction of box size; 0 disables.
   config.input.shuffle_buffer = 2_000
   config.input.prefetch = 2
+  config.input.min_box_size = 1.0  # Pixels; narrower/shorter boxes after augmentation are dropped.
+  config.input.nocs_resample = "bilinear"  # GT NOCS on the RoI grid: "bilinear" | "nearest".
+  config.input.targets_impl = "tf"  # Per-object targets in "tf" ops (faster) | "numpy".
 
   # -- Model ---------------------------------------------------------------
   config.model = ml_collections.ConfigDict()
@@ -51,10 +60,20 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.backbone.variant = "vitb14"  # vits14 | vitb14 | vitl14 | vitg14.
   config.model.backbone.tap_blocks = (3, 6, 9, 12)
   config.model.backbone.init_from = ml_collections.config_dict.placeholder(str)
+  # The paper freezes pretrained DINOv2 (stop_gradient, no optimizer state).
+  # Without pretrained weights (the offline synthetic run) a frozen random
+  # backbone would be meaningless, so `synthetic` trains a small one.
+  config.model.backbone.frozen = True
+  # Architecture overrides of the variant (None = the variant's; for tiny test models).
+  config.model.backbone.embed_dim = ml_collections.config_dict.placeholder(int)
+  config.model.backbone.depth = ml_collections.config_dict.placeholder(int)
+  config.model.backbone.num_heads = ml_collections.config_dict.placeholder(int)
+  config.model.backbone.mlp_dim = ml_collections.config_dict.placeholder(int)
   config.model.dpt = ml_collections.ConfigDict()
   config.model.dpt.width = 512
   config.model.dpt.readout = "project"  # ignore | add | project.
-  config.model.dpt.tap_norm = False
+  config.model.dpt.tap_norm = False  # Backbone final LayerNorm on the taps (DinoV2.tap_norm).
+  config.model.dpt.reassemble_widths = (96, 192, 384, 768)  # DPT ViT-B reassemble channels.
   config.model.roi_size = 28
   config.model.roi_sampling_ratio = 2
   config.model.nocs_head = ml_collections.ConfigDict()
@@ -63,6 +82,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.nocs_head.width = 512
   config.model.nocs_head.num_heads = 8
   config.model.nocs_head.num_bins = 50  # 0 = continuous regression (ablation).
+  config.model.nocs_head.hourglass_depth = 2  # Stride-2 levels of the "hourglass" kind.
   config.model.size_head = ml_collections.ConfigDict()
   config.model.size_head.num_blocks = 2
   config.model.size_head.width = 512
@@ -72,6 +92,18 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.pnp_head = ml_collections.ConfigDict()
   config.model.pnp_head.width = 128
   config.model.pnp_head.num_convs = 3
+  config.model.pnp_head.mlp_dims = (1024, 256)  # FC widths after the convs (GDR-Net Patch-PnP).
+  config.model.pnp_head.stop_gradient = False  # True: PnP losses do not reach the NOCS head.
+  config.model.cube_head = ml_collections.ConfigDict()  # Cubeformer only (paper: unspecified).
+  config.model.cube_head.num_blocks = 4
+  config.model.cube_head.width = 512
+  config.model.cube_head.num_heads = 8
+  config.model.localization = ml_collections.ConfigDict()  # Closed-form depth (paper §4.2).
+  config.model.localization.mask_threshold = 0.5  # Cells with sigmoid(mask) above it are used.
+  config.model.localization.min_points = 4  # Fewer cells -> pose_valid False (+ fallback depth).
+  config.model.mlp_ratio = 4.0  # MLP hidden / width in every head transformer block.
+  # NOCS normalisation used to scale NOCS by size; follows config.data (a reference).
+  config.model.nocs_normalization = config.data.get_ref("nocs_normalization")
   config.model.dropout = 0.2
   config.model.dtype = "float32"  # Compute dtype; "bfloat16" on accelerators.
 
@@ -82,6 +114,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.loss.w_ss = 0.01
   config.loss.w_size = 1.0
   config.loss.w_pnp = 1.0
+  config.loss.w_depth = 1.0  # Cubeformer only: L1 on log depth.
 
   # -- Optimizer (paper appendix C.4) ----------------------------------------
   config.optim = ml_collections.ConfigDict()
@@ -90,6 +123,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.optim.conv_weight_decay = 1e-6
   config.optim.dense_weight_decay = 1e-4
   config.optim.grad_clip_norm = 10.0
+  # Regex over '/'-joined param paths: these params get no update and no Adam
+  # state (the frozen DINOv2 backbone, SPEC §6).
+  config.optim.frozen_params = r"^backbone(/|$)"
 
   # -- Sharding ------------------------------------------------------------
   config.mesh = [("data", -1)]
@@ -100,9 +136,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.eval = ml_collections.ConfigDict()
   config.eval.split = "val"
   config.eval.batch_size = 16
-  config.eval.every_steps = 10_000
   config.eval.write_predictions = False
   config.eval.num_visualizations = 4
+  # A named paper protocol (evaluation/protocols.py); None: every category.
+  config.eval.protocol = ml_collections.config_dict.placeholder(str)
+  config.eval.baselines = True  # Also score the non-learned baselines.
+  config.eval.baseline_frames = 512  # Training frames the baseline statistics use.
+  config.eval.poll_secs = 10.0  # --mode=eval: how often to look for checkpoints,
+  config.eval.timeout_secs = 3600.0  # and how long to wait for a new one.
 
   if arg in (None, ""):
     return config
@@ -111,7 +152,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   if arg == "cubeformer":
     config.model.kind = "cubeformer"
     return config
-  raise ValueError(f"unknown config variant {arg!r}; expected synthetic or cubeformer")
+  if arg == "tiny":
+    return _tiny(_synthetic(config))
+  raise ValueError(f"unknown config variant {arg!r}; expected synthetic, cubeformer or tiny")
 
 
 def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
@@ -123,8 +166,9 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.data.name = "omninocs/synthetic"
   config.data.train_split = "train"
   config.data.eval_split = "val"
-  config.input.image_size = 224
+  config.input.image_size = 168  # 12 x 12 patches; DPT features 96 x 96.
   config.input.max_instances = 6
+  config.model.roi_size = 14  # NOCS grid 28 x 28: attention over 196 RoI tokens on CPU.
   config.input.shuffle_buffer = 256
   config.model.backbone.variant = "vits14"
   config.model.dpt.width = 64
@@ -135,10 +179,42 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.model.size_head.width = 64
   config.model.size_head.num_heads = 4
   config.model.pnp_head.width = 32
+  config.model.pnp_head.mlp_dims = (128, 64)
+  config.model.dpt.reassemble_widths = (32, 64, 96, 128)
+  config.model.cube_head.num_blocks = 1
+  config.model.cube_head.width = 64
+  config.model.cube_head.num_heads = 4
   config.model.dropout = 0.0
   config.optim.learning_rate = 3e-4
   config.optim.warmup_steps = 20
   config.eval.split = "val"
   config.eval.batch_size = 8
-  config.eval.every_steps = 300
+  return config
+
+
+def _tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """`synthetic` at test size: 56 px input, 4-block 16-wide backbone, 16-wide heads."""
+  config.batch_size = 2
+  config.total_steps = 4
+  config.ckpt_steps = 2
+  config.log_train_steps = 1
+  config.input.image_size = 56
+  config.input.max_instances = 4
+  config.input.shuffle_buffer = 16
+  m = config.model
+  m.backbone.embed_dim, m.backbone.depth, m.backbone.num_heads, m.backbone.mlp_dim = 16, 4, 2, 32
+  m.backbone.tap_blocks = (1, 2, 3, 4)
+  m.dpt.width, m.dpt.reassemble_widths = 16, (8, 8, 16, 16)
+  m.roi_size = 7  # NOCS grid 14 x 14.
+  for head in (m.nocs_head, m.size_head, m.cube_head):
+    head.width, head.num_heads, head.num_blocks = 16, 2, 1
+  m.nocs_head.num_bins = 5
+  m.size_head.num_bins = 7
+  m.pnp_head.width, m.pnp_head.mlp_dims = 8, (16,)
+  m.localization.min_points = 1
+  config.eval.batch_size = 2
+  config.eval.baseline_frames = 16
+  config.eval.num_visualizations = 1
+  config.eval.poll_secs = 0.5
+  config.eval.timeout_secs = 300.0
   return config

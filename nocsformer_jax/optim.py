@@ -156,7 +156,8 @@ def make_optimizer(config) -> tuple[optax.GradientTransformation, optax.Schedule
       _decoupled_weight_decay(rates),
       optax.scale_by_learning_rate(schedule),
   )
-  frozen_params = config.optim.get("frozen_params", r"^backbone(/|$)")
+  # A trainable backbone (config.model.backbone.frozen = False) freezes nothing.
+  frozen_params = config.optim.frozen_params if config.model.backbone.frozen else None
 
   def labels(params):
     return jax.tree.map(lambda l: FROZEN if l == FROZEN else "trainable",

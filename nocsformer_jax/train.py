@@ -1,8 +1,309 @@
-"""Training and evaluation loop (issue 5; not built yet)."""
+"""Training: `train_and_evaluate(config, workdir)` and the sharded train step.
+
+Composes the input pipeline, the model, the losses, the optimizer, the mesh
+and the checkpoints; `main.py` only parses flags and calls `run`.
+
+* The state is created already sharded: shapes from `jax.eval_shape`,
+  shardings from `config.partition_rules`, `jax.jit(init, out_shardings=...)`.
+* The step is `jax.jit` with explicit in/out shardings and the state donated.
+  Dropout keys are `fold_in(state.rng, step)`, so a resumed run draws the
+  same keys as an uninterrupted one.
+* A step whose loss or gradient norm is non-finite leaves the state as it was
+  (selected on device, no host round trip); the host checks the flags at
+  every log step and before every checkpoint, and stops with an error naming
+  the first bad step, so the last checkpoint on disk is a good one.
+* Restarts resume by themselves: the latest checkpoint in
+  `workdir/checkpoints/` restores params, optimizer state, step, RNG and the
+  input position.
+* Metrics go to TensorBoard (clu) and to `workdir/metrics.jsonl`, one JSON
+  object per logged step.
+"""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+from typing import Any, Mapping
+
+from absl import logging
+from clu import metric_writers
+from clu import periodic_actions
+import flax
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+from nocsformer_jax import checkpointing
+from nocsformer_jax import input_pipeline
+from nocsformer_jax import losses
+from nocsformer_jax import optim
+from nocsformer_jax import sharding
+from nocsformer_jax import train_state as train_state_lib
+from nocsformer_jax.models import nocsformer as nocsformer_lib
 
 
-def run(config, workdir, mode="train_and_eval", eval_step=None):
-  del config, workdir, mode, eval_step
-  raise SystemExit(
-      "nocsformer_jax: training is not built yet (issue 5). The geometry core, configs and "
-      "test suite are in place; `python -m nocsformer_jax.main` will train once it lands.")
+class NonFiniteLossError(FloatingPointError):
+  """The loss or the gradient norm became NaN/Inf."""
+
+
+# -- State -----------------------------------------------------------------------
+
+
+def init_params(config: ml_collections.ConfigDict, model, rng: jax.Array) -> Any:
+  """Random-init params (`init_from` is applied afterwards, outside jit)."""
+  variables = nocsformer_lib.init_variables(model, rng, 1, config.input.image_size,
+                                            config.input.max_instances)
+  return flax.core.unfreeze(variables["params"])
+
+
+def _state_init_fn(config: ml_collections.ConfigDict, model, tx):
+  def init(rng):
+    params_rng, state_rng = jax.random.split(rng)
+    params = init_params(config, model, params_rng)
+    return train_state_lib.create_train_state(params, tx, state_rng)
+  return init
+
+
+def abstract_train_state(config: ml_collections.ConfigDict, model, tx, mesh):
+  """`(abstract state with shardings, shardings)`, nothing materialised (for restores)."""
+  abstract = jax.eval_shape(_state_init_fn(config, model, tx), jax.random.PRNGKey(config.seed))
+  shardings = sharding.tree_shardings(abstract, mesh, config.partition_rules)
+  return sharding.abstract_with_shardings(abstract, shardings), shardings
+
+
+def create_train_state(config: ml_collections.ConfigDict, model, tx, mesh):
+  """Creates the sharded `TrainState`; returns `(state, state_shardings)`."""
+  state, shardings = sharding.create_sharded(_state_init_fn(config, model, tx),
+                                             jax.random.PRNGKey(config.seed), mesh=mesh,
+                                             rules=config.partition_rules)
+  if config.model.backbone.init_from:
+    params = checkpointing.load_backbone_params(state.params, config.model.backbone.init_from)
+    # The backbone is frozen (no optimizer state), so only the params change.
+    state = state.replace(params=jax.device_put(params, shardings.params))
+    logging.info("Backbone initialised from %s", config.model.backbone.init_from)
+  return state, shardings
+
+
+# -- Step ------------------------------------------------------------------------
+
+
+def make_train_step(config: ml_collections.ConfigDict, model, tx, schedule, state_shardings,
+                    batch_shardings):
+  """The jitted, sharded train step `(state, batch) -> (state, metrics)`."""
+
+  def train_step(state, batch):
+    dropout_rng = jax.random.fold_in(state.rng, state.step)
+
+    def loss_fn(params):
+      outputs = model.apply({"params": params}, batch["image"], batch["boxes"],
+                            batch["box_valid"], batch["intrinsics"], train=True,
+                            rngs={"dropout": dropout_rng})
+      return losses.compute_losses(outputs, batch, config)
+
+    (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    grad_norm = optax.global_norm(grads)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    updated = train_state_lib.apply_gradients(state, grads, tx)
+    # A non-finite step keeps the old params/optimizer (but counts the step so
+    # the host can name it); the host stops at its next check.
+    new_state = jax.tree.map(lambda new, old: jnp.where(finite, new, old), updated, state)
+    new_state = new_state.replace(step=state.step + 1)
+    metrics = {"train/loss": loss, "train/grad_norm": grad_norm,
+               "learning_rate": schedule(state.step), "finite": finite}
+    metrics.update({f"train/{k}": v for k, v in terms.items()})
+    return new_state, metrics
+
+  replicated = jax.sharding.NamedSharding(batch_shardings["image"].mesh,
+                                          jax.sharding.PartitionSpec())
+  return jax.jit(train_step, in_shardings=(state_shardings, batch_shardings),
+                 out_shardings=(state_shardings, replicated), donate_argnums=(0,))
+
+
+def batch_shardings_for(batch: Mapping[str, np.ndarray], mesh) -> dict:
+  return {k: sharding.batch_sharding(mesh, ndim=np.ndim(v)) for k, v in batch.items()
+          if k not in input_pipeline.HOST_KEYS}
+
+
+# -- Metrics ---------------------------------------------------------------------
+
+
+class JsonlWriter:
+  """Appends one JSON object per logged step to `workdir/metrics.jsonl`."""
+
+  def __init__(self, path: pathlib.Path, enabled: bool):
+    self.path = path
+    self.enabled = enabled
+
+  def write(self, step: int, scalars: Mapping[str, float]) -> None:
+    if not self.enabled:
+      return
+    record = {"step": int(step), **{k: float(v) for k, v in scalars.items()}}
+    with open(self.path, "a") as f:
+      f.write(json.dumps(record) + "\n")
+
+
+def _check_finite(history: list[tuple[int, dict]]) -> None:
+  for step, metrics in history:
+    if not bool(metrics["finite"]):
+      raise NonFiniteLossError(
+          f"non-finite loss at step {step}: train/loss={float(metrics['train/loss'])}, "
+          f"train/grad_norm={float(metrics['train/grad_norm'])}; stopping. The update of "
+          f"that step was not applied and no checkpoint after it was written; the last "
+          f"good checkpoint is kept in the workdir.")
+
+
+def _mean_metrics(history: list[tuple[int, dict]]) -> dict[str, float]:
+  fetched = jax.device_get([m for _, m in history])
+  keys = [k for k in fetched[0] if k != "finite"]
+  return {k: float(np.mean([m[k] for m in fetched])) for k in keys}
+
+
+# -- Dataset ---------------------------------------------------------------------
+
+
+def default_builder_dir() -> pathlib.Path:
+  """`datasets/omninocs` of this checkout (the TFDS builder lives outside the package)."""
+  return pathlib.Path(__file__).resolve().parents[1] / "datasets" / "omninocs"
+
+
+def ensure_dataset(config: ml_collections.ConfigDict) -> None:
+  """Builds the TFDS dataset with the `tfds build` CLI when it is absent.
+
+  The library reads prepared datasets by name; it never imports the builder
+  (SPEC §8), so building goes through the command line, exactly as a user
+  would run it. Only the synthetic config can be built without manual data.
+  """
+  name, _, builder_config = config.data.name.partition("/")
+  data_dir = config.data.data_dir or os.path.expanduser("~/tensorflow_datasets")
+  if list(pathlib.Path(data_dir, name, builder_config or "").glob("*/dataset_info.json")):
+    return
+  if not config.data.build_if_missing:
+    raise FileNotFoundError(f"dataset {config.data.name} is not prepared in {data_dir}; run "
+                            f"`tfds build datasets/omninocs --config={builder_config} "
+                            f"--data_dir={data_dir}`")
+  builder_dir = config.data.builder_dir or str(default_builder_dir())
+  command = [sys.executable, "-m", "tensorflow_datasets.scripts.cli.main", "build", builder_dir,
+             f"--data_dir={data_dir}"]
+  if builder_config:
+    command.append(f"--config={builder_config}")
+  if config.data.manual_dir:
+    command.append(f"--manual_dir={config.data.manual_dir}")
+  logging.info("Building %s: %s", config.data.name, " ".join(command))
+  if jax.process_index() == 0:
+    subprocess.run(command, check=True)
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
+    multihost_utils.sync_global_devices("dataset_built")
+
+
+# -- Loop ------------------------------------------------------------------------
+
+
+def _train_loop(config, state, state_shardings, model, tx, schedule, mesh, train_iter, ckpt,
+                writer, jsonl, progress, start_step: int) -> dict[str, float]:
+  """Steps `start_step + 1 .. total_steps`; returns the last logged scalars."""
+  train_step = None
+  history: list[tuple[int, dict]] = []
+  last = {}
+  window_start, window_steps = time.time(), 0
+  for step in range(start_step + 1, config.total_steps + 1):
+    batch = next(train_iter)
+    global_batch = sharding.make_global_batch(batch, mesh)
+    if train_step is None:
+      train_step = make_train_step(config, model, tx, schedule, state_shardings,
+                                   batch_shardings_for(global_batch, mesh))
+    state, metrics = train_step(state, global_batch)
+    history.append((step, metrics))
+    window_steps += 1
+    progress(step)
+    log_now = step % config.log_train_steps == 0 or step == config.total_steps
+    if log_now or ckpt.should_save(step):
+      _check_finite(history)
+    if log_now:
+      scalars = _mean_metrics(history)
+      scalars["steps_per_sec"] = window_steps / max(time.time() - window_start, 1e-9)
+      writer.write_scalars(step, scalars)
+      jsonl.write(step, scalars)
+      last = scalars
+      history, window_start, window_steps = [], time.time(), 0
+    elif ckpt.should_save(step):
+      history = []
+    ckpt.save(step, state, train_iter.get_state(), force=step == config.total_steps)
+  return last
+
+
+def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
+  """Trains to `config.total_steps` (resuming from `workdir`); returns the last metrics."""
+  workdir = pathlib.Path(workdir)
+  workdir.mkdir(parents=True, exist_ok=True)
+  logging.info("Process %d/%d, local devices %s, global devices %d", jax.process_index(),
+               jax.process_count(), jax.local_devices(), jax.device_count())
+  ensure_dataset(config)
+  mesh = sharding.make_mesh(config.mesh)
+  local_batch = sharding.check_batch_divisible(config.batch_size, mesh)
+  logging.info("Mesh %s; global batch %d (%d per process)", dict(mesh.shape), config.batch_size,
+               local_batch)
+
+  if jax.process_index() == 0:
+    # The predictor and the eval loop rebuild the model from this file.
+    (workdir / checkpointing.CONFIG_FILE).write_text(config.to_json_best_effort(indent=2))
+  model = nocsformer_lib.build_model(config.model)
+  tx, schedule = optim.make_optimizer(config)
+  state, state_shardings = create_train_state(config, model, tx, mesh)
+  logging.info("Parameters per part: %s", nocsformer_lib.param_counts(state.params))
+
+  train_iter = input_pipeline.create_train_iterator(config)
+  ckpt = checkpointing.Checkpointer(workdir, save_every=config.ckpt_steps,
+                                    keep=config.keep_checkpoints)
+  restored = ckpt.restore(sharding.abstract_with_shardings(state, state_shardings))
+  if restored is not None:
+    state, input_state = restored
+    train_iter.set_state(input_state)
+    logging.info("Resumed from step %d (input position %s)", int(state.step), input_state)
+  start_step = int(jax.device_get(state.step))
+
+  is_chief = jax.process_index() == 0
+  writer = metric_writers.create_default_writer(str(workdir), just_logging=not is_chief)
+  jsonl = JsonlWriter(workdir / "metrics.jsonl", enabled=is_chief)
+  progress = periodic_actions.ReportProgress(num_train_steps=config.total_steps, writer=writer,
+                                             every_steps=config.log_train_steps)
+  try:
+    last = _train_loop(config, state, state_shardings, model, tx, schedule, mesh, train_iter,
+                       ckpt, writer, jsonl, progress, start_step)
+  finally:
+    # Waits for in-flight saves, so the last checkpoint is whole even when the
+    # loop stops with an error.
+    ckpt.close()
+    writer.flush()
+  if start_step >= config.total_steps:
+    logging.info("Already trained to step %d; nothing to do.", start_step)
+  return {"step": config.total_steps, **last, "dropped_objects":
+          train_iter.stats["dropped_objects"]}
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
+  """Trains, then evaluates the final checkpoint; returns `{"train": ..., "eval": ...}`."""
+  from nocsformer_jax import eval_loop  # pylint: disable=g-import-not-at-top
+  train_metrics = train(config, workdir)
+  eval_metrics = eval_loop.evaluate_checkpoint(config, workdir, step=config.total_steps)
+  return {"train": train_metrics, "eval": eval_metrics}
+
+
+def run(config: ml_collections.ConfigDict, workdir: str, mode: str = "train_and_eval",
+        eval_step: int | None = None) -> dict[str, Any]:
+  """What `main.py` calls: multi-host init, then train / eval / both."""
+  sharding.initialize_multihost(config)
+  if mode == "train":
+    return train(config, workdir)
+  if mode == "eval":
+    from nocsformer_jax import eval_loop  # pylint: disable=g-import-not-at-top
+    if eval_step is not None:
+      return eval_loop.evaluate_checkpoint(config, workdir, step=eval_step)
+    return eval_loop.continuous_eval(config, workdir)
+  if mode == "train_and_eval":
+    return train_and_evaluate(config, workdir)
+  raise ValueError(f"unknown mode {mode!r}; expected train, eval or train_and_eval")

@@ -27,25 +27,11 @@ STEP = 7
 
 
 def tiny_config():
-  """configs/omninocs.py:synthetic shrunk to a 56 px input and 16-wide layers."""
+  """configs/omninocs.py:tiny (56 px input, 16-wide layers)."""
   spec = importlib.util.spec_from_file_location("omninocs_config", ROOT / "configs" / "omninocs.py")
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
-  c = module.get_config("synthetic")
-  c.input.image_size = 56
-  c.input.max_instances = 4
-  m = c.model
-  m.backbone.embed_dim, m.backbone.depth, m.backbone.num_heads, m.backbone.mlp_dim = 16, 4, 2, 32
-  m.backbone.tap_blocks = (1, 2, 3, 4)
-  m.dpt.width, m.dpt.reassemble_widths = 16, (8, 8, 16, 16)
-  m.roi_size = 7  # S = 14.
-  for head in (m.nocs_head, m.size_head, m.cube_head):
-    head.width, head.num_heads, head.num_blocks = 16, 2, 1
-  m.nocs_head.num_bins = 5
-  m.size_head.num_bins = 7
-  m.pnp_head.width, m.pnp_head.mlp_dims = 8, (16,)
-  m.localization.min_points = 1
-  return c
+  return module.get_config("tiny")
 
 
 @pytest.fixture(scope="module")

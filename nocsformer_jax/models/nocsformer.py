@@ -68,7 +68,8 @@ def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax
     raise ValueError(f"image size {height}x{width} must be a multiple of {vit.PATCH_SIZE}")
   backbone = vit.DinoV2(variant=config.backbone.variant,
                         tap_blocks=tuple(config.backbone.tap_blocks),
-                        tap_norm=bool(config.dpt.tap_norm), frozen=True, dtype=dtype,
+                        tap_norm=bool(config.dpt.tap_norm), frozen=bool(config.backbone.frozen),
+                        dtype=dtype,
                         embed_dim=config.backbone.embed_dim, depth=config.backbone.depth,
                         num_heads=config.backbone.num_heads, mlp_dim=config.backbone.mlp_dim,
                         name="backbone")

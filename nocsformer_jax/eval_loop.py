@@ -1,0 +1,401 @@
+"""The eval loop: a checkpoint's predictions on an eval split, scored by the benchmark.
+
+Predictions are scored exactly as `nocsformer_jax.benchmark` scores a
+release-format folder: each box's RoI-grid NOCS and mask are pasted back onto
+the frame's NOCS-map grid (`geometry.paste_roi_map`; a pixel belongs to the
+object with the highest mask probability above 0.5), and the frame goes
+through `evaluation.evaluator.MetricsAccumulator` against the ground truth of
+the same TFDS example. With `config.eval.write_predictions` the same maps and
+objects are written as a release folder that `benchmark` re-scores to the
+same numbers.
+
+Multi-host: every process scores its own shard of the split; the
+accumulators' sums and counts are gathered and merged exactly.
+
+Baselines (reported under `baselines` in `eval_<step>.json`, computed with
+the same code path): per-category statistics of the training split — mean
+NOCS map on the RoI grid, mean mask, mean size and mean allocentric
+rotation — replace the model's heads; `category_mean` uses the mean mask,
+`box_filling` a mask that fills the whole box. Both place the box centre on
+the 2D box centre and solve the depth with the model's closed form.
+"""
+
+import dataclasses
+import json
+import pathlib
+import time
+from typing import Any, Callable, Iterator, Mapping
+
+from absl import logging
+from clu import metric_writers
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import tensorflow_datasets as tfds
+
+from nocsformer_jax import checkpointing
+from nocsformer_jax import geometry
+from nocsformer_jax import input_pipeline
+from nocsformer_jax import optim
+from nocsformer_jax import sharding
+from nocsformer_jax import visualization
+from nocsformer_jax.data import categories
+from nocsformer_jax.data import release
+from nocsformer_jax.evaluation import evaluator
+from nocsformer_jax.evaluation import protocols
+from nocsformer_jax.models import localization
+from nocsformer_jax.models import nocsformer as nocsformer_lib
+
+# Model outputs the evaluation reads (everything else stays on device).
+_OUTPUT_KEYS = ("mask_logits", "nocs", "size", "rotation", "translation", "pose_valid")
+_MASK_THRESHOLD = 0.5
+
+
+def eval_config(config: ml_collections.ConfigDict) -> evaluator.EvalConfig:
+  """The evaluator settings: a named paper protocol, or every category."""
+  if config.eval.protocol:
+    return protocols.get_protocol(config.eval.protocol).eval_config()
+  return evaluator.EvalConfig()
+
+
+# -- From model outputs to release-format predictions ---------------------------------
+
+
+def _local_numpy(x: jax.Array) -> np.ndarray:
+  """This process's rows of a batch-sharded global array, in order."""
+  if x.is_fully_addressable:
+    return np.asarray(x)
+  rows = {}
+  for shard in x.addressable_shards:
+    rows.setdefault(shard.index[0].start or 0, np.asarray(shard.data))
+  return np.concatenate([rows[k] for k in sorted(rows)], axis=0)
+
+
+def frame_predictions(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.ndarray],
+                      example: Mapping[str, Any], index: int,
+                      map_downscale: float | None = None) -> tuple[list, np.ndarray, np.ndarray]:
+  """One example's predictions as release objects and maps at NOCS resolution.
+
+  Args:
+    outputs: model outputs of the batch (NumPy, `(B, R, ...)`).
+    batch: the input-pipeline batch (NumPy).
+    example: the raw TFDS example of this frame (original resolution).
+    index: the example's row in the batch.
+    map_downscale: image / map resolution of the output maps (default: the
+      frame's `nocs_image_downscale`).
+
+  Returns:
+    `(objects, nocs (h, w, 3), instances (h, w) uint16)`.
+  """
+  # The model input is the original image scaled by (sx, sy) (eval: no crop),
+  # so its intrinsics are the original ones scaled the same way.
+  model_k = np.asarray(batch["intrinsics"][index], np.float64)
+  orig_k = np.asarray(example["intrinsics"], np.float64)
+  sx, sy = model_k[0] / orig_k[0], model_k[1] / orig_k[1]
+  height, width = example["image"].shape[:2]
+  downscale = float(example["nocs_image_downscale"]) if map_downscale is None else map_downscale
+  h, w = (example["nocs"].shape[:2] if map_downscale is None
+          else (int(round(height / downscale)), int(round(width / downscale))))
+  objects, boxes = [], []
+  mask_prob = 1.0 / (1.0 + np.exp(-outputs["mask_logits"][index].astype(np.float64)))
+  slots = np.nonzero(batch["box_valid"][index])[0]
+  for r in slots:
+    box = np.asarray(batch["boxes"][index, r], np.float64) / [sx, sy, sx, sy]
+    boxes.append(box)
+    objects.append(release.ObjectAnnotation(
+        object_id=int(batch["object_id"][index, r]),
+        category=categories.CATEGORIES[int(batch["category"][index, r])],
+        rotation=np.asarray(outputs["rotation"][index, r], np.float64),
+        translation=np.asarray(outputs["translation"][index, r], np.float64),
+        size=np.asarray(outputs["size"][index, r], np.float64),
+        score=float(mask_prob[r].mean()), box2d=box))
+  nocs_map, instances = geometry.paste_instances(
+      mask_prob[slots], outputs["nocs"][index][slots], boxes,
+      [o.object_id for o in objects], h, w, downscale, _MASK_THRESHOLD)
+  return objects, nocs_map, instances
+
+
+def gt_frame(example: Mapping[str, Any]) -> tuple[list, evaluator.FrameMaps]:
+  """Ground-truth objects and maps of a raw TFDS example."""
+  obj = example["objects"]
+  objects = [release.ObjectAnnotation(
+      object_id=int(obj["object_id"][k]), category=categories.CATEGORIES[int(obj["category"][k])],
+      rotation=np.asarray(obj["rotation"][k], np.float64),
+      translation=np.asarray(obj["translation"][k], np.float64),
+      size=np.asarray(obj["size"][k], np.float64)) for k in range(len(obj["object_id"]))]
+  nocs, valid = release.nocs_from_raw(example["nocs"])
+  has_masks = bool(np.all(obj["has_mask"])) if len(obj["has_mask"]) else True
+  return objects, evaluator.FrameMaps(nocs, valid, example["instances"][..., 0], has_masks)
+
+
+# -- Baselines ---------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class BaselineStats:
+  """Per-category training-split statistics on the RoI grid.
+
+  nocs: `(C, S, S, 3)` mean GT NOCS (0.5 where never observed); mask:
+  `(C, S, S)` mean GT mask; size: `(C, 3)` mean size; rotation_allo:
+  `(C, 3, 3)` chordal mean allocentric rotation.
+  """
+  nocs: np.ndarray
+  mask: np.ndarray
+  size: np.ndarray
+  rotation_allo: np.ndarray
+
+  @classmethod
+  def fit(cls, batches: Iterator[Mapping[str, np.ndarray]], num_categories: int,
+          grid: int) -> "BaselineStats":
+    c = num_categories
+    nocs_sum, nocs_n = np.zeros((c, grid, grid, 3)), np.zeros((c, grid, grid))
+    mask_sum, mask_n = np.zeros((c, grid, grid)), np.zeros((c, grid, grid))
+    size_sum, rot_sum, n = np.zeros((c, 3)), np.zeros((c, 3, 3)), np.zeros(c)
+    for batch in batches:
+      valid = batch["box_valid"] & batch["image_valid"][:, None]
+      cats = batch["category"][valid]
+      np.add.at(nocs_sum, cats, batch["nocs"][valid] * batch["nocs_valid"][valid][..., None])
+      np.add.at(nocs_n, cats, batch["nocs_valid"][valid])
+      np.add.at(mask_sum, cats, batch["mask"][valid] * batch["mask_valid"][valid])
+      np.add.at(mask_n, cats, batch["mask_valid"][valid])
+      np.add.at(size_sum, cats, batch["size"][valid])
+      np.add.at(rot_sum, cats, batch["rotation_allo"][valid])
+      np.add.at(n, cats, 1)
+    seen = n > 0
+    global_size = size_sum[seen].sum(0) / max(n.sum(), 1) if seen.any() else np.ones(3)
+    size = np.where(seen[:, None], size_sum / np.maximum(n, 1)[:, None], global_size)
+    nocs = np.where(nocs_n[..., None] > 0, nocs_sum / np.maximum(nocs_n, 1)[..., None], 0.5)
+    mask = np.where(mask_n > 0, mask_sum / np.maximum(mask_n, 1), 0.5)
+    # Chordal L2 mean: project the summed matrices onto SO(3).
+    u, _, vt = np.linalg.svd(np.where(seen[:, None, None], rot_sum, np.eye(3)))
+    d = np.sign(np.linalg.det(u @ vt))
+    rotation = u @ (np.eye(3) * np.stack([np.ones_like(d), np.ones_like(d), d], -1)[:, None]) @ vt
+    return cls(nocs, mask, size, rotation)
+
+  def state_dict(self) -> dict:
+    return dataclasses.asdict(self)
+
+
+def baseline_outputs(stats: BaselineStats, batch: Mapping[str, np.ndarray], kind: str,
+                     normalization: str) -> dict[str, np.ndarray]:
+  """Model-shaped outputs of a non-learned baseline (`category_mean` | `box_filling`)."""
+  cats = batch["category"]
+  nocs = stats.nocs[cats]
+  prob = stats.mask[cats] if kind == "category_mean" else np.ones(cats.shape + stats.mask.shape[1:])
+  prob = np.clip(prob, 1e-6, 1 - 1e-6)
+  size = stats.size[cats]
+  boxes = np.asarray(batch["boxes"], np.float64)
+  centre = np.stack([(boxes[..., 0] + boxes[..., 2]) / 2, (boxes[..., 1] + boxes[..., 3]) / 2], -1)
+  k = np.broadcast_to(np.asarray(batch["intrinsics"], np.float64)[:, None], boxes.shape)
+  ray = np.asarray(localization.centroid_ray(jnp.asarray(centre), jnp.asarray(k)))
+  rotation = geometry.allocentric_to_egocentric(stats.rotation_allo[cats], ray)
+  grid = nocs.shape[2]
+  b, r = cats.shape
+  loc = localization.solve_depth(
+      jnp.asarray(nocs.reshape(b, r, -1, 3)), jnp.asarray((prob > 0.5).reshape(b, r, -1), float),
+      jnp.asarray(geometry.roi_grid_centers(boxes, grid).reshape(b, r, -1, 2)), jnp.asarray(size),
+      jnp.asarray(rotation), jnp.asarray(centre), jnp.asarray(k), jnp.asarray(boxes),
+      normalization=normalization)
+  return {"mask_logits": np.log(prob / (1 - prob)), "nocs": nocs, "size": size,
+          "rotation": rotation, "translation": np.asarray(loc["translation"]),
+          "pose_valid": np.asarray(loc["pose_valid"])}
+
+
+BASELINES = ("category_mean", "box_filling")
+
+
+def fit_baselines(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> BaselineStats:
+  """Fits (or loads the cached) baseline statistics on the training split."""
+  cache = workdir / "baseline_stats.npz"
+  if cache.exists():
+    with np.load(cache) as f:
+      return BaselineStats(**{k: f[k] for k in f.files})
+  it = input_pipeline.create_eval_iterator(config, split=config.data.train_split)
+  steps = min(it.num_steps, max(1, config.eval.baseline_frames // it.batch_size))
+  stats = BaselineStats.fit((next(it) for _ in range(steps)), categories.NUM_CATEGORIES,
+                            2 * config.model.roi_size)
+  if jax.process_index() == 0:
+    np.savez(cache, **stats.state_dict())
+  return stats
+
+
+# -- Evaluation ------------------------------------------------------------------------
+
+
+def _gather_states(state: dict) -> list[dict]:
+  """Every process's JSON-able accumulator state (process order)."""
+  if jax.process_count() == 1:
+    return [state]
+  from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
+  data = np.frombuffer(json.dumps(state).encode(), np.uint8)
+  lengths = multihost_utils.process_allgather(np.asarray([len(data)]))
+  padded = np.zeros(int(np.max(lengths)), np.uint8)
+  padded[:len(data)] = data
+  gathered = multihost_utils.process_allgather(padded)
+  return [json.loads(bytes(row[:int(n)]).decode())
+          for row, n in zip(gathered, np.ravel(lengths))]
+
+
+def raw_eval_examples(config: ml_collections.ConfigDict, split: str) -> Iterator[dict]:
+  """This process's raw (original-resolution) examples of `split`, in eval order."""
+  builder = tfds.builder(config.data.name, data_dir=config.data.data_dir)
+  split_name, _, _ = input_pipeline.process_split(builder, split, jax.process_index(),
+                                                  jax.process_count())
+  ds = builder.as_dataset(split=split_name, shuffle_files=False,
+                          read_config=input_pipeline.eval_read_config(config.seed))
+  return iter(tfds.as_numpy(ds))
+
+
+def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dict], mesh, *,
+             split: str, baselines: BaselineStats | None = None,
+             predictions_dir: pathlib.Path | None = None,
+             visualization_dir: pathlib.Path | None = None) -> dict[str, Any]:
+  """Scores `predict_fn` (global batch -> model outputs) on `split`.
+
+  Returns the benchmark metrics (SPEC §5 keys + `per_category`), plus
+  `baselines` (same keys) when `baselines` is given.
+  """
+  settings = eval_config(config)
+  names = ("model",) + (BASELINES if baselines is not None else ())
+  accs = {name: evaluator.MetricsAccumulator(settings) for name in names}
+  eval_iter = input_pipeline.create_eval_iterator(config, split=split)
+  raw = raw_eval_examples(config, split)
+  written: list[release.Frame] = []
+  visualized = 0
+  for _ in range(eval_iter.num_steps):
+    batch = next(eval_iter)
+    global_batch = sharding.make_global_batch(batch, mesh)
+    outputs = {k: _local_numpy(v) for k, v in predict_fn(global_batch).items()
+               if k in _OUTPUT_KEYS}
+    per_kind = {"model": outputs}
+    for kind in names[1:]:
+      per_kind[kind] = baseline_outputs(baselines, batch, kind,
+                                        config.model.nocs_normalization)
+    for i in np.nonzero(batch["image_valid"])[0]:
+      example = next(raw)
+      frame_id = example["frame_id"].decode()
+      if batch["frame_id"][i].decode() != frame_id:
+        raise RuntimeError(f"eval stream out of order: batch frame {batch['frame_id'][i]!r}, "
+                           f"ground truth {frame_id!r}")
+      gt_objects, gt_maps = gt_frame(example)
+      for kind, out in per_kind.items():
+        objects, nocs, instances = frame_predictions(out, batch, example, i)
+        pred_maps = evaluator.FrameMaps(nocs, instances > 0, instances)
+        accs[kind].add_frame(gt_objects, objects, gt_maps, pred_maps, frame_name=frame_id)
+        if kind == "model" and predictions_dir is not None:
+          written.append(_write_prediction(predictions_dir, example, frame_id, objects, nocs,
+                                           instances))
+      if visualization_dir is not None and visualized < config.eval.num_visualizations:
+        _write_visualization(visualization_dir / f"{visualized:03d}.png", outputs, batch,
+                             example, i, gt_objects)
+        visualized += 1
+  if predictions_dir is not None:
+    # One metadata file per process (each wrote its own frames' maps).
+    subset = config.data.name.partition("/")[2] or "all"
+    if jax.process_count() > 1:
+      subset = f"{subset}-process{jax.process_index()}"
+    release.write_metadata(predictions_dir, subset, split, written)
+  results = {}
+  for kind, acc in accs.items():
+    merged = evaluator.merge_all(evaluator.MetricsAccumulator.from_state_dict(settings, s)
+                                 for s in _gather_states(acc.state_dict()))
+    results[kind] = merged.finalize()
+  metrics = results["model"]
+  if baselines is not None:
+    metrics["baselines"] = {k: results[k] for k in BASELINES}
+  return metrics
+
+
+def _write_prediction(root: pathlib.Path, example, frame_id: str, objects, nocs,
+                      instances) -> release.Frame:
+  frame = release.Frame(image_name=frame_id, omninocs_name=frame_id,
+                        nocs_image_downscale=float(example["nocs_image_downscale"]),
+                        intrinsics=np.asarray(example["intrinsics"], np.float64),
+                        objects=objects, image_size=tuple(example["image"].shape[:2]))
+  release.write_frame_maps(root, frame, release.raw_from_nocs(nocs, instances > 0), instances)
+  return frame
+
+
+def _write_visualization(path: pathlib.Path, outputs, batch, example, index, gt_objects):
+  """Side by side: predictions (NOCS in masks, boxes, axes) | ground truth."""
+  image = example["image"]
+  intrinsics = np.asarray(example["intrinsics"], np.float64)
+  objects, nocs, instances = frame_predictions(outputs, batch, example, index, map_downscale=1.0)
+  pred = visualization.render_predictions(
+      image, intrinsics, [dataclasses.asdict(o) for o in objects], nocs, instances > 0)
+  gt_nocs, gt_valid = release.nocs_from_raw(example["nocs"])
+  scale = image.shape[0] // gt_nocs.shape[0]
+  gt_nocs = np.repeat(np.repeat(gt_nocs, scale, 0), scale, 1)[:image.shape[0], :image.shape[1]]
+  gt_valid = np.repeat(np.repeat(gt_valid, scale, 0), scale, 1)[:image.shape[0], :image.shape[1]]
+  gt = visualization.render_predictions(image, intrinsics,
+                                        [dataclasses.asdict(o) for o in gt_objects],
+                                        gt_nocs, gt_valid)
+  visualization.write_png(path, np.concatenate([pred, gt], axis=1))
+
+
+def make_predict_fn(model, state_shardings, mesh) -> Callable[[Any, dict], dict]:
+  """Jitted `(params, global batch) -> outputs` (batch-sharded outputs)."""
+
+  def predict(params, batch):
+    return model.apply({"params": params}, batch["image"], batch["boxes"], batch["box_valid"],
+                       batch["intrinsics"], train=False)
+
+  return jax.jit(predict, in_shardings=(state_shardings.params, None))
+
+
+def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
+                        step: int | None = None) -> dict[str, Any]:
+  """Evaluates checkpoint `step` (default latest) of `workdir`; writes `eval_<step>.json`."""
+  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
+  workdir = pathlib.Path(workdir)
+  mesh = sharding.make_mesh(config.mesh)
+  model = nocsformer_lib.build_model(config.model)
+  tx, _ = optim.make_optimizer(config)
+  abstract, state_shardings = train.abstract_train_state(config, model, tx, mesh)
+  ckpt = checkpointing.Checkpointer(workdir, save_every=0, keep=None, read_only=True)
+  restored = ckpt.restore(abstract, step)
+  if restored is None:
+    raise FileNotFoundError(f"no checkpoint in {workdir / 'checkpoints'}"
+                            + ("" if step is None else f" for step {step}"))
+  state, _ = restored
+  step = int(jax.device_get(state.step))
+  predict = make_predict_fn(model, state_shardings, mesh)
+  baselines = fit_baselines(config, workdir) if config.eval.baselines else None
+  split = config.eval.split
+  start = time.time()
+  metrics = evaluate(
+      config, lambda batch: predict(state.params, batch), mesh, split=split, baselines=baselines,
+      predictions_dir=(workdir / f"predictions_{step}") if config.eval.write_predictions else None,
+      visualization_dir=workdir / f"eval_{step}_vis" if jax.process_index() == 0 else None)
+  metrics = {"step": step, "split": split, "eval_seconds": time.time() - start, **metrics}
+  if jax.process_index() == 0:
+    (workdir / f"eval_{step}.json").write_text(json.dumps(metrics, indent=2))
+    writer = metric_writers.create_default_writer(str(workdir / "eval"), asynchronous=False)
+    writer.write_scalars(step, {f"eval/{k}": v for k, v in metrics.items()
+                                if isinstance(v, (int, float)) and v is not None})
+    writer.flush()
+  ckpt.close()
+  logging.info("Eval at step %d: %s", step, {k: v for k, v in metrics.items()
+                                             if not isinstance(v, dict)})
+  return metrics
+
+
+def continuous_eval(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
+  """Evaluates every new checkpoint as it appears; stops after `config.total_steps`."""
+  workdir = pathlib.Path(workdir)
+  ckpt = checkpointing.Checkpointer(workdir, save_every=0, keep=None, read_only=True)
+  last: dict[str, Any] = {}
+  deadline = time.time() + config.eval.timeout_secs
+  while True:
+    pending = [s for s in ckpt.all_steps() if not (workdir / f"eval_{s}.json").exists()]
+    for step in pending:
+      last = evaluate_checkpoint(config, workdir, step)
+      deadline = time.time() + config.eval.timeout_secs
+    done = [s for s in ckpt.all_steps() if s >= config.total_steps]
+    if done and (workdir / f"eval_{max(done)}.json").exists():
+      return last
+    if time.time() > deadline:
+      raise TimeoutError(f"no new checkpoint in {workdir / 'checkpoints'} for "
+                         f"{config.eval.timeout_secs}s (config.eval.timeout_secs)")
+    time.sleep(config.eval.poll_secs)

@@ -1,0 +1,47 @@
+"""Shared fixtures: a tiny synthetic TFDS dataset and the `tiny` config."""
+
+import importlib.util
+import pathlib
+import sys
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+# Name of the prepared tiny dataset (`omninocs/<TINY_CONFIG>` in its data_dir).
+TINY_CONFIG = "synthetic_tiny"
+
+
+def load_config(arg=None):
+  """`configs/omninocs.py:get_config(arg)` (configs/ is not a package)."""
+  spec = importlib.util.spec_from_file_location("omninocs_config", REPO / "configs" / "omninocs.py")
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config(arg)
+
+
+@pytest.fixture(scope="session")
+def tiny_data_dir(tmp_path_factory) -> str:
+  """A TFDS data_dir holding `omninocs/synthetic_tiny`: train 8 / val 4 frames at 48x64.
+
+  Built in-process with the project's own builder (the library itself only
+  reads prepared datasets by name).
+  """
+  sys.path.insert(0, str(REPO / "datasets"))
+  from omninocs import omninocs_dataset_builder as ob  # pylint: disable=g-import-not-at-top
+  out = tmp_path_factory.mktemp("tfds")
+  config = ob.OmniNocsConfig(name=TINY_CONFIG, synthetic=True,
+                             synthetic_frames={"train": 8, "val": 4},
+                             synthetic_image_size=(48, 64))
+  ob.Builder(config=config, data_dir=str(out)).download_and_prepare(
+      download_dir=str(out / "downloads"))
+  return str(out)
+
+
+@pytest.fixture
+def tiny_config(tiny_data_dir):
+  """The `tiny` config reading the tiny dataset."""
+  config = load_config("tiny")
+  config.data.name = f"omninocs/{TINY_CONFIG}"
+  config.data.data_dir = tiny_data_dir
+  config.data.build_if_missing = False
+  return config

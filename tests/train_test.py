@@ -1,0 +1,143 @@
+"""The training loop end to end on the tiny config and dataset.
+
+Covers: metrics (TensorBoard + metrics.jsonl), checkpoints, the eval loop
+picking up checkpoints written after it started, eval_<step>.json with the
+SPEC §5 keys and the baselines, SIGKILL + restart == uninterrupted run, and
+the non-finite-loss stop.
+"""
+
+import json
+import os
+import pathlib
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from nocsformer_jax import checkpointing
+from nocsformer_jax import train
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+SPEC_KEYS = ("nocs_mae", "nocs_psnr", "mask_iou", "skipped", "ap3d@25", "ap3d@50",
+             "ap3d_legacy@25", "ap3d_legacy@50", "iou3d_mean", "mATE", "mASE", "mAOE",
+             "gravity_acc@1", "gravity_acc@5", "gravity_acc@90", "heading_acc@5",
+             "heading_acc@10", "heading_acc@90", "per_category")
+LOSS_TERMS = ("train/mask", "train/nocs", "train/nocs_ce", "train/nocs_l1", "train/ss",
+              "train/size", "train/rot", "train/centroid", "train/pnp")
+
+
+def _main_command(config, workdir, *extra):
+  return [sys.executable, "-m", "nocsformer_jax.main", "--config=configs/omninocs.py:tiny",
+          f"--config.data.name={config.data.name}", f"--config.data.data_dir={config.data.data_dir}",
+          "--config.data.build_if_missing=False", f"--workdir={workdir}", *extra]
+
+
+def _env():
+  return dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3", JAX_PLATFORMS="cpu")
+
+
+def _records(workdir):
+  lines = (pathlib.Path(workdir) / "metrics.jsonl").read_text().splitlines()
+  return [json.loads(line) for line in lines]
+
+
+def test_train_with_a_separate_eval_loop(tiny_config, tmp_path):
+  # The eval loop starts first, on an empty workdir, and must pick up the
+  # checkpoints the training run writes afterwards.
+  evaluator = subprocess.Popen(_main_command(tiny_config, tmp_path, "--mode=eval"), cwd=REPO,
+                               env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                               text=True)
+  try:
+    time.sleep(2)
+    assert evaluator.poll() is None, evaluator.stderr.read()[-3000:]
+    result = train.train(tiny_config, str(tmp_path))
+    _, err = evaluator.communicate(timeout=300)
+  finally:
+    if evaluator.poll() is None:
+      evaluator.kill()
+  assert evaluator.returncode == 0, err[-3000:]
+
+  assert result["step"] == 4 and np.isfinite(result["train/loss"])
+  records = _records(tmp_path)
+  assert [r["step"] for r in records] == [1, 2, 3, 4]
+  for record in records:
+    for key in ("train/loss", "learning_rate", "steps_per_sec", *LOSS_TERMS):
+      assert np.isfinite(record[key]), key
+  # Linear warmup: the learning rate grows over the first steps.
+  assert records[0]["learning_rate"] < records[-1]["learning_rate"]
+  assert list(tmp_path.glob("events.out.tfevents.*"))  # TensorBoard.
+  assert json.loads((tmp_path / checkpointing.CONFIG_FILE).read_text())["total_steps"] == 4
+  assert checkpointing.Checkpointer(tmp_path, read_only=True).all_steps() == [2, 4]
+
+  for step in (2, 4):
+    metrics = json.loads((tmp_path / f"eval_{step}.json").read_text())
+    assert metrics["step"] == step
+    for key in SPEC_KEYS:
+      assert key in metrics, key
+    assert metrics["num_frames"] == 4  # The whole val split.
+    for baseline in ("category_mean", "box_filling"):
+      base = metrics["baselines"][baseline]
+      # Baselines always predict a mask, so every instance is scored.
+      assert base["skipped"] == 0 and 0 < base["mask_iou"] <= 1 and 0 <= base["nocs_mae"] < 1
+  assert (tmp_path / "eval_4_vis" / "000.png").is_file()
+
+
+def _wait_for_step(workdir, step, proc, timeout=300):
+  deadline = time.time() + timeout
+  while time.time() < deadline:
+    if (pathlib.Path(workdir) / "checkpoints" / str(step)).is_dir():
+      return
+    if proc.poll() is not None:
+      raise AssertionError(f"training exited ({proc.returncode}) before step {step}")
+    time.sleep(0.05)
+  raise AssertionError(f"no checkpoint {step} within {timeout}s")
+
+
+def test_sigkill_and_restart_ends_like_an_uninterrupted_run(tiny_config, tmp_path):
+  flags = ("--mode=train", "--config.total_steps=6")
+  straight, killed = tmp_path / "straight", tmp_path / "killed"
+  subprocess.run(_main_command(tiny_config, straight, *flags), cwd=REPO, env=_env(), check=True,
+                 capture_output=True, timeout=300)
+
+  proc = subprocess.Popen(_main_command(tiny_config, killed, *flags), cwd=REPO, env=_env(),
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+  try:
+    _wait_for_step(killed, 4, proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+  finally:
+    if proc.poll() is None:
+      proc.kill()
+  assert proc.returncode == -signal.SIGKILL
+  # The same command again resumes by itself from the last checkpoint.
+  subprocess.run(_main_command(tiny_config, killed, *flags), cwd=REPO, env=_env(), check=True,
+                 capture_output=True, timeout=300)
+
+  final = {name: [r for r in _records(d) if r["step"] == 6][-1]
+           for name, d in (("straight", straight), ("killed", killed))}
+  for key in ("train/loss", *LOSS_TERMS):
+    np.testing.assert_allclose(final["killed"][key], final["straight"][key], rtol=1e-5,
+                               err_msg=key)
+  # Every checkpoint left behind is complete (restorable steps only).
+  steps = checkpointing.Checkpointer(killed, read_only=True).all_steps()
+  assert steps and max(steps) == 6
+  assert not [p for p in (killed / "checkpoints").iterdir() if "tmp" in p.name]
+
+
+def test_non_finite_loss_stops_naming_the_step_and_keeps_good_checkpoints(tiny_config,
+                                                                        tmp_path):
+  # An absurd learning rate blows the parameters up after the first update.
+  tiny_config.optim.learning_rate = 1e30
+  tiny_config.optim.warmup_steps = 1
+  tiny_config.ckpt_steps = 1
+  with pytest.raises(train.NonFiniteLossError, match=r"non-finite loss at step (\d+)") as info:
+    train.train(tiny_config, str(tmp_path))
+  bad_step = int(re.search(r"step (\d+)", str(info.value)).group(1))
+  assert bad_step >= 2
+  steps = checkpointing.Checkpointer(tmp_path, read_only=True).all_steps()
+  assert steps and max(steps) < bad_step
