@@ -37,6 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nocsformer_jax.models import layers
+
 READOUTS = ("ignore", "add", "project")
 
 
@@ -150,8 +152,8 @@ class DPT(nn.Module):
       ch = self.reassemble_widths[i]
       x = nn.Conv(ch, (1, 1), dtype=self.dtype, name=f"reassemble_project_{i}")(x)
       if factor > 1:
-        x = nn.ConvTranspose(ch, (factor, factor), strides=(factor, factor), padding="VALID",
-                             dtype=self.dtype, name=f"reassemble_resize_{i}")(x)
+        x = layers.PixelShuffleConvTranspose(ch, factor, dtype=self.dtype,
+                                             name=f"reassemble_resize_{i}")(x)
       elif factor < 1:
         x = nn.Conv(ch, (3, 3), strides=(2, 2), padding=1, dtype=self.dtype,
                     name=f"reassemble_resize_{i}")(x)

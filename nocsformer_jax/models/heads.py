@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from nocsformer_jax import geometry
+from nocsformer_jax.models import layers
 
 NOCS_HEAD_KINDS = ("transformer", "maskrcnn", "hourglass")
 
@@ -207,11 +208,11 @@ class NOCSHead(nn.Module):
       x = _Hourglass(self.width, self.hourglass_depth, self.dtype, name="hourglass")(x)
     if self.kind == "transformer":
       # The one final upsampling conv predicts every output channel directly.
-      out = nn.ConvTranspose(out_channels, (2, 2), strides=(2, 2), padding="VALID",
-                             dtype=self.dtype, name="upsample")(x)
+      out = layers.PixelShuffleConvTranspose(out_channels, 2, dtype=self.dtype,
+                                             name="upsample")(x)
     else:
-      x = nn.relu(nn.ConvTranspose(self.width, (2, 2), strides=(2, 2), padding="VALID",
-                                   dtype=self.dtype, name="upsample")(x))
+      x = nn.relu(layers.PixelShuffleConvTranspose(self.width, 2, dtype=self.dtype,
+                                                   name="upsample")(x))
       out = nn.Conv(out_channels, (1, 1), dtype=self.dtype, name="predictor")(x)
     out = out.astype(jnp.float32)
     result = {"mask_logits": out[..., 0]}
