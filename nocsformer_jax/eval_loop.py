@@ -261,7 +261,10 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
   accs = {name: evaluator.MetricsAccumulator(settings) for name in names}
   eval_iter = input_pipeline.create_eval_iterator(config, split=split)
   raw = raw_eval_examples(config, split)
-  written: list[release.Frame] = []
+  written: dict[str, list[release.Frame]] = {}  # Per subset.
+  if predictions_dir is not None and jax.process_count() > 1:
+    # Each process writes a release folder of its own frames.
+    predictions_dir = predictions_dir / f"process_{jax.process_index()}"
   visualized = 0
   for _ in range(eval_iter.num_steps):
     batch = next(eval_iter)
@@ -284,18 +287,15 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
         pred_maps = evaluator.FrameMaps(nocs, instances > 0, instances)
         accs[kind].add_frame(gt_objects, objects, gt_maps, pred_maps, frame_name=frame_id)
         if kind == "model" and predictions_dir is not None:
-          written.append(_write_prediction(predictions_dir, example, frame_id, objects, nocs,
-                                           instances))
+          frame = _write_prediction(predictions_dir, example, frame_id, objects, nocs, instances)
+          written.setdefault(example["subset"].decode(), []).append(frame)
       if visualization_dir is not None and visualized < config.eval.num_visualizations:
         _write_visualization(visualization_dir / f"{visualized:03d}.png", outputs, batch,
                              example, i, gt_objects)
         visualized += 1
   if predictions_dir is not None:
-    # One metadata file per process (each wrote its own frames' maps).
-    subset = config.data.name.partition("/")[2] or "all"
-    if jax.process_count() > 1:
-      subset = f"{subset}-process{jax.process_index()}"
-    release.write_metadata(predictions_dir, subset, split, written)
+    for subset, frames in written.items():
+      release.write_metadata(predictions_dir, subset, split, frames)
   results = {}
   for kind, acc in accs.items():
     merged = evaluator.merge_all(evaluator.MetricsAccumulator.from_state_dict(settings, s)
@@ -309,7 +309,7 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
 
 def _write_prediction(root: pathlib.Path, example, frame_id: str, objects, nocs,
                       instances) -> release.Frame:
-  frame = release.Frame(image_name=frame_id, omninocs_name=frame_id,
+  frame = release.Frame(image_name=example["image_name"].decode(), omninocs_name=frame_id,
                         nocs_image_downscale=float(example["nocs_image_downscale"]),
                         intrinsics=np.asarray(example["intrinsics"], np.float64),
                         objects=objects, image_size=tuple(example["image"].shape[:2]))
