@@ -34,21 +34,25 @@ from nocsformer_jax.data import release
 from nocsformer_jax.evaluation import evaluator
 from nocsformer_jax.evaluation import protocols
 
-_PREDICTIONS = flags.DEFINE_string("predictions", None, "Prediction release folder.")
-_GROUND_TRUTH = flags.DEFINE_string("ground_truth", None, "Ground-truth release folder.")
-_OUTPUT = flags.DEFINE_string("output", "metrics.json", "Where to write the metrics JSON.")
-_SUBSET = flags.DEFINE_string("subset", None, "Only this subset (name or alias).")
-_SPLIT = flags.DEFINE_string("split", None, "Only this split (train/val/test).")
-_PROTOCOL = flags.DEFINE_enum(
-    "protocol", None, sorted(protocols.PROTOCOLS),
-    "A paper protocol (subsets, split, classes); --subset/--split override it.")
-_EVALUATE_NOCS = flags.DEFINE_bool(
-    "evaluate_nocs", True, "Score NOCS / mask maps (False: boxes only; maps are not read).")
-_SUBSETS_WITHOUT_MASKS = flags.DEFINE_list(
-    "subsets_without_masks", [], "Subsets whose instance maps are not mask annotations "
-    "(no mask IoU there).")
-_ALLOW_EXTRA = flags.DEFINE_bool(
-    "allow_extra_predictions", False, "Ignore prediction frames that have no GT frame.")
+def define_flags() -> None:
+  """Defines the command-line flags (only when run as a program: a module-level
+  definition would clash with other tools' flags of the same name on import)."""
+  flags.DEFINE_string("predictions", None, "Prediction release folder.")
+  flags.DEFINE_string("ground_truth", None, "Ground-truth release folder.")
+  flags.DEFINE_string("output", "metrics.json", "Where to write the metrics JSON.")
+  flags.DEFINE_string("subset", None, "Only this subset (name or alias).")
+  flags.DEFINE_string("split", None, "Only this split (train/val/test).")
+  flags.DEFINE_enum(
+      "protocol", None, sorted(protocols.PROTOCOLS),
+      "A paper protocol (subsets, split, classes); --subset/--split override it.")
+  flags.DEFINE_bool(
+      "evaluate_nocs", True, "Score NOCS / mask maps (False: boxes only; maps are not read).")
+  flags.DEFINE_list(
+      "subsets_without_masks", [], "Subsets whose instance maps are not mask annotations "
+      "(no mask IoU there).")
+  flags.DEFINE_bool(
+      "allow_extra_predictions", False, "Ignore prediction frames that have no GT frame.")
+
 
 TABLE_COLUMNS = ("num_gt", "nocs_mae", "nocs_psnr", "mask_iou", "ap3d@25", "ap3d@50",
                  "ap3d_legacy@50", "iou3d_mean", "mATE", "mASE", "mAOE", "gravity_acc@5",
@@ -175,34 +179,35 @@ def format_table(metrics: dict, columns: Sequence[str] = TABLE_COLUMNS) -> str:
 def main(argv: Sequence[str]) -> None:
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments {argv[1:]}")
-  if not _PREDICTIONS.value or not _GROUND_TRUTH.value:
+  if not flags.FLAGS.predictions or not flags.FLAGS.ground_truth:
     raise app.UsageError("--predictions and --ground_truth are required")
-  subsets, split, config = None, _SPLIT.value, evaluator.EvalConfig(
-      evaluate_nocs=_EVALUATE_NOCS.value)
+  subsets, split, config = None, flags.FLAGS.split, evaluator.EvalConfig(
+      evaluate_nocs=flags.FLAGS.evaluate_nocs)
   protocol = None
-  if _PROTOCOL.value:
-    protocol = protocols.get_protocol(_PROTOCOL.value)
-    subsets = protocol.subsets if _SUBSET.value is None else None
+  if flags.FLAGS.protocol:
+    protocol = protocols.get_protocol(flags.FLAGS.protocol)
+    subsets = protocol.subsets if flags.FLAGS.subset is None else None
     split = split if split is not None else protocol.split
-    config = protocol.eval_config(evaluate_nocs=_EVALUATE_NOCS.value)
+    config = protocol.eval_config(evaluate_nocs=flags.FLAGS.evaluate_nocs)
   try:
-    acc = evaluate_folders(_PREDICTIONS.value, _GROUND_TRUTH.value, subset=_SUBSET.value,
-                           split=split, subsets=subsets, config=config,
-                           subsets_without_masks=_SUBSETS_WITHOUT_MASKS.value,
-                           allow_extra_predictions=_ALLOW_EXTRA.value)
+    acc = evaluate_folders(flags.FLAGS.predictions, flags.FLAGS.ground_truth,
+                           subset=flags.FLAGS.subset, split=split, subsets=subsets, config=config,
+                           subsets_without_masks=flags.FLAGS.subsets_without_masks,
+                           allow_extra_predictions=flags.FLAGS.allow_extra_predictions)
   except release.ReleaseError as e:
     print(f"benchmark: error: {e}", file=sys.stderr)
     sys.exit(1)
   metrics = acc.finalize()
   metrics["evaluated"] = {
-      "predictions": str(_PREDICTIONS.value), "ground_truth": str(_GROUND_TRUTH.value),
-      "subset": _SUBSET.value, "split": split, "protocol": _PROTOCOL.value,
+      "predictions": str(flags.FLAGS.predictions), "ground_truth": str(flags.FLAGS.ground_truth),
+      "subset": flags.FLAGS.subset, "split": split, "protocol": flags.FLAGS.protocol,
       "categories": list(config.categories) if config.categories is not None else None,
   }
   print(format_table(metrics))
-  path = write_metrics(metrics, _OUTPUT.value)
+  path = write_metrics(metrics, flags.FLAGS.output)
   print(f"wrote {path}")
 
 
 if __name__ == "__main__":
+  define_flags()
   app.run(main)

@@ -157,7 +157,9 @@ def make_optimizer(config) -> tuple[optax.GradientTransformation, optax.Schedule
       optax.scale_by_learning_rate(schedule),
   )
   # A trainable backbone (config.model.backbone.frozen = False) freezes nothing.
-  frozen_params = config.optim.frozen_params if config.model.backbone.frozen else None
+  # (Optimizer-only configs without a model section keep the frozen default.)
+  backbone_frozen = config.model.backbone.frozen if "model" in config else True
+  frozen_params = config.optim.frozen_params if backbone_frozen else None
 
   def labels(params):
     return jax.tree.map(lambda l: FROZEN if l == FROZEN else "trainable",

@@ -258,23 +258,29 @@ def convert_dinov2(input_path, output_dir, variant: Optional[str] = None,
   return vit.read_dinov2_config(output_dir)
 
 
-_INPUT = flags.DEFINE_string("input", None, "Official .pth or official/Hugging Face .safetensors file.")
-_OUTPUT = flags.DEFINE_string("output", None, "Output checkpoint directory.")
-_VARIANT = flags.DEFINE_enum("variant", None, sorted(vit.VIT_VARIANTS),
-                             "Expected variant; inferred from shapes when omitted.")
-_NUM_HEADS = flags.DEFINE_integer("num_heads", None,
-                                  "Attention heads for non-official sizes (default embed_dim // 64).")
+def define_flags() -> None:
+  """Defines the command-line flags (only when run as a program: a module-level
+  definition would clash with other tools' flags of the same name on import)."""
+  flags.DEFINE_string("input", None, "Official .pth or official/Hugging Face .safetensors file.")
+  flags.DEFINE_string("output", None, "Output checkpoint directory.")
+  flags.DEFINE_enum("variant", None, sorted(vit.VIT_VARIANTS),
+                               "Expected variant; inferred from shapes when omitted.")
+  flags.DEFINE_integer("num_heads", None,
+                                    "Attention heads for non-official sizes (default embed_dim // 64).")
+
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
-  config = convert_dinov2(_INPUT.value, _OUTPUT.value, _VARIANT.value, _NUM_HEADS.value)
-  logging.info("Wrote %s (%s).", _OUTPUT.value, config)
-  print(f"Wrote {_OUTPUT.value}: variant {config['variant']}, depth {config['depth']}, "
+  f = flags.FLAGS
+  config = convert_dinov2(f.input, f.output, f.variant, f.num_heads)
+  logging.info("Wrote %s (%s).", flags.FLAGS.output, config)
+  print(f"Wrote {flags.FLAGS.output}: variant {config['variant']}, depth {config['depth']}, "
         f"embed_dim {config['embed_dim']}.")
 
 
 if __name__ == "__main__":
+  define_flags()
   flags.mark_flags_as_required(["input", "output"])
   app.run(main)
