@@ -1,0 +1,117 @@
+"""Paper-configuration train step on one accelerator: step time, FLOPs, MFU.
+
+  python bench/gpu_step.py [--batch_per_device=8] [--dtype=bfloat16|float32] [--repeats=10]
+                           [--image_size=896] [--peak_n=8192] [--json=FILE] [--quick]
+
+Runs on `jax.devices()[0]` (GPU or TPU; CPU works too) with a one-device mesh: the config is
+`configs/omninocs.py` default (DINOv2 B/14 frozen at 896, DPT 512, 16 instances, NOCS head 10 x
+512), `batch_size = --batch_per_device` (the paper: 128 over 16 devices = 8), compute dtype
+`config.model.dtype = --dtype`. The step is `train.make_train_step` on a synthetic batch with
+the input pipeline's shapes (`benchlib.synthetic_batch`). FLOPs: XLA cost analysis of the
+compiled step. Peak: best of several jitted (n, n) @ (n, n) matmuls in the compute dtype on the
+same device (`--peak_n`), and, when the device kind is in SPEC_PEAKS, the spec-sheet dense
+peak; MFU is given against both.
+
+`--quick`: the `tiny` config (56 px) at batch 2, float32, 512 peak matmul: seconds on a CPU
+(how tests/bench_test.py keeps this script working on machines without an accelerator).
+"""
+
+import argparse
+import sys
+
+import benchlib
+
+# Dense (no sparsity) bf16 peak FLOP/s from the vendors' spec sheets, by device_kind substring
+# (first match wins; more specific names first).
+SPEC_PEAKS = (
+    ("H100 PCIe", 756e12), ("H100 NVL", 835e12), ("H100", 989e12), ("H200", 989e12),
+    ("GH200", 989e12), ("B200", 2250e12), ("A100", 312e12), ("L40S", 362e12), ("L4", 121e12),
+    ("A10G", 70e12), ("TPU v6 lite", 918e12), ("TPU v6e", 918e12), ("TPU v5 lite", 197e12),
+    ("TPU v5e", 197e12), ("TPU v5p", 459e12), ("TPU v5", 459e12), ("TPU v4", 275e12),
+)
+
+
+def spec_peak(kind: str):
+  for name, peak in SPEC_PEAKS:
+    if name.lower() in kind.lower():
+      return peak
+  return None
+
+
+def parse_args(argv=None):
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--config", default="configs/omninocs.py")
+  p.add_argument("--batch_per_device", type=int, default=8)
+  p.add_argument("--dtype", default=None, help="compute dtype (default: bfloat16 on GPU/TPU, "
+                 "float32 on CPU)")
+  p.add_argument("--image_size", type=int, default=None)
+  p.add_argument("--repeats", type=int, default=10)
+  p.add_argument("--peak_n", type=int, default=8192)
+  p.add_argument("--json", default=None)
+  p.add_argument("--quick", action="store_true")
+  args = p.parse_args(argv)
+  if args.quick:
+    args.config, args.batch_per_device, args.repeats, args.peak_n = (
+        "configs/omninocs.py:tiny", 2, 2, 512)
+    args.dtype = args.dtype or "float32"
+  return args
+
+
+def main(argv=None):
+  args = parse_args(argv)
+  benchlib.add_repo_to_path()
+  import jax  # pylint: disable=g-import-not-at-top
+
+  device = jax.devices()[0]
+  dtype = args.dtype or ("float32" if device.platform == "cpu" else "bfloat16")
+  config = benchlib.load_config(args.config)
+  config.batch_size = args.batch_per_device
+  config.model.dtype = dtype
+  config.mesh = [("data", 1)]
+  if args.image_size:
+    config.input.image_size = args.image_size
+  batch = benchlib.synthetic_batch(config)
+  step, state, global_batch, _, _ = benchlib.build_train_step(config, batch, devices=[device])
+  compiled = step.lower(state, global_batch).compile()
+  c = benchlib.cost(compiled)
+  holder = {"state": state}
+
+  def run():
+    holder["state"], metrics = compiled(holder["state"], global_batch)
+    jax.block_until_ready((holder["state"], metrics))
+
+  t = benchlib.time_fn(run, args.repeats, warmup=2)
+  peak = benchlib.matmul_peak(args.peak_n, dtype, repeats=10, device=device)
+  sheet = spec_peak(device.device_kind)
+  achieved = c["flops"] / t["median_s"]
+  memory = {}
+  try:
+    stats = device.memory_stats() or {}
+    memory = {k: stats[k] for k in ("peak_bytes_in_use", "bytes_limit") if k in stats}
+  except Exception:  # pylint: disable=broad-except
+    pass
+  result = {"device": str(device), "device_kind": device.device_kind, "platform": device.platform,
+            "config": args.config, "batch_per_device": args.batch_per_device, "dtype": dtype,
+            "image_size": config.input.image_size, "step_s": t["median_s"], "step_min_s": t["min_s"],
+            "examples_per_s": args.batch_per_device / t["median_s"], "flops": c["flops"],
+            "flops_source": "XLA cost_analysis of the compiled train step",
+            "achieved_flops": achieved, "peak_flops": peak["peak_flops"], "peak": peak,
+            "mfu": achieved / peak["peak_flops"], "spec_peak_flops": sheet,
+            "mfu_vs_spec": achieved / sheet if sheet else None, "memory": memory,
+            "repeats": args.repeats, "machine": benchlib.machine_info(("flax", "optax"))}
+  print(f"{device.device_kind} ({device.platform}): {args.config}, batch {args.batch_per_device}, "
+        f"{config.input.image_size}px, {dtype}")
+  benchlib.print_table([{
+      "step_s": t["median_s"], "examples/s": result["examples_per_s"],
+      "TFLOP/step": c["flops"] / 1e12, "TFLOP/s": achieved / 1e12,
+      f"matmul peak TFLOP/s ({dtype} {args.peak_n}^3)": peak["peak_flops"] / 1e12,
+      "MFU": result["mfu"], "spec peak TFLOP/s": (sheet / 1e12) if sheet else "?",
+      "MFU vs spec": result["mfu_vs_spec"] if sheet else "?"}])
+  if memory:
+    print(f"device memory: {memory}")
+  benchlib.write_json(args.json, result)
+  return result
+
+
+if __name__ == "__main__":
+  main(sys.argv[1:])

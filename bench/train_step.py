@@ -1,0 +1,259 @@
+"""Steady-state train step of a config: time, FLOPs (XLA cost analysis), MFU vs measured peak.
+
+  python bench/train_step.py --config=configs/omninocs.py:synthetic [--repeats=5]
+                             [--threads=N] [--no_parts] [--json=FILE] [--quick]
+
+The step is `train.make_train_step` (the jitted, sharded, donated step `train.train` runs) on
+`train.create_train_state`, fed a synthetic batch with exactly the keys/shapes/dtypes the input
+pipeline produces for the config (`benchlib.synthetic_batch`; no dataset needed). Timing: 2
+warm-up steps, then the median of `--repeats` steps, each blocked on the new state.
+
+FLOPs per step are XLA's `cost_analysis()["flops"]` of the compiled step (XLA counts a
+multiply-add as 2 FLOPs and includes the elementwise work; it is what the hardware executes,
+incl. the backward). The peak is the best of several jitted f32 (n, n) @ (n, n) matmuls
+(2 n^3 FLOPs; `--peak_n`, default 2048) measured in the same run. `mfu = flops / step_s / peak`.
+
+Per-part table (unless --no_parts): each part of the model jitted alone at the step's shapes
+with params initialised at those shapes — backbone (forward only when frozen, as in the step;
+forward+backward when `model.backbone.frozen=False`), DPT forward+backward (w.r.t. params),
+RoIAlign forward+backward (w.r.t. features), NOCS / size / PnP heads forward+backward (w.r.t.
+params and inputs; loss = sum of the outputs) — with time, GFLOP/s, XLA's bytes accessed and
+the arithmetic intensity FLOP/byte, and a few single ops of the NOCS head at its shapes
+(which of them is slow tells what limits the head).
+"""
+
+import argparse
+import sys
+
+import benchlib
+
+
+def parse_args(argv=None):
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--config", default="configs/omninocs.py:synthetic")
+  p.add_argument("--batch_size", type=int, default=None, help="override config.batch_size")
+  p.add_argument("--repeats", type=int, default=5)
+  p.add_argument("--threads", type=int, default=0)
+  p.add_argument("--peak_n", type=int, default=2048)
+  p.add_argument("--no_parts", action="store_true", help="skip the per-part breakdown")
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                 help="config override, e.g. --set model.backbone.frozen=False (repeatable)")
+  p.add_argument("--attention", default="default", choices=["default", "manual", "both"],
+                 help="jax.nn.dot_product_attention (default) or benchlib.manual_attention "
+                      "patched in while tracing (both: the two steps side by side)")
+  p.add_argument("--json", default=None)
+  p.add_argument("--quick", action="store_true",
+                 help="tiny config, 2 repeats, 512 peak matmul, 2 part rows (compile-bound: "
+                      "~1 min on a loaded 2-core machine, mostly create_train_state + step compile)")
+  args = p.parse_args(argv)
+  if args.quick:
+    args.config, args.repeats, args.peak_n = "configs/omninocs.py:tiny", 2, 512
+  return args
+
+
+def apply_overrides(config, overrides):
+  import ast  # pylint: disable=g-import-not-at-top
+  for item in overrides:
+    key, _, value = item.partition("=")
+    node = config
+    *parents, leaf = key.split(".")
+    for name in parents:
+      node = node[name]
+    try:
+      value = ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+      pass
+    node[leaf] = value
+  return config
+
+
+def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
+  """Rows {part, ms, GFLOP, GFLOP/s, MB, FLOP/B, transc} of the model's parts at the step's shapes."""
+  import jax  # pylint: disable=g-import-not-at-top
+  import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import dpt as dpt_lib  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import heads, vit  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import nocsformer as nf  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import roi_align as ra  # pylint: disable=g-import-not-at-top
+
+  m = config.model
+  dtype = nf.compute_dtype(m)
+  key = jax.random.PRNGKey(0)
+  images = vit.normalize_images(jnp.asarray(batch["image"]))
+  b, size = images.shape[0], images.shape[1]
+  r = batch["boxes"].shape[1]
+  frozen = bool(m.backbone.frozen)
+
+  backbone = vit.DinoV2(variant=m.backbone.variant, tap_blocks=tuple(m.backbone.tap_blocks),
+                        tap_norm=bool(m.dpt.tap_norm), frozen=frozen, dtype=dtype,
+                        embed_dim=m.backbone.embed_dim, depth=m.backbone.depth,
+                        num_heads=m.backbone.num_heads, mlp_dim=m.backbone.mlp_dim)
+  dpt = dpt_lib.DPT(width=m.dpt.width, reassemble_widths=tuple(m.dpt.reassemble_widths),
+                    readout=m.dpt.readout, dtype=dtype)
+  nh, sh, ph = m.nocs_head, m.size_head, m.pnp_head
+  nocs_head = heads.NOCSHead(kind=nh.kind, width=nh.width, num_blocks=nh.num_blocks,
+                             num_heads=nh.num_heads, num_bins=nh.num_bins, mlp_ratio=m.mlp_ratio,
+                             dropout=0.0, hourglass_depth=nh.hourglass_depth, dtype=dtype)
+  size_head = heads.SizeHead(width=sh.width, num_blocks=sh.num_blocks, num_heads=sh.num_heads,
+                             num_bins=sh.num_bins, log_size_range=tuple(sh.log_size_range),
+                             mlp_ratio=m.mlp_ratio, dropout=0.0, dtype=dtype)
+  pnp_head = heads.PnPHead(width=ph.width, num_convs=ph.num_convs, mlp_dims=tuple(ph.mlp_dims),
+                           dropout=0.0, dtype=dtype)
+
+  def total(tree):
+    return sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(tree)
+               if jnp.issubdtype(x.dtype, jnp.floating))
+
+  def fwd_bwd(module, wrt_input=True, **kw):
+    def loss(params, x):
+      return total(module.apply(params, x, **kw))
+    return jax.jit(jax.value_and_grad(loss, argnums=(0, 1) if wrt_input else 0))
+
+  grid = 2 * m.roi_size
+  parts = []
+  if not ops_only:  # The model parts need inits (compiles); --quick skips them.
+    bb_params = jax.jit(backbone.init)(key, images)
+    feats = jax.jit(backbone.apply)(bb_params, images)
+    dpt_params = jax.jit(dpt.init)(key, feats["taps"], feats["tap_cls_tokens"])
+    fused = jax.jit(dpt.apply)(dpt_params, feats["taps"], feats["tap_cls_tokens"])
+    boxes = jnp.asarray(batch["boxes"])
+    rois = ra.roi_align(fused, boxes, m.roi_size, fused.shape[1] / size, int(m.roi_sampling_ratio),
+                        precision=None).reshape(b * r, m.roi_size, m.roi_size, -1)
+    nocs_params = jax.jit(lambda k, x: nocs_head.init(k, x, False))(key, rois)
+    size_params = jax.jit(lambda k, x: size_head.init(k, x, False))(key, rois)
+    pnp_in = jax.random.uniform(key, (b * r, grid, grid, 6), jnp.float32)
+    pnp_params = jax.jit(lambda k, x: pnp_head.init(k, x, False))(key, pnp_in)
+
+    if frozen:
+      parts.append(("backbone fwd (frozen)", jax.jit(backbone.apply), (bb_params, images)))
+    else:
+      parts.append(("backbone fwd+bwd", fwd_bwd(backbone, wrt_input=False), (bb_params, images)))
+
+    def dpt_loss(params, taps, cls):
+      return total(dpt.apply(params, taps, cls))
+    parts.append(("DPT fwd+bwd", jax.jit(jax.value_and_grad(dpt_loss)),
+                  (dpt_params, feats["taps"], feats["tap_cls_tokens"])))
+
+    def roi_loss(f, bx):
+      return jnp.sum(ra.roi_align(f, bx, m.roi_size, f.shape[1] / size, int(m.roi_sampling_ratio),
+                                  precision=None))
+    parts.append(("RoIAlign fwd+bwd", jax.jit(jax.value_and_grad(roi_loss)), (fused, boxes)))
+    parts.append(("NOCS head fwd+bwd", fwd_bwd(nocs_head, train=False), (nocs_params, rois)))
+    parts.append(("size head fwd+bwd", fwd_bwd(size_head, train=False), (size_params, rois)))
+    parts.append(("PnP head fwd+bwd", fwd_bwd(pnp_head, train=False), (pnp_params, pnp_in)))
+
+  # Single ops of the NOCS head (transformer kind) at its shapes, forward only.
+  n_tok, width = b * r * m.roi_size ** 2, int(nh.width)
+  heads_n = int(nh.num_heads)
+  x = jax.random.normal(key, (n_tok, width), dtype)
+  w_qkv = jax.random.normal(key, (width, 3 * width), dtype)
+  hidden = int(m.mlp_ratio * width)
+  w_fc1 = jax.random.normal(key, (width, hidden), dtype)
+  q = jax.random.normal(key, (b * r, m.roi_size ** 2, heads_n, width // heads_n), dtype)
+  logits = jax.random.normal(key, (b * r, grid, grid, 3, max(int(nh.num_bins), 1)), jnp.float32)
+  h = jax.random.normal(key, (n_tok, hidden), dtype)
+  parts += [
+      (f"  op: qkv Dense {width}->{3 * width} x{n_tok}", jax.jit(lambda a, w: a @ w), (x, w_qkv)),
+      (f"  op: attention core ({heads_n} heads, d={width // heads_n}, T={m.roi_size ** 2})",
+       jax.jit(lambda a: jax.nn.dot_product_attention(a, a, a)), (q,)),
+      (f"  op: fc1 {width}->{hidden} + exact GELU", jax.jit(
+          lambda a, w: jax.nn.gelu(a @ w, approximate=False)), (x, w_fc1)),
+      (f"  op: fc1 {width}->{hidden} + tanh GELU", jax.jit(
+          lambda a, w: jax.nn.gelu(a @ w, approximate=True)), (x, w_fc1)),
+      (f"  op: exact GELU alone ({n_tok}x{hidden})", jax.jit(
+          lambda a: jax.nn.gelu(a, approximate=False)), (h,)),
+      (f"  op: LayerNorm ({n_tok}x{width})", jax.jit(
+          lambda a: jax.nn.standardize(a, axis=-1, epsilon=1e-6)), (x,)),
+      (f"  op: NOCS bin softmax decode {tuple(logits.shape)}", jax.jit(
+          lambda l: heads.decode_bins(l, heads.bin_centers(l.shape[-1]))), (logits,)),
+  ]
+
+  rows = []
+  for name, fn, fargs in parts:
+    if select is not None and not select(name):
+      continue
+    compiled = fn.lower(*fargs).compile()
+    c = benchlib.cost(compiled)
+    t = benchlib.time_fn(lambda: jax.block_until_ready(compiled(*fargs)), repeats, warmup=1)
+    rows.append({"part": name, "ms": 1e3 * t["median_s"], "GFLOP": c["flops"] / 1e9,
+                 "GFLOP/s": c["flops"] / t["median_s"] / 1e9, "MB": c["bytes"] / 1e6,
+                 "FLOP/B": c["flops"] / max(c["bytes"], 1.0),
+                 "Mtransc": c["transcendentals"] / 1e6})
+  return rows
+
+
+def main(argv=None):
+  args = parse_args(argv)
+  threads = benchlib.limit_threads(args.threads)
+  benchlib.add_repo_to_path()
+  import jax  # pylint: disable=g-import-not-at-top
+
+  config = apply_overrides(benchlib.load_config(args.config), args.set)
+  if args.batch_size:
+    config.batch_size = args.batch_size
+  batch = benchlib.synthetic_batch(config)
+  step, state, global_batch, _, _ = benchlib.build_train_step(config, batch)
+  kinds = ["default", "manual"] if args.attention == "both" else [args.attention]
+  compiled_steps = {}
+  for kind in kinds:
+    with benchlib.attention_patch(kind):
+      compiled_steps[kind] = step.lower(state, global_batch).compile()
+  compiled = compiled_steps[kinds[0]]
+  c = benchlib.cost(compiled)
+  # Donation consumes the state: one copy per variant.
+  holders = {k: {"state": jax.tree.map(lambda x: x.copy(), state)} for k in kinds}
+
+  def runner(kind):
+    def run():
+      h = holders[kind]
+      h["state"], metrics = compiled_steps[kind](h["state"], global_batch)
+      jax.block_until_ready((h["state"], metrics))
+    return run
+
+  all_t = benchlib.interleaved({k: runner(k) for k in kinds}, args.repeats, warmup=2)
+  t = all_t[kinds[0]]
+  peak = benchlib.matmul_peak(args.peak_n, "float32", repeats=5)
+  step_s = t["median_s"]
+  achieved = c["flops"] / step_s
+  result = {"step_s": step_s, "step_min_s": t["min_s"], "step_cpu_s": t["cpu_s"],
+            "flops": c["flops"], "flops_source": "XLA cost_analysis of the compiled train step",
+            "bytes_accessed": c["bytes"], "transcendentals": c["transcendentals"],
+            "achieved_flops": achieved, "peak_flops": peak["peak_flops"], "peak": peak,
+            "mfu": achieved / peak["peak_flops"], "config": args.config,
+            "overrides": args.set, "batch_size": config.batch_size,
+            "image_size": config.input.image_size, "threads": threads,
+            "repeats": args.repeats, "attention": args.attention,
+            "step_s_by_attention": {k: v["median_s"] for k, v in all_t.items()}, "machine": benchlib.machine_info(("flax", "optax"))}
+  print(f"Train step of {args.config} {args.set or ''}: batch {config.batch_size} at "
+        f"{config.input.image_size}px, {threads} thread(s), {jax.devices()[0].platform}")
+  benchlib.print_table([{
+      "step_s": step_s, "min_s": t["min_s"], "cpu_s": t["cpu_s"], "GFLOP/step": c["flops"] / 1e9,
+      "GFLOP/s": achieved / 1e9, f"peak GFLOP/s (f32 {args.peak_n}^3)": peak["peak_flops"] / 1e9,
+      "MFU": result["mfu"]}])
+  if len(kinds) > 1:
+    benchlib.print_table([{"attention": k, "step_s": v["median_s"], "cpu_s": v["cpu_s"],
+                           "MFU": c["flops"] / v["median_s"] / peak["peak_flops"]}
+                          for k, v in all_t.items()], title="Attention formulation")
+  if not args.no_parts:
+    rows = []
+    for kind in kinds:
+      if args.quick:  # Smoke run: two op rows, no model-part inits (the step's compile dominates).
+        select = lambda n: "LayerNorm" in n or "qkv" in n
+      elif kind == kinds[0]:
+        select = None
+      else:
+        select = lambda n: "head" in n or "backbone" in n or "attention" in n
+      with benchlib.attention_patch(kind):
+        part_rows = part_benchmarks(config, batch, args.repeats, select, ops_only=args.quick)
+      for row in part_rows:
+        row["attention"] = kind
+      rows += part_rows
+    benchlib.print_table(rows, title="Per part (jitted alone at the step's shapes; "
+                         "FLOP/B = XLA flops / bytes accessed)")
+    result["parts"] = rows
+  benchlib.write_json(args.json, result)
+  return result
+
+
+if __name__ == "__main__":
+  main(sys.argv[1:])

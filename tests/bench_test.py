@@ -1,0 +1,40 @@
+"""Every bench/ script runs with --quick and writes the JSON keys RESULTS.md relies on."""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+SCRIPTS = {
+    "dinov2_forward.py": ("ours_s", "reference_s", "ratio", "flops", "ours_gflops_per_s"),
+    "train_step.py": ("step_s", "flops", "peak_flops", "mfu", "parts"),
+    "roi_align.py": ("ours_s", "reference_s", "ratio", "cases"),
+    "iou_3d.py": ("pairs_per_s", "reference_pairs_per_s", "ratio", "matrix", "max_abs_iou_diff"),
+    "evaluator.py": ("frames_per_s", "boxes_only_frames_per_s", "frames"),
+    "gpu_step.py": ("step_s", "flops", "peak_flops", "mfu", "device_kind"),
+}
+
+
+@pytest.mark.parametrize("script", sorted(SCRIPTS))
+def test_quick_run_writes_json(script, tmp_path):
+  out = tmp_path / "result.json"
+  proc = subprocess.run([sys.executable, str(REPO / "bench" / script), "--quick", f"--json={out}"],
+                        capture_output=True, text=True, timeout=180, cwd=REPO)
+  assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+  result = json.loads(out.read_text())
+  missing = [k for k in SCRIPTS[script] if k not in result]
+  assert not missing, (missing, sorted(result))
+  for key in SCRIPTS[script]:
+    value = result[key]
+    if isinstance(value, float):
+      assert value == value and value >= 0, (key, value)  # finite, non-negative
+  assert "machine" in result
+  if script == "roi_align.py":  # The r=1 mapping onto crop_and_resize is exact.
+    case = result["cases"]["quick"]
+    assert case["max_abs_diff_ours_r1_vs_tf"] < 1e-4
+    assert case["max_abs_diff_gather_vs_ours_r2"] < 1e-4
+
