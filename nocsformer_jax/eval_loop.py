@@ -239,7 +239,7 @@ def _gather_states(state: dict) -> list[dict]:
 
 def raw_eval_examples(config: ml_collections.ConfigDict, split: str) -> Iterator[dict]:
   """This process's raw (original-resolution) examples of `split`, in eval order."""
-  builder = tfds.builder(config.data.name, data_dir=config.data.data_dir)
+  builder = input_pipeline.dataset_builder(config)
   split_name, _, _ = input_pipeline.process_split(builder, split, jax.process_index(),
                                                   jax.process_count())
   ds = builder.as_dataset(split=split_name, shuffle_files=False,

@@ -645,7 +645,8 @@ def _local_batch_size(global_batch: int, process_count: int) -> int:
   return global_batch // process_count
 
 
-def _builder(config: ml_collections.ConfigDict, data_dir: str | None):
+def dataset_builder(config: ml_collections.ConfigDict, data_dir: str | None = None):
+  """The prepared TFDS dataset `config.data.name`, read by name (never imports the builder)."""
   return tfds.builder(config.data.name, data_dir=data_dir or config.data.data_dir)
 
 
@@ -660,7 +661,7 @@ def create_train_iterator(config: ml_collections.ConfigDict, *, data_dir: str | 
   params = Params.from_config(config)
   pi = jax.process_index() if process_index is None else process_index
   pc = jax.process_count() if process_count is None else process_count
-  builder = _builder(config, data_dir)
+  builder = dataset_builder(config, data_dir)
   split_name, count, _ = process_split(builder, split or config.data.train_split, pi, pc)
   batch = _local_batch_size(config.batch_size, pc)
   raw = builder.as_dataset(split=split_name, shuffle_files=False, decoders=_decoders(),
@@ -681,7 +682,7 @@ def create_eval_iterator(config: ml_collections.ConfigDict, *, data_dir: str | N
   params = Params.from_config(config)
   pi = jax.process_index() if process_index is None else process_index
   pc = jax.process_count() if process_count is None else process_count
-  builder = _builder(config, data_dir)
+  builder = dataset_builder(config, data_dir)
   split = split or config.eval.split or config.data.eval_split
   split_name, count, max_count = process_split(builder, split, pi, pc)
   batch = _local_batch_size(batch_size or config.eval.batch_size, pc)

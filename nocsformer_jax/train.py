@@ -230,8 +230,6 @@ def _train_loop(config, state, state_shardings, model, tx, schedule, mesh, train
       jsonl.write(step, scalars)
       last = scalars
       history, window_start, window_steps = [], time.time(), 0
-    elif ckpt.should_save(step):
-      history = []
     ckpt.save(step, state, train_iter.get_state(), force=step == config.total_steps)
   return last
 
