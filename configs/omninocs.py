@@ -5,7 +5,7 @@ devices, 200k steps, Adam 1e-4). Variants, selected as
 `--config=configs/omninocs.py:ARG`:
 
   synthetic   CPU-sized end-to-end run on the embedded synthetic scenes
-              (ViT-S-sized random backbone, small heads, a few hundred steps).
+              (a small ViT trained from scratch, small heads, 800 steps).
   cubeformer  the paper's Cubeformer baseline (direct box regression).
   tiny        `synthetic` shrunk to a 56 px input and 16-wide layers: the
               same code paths in about a second per step (tests).
@@ -62,7 +62,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.backbone.init_from = ml_collections.config_dict.placeholder(str)
   # The paper freezes pretrained DINOv2 (stop_gradient, no optimizer state).
   # Without pretrained weights (the offline synthetic run) a frozen random
-  # backbone would be meaningless, so `synthetic` trains a small one.
+  # backbone is useless, so `synthetic` trains a small one.
   config.model.backbone.frozen = True
   # Architecture overrides of the variant (None = the variant's; for tiny test models).
   config.model.backbone.embed_dim = ml_collections.config_dict.placeholder(int)
@@ -119,6 +119,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # -- Optimizer (paper appendix C.4) ----------------------------------------
   config.optim = ml_collections.ConfigDict()
   config.optim.learning_rate = 1e-4
+  # Adam moment decays (the paper gives none: optax/PyTorch defaults).
+  config.optim.adam_b1 = 0.9
+  config.optim.adam_b2 = 0.999
   config.optim.warmup_steps = 1_000
   config.optim.conv_weight_decay = 1e-6
   config.optim.dense_weight_decay = 1e-4
@@ -158,35 +161,57 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
 
 def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  """CPU-sized variant on the embedded synthetic dataset (no download)."""
+  """CPU-sized variant on the embedded synthetic dataset (no download).
+
+  Sized so that the main job (build + train + eval) fits 15 minutes on two CPU
+  cores. No pretrained weights exist offline and a frozen *random* DINOv2 gives
+  features the heads cannot use, so this variant trains a small ViT (4 blocks,
+  width 192, the DINOv2 code path) with everything else.
+  """
   config.batch_size = 8
-  config.total_steps = 300
-  config.ckpt_steps = 100
+  config.total_steps = 800
+  config.ckpt_steps = 200
   config.log_train_steps = 10
   config.data.name = "omninocs/synthetic"
   config.data.train_split = "train"
   config.data.eval_split = "val"
   config.input.image_size = 168  # 12 x 12 patches; DPT features 96 x 96.
   config.input.max_instances = 6
-  config.model.roi_size = 14  # NOCS grid 28 x 28: attention over 196 RoI tokens on CPU.
   config.input.shuffle_buffer = 256
-  config.model.backbone.variant = "vits14"
-  config.model.dpt.width = 64
-  config.model.nocs_head.num_blocks = 2
-  config.model.nocs_head.width = 64
-  config.model.nocs_head.num_heads = 4
-  config.model.size_head.num_blocks = 1
-  config.model.size_head.width = 64
-  config.model.size_head.num_heads = 4
-  config.model.pnp_head.width = 32
-  config.model.pnp_head.mlp_dims = (128, 64)
-  config.model.dpt.reassemble_widths = (32, 64, 96, 128)
-  config.model.cube_head.num_blocks = 1
-  config.model.cube_head.width = 64
-  config.model.cube_head.num_heads = 4
-  config.model.dropout = 0.0
-  config.optim.learning_rate = 3e-4
+  m = config.model
+  m.backbone.variant = "vits14"
+  m.backbone.embed_dim, m.backbone.depth, m.backbone.num_heads, m.backbone.mlp_dim = 192, 4, 3, 768
+  m.backbone.tap_blocks = (1, 2, 3, 4)
+  m.backbone.frozen = False
+  m.dpt.width = 32
+  m.dpt.reassemble_widths = (32, 32, 64, 64)
+  m.roi_size = 7  # NOCS grid 14 x 14 (boxes are ~30 px at 168 px input).
+  m.nocs_head.num_blocks = 2
+  m.nocs_head.width = 64
+  m.nocs_head.num_heads = 4
+  m.size_head.num_blocks = 1
+  m.size_head.width = 64
+  m.size_head.num_heads = 4
+  m.pnp_head.width = 32
+  m.pnp_head.mlp_dims = (128, 64)
+  m.cube_head.num_blocks = 1
+  m.cube_head.width = 64
+  m.cube_head.num_heads = 4
+  m.dropout = 0.0
+  # From scratch in a few hundred steps: a larger step, and a shorter Adam
+  # second-moment memory so the large gradients of the first steps stop
+  # damping the updates after ~100 steps (measured, unit loss weights: the
+  # mask / NOCS losses left the marginal-fit plateau at ~560 steps with
+  # b2 = 0.999, at ~400 with 0.99).
+  config.optim.learning_rate = 1e-3
   config.optim.warmup_steps = 20
+  config.optim.adam_b2 = 0.99
+  # The size and PnP terms (CE over 3 x 64 bins, L1 on 3 x 3 matrices) are an
+  # order of magnitude larger than the mask / NOCS terms; through the shared
+  # trunk they held mask / NOCS on the plateau until ~400 steps at unit weight,
+  # ~270 at 0.1.
+  config.loss.w_size = 0.1
+  config.loss.w_pnp = 0.1
   config.eval.split = "val"
   config.eval.batch_size = 8
   return config
@@ -204,6 +229,7 @@ def _tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   m = config.model
   m.backbone.embed_dim, m.backbone.depth, m.backbone.num_heads, m.backbone.mlp_dim = 16, 4, 2, 32
   m.backbone.tap_blocks = (1, 2, 3, 4)
+  m.backbone.frozen = True  # The paper's path (no backbone gradient or Adam state).
   m.dpt.width, m.dpt.reassemble_widths = 16, (8, 8, 16, 16)
   m.roi_size = 7  # NOCS grid 14 x 14.
   for head in (m.nocs_head, m.size_head, m.cube_head):

@@ -152,7 +152,7 @@ def make_optimizer(config) -> tuple[optax.GradientTransformation, optax.Schedule
            DENSE: float(config.optim.dense_weight_decay), NO_DECAY: 0.0}
   trainable = optax.chain(
       optax.clip_by_global_norm(float(config.optim.grad_clip_norm)),
-      optax.scale_by_adam(),
+      optax.scale_by_adam(b1=float(config.optim.adam_b1), b2=float(config.optim.adam_b2)),
       _decoupled_weight_decay(rates),
       optax.scale_by_learning_rate(schedule),
   )

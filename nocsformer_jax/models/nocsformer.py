@@ -4,6 +4,7 @@
       -> 4 taps (B, H/14, W/14, C) + per-tap cls tokens
       -> DPT neck (B, 8H/14, 8W/14, dpt.width)
       -> RoIAlign of each box (aligned, roi_size x roi_size, roi_sampling_ratio)
+      -> LayerNorm over channels (`roi_norm`, see `roi_features`)
       -> NOCS head: mask logits + NOCS (B, R, S, S[, 3, bins]), S = 2 * roi_size
       -> size head: log-size bins + size (B, R, 3)
       -> learned PnP head on [NOCS, mask prob, normalised pixel coords]
@@ -13,8 +14,8 @@
 
 No class-specific parameters. Params are float32; compute runs in
 `config.dtype`. Parameter tree: `backbone` (DinoV2; converted weights go in
-with `checkpointing.load_backbone_params`), `dpt`, `nocs_head`, `size_head`,
-`pnp_head`.
+with `checkpointing.load_backbone_params`), `dpt`, `roi_norm`, `nocs_head`,
+`size_head`, `pnp_head`.
 Invalid boxes (`box_valid` False, or non-finite coordinates) are replaced by the
 whole image before RoIAlign so that every output is finite; their
 `pose_valid` is False.
@@ -61,8 +62,8 @@ def box_center_and_extent(boxes: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax.Array:
   """Shared feature path (call inside a compact module): images in [0, 1] ->
-  `(B, R, roi_size, roi_size, dpt.width)` RoI features. Creates the submodules
-  `backbone` and `dpt` in the calling module."""
+  `(B, R, roi_size, roi_size, dpt.width)` layer-normalised RoI features.
+  Creates the submodules `backbone`, `dpt` and `roi_norm` in the calling module."""
   _, height, width, _ = images.shape
   if height % vit.PATCH_SIZE or width % vit.PATCH_SIZE:
     raise ValueError(f"image size {height}x{width} must be a multiple of {vit.PATCH_SIZE}")
@@ -80,8 +81,18 @@ def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax
                       name="dpt")(feats["taps"], feats["tap_cls_tokens"])
   # Both axes scale by 8 / 14 (the neck output is exactly 8x the patch grid).
   spatial_scale = fused.shape[1] / height
-  return roi_align_lib.roi_align(fused, boxes, config.roi_size, spatial_scale,
+  rois = roi_align_lib.roi_align(fused, boxes, config.roi_size, spatial_scale,
                                  int(config.roi_sampling_ratio), precision=None)
+  # Why a LayerNorm here (the paper does not say how the heads read the neck):
+  # the DPT neck has no normalisation and every head reads its input through
+  # pre-norm blocks, so the heads are nearly invariant to the neck's scale while
+  # the position embedding and block outputs are not. Adam then inflates the
+  # neck multiplicatively (every kernel moves ~lr per step), the RoI tokens grow
+  # by 1e4-1e5 within a few hundred steps and swamp the position embedding and
+  # the residual branches: the heads collapse to one constant map (measured on
+  # the synthetic run). Normalising the RoI features removes the scale
+  # direction from the loss altogether.
+  return nn.LayerNorm(epsilon=1e-6, dtype=dtype, name="roi_norm")(rois)
 
 
 class NOCSformer(nn.Module):

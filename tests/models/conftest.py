@@ -36,6 +36,7 @@ def _tiny_model_config(kind="nocsformer"):
   c.backbone.variant = "vits14"  # overridden below (MLP FFN)
   c.backbone.embed_dim, c.backbone.depth, c.backbone.num_heads, c.backbone.mlp_dim = 16, 2, 2, 32
   c.backbone.tap_blocks = (1, 1, 2, 2)
+  c.backbone.frozen = True  # The paper's frozen path (synthetic trains its small ViT).
   c.dpt.width, c.dpt.reassemble_widths = 16, (8, 8, 16, 16)
   c.roi_size = 4
   for head in (c.nocs_head, c.size_head, c.cube_head):

@@ -113,3 +113,27 @@ def test_pnp_head_shapes_and_bf16(run_fast):
 def test_bad_kind_raises():
   with pytest.raises(ValueError, match="nocs_head.kind"):
     heads.NOCSHead(kind="unet").init(jax.random.key(0), _features(), False)
+
+
+def test_sincos_position_embedding_hand_values():
+  """Row code in the first half, column code in the second, MAE's frequencies."""
+  code = np.asarray(heads.sincos_2d_embedding(3, 5, 8))
+  assert code.shape == (3, 5, 8)
+  omega = np.array([1.0, 1.0 / 100.0])  # 10000^(-k/2), k = 0, 1
+  for r in range(3):
+    for c in range(5):
+      want = np.concatenate([np.sin(r * omega), np.cos(r * omega),
+                             np.sin(c * omega), np.cos(c * omega)])
+      np.testing.assert_allclose(code[r, c], want, atol=1e-6)
+  # Every cell of a 14 x 14 grid gets its own code (what the heads need to start from).
+  big = np.asarray(heads.sincos_2d_embedding(14, 14, 64)).reshape(196, 64)
+  dist = np.linalg.norm(big[:, None] - big[None], axis=-1) + np.eye(196)
+  assert dist.min() > 0.1
+  with pytest.raises(ValueError, match="divisible by 4"):
+    heads.sincos_2d_embedding(2, 2, 6)
+
+
+def test_token_encoder_starts_from_the_sincos_code():
+  enc = heads.RoiTokenEncoder(width=16, num_blocks=1, num_heads=2)
+  params = enc.init(jax.random.key(0), jnp.zeros((1, 4, 4, 8)), False)["params"]
+  np.testing.assert_allclose(params["pos_embed"], heads.sincos_2d_embedding(4, 4, 16))

@@ -81,10 +81,25 @@ def test_backbone_gets_zero_gradient_and_heads_do_not(tiny):
   *_, grads = tiny
   norms = {k: float(sum(np.abs(np.asarray(g)).sum() for g in jax.tree.leaves(v)))
            for k, v in grads.items()}
-  assert set(norms) == {"backbone", "dpt", "nocs_head", "size_head", "pnp_head"}
+  assert set(norms) == {"backbone", "dpt", "roi_norm", "nocs_head", "size_head", "pnp_head"}
   assert norms["backbone"] == 0.0
-  assert all(norms[k] > 0 for k in ("dpt", "nocs_head", "size_head", "pnp_head")), norms
+  assert all(norms[k] > 0 for k in ("dpt", "roi_norm", "nocs_head", "size_head", "pnp_head")), norms
   assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
+
+
+def test_heads_do_not_see_the_scale_of_the_neck(tiny, run_fast):
+  """The RoI features are layer-normalised: scaling the DPT output layer by 1000
+  (what Adam did to the unnormalised neck within a few hundred synthetic steps)
+  leaves every head output unchanged, so the scale direction carries no loss."""
+  model, variables, inputs, out, _ = tiny
+  params = jax.tree.map(lambda x: x, variables["params"])
+  last = params["dpt"]["fusion_3"]["projection"]
+  params["dpt"]["fusion_3"]["projection"] = jax.tree.map(lambda x: 1000.0 * x, last)
+  scaled = run_fast(lambda p, x: model.apply({"params": p}, **x, train=False), params, inputs)
+  base = run_fast(lambda p, x: model.apply({"params": p}, **x, train=False),
+                  variables["params"], inputs)
+  for key in ("mask_logits", "nocs", "size", "rotation_allo", "centroid_offset"):
+    np.testing.assert_allclose(scaled[key], base[key], rtol=1e-3, atol=1e-4, err_msg=key)
 
 
 def test_paper_config_parameter_counts(get_config):
