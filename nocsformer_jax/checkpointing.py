@@ -20,6 +20,7 @@ and `input` a small JSON dict (the input iterator position, e.g.
   sub-tree of fresh params by converted DINOv2 weights.
 """
 
+import logging
 import os
 from typing import Any, Callable, Mapping
 
@@ -33,6 +34,8 @@ INPUT = "input"
 # The run's full config (JSON), written into the workdir by the training loop;
 # the eval loop and the predictor rebuild the model from it.
 CONFIG_FILE = "config.json"
+# Orbax writes a step to `<step>.orbax-checkpoint-tmp[-<timestamp>]` and renames it when done.
+_TMP_MARKER = ".orbax-checkpoint-tmp"
 
 
 class Checkpointer:
@@ -54,6 +57,8 @@ class Checkpointer:
     training job saving into the same workdir is not disturbed."""
     self.directory = epath.Path(workdir) / subdir
     self.save_every = int(save_every)
+    if not read_only:
+      self._remove_interrupted_saves()
     options = ocp.CheckpointManagerOptions(
         save_interval_steps=1,  # `save` decides; Orbax must not skip forced saves.
         max_to_keep=keep,
@@ -64,6 +69,21 @@ class Checkpointer:
     )
     self.manager = ocp.CheckpointManager(self.directory, options=options,
                                          item_names=(STATE, INPUT))
+
+  def _remove_interrupted_saves(self) -> None:
+    """Deletes the temporary dirs of saves that were killed mid-write.
+
+    Orbax's `cleanup_tmp_directories` may do this in a background thread
+    (seen: the dir still there after the manager opened), so a restart could
+    briefly see both; doing it here, before the manager opens, is deterministic.
+    Only process 0 deletes (every process sees the same directory).
+    """
+    if jax.process_index() != 0 or not self.directory.exists():
+      return
+    for path in self.directory.iterdir():
+      if _TMP_MARKER in path.name:
+        logging.warning("Removing the leftover of an interrupted checkpoint save: %s", path)
+        path.rmtree() if path.is_dir() else path.unlink()
 
   def all_steps(self) -> list[int]:
     """Finalized steps on disk, ascending (re-read from the directory)."""
