@@ -186,17 +186,11 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   m.dpt.width = 32
   m.dpt.reassemble_widths = (32, 32, 64, 64)
   m.roi_size = 7  # NOCS grid 14 x 14 (boxes are ~30 px at 168 px input).
+  for head in (m.nocs_head, m.size_head, m.cube_head):
+    head.width, head.num_heads, head.num_blocks = 64, 4, 1
   m.nocs_head.num_blocks = 2
-  m.nocs_head.width = 64
-  m.nocs_head.num_heads = 4
-  m.size_head.num_blocks = 1
-  m.size_head.width = 64
-  m.size_head.num_heads = 4
   m.pnp_head.width = 32
   m.pnp_head.mlp_dims = (128, 64)
-  m.cube_head.num_blocks = 1
-  m.cube_head.width = 64
-  m.cube_head.num_heads = 4
   m.dropout = 0.0
   # From scratch in a few hundred steps: a larger step, and a shorter Adam
   # second-moment memory so the large gradients of the first steps stop

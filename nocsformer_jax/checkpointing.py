@@ -73,9 +73,12 @@ class Checkpointer:
   def _remove_interrupted_saves(self) -> None:
     """Deletes the temporary dirs of saves that were killed mid-write.
 
-    Orbax's `cleanup_tmp_directories` may do this in a background thread
-    (seen: the dir still there after the manager opened), so a restart could
-    briefly see both; doing it here, before the manager opens, is deterministic.
+    Orbax's `cleanup_tmp_directories` (still on) starts the same cleanup as a
+    background future that it only awaits before the first save, so after a
+    restart the leftover could outlive the manager's opening (seen in CI).
+    This synchronous pass covers Orbax's local rename scheme
+    (`<step>.orbax-checkpoint-tmp*`); Orbax's own pass stays for the schemes it
+    detects differently (e.g. commit-success files on object stores).
     Only process 0 deletes (every process sees the same directory).
     """
     if jax.process_index() != 0 or not self.directory.exists():

@@ -96,10 +96,9 @@ def test_heads_do_not_see_the_scale_of_the_neck(tiny, run_fast):
   last = params["dpt"]["fusion_3"]["projection"]
   params["dpt"]["fusion_3"]["projection"] = jax.tree.map(lambda x: 1000.0 * x, last)
   scaled = run_fast(lambda p, x: model.apply({"params": p}, **x, train=False), params, inputs)
-  base = run_fast(lambda p, x: model.apply({"params": p}, **x, train=False),
-                  variables["params"], inputs)
+  # `out` is the fixture's forward of the unscaled params (dropout 0: train == eval).
   for key in ("mask_logits", "nocs", "size", "rotation_allo", "centroid_offset"):
-    np.testing.assert_allclose(scaled[key], base[key], rtol=1e-3, atol=1e-4, err_msg=key)
+    np.testing.assert_allclose(scaled[key], out[key], rtol=1e-3, atol=1e-4, err_msg=key)
 
 
 def test_paper_config_parameter_counts(get_config):
