@@ -173,6 +173,23 @@ def write_json(path: str | None, result: dict) -> None:
   print(f"\nwrote {path}")
 
 
+def apply_overrides(config, overrides):
+  """`["a.b=VALUE", ...]` -> config with each leaf set (VALUE as a Python literal, else str)."""
+  import ast  # pylint: disable=g-import-not-at-top
+  for item in overrides:
+    key, _, value = item.partition("=")
+    node = config
+    *parents, leaf = key.split(".")
+    for name in parents:
+      node = node[name]
+    try:
+      value = ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+      pass
+    node[leaf] = value
+  return config
+
+
 def load_config(spec: str):
   """`configs/omninocs.py:ARG` (or a bare path) -> ConfigDict; relative paths from the repo."""
   import importlib.util  # pylint: disable=g-import-not-at-top
@@ -248,30 +265,10 @@ def build_train_step(config, batch: dict, devices=None):
   return step, state, global_batch, model, tx
 
 
-def manual_attention(q, k, v, bias=None, mask=None, *, scale=None, is_causal=False,
-                     query_seq_lengths=None, key_value_seq_lengths=None, implementation=None,
-                     local_window_size=None, **unused):
-  """Plain softmax(q k^T) v for (B, T, N, H) inputs, computed in (B, N, T, H) layout."""
-  import jax  # pylint: disable=g-import-not-at-top
-  import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  del implementation, local_window_size, query_seq_lengths, unused
-  if bias is not None or mask is not None or is_causal:
-    raise NotImplementedError("manual_attention: bias/mask/causal not supported")
-  scale = q.shape[-1] ** -0.5 if scale is None else scale
-  q = jnp.swapaxes(q, 1, 2) * jnp.asarray(scale, q.dtype)
-  k, v = jnp.swapaxes(k, 1, 2), jnp.swapaxes(v, 1, 2)
-  logits = jnp.einsum("bnth,bnsh->bnts", q, k)
-  if key_value_seq_lengths is not None:
-    keep = jnp.arange(k.shape[2])[None, :] < key_value_seq_lengths[:, None]
-    logits = jnp.where(keep[:, None, None, :], logits, -1e30)
-  probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
-  return jnp.swapaxes(jnp.einsum("bnts,bnsh->bnth", probs, v), 1, 2)
-
-
 def chunked_attention(q, k, v, bias=None, mask=None, *, scale=None, is_causal=False,
                       query_seq_lengths=None, key_value_seq_lengths=None, implementation=None,
                       local_window_size=None, chunk=256, **unused):
-  """`manual_attention` over blocks of `chunk` queries (lax.map), so only a
+  """The einsum attention over blocks of `chunk` queries (lax.map), so only a
   (B, N, chunk, S) block of logits is live at a time (cache-sized on CPU)."""
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
@@ -280,7 +277,9 @@ def chunked_attention(q, k, v, bias=None, mask=None, *, scale=None, is_causal=Fa
     raise NotImplementedError("chunked_attention: bias/mask/causal not supported")
   b, t, n, h = q.shape
   if t <= chunk:
-    return manual_attention(q, k, v, scale=scale, key_value_seq_lengths=key_value_seq_lengths)
+    from nocsformer_jax.models import layers  # pylint: disable=g-import-not-at-top
+    return layers.dot_product_attention(q, k, v, scale=scale, kv_lengths=key_value_seq_lengths,
+                                        implementation="einsum")
   scale = h ** -0.5 if scale is None else scale
   num = -(-t // chunk)
   qp = jnp.pad(q * jnp.asarray(scale, q.dtype), ((0, 0), (0, num * chunk - t), (0, 0), (0, 0)))
@@ -303,18 +302,29 @@ def chunked_attention(q, k, v, bias=None, mask=None, *, scale=None, is_causal=Fa
 
 @contextlib.contextmanager
 def attention_patch(kind: str = "default"):
-  """While tracing inside, `jax.nn.dot_product_attention` is `manual_attention` ("manual") or
-  `chunked_attention` ("chunkedN", N queries per block) — a bench-only experiment; the library
-  is not changed."""
-  import functools  # pylint: disable=g-import-not-at-top
-  import jax  # pylint: disable=g-import-not-at-top
-  original = jax.nn.dot_product_attention
-  if kind == "manual":
-    jax.nn.dot_product_attention = manual_attention
-  elif kind.startswith("chunked"):
-    jax.nn.dot_product_attention = functools.partial(chunked_attention,
-                                                     chunk=int(kind[7:] or 256))
+  """While tracing inside, every attention of the library (`layers.dot_product_attention`)
+  runs as `kind` — a bench-only switch, whatever the modules' `attention_impl`:
+
+    default    unchanged (`None`: the einsum formulation on CPU, jax's choice elsewhere);
+    xla        `jax.nn.dot_product_attention(implementation="xla")` (the library's attention
+               before the einsum path; the side-by-side reference);
+    chunkedN   the einsum formulation over blocks of N queries (`chunked_attention`).
+  """
+  from nocsformer_jax.models import layers  # pylint: disable=g-import-not-at-top
+  original = layers.dot_product_attention
+
+  def forced(q, k, v, *, scale=None, kv_lengths=None, implementation=None):
+    del implementation
+    if kind == "xla":
+      return original(q, k, v, scale=scale, kv_lengths=kv_lengths, implementation="xla")
+    return chunked_attention(q, k, v, scale=scale, key_value_seq_lengths=kv_lengths,
+                             chunk=int(kind[7:] or 256))
+
+  if kind not in ("default", "xla") and not kind.startswith("chunked"):
+    raise ValueError(f"unknown attention kind {kind!r} (default | xla | chunkedN)")
+  if kind != "default":
+    layers.dot_product_attention = forced
   try:
     yield
   finally:
-    jax.nn.dot_product_attention = original
+    layers.dot_product_attention = original

@@ -15,10 +15,11 @@ warm-up each, so load changes on a shared machine hit both; the table reports th
 seconds per image and `ratio = ours / reference` (target <= 1.0).
 
 FLOPs are XLA's cost analysis of our compiled forward (the same architecture, so the same
-count is used to express the reference's rate). `--attention=manual` swaps
-`jax.nn.dot_product_attention` for a plain einsum/softmax formulation in (B, heads, T, D) layout
-during tracing, `chunkedN` for the same over blocks of N queries (lax.map) — experiments to
-compare formulations (bench/benchlib.py); the library is not changed. `--core_only` times just
+count is used to express the reference's rate). `--attention=KIND[,KIND...]` times our forward
+with each formulation of the attention core side by side (bench/benchlib.py `attention_patch`):
+`default` the library's (`layers.dot_product_attention`: einsum in (B, heads, T, D) layout on
+CPU), `xla` jax.nn.dot_product_attention's XLA formulation (the library's before), `chunkedN`
+the einsum over blocks of N queries (lax.map). `--core_only` times just
 the attention core of one block (softmax(q k^T / sqrt(d)) v at the resolution's token count)
 for each kind against torch's F.scaled_dot_product_attention.
 """
@@ -39,8 +40,9 @@ def parse_args(argv=None):
   p.add_argument("--torch_attention", default="sdpa", choices=["sdpa", "eager"])
   p.add_argument("--attention", default="default",
                  help="comma-separated formulations of our attention, timed side by side: "
-                      "default (jax.nn.dot_product_attention), manual (einsum in BNTH layout), "
-                      "chunkedN (manual over blocks of N queries); 'both' = default,manual")
+                      "default (the library's: einsum in BNTH layout on CPU), xla "
+                      "(jax.nn.dot_product_attention's XLA formulation), chunkedN (einsum over "
+                      "blocks of N queries); 'both' = default,xla")
   p.add_argument("--core_only", action="store_true",
                  help="time only one block's attention core (B=1, all heads) for each "
                       "--attention kind vs torch F.scaled_dot_product_attention")
@@ -81,7 +83,7 @@ def main(argv=None):
     with benchlib.attention_patch(attention):
       return jax.jit(model.apply).lower(params, images).compile()
 
-  variants = ["default", "manual"] if args.attention == "both" else args.attention.split(",")
+  variants = ["default", "xla"] if args.attention == "both" else args.attention.split(",")
   if args.core_only:
     return core_only(args, arch, tokens, threads, variants)
   compiled = {a: compile_ours(a) for a in variants}
@@ -151,6 +153,7 @@ def core_only(args, arch, tokens, threads, variants):
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   import numpy as np  # pylint: disable=g-import-not-at-top
   import torch  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import layers  # pylint: disable=g-import-not-at-top
   heads, dim = arch["num_heads"], arch["embed_dim"] // arch["num_heads"]
   rng = np.random.default_rng(0)
   q, k, v = (rng.normal(size=(1, tokens, heads, dim)).astype(np.float32) for _ in range(3))
@@ -158,7 +161,7 @@ def core_only(args, arch, tokens, threads, variants):
   fns, outs = {}, {}
   for kind in variants:
     with benchlib.attention_patch(kind):
-      f = jax.jit(lambda a, b, c: jax.nn.dot_product_attention(a, b, c)).lower(jq, jk, jv).compile()
+      f = jax.jit(lambda a, b, c: layers.dot_product_attention(a, b, c)).lower(jq, jk, jv).compile()
     outs[kind] = np.asarray(f(jq, jk, jv))
     fns[f"ours[{kind}]"] = lambda f=f: jax.block_until_ready(f(jq, jk, jv))
   tq, tk, tv = (torch.from_numpy(a.transpose(0, 2, 1, 3).copy()) for a in (q, k, v))

@@ -1,7 +1,12 @@
 """Paper-configuration train step on one accelerator: step time, FLOPs, MFU.
 
   python bench/gpu_step.py [--batch_per_device=8] [--dtype=bfloat16|float32] [--repeats=10]
-                           [--image_size=896] [--peak_n=8192] [--json=FILE] [--quick]
+                           [--image_size=896] [--peak_n=8192] [--set KEY=VALUE ...]
+                           [--json=FILE] [--quick]
+
+  e.g. the flash-attention path on an NVIDIA GPU, 4097 tokens padded to 4224, heads rematerialised:
+  python bench/gpu_step.py --set model.attention_impl=cudnn --set model.backbone.pad_tokens_to=128 \
+                           --set model.remat=True
 
 Runs on `jax.devices()[0]` (GPU or TPU; CPU works too) with a one-device mesh: the config is
 `configs/omninocs.py` default (DINOv2 B/14 frozen at 896, DPT 512, 16 instances, NOCS head 10 x
@@ -47,6 +52,8 @@ def parse_args(argv=None):
   p.add_argument("--image_size", type=int, default=None)
   p.add_argument("--repeats", type=int, default=10)
   p.add_argument("--peak_n", type=int, default=8192)
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                 help="config override, e.g. --set model.attention_impl=cudnn (repeatable)")
   p.add_argument("--json", default=None)
   p.add_argument("--quick", action="store_true")
   args = p.parse_args(argv)
@@ -64,7 +71,7 @@ def main(argv=None):
 
   device = jax.devices()[0]
   dtype = args.dtype or ("float32" if device.platform == "cpu" else "bfloat16")
-  config = benchlib.load_config(args.config)
+  config = benchlib.apply_overrides(benchlib.load_config(args.config), args.set)
   config.batch_size = args.batch_per_device
   config.model.dtype = dtype
   config.mesh = [("data", 1)]
@@ -91,7 +98,8 @@ def main(argv=None):
   except Exception:  # pylint: disable=broad-except
     pass
   result = {"device": str(device), "device_kind": device.device_kind, "platform": device.platform,
-            "config": args.config, "batch_per_device": args.batch_per_device, "dtype": dtype,
+            "config": args.config, "overrides": args.set,
+            "batch_per_device": args.batch_per_device, "dtype": dtype,
             "image_size": config.input.image_size, "step_s": t["median_s"], "step_min_s": t["min_s"],
             "examples_per_s": args.batch_per_device / t["median_s"], "flops": c["flops"],
             "flops_source": "XLA cost_analysis of the compiled train step",

@@ -38,9 +38,9 @@ def parse_args(argv=None):
   p.add_argument("--no_parts", action="store_true", help="skip the per-part breakdown")
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                  help="config override, e.g. --set model.backbone.frozen=False (repeatable)")
-  p.add_argument("--attention", default="default", choices=["default", "manual", "both"],
-                 help="jax.nn.dot_product_attention (default) or benchlib.manual_attention "
-                      "patched in while tracing (both: the two steps side by side)")
+  p.add_argument("--attention", default="default", choices=["default", "xla", "both"],
+                 help="the library's attention (default: einsum on CPU) or jax.nn's XLA "
+                      "formulation patched in while tracing (both: the two steps side by side)")
   p.add_argument("--json", default=None)
   p.add_argument("--quick", action="store_true",
                  help="tiny config, 2 repeats, 512 peak matmul, 2 part rows (compile-bound: "
@@ -51,28 +51,12 @@ def parse_args(argv=None):
   return args
 
 
-def apply_overrides(config, overrides):
-  import ast  # pylint: disable=g-import-not-at-top
-  for item in overrides:
-    key, _, value = item.partition("=")
-    node = config
-    *parents, leaf = key.split(".")
-    for name in parents:
-      node = node[name]
-    try:
-      value = ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-      pass
-    node[leaf] = value
-  return config
-
-
 def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
   """Rows {part, ms, GFLOP, GFLOP/s, MB, FLOP/B, transc} of the model's parts at the step's shapes."""
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.models import dpt as dpt_lib  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax.models import heads, vit  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import heads, layers, vit  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.models import nocsformer as nf  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.models import roi_align as ra  # pylint: disable=g-import-not-at-top
 
@@ -87,7 +71,8 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
   backbone = vit.DinoV2(variant=m.backbone.variant, tap_blocks=tuple(m.backbone.tap_blocks),
                         tap_norm=bool(m.dpt.tap_norm), frozen=frozen, dtype=dtype,
                         embed_dim=m.backbone.embed_dim, depth=m.backbone.depth,
-                        num_heads=m.backbone.num_heads, mlp_dim=m.backbone.mlp_dim)
+                        num_heads=m.backbone.num_heads, mlp_dim=m.backbone.mlp_dim,
+                        layer_scale_init=m.backbone.layer_scale_init)
   dpt = dpt_lib.DPT(width=m.dpt.width, reassemble_widths=tuple(m.dpt.reassemble_widths),
                     readout=m.dpt.readout, dtype=dtype)
   nh, sh, ph = m.nocs_head, m.size_head, m.pnp_head
@@ -155,7 +140,7 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
   parts += [
       (f"  op: qkv Dense {width}->{3 * width} x{n_tok}", jax.jit(lambda a, w: a @ w), (x, w_qkv)),
       (f"  op: attention core ({heads_n} heads, d={width // heads_n}, T={m.roi_size ** 2})",
-       jax.jit(lambda a: jax.nn.dot_product_attention(a, a, a)), (q,)),
+       jax.jit(lambda a: layers.dot_product_attention(a, a, a)), (q,)),
       (f"  op: fc1 {width}->{hidden} + exact GELU", jax.jit(
           lambda a, w: jax.nn.gelu(a @ w, approximate=False)), (x, w_fc1)),
       (f"  op: fc1 {width}->{hidden} + tanh GELU", jax.jit(
@@ -188,12 +173,12 @@ def main(argv=None):
   benchlib.add_repo_to_path()
   import jax  # pylint: disable=g-import-not-at-top
 
-  config = apply_overrides(benchlib.load_config(args.config), args.set)
+  config = benchlib.apply_overrides(benchlib.load_config(args.config), args.set)
   if args.batch_size:
     config.batch_size = args.batch_size
   batch = benchlib.synthetic_batch(config)
   step, state, global_batch, _, _ = benchlib.build_train_step(config, batch)
-  kinds = ["default", "manual"] if args.attention == "both" else [args.attention]
+  kinds = ["default", "xla"] if args.attention == "both" else [args.attention]
   compiled_steps = {}
   for kind in kinds:
     with benchlib.attention_patch(kind):

@@ -69,6 +69,13 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.backbone.depth = ml_collections.config_dict.placeholder(int)
   config.model.backbone.num_heads = ml_collections.config_dict.placeholder(int)
   config.model.backbone.mlp_dim = ml_collections.config_dict.placeholder(int)
+  # Initial LayerScale gamma: DINOv2's 1e-5 (pretrained weights replace it). For
+  # a backbone trained from scratch 1.0 is the usual start; on `synthetic` it
+  # made no measurable difference (issue #5 note), so the official value stays.
+  config.model.backbone.layer_scale_init = 1e-5
+  # Pad the 1 + (H/14)(W/14) tokens to a multiple of this (0: off), masking the
+  # padded keys: 4097 tokens at 896 px -> 4224 suits flash-attention kernels.
+  config.model.backbone.pad_tokens_to = 0
   config.model.dpt = ml_collections.ConfigDict()
   config.model.dpt.width = 512
   config.model.dpt.readout = "project"  # ignore | add | project.
@@ -106,6 +113,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.nocs_normalization = config.data.get_ref("nocs_normalization")
   config.model.dropout = 0.2
   config.model.dtype = "float32"  # Compute dtype; "bfloat16" on accelerators.
+  # layers.dot_product_attention: None = einsum on CPU, jax's pick elsewhere;
+  # "einsum" | "xla" | "cudnn" (flash attention on NVIDIA GPUs).
+  config.model.attention_impl = ml_collections.config_dict.placeholder(str)
+  # Recompute transformer-block activations in the backward pass (less memory).
+  config.model.remat = False
 
   # -- Losses (paper §4.3 total = weighted sum) ------------------------------
   config.loss = ml_collections.ConfigDict()

@@ -20,7 +20,7 @@ centroid_offset, centroid_2d, depth, translation, size, pose_valid; plus the raw
 log_depth and log_size.
 """
 
-from typing import Any
+from typing import Any, Optional
 
 import flax.linen as nn
 import jax
@@ -42,11 +42,14 @@ class CubeHead(nn.Module):
   mlp_ratio: float = 4.0
   dropout: float = 0.0
   dtype: Any = jnp.float32
+  attention_impl: Optional[str] = None
+  remat: bool = False
 
   @nn.compact
   def __call__(self, roi_features: jax.Array, train: bool) -> jax.Array:
     x = heads.RoiTokenEncoder(self.width, self.num_blocks, self.num_heads, self.mlp_ratio,
                               self.dropout, pooled_token=True, dtype=self.dtype,
+                              attention_impl=self.attention_impl, remat=self.remat,
                               name="encoder")(roi_features, train)
     return nn.Dense(12, dtype=self.dtype, name="output")(x[:, 0]).astype(jnp.float32)
 
@@ -76,7 +79,7 @@ class Cubeformer(nn.Module):
     ch = cfg.cube_head
     raw = CubeHead(width=ch.width, num_blocks=ch.num_blocks, num_heads=ch.num_heads,
                    mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout, dtype=dtype,
-                   name="cube_head")(rois, train).reshape(batch, num_boxes, 12)
+                   attention_impl=cfg.attention_impl, remat=cfg.remat, name="cube_head")(rois, train).reshape(batch, num_boxes, 12)
     identity_6d = jnp.asarray([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], jnp.float32)
     _, extent = nocsformer_lib.box_center_and_extent(boxes)
     diag = jnp.maximum(jnp.hypot(extent[..., 0], extent[..., 1]), 1.0)

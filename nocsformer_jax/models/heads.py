@@ -10,7 +10,7 @@ NOCS head kinds (`config.model.nocs_head.kind`, paper Table 6):
   * `transformer` (NOCSformer): Dense to `width` + learned 2D position
     embedding (initialised with the 2D sin-cos code) over the `S x S`
     tokens, `num_blocks` pre-norm self-attention blocks (attention via
-    `jax.nn.dot_product_attention`, MLP ratio `mlp_ratio`, dropout in the
+    `layers.dot_product_attention`, MLP ratio `mlp_ratio`, dropout in the
     MLPs), final LayerNorm, one transposed conv (kernel = stride = 2) to
     `2S x 2S`;
   * `maskrcnn`: 4 x (3x3 conv + ReLU), 2x2 stride-2 transposed conv + ReLU,
@@ -24,7 +24,7 @@ output cell; the NOCS value is the softmax-weighted average of the bin centres
 continuous-regression ablation: 3 channels through a sigmoid.
 """
 
-from typing import Any, Sequence
+from typing import Any, Optional, Sequence
 
 import flax.linen as nn
 import jax
@@ -87,9 +87,10 @@ class MlpBlock(nn.Module):
 
 
 class SelfAttention(nn.Module):
-  """Multi-head self-attention (fused qkv) through `jax.nn.dot_product_attention`."""
+  """Multi-head self-attention (fused qkv) through `layers.dot_product_attention`."""
   num_heads: int
   dtype: Any = jnp.float32
+  attention_impl: Optional[str] = None
 
   @nn.compact
   def __call__(self, x):
@@ -99,7 +100,8 @@ class SelfAttention(nn.Module):
     head_dim = dim // self.num_heads
     qkv = nn.Dense(3 * dim, dtype=self.dtype, kernel_init=_dense_init, name="qkv")(x)
     qkv = qkv.reshape(batch, tokens, 3, self.num_heads, head_dim)
-    out = jax.nn.dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2])
+    out = layers.dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2],
+                                       implementation=self.attention_impl)
     return nn.Dense(dim, dtype=self.dtype, kernel_init=_dense_init, name="proj")(
         out.reshape(batch, tokens, dim))
 
@@ -110,11 +112,12 @@ class TransformerBlock(nn.Module):
   mlp_ratio: float = 4.0
   dropout: float = 0.0
   dtype: Any = jnp.float32
+  attention_impl: Optional[str] = None
 
   @nn.compact
   def __call__(self, x, train: bool):
     y = nn.LayerNorm(epsilon=1e-6, dtype=self.dtype, name="norm1")(x)
-    x = x + SelfAttention(self.num_heads, self.dtype, name="attn")(y)
+    x = x + SelfAttention(self.num_heads, self.dtype, self.attention_impl, name="attn")(y)
     y = nn.LayerNorm(epsilon=1e-6, dtype=self.dtype, name="norm2")(x)
     return x + MlpBlock(int(self.mlp_ratio * x.shape[-1]), self.dropout, self.dtype,
                         name="mlp")(y, train)
@@ -122,7 +125,10 @@ class TransformerBlock(nn.Module):
 
 class RoiTokenEncoder(nn.Module):
   """`(N, S, S, C)` -> `(N, S*S [+1], width)`: Dense + learned 2D position embedding,
-  optionally a leading pooled token (mean of the tokens + a learned embedding), then blocks."""
+  optionally a leading pooled token (mean of the tokens + a learned embedding), then blocks.
+
+  `remat` recomputes each block's activations in the backward pass instead of
+  storing them (`nn.remat`; same outputs and gradients, less memory)."""
   width: int
   num_blocks: int
   num_heads: int
@@ -130,6 +136,8 @@ class RoiTokenEncoder(nn.Module):
   dropout: float = 0.0
   pooled_token: bool = False
   dtype: Any = jnp.float32
+  attention_impl: Optional[str] = None
+  remat: bool = False
 
   @nn.compact
   def __call__(self, x, train: bool):
@@ -148,9 +156,11 @@ class RoiTokenEncoder(nn.Module):
       token = self.param("pooled_embed", nn.initializers.normal(0.02), (self.width,))
       pooled = jnp.mean(x, axis=1, keepdims=True) + token.astype(self.dtype)
       x = jnp.concatenate([pooled, x], axis=1)
+    # static_argnums counts `self` as 0: `train` (a Python bool) is argument 2.
+    block = nn.remat(TransformerBlock, static_argnums=(2,)) if self.remat else TransformerBlock
     for i in range(self.num_blocks):
-      x = TransformerBlock(self.num_heads, self.mlp_ratio, self.dropout, self.dtype,
-                           name=f"block_{i}")(x, train)
+      x = block(self.num_heads, self.mlp_ratio, self.dropout, self.dtype, self.attention_impl,
+                name=f"block_{i}")(x, train)
     return nn.LayerNorm(epsilon=1e-6, dtype=self.dtype, name="final_norm")(x)
 
 
@@ -199,6 +209,8 @@ class NOCSHead(nn.Module):
     dropout: MLP dropout rate (transformer).
     hourglass_depth: stride-2 levels (hourglass).
     dtype: compute dtype.
+    attention_impl: `layers.dot_product_attention` implementation (transformer).
+    remat: rematerialise the transformer blocks in the backward pass.
   """
   kind: str = "transformer"
   width: int = 512
@@ -209,6 +221,8 @@ class NOCSHead(nn.Module):
   dropout: float = 0.0
   hourglass_depth: int = 2
   dtype: Any = jnp.float32
+  attention_impl: Optional[str] = None
+  remat: bool = False
 
   @nn.compact
   def __call__(self, roi_features: jax.Array, train: bool) -> dict:
@@ -226,7 +240,8 @@ class NOCSHead(nn.Module):
     x = roi_features.astype(self.dtype)
     if self.kind == "transformer":
       x = RoiTokenEncoder(self.width, self.num_blocks, self.num_heads, self.mlp_ratio,
-                          self.dropout, dtype=self.dtype, name="encoder")(x, train)
+                          self.dropout, dtype=self.dtype, attention_impl=self.attention_impl,
+                          remat=self.remat, name="encoder")(x, train)
       x = x.reshape(n, s, s, self.width)
     elif self.kind == "maskrcnn":
       for i in range(4):
@@ -265,6 +280,8 @@ class SizeHead(nn.Module):
   mlp_ratio: float = 4.0
   dropout: float = 0.0
   dtype: Any = jnp.float32
+  attention_impl: Optional[str] = None
+  remat: bool = False
 
   @nn.compact
   def __call__(self, roi_features: jax.Array, train: bool) -> dict:
@@ -275,7 +292,8 @@ class SizeHead(nn.Module):
     if not high > low:
       raise ValueError(f"size_head.log_size_range must be increasing, got {self.log_size_range}")
     x = RoiTokenEncoder(self.width, self.num_blocks, self.num_heads, self.mlp_ratio, self.dropout,
-                        pooled_token=True, dtype=self.dtype, name="encoder")(roi_features, train)
+                        pooled_token=True, dtype=self.dtype, attention_impl=self.attention_impl,
+                        remat=self.remat, name="encoder")(roi_features, train)
     logits = nn.Dense(3 * self.num_bins, dtype=self.dtype, kernel_init=_dense_init,
                       name="logits")(x[:, 0]).astype(jnp.float32)
     logits = logits.reshape(-1, 3, self.num_bins)

@@ -1,6 +1,6 @@
-"""Layers shared by the neck and the heads."""
+"""Layers shared by the backbone, the neck and the heads."""
 
-from typing import Any
+from typing import Any, Optional
 
 import flax.linen as nn
 import jax
@@ -35,3 +35,48 @@ class PixelShuffleConvTranspose(nn.Module):
     # spatially flipped: output offset (a, b) uses kernel[k-1-a, k-1-b].
     y = jnp.einsum("nijc,abco->niajbo", x, kernel[::-1, ::-1])
     return y.reshape(batch, height * k, width * k, self.features) + bias
+
+
+ATTENTION_IMPLS = (None, "einsum", "xla", "cudnn")
+
+
+def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, *,
+                          scale: Optional[float] = None,
+                          kv_lengths: Optional[jax.Array] = None,
+                          implementation: Optional[str] = None) -> jax.Array:
+  """Multi-head `softmax(scale q k^T) v`, the semantics of `jax.nn.dot_product_attention`.
+
+  Args:
+    q: `(B, T, N, H)` queries; k, v: `(B, S, N, H)`.
+    scale: logit scale (default `H ** -0.5`).
+    kv_lengths: optional `(B,)` int; keys at positions `>= kv_lengths[b]` are masked
+      (padding tokens, see `vit.DinoV2.pad_tokens_to`).
+    implementation: `None` picks `"einsum"` on CPU and jax's own choice elsewhere;
+      `"xla"` / `"cudnn"` go to `jax.nn.dot_product_attention` (cuDNN flash on GPU);
+      `"einsum"` is the plain formulation below.
+
+  Returns:
+    `(B, T, N, H)` in the dtype of `v`.
+
+  Why an einsum path: XLA:CPU has no fused attention, and `jax.nn`'s XLA
+  formulation (B, T, N, H layout, softmax in the input layout) ran the DINOv2
+  attention core 1.8x slower than two plain batched matmuls in (B, N, T, H)
+  layout with a float32 softmax (bench/RESULTS.md, 896 px). Both write the
+  `T x S` logits; the einsum layout makes both contractions contiguous GEMMs.
+  """
+  if implementation not in ATTENTION_IMPLS:
+    raise ValueError(f"attention implementation must be one of {ATTENTION_IMPLS}, "
+                     f"got {implementation!r}")
+  if implementation in ("xla", "cudnn") or (implementation is None
+                                            and jax.default_backend() != "cpu"):
+    return jax.nn.dot_product_attention(q, k, v, scale=scale, key_value_seq_lengths=kv_lengths,
+                                        implementation=implementation)
+  scale = q.shape[-1] ** -0.5 if scale is None else scale
+  q = jnp.swapaxes(q, 1, 2) * jnp.asarray(scale, q.dtype)  # (B, N, T, H)
+  k, v = jnp.swapaxes(k, 1, 2), jnp.swapaxes(v, 1, 2)  # (B, N, S, H)
+  logits = jnp.einsum("bnth,bnsh->bnts", q, k, preferred_element_type=jnp.float32)
+  if kv_lengths is not None:
+    keep = jnp.arange(k.shape[2])[None, :] < kv_lengths[:, None]  # (B, S)
+    logits = jnp.where(keep[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
+  probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+  return jnp.swapaxes(jnp.einsum("bnts,bnsh->bnth", probs, v), 1, 2)

@@ -136,11 +136,13 @@ class NOCSformer(nn.Module):
                               num_heads=nh.num_heads, num_bins=nh.num_bins,
                               mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout,
                               hourglass_depth=nh.hourglass_depth, dtype=dtype,
+                              attention_impl=cfg.attention_impl, remat=cfg.remat,
                               name="nocs_head")(rois, train)
     sh = cfg.size_head
     size_out = heads.SizeHead(width=sh.width, num_blocks=sh.num_blocks, num_heads=sh.num_heads,
                               num_bins=sh.num_bins, log_size_range=tuple(sh.log_size_range),
                               mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout, dtype=dtype,
+                              attention_impl=cfg.attention_impl, remat=cfg.remat,
                               name="size_head")(rois, train)
     out = {k: unflat(v) for k, v in {**nocs_out, **size_out}.items()}
 

@@ -38,6 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nocsformer_jax.models import layers
+
 PATCH_SIZE = 14
 NATIVE_GRID = 37  # Official checkpoints: img_size 518 = 37 * 14.
 INTERPOLATE_OFFSET = 0.1  # Official "historical kludge" added to the target grid.
@@ -189,8 +191,7 @@ class Attention(nn.Module):
     # Official layout: qkv.reshape(B, N, 3, heads, head_dim).
     qkv = qkv.reshape(batch, tokens, 3, self.num_heads, head_dim)
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-    out = jax.nn.dot_product_attention(q, k, v, scale=head_dim**-0.5,
-                                       key_value_seq_lengths=kv_lengths,
+    out = layers.dot_product_attention(q, k, v, scale=head_dim**-0.5, kv_lengths=kv_lengths,
                                        implementation=self.attention_impl)
     out = out.reshape(batch, tokens, dim)
     return nn.Dense(dim, dtype=self.dtype, kernel_init=_dense_init, name="proj")(out)
@@ -229,17 +230,18 @@ class Block(nn.Module):
   ffn_layer: str = "mlp"
   dtype: Any = jnp.float32
   attention_impl: Optional[str] = None
+  layer_scale_init: float = 1e-5
 
   @nn.compact
   def __call__(self, x, kv_lengths=None):
     y = _layer_norm(self.dtype, "norm1")(x)
     y = Attention(self.num_heads, dtype=self.dtype, attention_impl=self.attention_impl,
                   name="attn")(y, kv_lengths)
-    x = x + LayerScale(dtype=self.dtype, name="ls1")(y)
+    x = x + LayerScale(self.layer_scale_init, dtype=self.dtype, name="ls1")(y)
     y = _layer_norm(self.dtype, "norm2")(x)
     ffn = Mlp if self.ffn_layer == "mlp" else SwiGLUFFN
     y = ffn(self.mlp_dim, dtype=self.dtype, name="mlp")(y)
-    return x + LayerScale(dtype=self.dtype, name="ls2")(y)
+    return x + LayerScale(self.layer_scale_init, dtype=self.dtype, name="ls2")(y)
 
 
 class DinoV2(nn.Module):
@@ -257,9 +259,15 @@ class DinoV2(nn.Module):
     frozen: wrap every output in `jax.lax.stop_gradient` (no backbone gradients are computed).
     dtype: compute dtype of matmuls and norms (e.g. bfloat16; outputs then bfloat16); params,
       the residual stream and the position interpolation stay float32.
-    attention_impl: passed to `jax.nn.dot_product_attention` (None | "xla" | "cudnn").
+    attention_impl: `layers.dot_product_attention` implementation (None = einsum on CPU,
+      jax's choice elsewhere | "einsum" | "xla" | "cudnn").
     pad_tokens_to: if > 1, pad the token count (1 + gh*gw) up to a multiple of this (8/128 suit
       flash kernels); padded keys are masked via `key_value_seq_lengths`, padded rows dropped.
+    layer_scale_init: initial LayerScale gamma (official 1e-5; converted weights replace it).
+      A backbone trained from scratch wants ~1: at 1e-5 every block starts as the identity and
+      Adam needs hundreds of steps to grow gamma, so the taps stay the patch embedding.
+    remat: recompute each block's activations in the backward pass (`nn.remat`; only matters
+      when the backbone is trained).
   """
   variant: str = "vitb14"
   tap_blocks: Sequence[int] = (3, 6, 9, 12)
@@ -274,6 +282,8 @@ class DinoV2(nn.Module):
   mlp_dim: Optional[int] = None
   ffn_layer: Optional[str] = None
   native_grid: int = NATIVE_GRID
+  layer_scale_init: float = 1e-5
+  remat: bool = False
 
   def arch(self) -> dict:
     """Resolved architecture dict (embed_dim, depth, num_heads, mlp_dim, ffn_layer)."""
@@ -319,9 +329,11 @@ class DinoV2(nn.Module):
 
     final_norm = _layer_norm(self.dtype, "norm")
     tap_outputs, tap_cls = [], []
+    block = nn.remat(Block) if self.remat else Block
     for i in range(depth):  # All blocks: cls_token is the last block's.
-      x = Block(arch["num_heads"], arch["mlp_dim"], arch["ffn_layer"], dtype=self.dtype,
-                attention_impl=self.attention_impl, name=f"blocks_{i}")(x, kv_lengths)
+      x = block(arch["num_heads"], arch["mlp_dim"], arch["ffn_layer"], dtype=self.dtype,
+                attention_impl=self.attention_impl, layer_scale_init=self.layer_scale_init,
+                name=f"blocks_{i}")(x, kv_lengths)
       if i + 1 in taps:
         y = final_norm(x) if self.tap_norm else x
         y = y[:, :tokens].astype(self.dtype)

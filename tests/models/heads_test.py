@@ -137,3 +137,25 @@ def test_token_encoder_starts_from_the_sincos_code():
   enc = heads.RoiTokenEncoder(width=16, num_blocks=1, num_heads=2)
   params = enc.init(jax.random.key(0), jnp.zeros((1, 4, 4, 8)), False)["params"]
   np.testing.assert_allclose(params["pos_embed"], heads.sincos_2d_embedding(4, 4, 16))
+
+
+@pytest.mark.parametrize("head_cls", [heads.NOCSHead, heads.SizeHead])
+def test_remat_changes_neither_outputs_nor_gradients(head_cls):
+  x = _features(n=2, s=4, c=8)
+  kw = dict(width=8, num_blocks=2, num_heads=2, num_bins=5)
+  plain, remat = head_cls(**kw), head_cls(**kw, remat=True)
+  variables = plain.init(jax.random.key(0), x, False)
+  # Same parameter tree: nn.remat must not rename the blocks (checkpoints stay compatible).
+  assert (jax.tree.map(jnp.shape, remat.init(jax.random.key(0), x, False))
+          == jax.tree.map(jnp.shape, variables))
+
+  def loss(module, v):
+    out = module.apply(v, x, False)
+    return sum(jnp.sum(jnp.sin(o)) for o in jax.tree.leaves(out))
+
+  with jax.default_matmul_precision("highest"):
+    want, want_grad = jax.value_and_grad(lambda v: loss(plain, v))(variables)
+    got, got_grad = jax.value_and_grad(lambda v: loss(remat, v))(variables)
+  np.testing.assert_allclose(got, want, rtol=1e-6)
+  for g, w in zip(jax.tree.leaves(got_grad), jax.tree.leaves(want_grad)):
+    np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)

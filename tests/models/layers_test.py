@@ -1,4 +1,5 @@
-"""PixelShuffleConvTranspose is flax's non-overlapping ConvTranspose, exactly."""
+"""PixelShuffleConvTranspose is flax's non-overlapping ConvTranspose, exactly; the attention
+matches an independent softmax reference and jax.nn's XLA formulation."""
 
 import flax.linen as nn
 import jax
@@ -28,3 +29,75 @@ def test_matches_flax_conv_transpose(factor):
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
   for g, w in zip(jax.tree.leaves(grad_got), jax.tree.leaves(grad_want)):
     np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-4)
+
+
+def _qkv(dtype=jnp.float32, tokens=(7, 9)):
+  keys = jax.random.split(jax.random.PRNGKey(3), 3)
+  t, s = tokens
+  shapes = ((2, t, 3, 8), (2, s, 3, 8), (2, s, 3, 8))
+  return tuple(jax.random.normal(k, shape, dtype) for k, shape in zip(keys, shapes))
+
+
+def _reference_attention(q, k, v, scale, kv_lengths=None):
+  """Independent NumPy float64 softmax(scale q k^T) v over the unmasked keys."""
+  q, k, v = (np.asarray(a, np.float64) for a in (q, k, v))
+  logits = np.einsum("btnh,bsnh->bnts", q, k) * scale
+  if kv_lengths is not None:
+    keep = np.arange(k.shape[1])[None, :] < np.asarray(kv_lengths)[:, None]
+    logits = np.where(keep[:, None, None, :], logits, -np.inf)
+  probs = np.exp(logits - logits.max(-1, keepdims=True))
+  probs /= probs.sum(-1, keepdims=True)
+  return np.einsum("bnts,bsnh->btnh", probs, v)
+
+
+@pytest.mark.parametrize("implementation", [None, "einsum", "xla"])
+@pytest.mark.parametrize("masked", [False, True])
+def test_attention_matches_softmax_reference(implementation, masked):
+  q, k, v = _qkv()
+  kv_lengths = jnp.asarray([9, 4], jnp.int32) if masked else None
+  with jax.default_matmul_precision("highest"):
+    got = layers.dot_product_attention(q, k, v, scale=0.3, kv_lengths=kv_lengths,
+                                       implementation=implementation)
+  assert got.shape == q.shape and got.dtype == q.dtype
+  np.testing.assert_allclose(got, _reference_attention(q, k, v, 0.3, kv_lengths),
+                             rtol=1e-5, atol=1e-6)
+
+
+def test_attention_default_scale_and_masked_keys_do_not_matter():
+  q, k, v = _qkv()
+  with jax.default_matmul_precision("highest"):
+    got = layers.dot_product_attention(q, k, v, implementation="einsum")
+    np.testing.assert_allclose(got, _reference_attention(q, k, v, 8 ** -0.5), rtol=1e-5,
+                               atol=1e-6)
+    # Keys past kv_lengths may hold anything (padding): the output must not change.
+    lengths = jnp.asarray([5, 5], jnp.int32)
+    a = layers.dot_product_attention(q, k, v, kv_lengths=lengths, implementation="einsum")
+    b = layers.dot_product_attention(q, k.at[:, 5:].set(1e4), v.at[:, 5:].set(-1e4),
+                                     kv_lengths=lengths, implementation="einsum")
+  np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+
+
+def test_attention_bfloat16_keeps_dtype_and_float32_softmax():
+  q, k, v = _qkv(jnp.bfloat16)
+  got = layers.dot_product_attention(q, k, v, implementation="einsum")
+  assert got.dtype == jnp.bfloat16
+  want = _reference_attention(q.astype(jnp.float32), k.astype(jnp.float32),
+                              v.astype(jnp.float32), 8 ** -0.5)
+  np.testing.assert_allclose(np.asarray(got, np.float32), want, atol=3e-2)
+
+
+def test_attention_gradients_match_xla():
+  q, k, v = _qkv()
+  loss = lambda impl: lambda *a: jnp.sum(jnp.sin(layers.dot_product_attention(
+      *a, implementation=impl)))
+  with jax.default_matmul_precision("highest"):
+    got = jax.grad(loss("einsum"), argnums=(0, 1, 2))(q, k, v)
+    want = jax.grad(loss("xla"), argnums=(0, 1, 2))(q, k, v)
+  for g, w in zip(got, want):
+    np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
+
+
+def test_attention_rejects_unknown_implementation():
+  q, k, v = _qkv()
+  with pytest.raises(ValueError, match="attention implementation"):
+    layers.dot_product_attention(q, k, v, implementation="flash")

@@ -12,6 +12,7 @@ written in the *official* key layout as .pth, converted by `tools.convert_dinov2
 import math
 import types
 
+import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -276,3 +277,25 @@ def test_bad_inputs():
     _tiny().clone(tap_blocks=(0, 3)).init(jax.random.PRNGKey(0), jnp.zeros((1, 28, 28, 3)))
   with pytest.raises(ValueError, match="Unknown DINOv2 variant"):
     vit.DinoV2(variant="vitx14").init(jax.random.PRNGKey(0), jnp.zeros((1, 14, 14, 3)))
+
+
+def test_layer_scale_init_and_remat():
+  images = jnp.asarray(np.random.default_rng(1).normal(size=(1, 28, 28, 3)), jnp.float32)
+  variables = _tiny(layer_scale_init=1.0).init(jax.random.PRNGKey(0), images)
+  gammas = [v for k, v in flax.traverse_util.flatten_dict(variables["params"], sep="/").items()
+            if k.endswith("gamma")]
+  assert len(gammas) == 8 and all(np.all(np.asarray(g) == 1.0) for g in gammas)
+  default = _tiny().init(jax.random.PRNGKey(0), images)
+  assert float(default["params"]["blocks_0"]["ls1"]["gamma"][0]) == pytest.approx(1e-5)
+
+  def loss(model, v):
+    return jnp.sum(jnp.sin(model.apply(v, images)["taps"][0]))
+
+  with jax.default_matmul_precision("highest"):
+    want, want_grad = jax.value_and_grad(lambda v: loss(_tiny(frozen=False), v))(variables)
+    got, got_grad = jax.value_and_grad(lambda v: loss(_tiny(frozen=False, remat=True), v))(
+        variables)
+  np.testing.assert_allclose(got, want, rtol=1e-6)
+  for g, w in zip(jax.tree.leaves(got_grad), jax.tree.leaves(want_grad)):
+    np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+  assert any(float(jnp.abs(g).max()) > 0 for g in jax.tree.leaves(want_grad))
