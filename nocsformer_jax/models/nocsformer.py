@@ -73,6 +73,9 @@ def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax
                         dtype=dtype,
                         embed_dim=config.backbone.embed_dim, depth=config.backbone.depth,
                         num_heads=config.backbone.num_heads, mlp_dim=config.backbone.mlp_dim,
+                        layer_scale_init=config.backbone.layer_scale_init,
+                        attention_impl=config.attention_impl,
+                        pad_tokens_to=config.backbone.pad_tokens_to, remat=config.remat,
                         name="backbone")
   feats = backbone(vit.normalize_images(images))
   fused = dpt_lib.DPT(width=config.dpt.width,

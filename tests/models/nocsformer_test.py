@@ -134,3 +134,19 @@ def test_bf16_compute_keeps_fp32_params_and_outputs(tiny_model_config):
   # The compute itself runs in bf16 (e.g. the DPT convolutions).
   jaxpr = jax.make_jaxpr(lambda v, x: model.apply(v, **x))(variables, spec)
   assert "bf16" in str(jaxpr)
+
+
+def test_backbone_reads_its_config_keys(tiny_model_config, tiny_inputs):
+  """layer_scale_init reaches the backbone (every gamma starts at it), pad_tokens_to and remat
+  run through it, and an unknown attention_impl is rejected (it was silently dropped before)."""
+  config = tiny_model_config()
+  config.backbone.layer_scale_init = 0.5
+  config.backbone.pad_tokens_to = 8  # 1 + 2 x 2 tokens -> 8.
+  config.remat = True
+  model = nocsformer.build_model(config)
+  params = model.init(jax.random.key(0), **tiny_inputs, train=False)["params"]
+  gammas = [params["backbone"][f"blocks_{i}"][ls]["gamma"] for i in range(2) for ls in ("ls1", "ls2")]
+  assert all(np.all(np.asarray(g) == 0.5) for g in gammas)
+  config.attention_impl = "flash"  # Not an implementation.
+  with pytest.raises(ValueError, match="attention implementation"):
+    nocsformer.build_model(config).init(jax.random.key(0), **tiny_inputs, train=False)
