@@ -29,6 +29,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import pathlib
 from typing import Any, Iterator
 
@@ -334,7 +335,8 @@ class Builder(tfds.core.GeneratorBasedBuilder):
     done = out / "DONE"
     if not done.exists():
       _LOG.info("generating synthetic scenes into %s", out)
-      synthetic.generate_release(out, config.synthetic_frames, (h, w), config.synthetic_seed)
+      synthetic.generate_release(out, config.synthetic_frames, (h, w), config.synthetic_seed,
+                                 num_workers=min(os.cpu_count() or 1, 8))
       done.write_text("ok\n")
     return synthetic_layout(out)
 

@@ -49,7 +49,9 @@ Output layout of `generate_release(out_dir, ...)` (that of the TFDS builder's
 index)`, independent of how many frames are generated.
 """
 
+import concurrent.futures
 import dataclasses
+import multiprocessing
 import pathlib
 from typing import Any, Mapping
 
@@ -531,7 +533,7 @@ def depth_root(out_dir: Any) -> pathlib.Path:
 def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
                      image_size: tuple[int, int] = (256, 256), seed: int = 0, *,
                      nocs_downscale: float = 1.0, num_objects: tuple[int, int] = (3, 6),
-                     write_depth: bool = True) -> pathlib.Path:
+                     write_depth: bool = True, num_workers: int = 1) -> pathlib.Path:
   """Renders and writes a synthetic release (layout in the module doc).
 
   Args:
@@ -542,33 +544,64 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
     nocs_downscale: image / NOCS-map resolution.
     num_objects: inclusive range of objects per scene.
     write_depth: also write the 16-bit millimetre depth PNGs.
+    num_workers: rendering processes (frames are independent; the output is
+      the same for any count). 1 renders in this process.
 
   Returns:
     The release root `out_dir/omninocs`.
   """
   out_dir = pathlib.Path(out_dir)
   root = out_dir / RELEASE_DIR
-  for split, count in num_frames_per_split.items():
+  for split in num_frames_per_split:
     if split not in release.SPLITS:
       raise ValueError(f"unknown split {split!r}; expected one of {release.SPLITS}")
-    frames = []
-    for index in range(int(count)):
-      out = render_frame(frame_rng(seed, split, index), image_size, num_objects=num_objects,
-                         nocs_downscale=nocs_downscale)
-      image_name, omninocs_name = frame_names(split, index)
-      frame = release.Frame(image_name=image_name, omninocs_name=omninocs_name,
-                            nocs_image_downscale=float(nocs_downscale),
-                            intrinsics=out["intrinsics"], objects=out["objects"], subset=SUBSET,
-                            split=split, image_size=tuple(image_size))
-      release.write_frame_maps(root, frame, out["nocs_raw"], out["instances"])
-      _write_png(images_root(out_dir) / image_name, cv2.cvtColor(out["image"], cv2.COLOR_RGB2BGR))
-      if write_depth:
-        mm = np.round(out["depth"] / DEPTH_UNITS)
-        _write_png(depth_root(out_dir) / image_name,
-                   np.where(mm < 65535, mm, 0).astype(np.uint16))  # Beyond 65.5 m: no depth.
-      frames.append(frame)
-    release.write_metadata(root, SUBSET, split, frames)
+  jobs = [_FrameJob(out_dir, seed, split, index, tuple(image_size), tuple(num_objects),
+                    float(nocs_downscale), bool(write_depth))
+          for split, count in num_frames_per_split.items() for index in range(int(count))]
+  if num_workers > 1 and len(jobs) > 1:
+    # "spawn": the caller (e.g. the `tfds build` CLI) may hold TensorFlow / JAX
+    # threads, which a forked child would inherit in an undefined state.
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(num_workers, mp_context=context) as pool:
+      frames = list(pool.map(_render_and_write, jobs,
+                             chunksize=max(1, len(jobs) // (8 * num_workers))))
+  else:
+    frames = [_render_and_write(job) for job in jobs]
+  for split in num_frames_per_split:
+    release.write_metadata(root, SUBSET, split, [f for f in frames if f.split == split])
   return root
+
+
+@dataclasses.dataclass(frozen=True)
+class _FrameJob:
+  """Everything one worker needs to render and write one frame (picklable)."""
+  out_dir: pathlib.Path
+  seed: int
+  split: str
+  index: int
+  image_size: tuple[int, int]
+  num_objects: tuple[int, int]
+  nocs_downscale: float
+  write_depth: bool
+
+
+def _render_and_write(job: _FrameJob) -> release.Frame:
+  """Renders frame `job.index` of `job.split` and writes its maps, image and depth."""
+  cv2.setNumThreads(1)  # One frame per process; the pool provides the parallelism.
+  out = render_frame(frame_rng(job.seed, job.split, job.index), job.image_size,
+                     num_objects=job.num_objects, nocs_downscale=job.nocs_downscale)
+  image_name, omninocs_name = frame_names(job.split, job.index)
+  frame = release.Frame(image_name=image_name, omninocs_name=omninocs_name,
+                        nocs_image_downscale=job.nocs_downscale,
+                        intrinsics=out["intrinsics"], objects=out["objects"], subset=SUBSET,
+                        split=job.split, image_size=job.image_size)
+  release.write_frame_maps(job.out_dir / RELEASE_DIR, frame, out["nocs_raw"], out["instances"])
+  _write_png(images_root(job.out_dir) / image_name, cv2.cvtColor(out["image"], cv2.COLOR_RGB2BGR))
+  if job.write_depth:
+    mm = np.round(out["depth"] / DEPTH_UNITS)
+    _write_png(depth_root(job.out_dir) / image_name,
+               np.where(mm < 65535, mm, 0).astype(np.uint16))  # Beyond 65.5 m: no depth.
+  return frame
 
 
 def _write_png(path: pathlib.Path, image: np.ndarray) -> None:

@@ -124,3 +124,17 @@ def test_generate_release_is_valid_and_deterministic(tmp_path):
                                      nocs_downscale=2)
   assert (root / "synthetic" / "train" / "000000_nocs.png").read_bytes() == (
       again / "synthetic" / "train" / "000000_nocs.png").read_bytes()
+
+
+def test_parallel_rendering_writes_the_same_release(tmp_path):
+  """num_workers only changes who renders: every file and the metadata are byte-identical."""
+  counts = {"train": 3, "val": 2}
+  serial = synthetic.generate_release(tmp_path / "serial", counts, image_size=(32, 40), seed=2)
+  pooled = synthetic.generate_release(tmp_path / "pooled", counts, image_size=(32, 40), seed=2,
+                                      num_workers=2)
+  files = lambda base: sorted(p.relative_to(base) for p in base.rglob("*") if p.is_file())
+  assert files(tmp_path / "serial") == files(tmp_path / "pooled")
+  assert len(files(tmp_path / "serial")) == 5 * 4 + 2  # nocs, instances, image, depth + metadata.
+  for rel in files(tmp_path / "serial"):
+    assert (tmp_path / "serial" / rel).read_bytes() == (tmp_path / "pooled" / rel).read_bytes(), rel
+  assert serial.name == pooled.name == synthetic.RELEASE_DIR
