@@ -394,14 +394,36 @@ def resolve_checkpoint(path: Any, step: int | None = None) -> tuple[pathlib.Path
   return workdir, step
 
 
+# Config keys added after runs were already being saved, each with the value
+# that reproduces what runs saved before it were trained with. `load_config`
+# fills the ones a saved config lacks, so an older workdir still restores with
+# its own architecture (instead of a KeyError in the model code).
+ADDED_CONFIG_KEYS = {
+    "model.attention_impl": None,
+    "model.remat": False,
+    "model.backbone.layer_scale_init": 1e-5,
+    "model.backbone.pad_tokens_to": 0,
+    "model.image_skip.width": 0,
+    "model.image_skip.num_convs": 2,
+}
+
+
 def load_config(workdir: Any):
-  """The run's `ml_collections.ConfigDict` from `workdir/config.json`."""
+  """The run's `ml_collections.ConfigDict` from `workdir/config.json`, with any of
+  `ADDED_CONFIG_KEYS` it predates filled in."""
   import ml_collections  # pylint: disable=g-import-not-at-top
   path = pathlib.Path(workdir) / CONFIG_FILE
   try:
-    return ml_collections.ConfigDict(json.loads(path.read_text()))
+    saved = json.loads(path.read_text())
   except (OSError, json.JSONDecodeError) as e:
     raise PredictError(f"cannot read the run config {str(path)!r}: {e}") from None
+  for dotted, value in ADDED_CONFIG_KEYS.items():
+    *parents, leaf = dotted.split(".")
+    node = saved
+    for name in parents:
+      node = node.setdefault(name, {})
+    node.setdefault(leaf, value)
+  return ml_collections.ConfigDict(saved)
 
 
 def restore_params(config, workdir: Any, step: int | None = None):
