@@ -170,16 +170,27 @@ def default_builder_dir() -> pathlib.Path:
   return pathlib.Path(__file__).resolve().parents[1] / "datasets" / "omninocs"
 
 
+def split_dataset_name(full_name: str) -> tuple[str, str, str]:
+  """TFDS `name[/config][:version]` -> `(name, config, version)` ('' where absent)."""
+  name_and_config, _, version = full_name.partition(":")
+  name, _, builder_config = name_and_config.partition("/")
+  return name, builder_config, version
+
+
 def ensure_dataset(config: ml_collections.ConfigDict) -> None:
   """Builds the TFDS dataset with the `tfds build` CLI when it is absent.
 
   The library reads prepared datasets by name; it never imports the builder
   (SPEC §8), so building goes through the command line, exactly as a user
   would run it. Only the synthetic config can be built without manual data.
+  A version in the name (`omninocs/synthetic:1.1.0`) must be the one prepared:
+  an older build in the same data_dir is then rebuilt, not silently read.
   """
-  name, _, builder_config = config.data.name.partition("/")
+  name, builder_config, version = split_dataset_name(config.data.name)
   data_dir = config.data.data_dir or os.path.expanduser("~/tensorflow_datasets")
-  if list(pathlib.Path(data_dir, name, builder_config or "").glob("*/dataset_info.json")):
+  prepared = lambda: list(pathlib.Path(data_dir, name, builder_config).glob(
+      f"{version or '*'}/dataset_info.json"))
+  if prepared():
     return
   if not config.data.build_if_missing:
     raise FileNotFoundError(f"dataset {config.data.name} is not prepared in {data_dir}; run "
@@ -195,6 +206,9 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> None:
   logging.info("Building %s: %s", config.data.name, " ".join(command))
   if jax.process_index() == 0:
     subprocess.run(command, check=True)
+    if not prepared():
+      raise FileNotFoundError(f"`{' '.join(command)}` did not prepare {config.data.name} in "
+                              f"{data_dir} (the builder in {builder_dir} makes another version?)")
   if jax.process_count() > 1:
     from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
     multihost_utils.sync_global_devices("dataset_built")

@@ -141,3 +141,22 @@ def test_non_finite_loss_stops_naming_the_step_and_keeps_good_checkpoints(tiny_c
   assert bad_step >= 2
   steps = checkpointing.Checkpointer(tmp_path, read_only=True).all_steps()
   assert steps and max(steps) < bad_step
+
+
+def test_a_pinned_dataset_version_must_be_the_prepared_one(tmp_path):
+  import ml_collections  # pylint: disable=g-import-not-at-top
+  assert train.split_dataset_name("omninocs/synthetic:1.1.0") == ("omninocs", "synthetic", "1.1.0")
+  assert train.split_dataset_name("omninocs/all") == ("omninocs", "all", "")
+  assert train.split_dataset_name("mnist:3.0.1") == ("mnist", "", "3.0.1")
+  info = tmp_path / "omninocs" / "synthetic" / "1.0.0" / "dataset_info.json"
+  info.parent.mkdir(parents=True)
+  info.write_text("{}")
+  config = ml_collections.ConfigDict({"data": {
+      "data_dir": str(tmp_path), "build_if_missing": False, "builder_dir": None,
+      "manual_dir": None}})
+  for present in ("omninocs/synthetic", "omninocs/synthetic:1.0.0"):
+    config.data.name = present
+    train.ensure_dataset(config)  # Prepared: returns without building.
+  config.data.name = "omninocs/synthetic:1.1.0"
+  with pytest.raises(FileNotFoundError, match="synthetic:1.1.0 is not prepared"):
+    train.ensure_dataset(config)

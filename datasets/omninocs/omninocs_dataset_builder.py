@@ -7,7 +7,7 @@ Configs (one `OmniNocsConfig` each):
   * `all`: every subset found in the manual release;
   * `synthetic`: generates the embedded synthetic scenes in-process (`nocsformer_jax.data.synthetic`) and needs no manual
     data. Its size (`SYNTHETIC_FRAMES` at `SYNTHETIC_IMAGE_SIZE`) builds in
-    about a minute on one CPU core.
+    a few minutes (rendering runs on every core).
 
 Every config reads the release through `nocsformer_jax.data.release` and
 checks each frame with `nocsformer_jax.data.validation.validate_frame`. A bad
@@ -44,12 +44,14 @@ from nocsformer_jax.data import validation
 
 _LOG = logging.getLogger("omninocs")
 
-DATASET_VERSION = "1.0.0"
+DATASET_VERSION = "1.1.0"
 
-# The `synthetic` config (see README): frames per split and (H, W).
-# 416 frames at 192x256 build in about a minute on one CPU core (rendering
-# ~85 ms/frame, validation + encoding the rest).
-SYNTHETIC_FRAMES = {"train": 320, "val": 48, "test": 48}
+# The `synthetic` config (see README): frames per split and (H, W). Rendering
+# takes ~85 ms/frame/core (parallel over cores), validation + encoding ~25 ms/frame
+# (serial). 2000 train frames because 320 were too few: a head trained on them
+# overfits (held-out mask L2 best 0.169, then rising) where 2000 frames keep
+# improving (0.147 at 3000 steps; issue #5 note, session 4).
+SYNTHETIC_FRAMES = {"train": 2000, "val": 48, "test": 48}
 SYNTHETIC_IMAGE_SIZE = (192, 256)
 SYNTHETIC_SEED = 0
 
@@ -301,7 +303,10 @@ class Builder(tfds.core.GeneratorBasedBuilder):
   """OmniNOCS: images, NOCS maps, instance masks and 3D boxes."""
 
   VERSION = tfds.core.Version(DATASET_VERSION)
-  RELEASE_NOTES = {DATASET_VERSION: "Initial release."}
+  RELEASE_NOTES = {
+      "1.0.0": "Initial release.",
+      "1.1.0": "synthetic: 2000 train frames (was 320); the first 320 and val / test are unchanged.",
+  }
   BUILDER_CONFIGS = _configs()
   builder_config_cls = OmniNocsConfig
   MANUAL_DOWNLOAD_INSTRUCTIONS = _MANUAL

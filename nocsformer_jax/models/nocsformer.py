@@ -5,6 +5,7 @@
       -> DPT neck (B, 8H/14, 8W/14, dpt.width)
       -> RoIAlign of each box (aligned, roi_size x roi_size, roi_sampling_ratio)
       -> LayerNorm over channels (`roi_norm`, see `roi_features`)
+         [+ optional full-resolution image branch, models/image_skip.py; off in the paper recipe]
       -> NOCS head: mask logits + NOCS (B, R, S, S[, 3, bins]), S = 2 * roi_size
       -> size head: log-size bins + size (B, R, 3)
       -> learned PnP head on [NOCS, mask prob, normalised pixel coords]
@@ -32,6 +33,7 @@ import numpy as np
 from nocsformer_jax import geometry
 from nocsformer_jax.models import dpt as dpt_lib
 from nocsformer_jax.models import heads
+from nocsformer_jax.models import image_skip as image_skip_lib
 from nocsformer_jax.models import localization
 from nocsformer_jax.models import roi_align as roi_align_lib
 from nocsformer_jax.models import vit
@@ -62,8 +64,10 @@ def box_center_and_extent(boxes: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax.Array:
   """Shared feature path (call inside a compact module): images in [0, 1] ->
-  `(B, R, roi_size, roi_size, dpt.width)` layer-normalised RoI features.
-  Creates the submodules `backbone`, `dpt` and `roi_norm` in the calling module."""
+  `(B, R, roi_size, roi_size, C)` layer-normalised RoI features, C = dpt.width
+  (+ 4 * image_skip.width with the optional image branch).
+  Creates the submodules `backbone`, `dpt`, `roi_norm` [, `image_skip`,
+  `image_skip_norm`] in the calling module."""
   _, height, width, _ = images.shape
   if height % vit.PATCH_SIZE or width % vit.PATCH_SIZE:
     raise ValueError(f"image size {height}x{width} must be a multiple of {vit.PATCH_SIZE}")
@@ -95,7 +99,17 @@ def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax
   # the residual branches: the heads collapse to one constant map (measured on
   # the synthetic run). Normalising the RoI features removes the scale
   # direction from the loss altogether.
-  return nn.LayerNorm(epsilon=1e-6, dtype=dtype, name="roi_norm")(rois)
+  rois = nn.LayerNorm(epsilon=1e-6, dtype=dtype, name="roi_norm")(rois)
+  if config.image_skip.width:
+    # Optional full-resolution branch (models/image_skip.py says why); its own
+    # LayerNorm so neither part's scale can swamp the other's.
+    skip = image_skip_lib.ImageSkip(width=config.image_skip.width,
+                                    num_convs=config.image_skip.num_convs, dtype=dtype,
+                                    name="image_skip")(
+        vit.normalize_images(images), boxes, config.roi_size, int(config.roi_sampling_ratio))
+    skip = nn.LayerNorm(epsilon=1e-6, dtype=dtype, name="image_skip_norm")(skip)
+    rois = jnp.concatenate([rois, skip.astype(rois.dtype)], axis=-1)
+  return rois
 
 
 class NOCSformer(nn.Module):

@@ -19,7 +19,8 @@ def test_cubeformer_dispatch_and_outputs(tiny_model_config, tiny_inputs, run_fas
 
   variables, out = run_fast(run, jax.random.key(0), inputs)
   assert isinstance(model, cubeformer.Cubeformer)
-  assert set(variables["params"]) == {"backbone", "dpt", "roi_norm", "cube_head"}
+  assert set(variables["params"]) == {"backbone", "dpt", "roi_norm", "image_skip",
+                                      "image_skip_norm", "cube_head"}
   b, r = 2, 3
   want = {"rotation_6d_allo": (b, r, 6), "rotation_allo": (b, r, 3, 3), "rotation": (b, r, 3, 3),
           "centroid_offset": (b, r, 2), "centroid_2d": (b, r, 2), "log_depth": (b, r),

@@ -81,9 +81,11 @@ def test_backbone_gets_zero_gradient_and_heads_do_not(tiny):
   *_, grads = tiny
   norms = {k: float(sum(np.abs(np.asarray(g)).sum() for g in jax.tree.leaves(v)))
            for k, v in grads.items()}
-  assert set(norms) == {"backbone", "dpt", "roi_norm", "nocs_head", "size_head", "pnp_head"}
+  assert set(norms) == {"backbone", "dpt", "roi_norm", "image_skip", "image_skip_norm",
+                        "nocs_head", "size_head", "pnp_head"}
   assert norms["backbone"] == 0.0
-  assert all(norms[k] > 0 for k in ("dpt", "roi_norm", "nocs_head", "size_head", "pnp_head")), norms
+  assert all(norms[k] > 0 for k in ("dpt", "roi_norm", "image_skip", "image_skip_norm", "nocs_head",
+                                    "size_head", "pnp_head")), norms
   assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
 
 

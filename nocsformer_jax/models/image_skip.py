@@ -1,0 +1,56 @@
+"""Full-resolution image features for the RoI heads (an option, off in the paper recipe).
+
+    images (B, H, W, 3) --num_convs x [3x3 conv, ReLU] at stride 1--> (B, H, W, width)
+      -> RoIAlign on the NOCS head's output grid (2S x 2S, spatial scale 1)
+      -> space-to-depth 2x2 -> (B, R, S, S, 4 * width)
+
+Why: the paper's heads read a pretrained DINOv2 through the DPT neck, whose
+features already carry the object boundaries. A ViT trained from scratch on
+CPU (the `synthetic` variant) has to learn them first, and at 168 px input a
+typical synthetic object spans about two 14-px patches, below the regime the
+paper itself reports as weak (appendix, "less accurate at longer ranges"):
+silhouette detail finer than a patch must then be decoded from the patch
+tokens. This branch gives each cell of the head's output grid the local
+colour / edge features of its own pixels; sampling it on the output grid
+(2S, then folded into the S x S tokens) keeps the sub-token detail that a
+plain S x S RoIAlign would average away.
+"""
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from nocsformer_jax.models import roi_align as roi_align_lib
+
+
+def space_to_depth(x: jax.Array, block: int) -> jax.Array:
+  """`(N, b*S, b*S, C)` -> `(N, S, S, b*b*C)`; channel order (row offset, col offset, C)."""
+  n, h, w, c = x.shape
+  x = x.reshape(n, h // block, block, w // block, block, c)
+  return x.transpose(0, 1, 3, 2, 4, 5).reshape(n, h // block, w // block, block * block * c)
+
+
+class ImageSkip(nn.Module):
+  """Shallow stride-1 conv features of the image, RoI-sampled at twice `roi_size`."""
+  width: int
+  num_convs: int = 2
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, images: jax.Array, boxes: jax.Array, roi_size: int,
+               sampling_ratio: int) -> jax.Array:
+    """Args: images `(B, H, W, 3)` (normalised), boxes `(B, R, 4)` in input pixels.
+
+    Returns `(B, R, roi_size, roi_size, 4 * width)`.
+    """
+    if self.num_convs < 1:
+      raise ValueError(f"image_skip.num_convs must be >= 1, got {self.num_convs}")
+    x = images.astype(self.dtype)
+    for i in range(self.num_convs):
+      x = nn.relu(nn.Conv(self.width, (3, 3), padding=1, dtype=self.dtype, name=f"conv_{i}")(x))
+    batch, num_boxes = boxes.shape[:2]
+    rois = roi_align_lib.roi_align(x, boxes, 2 * roi_size, 1.0, sampling_ratio, precision=None)
+    rois = space_to_depth(rois.reshape(batch * num_boxes, 2 * roi_size, 2 * roi_size, self.width), 2)
+    return rois.reshape(batch, num_boxes, roi_size, roi_size, 4 * self.width)

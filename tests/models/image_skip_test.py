@@ -1,0 +1,70 @@
+"""Optional full-resolution image branch: sampling grid, folding, and model wiring."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nocsformer_jax import geometry
+from nocsformer_jax.models import image_skip
+from nocsformer_jax.models import nocsformer
+
+
+def _bilinear(image, u, v):
+  """Independent bilinear sample of `(H, W, C)` at continuous pixel coords (centres at j + 0.5)."""
+  x, y = u - 0.5, v - 0.5
+  x0, y0 = int(np.floor(x)), int(np.floor(y))
+  fx, fy = x - x0, y - y0
+  h, w = image.shape[:2]
+  at = lambda r, c: image[min(max(r, 0), h - 1), min(max(c, 0), w - 1)]
+  return ((1 - fy) * ((1 - fx) * at(y0, x0) + fx * at(y0, x0 + 1))
+          + fy * ((1 - fx) * at(y0 + 1, x0) + fx * at(y0 + 1, x0 + 1)))
+
+
+def test_space_to_depth_matches_an_explicit_loop():
+  x = np.arange(2 * 4 * 6 * 3, dtype=np.float32).reshape(2, 4, 6, 3)
+  out = np.asarray(image_skip.space_to_depth(jnp.asarray(x), 2))
+  assert out.shape == (2, 2, 3, 12)
+  for n in range(2):
+    for i in range(2):
+      for j in range(3):
+        want = np.concatenate([x[n, 2 * i + di, 2 * j + dj] for di in range(2) for dj in range(2)])
+        np.testing.assert_array_equal(out[n, i, j], want)
+
+
+def test_tokens_hold_the_image_at_the_heads_output_grid():
+  """With an identity conv, token (a, b) holds the image sampled at the centres of output
+  cells (2a + di, 2b + dj) of `geometry.roi_grid_centers(box, 2S)` (sampling ratio 1)."""
+  rng = np.random.default_rng(0)
+  image = rng.uniform(0.0, 1.0, (1, 20, 24, 3)).astype(np.float32)
+  boxes = np.asarray([[[2.3, 3.1, 17.8, 15.2], [0.0, 0.0, 24.0, 20.0]]], np.float32)
+  s, width = 3, 3
+  module = image_skip.ImageSkip(width=width, num_convs=1)
+  kernel = np.zeros((3, 3, 3, width), np.float32)
+  kernel[1, 1] = np.eye(3)  # Centre tap only: conv = identity; ReLU keeps [0, 1] values.
+  params = {"conv_0": {"kernel": jnp.asarray(kernel), "bias": jnp.zeros((width,))}}
+  out = np.asarray(module.apply({"params": params}, jnp.asarray(image), jnp.asarray(boxes), s, 1))
+  assert out.shape == (1, 2, s, s, 4 * width)
+  centres = geometry.roi_grid_centers(boxes[0], 2 * s)  # (R, 2S, 2S, 2)
+  for r in range(2):
+    for a in range(s):
+      for b in range(s):
+        for k, (di, dj) in enumerate([(0, 0), (0, 1), (1, 0), (1, 1)]):
+          u, v = centres[r, 2 * a + di, 2 * b + dj]
+          np.testing.assert_allclose(out[0, r, a, b, 3 * k:3 * k + 3],
+                                     _bilinear(image[0], u, v), atol=1e-5)
+
+
+def test_model_concatenates_the_branch_only_when_enabled(tiny_model_config, tiny_inputs):
+  config = tiny_model_config()
+  config.image_skip.width = 0
+  params = nocsformer.build_model(config).init(jax.random.key(0), **tiny_inputs,
+                                               train=False)["params"]
+  assert "image_skip" not in params and "image_skip_norm" not in params
+  head_in = params["nocs_head"]["encoder"]["input_proj"]["kernel"].shape[0]
+  assert head_in == config.dpt.width
+  config.image_skip.width, config.image_skip.num_convs = 4, 2
+  params = nocsformer.build_model(config).init(jax.random.key(0), **tiny_inputs,
+                                               train=False)["params"]
+  assert set(params["image_skip"]) == {"conv_0", "conv_1"}
+  assert params["image_skip_norm"]["scale"].shape == (16,)
+  assert params["nocs_head"]["encoder"]["input_proj"]["kernel"].shape[0] == config.dpt.width + 16
