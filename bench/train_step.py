@@ -55,7 +55,6 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
   """Rows {part, ms, GFLOP, GFLOP/s, MB, FLOP/B, transc} of the model's parts at the step's shapes."""
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax.models import dpt as dpt_lib  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.models import heads, layers, vit  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.models import nocsformer as nf  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.models import roi_align as ra  # pylint: disable=g-import-not-at-top
@@ -68,22 +67,15 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
   r = batch["boxes"].shape[1]
   frozen = bool(m.backbone.frozen)
 
-  backbone = vit.DinoV2(variant=m.backbone.variant, tap_blocks=tuple(m.backbone.tap_blocks),
-                        tap_norm=bool(m.dpt.tap_norm), frozen=frozen, dtype=dtype,
-                        embed_dim=m.backbone.embed_dim, depth=m.backbone.depth,
-                        num_heads=m.backbone.num_heads, mlp_dim=m.backbone.mlp_dim,
-                        layer_scale_init=m.backbone.layer_scale_init)
-  dpt = dpt_lib.DPT(width=m.dpt.width, reassemble_widths=tuple(m.dpt.reassemble_widths),
-                    readout=m.dpt.readout, dtype=dtype)
-  nh, sh, ph = m.nocs_head, m.size_head, m.pnp_head
-  nocs_head = heads.NOCSHead(kind=nh.kind, width=nh.width, num_blocks=nh.num_blocks,
-                             num_heads=nh.num_heads, num_bins=nh.num_bins, mlp_ratio=m.mlp_ratio,
-                             dropout=0.0, hourglass_depth=nh.hourglass_depth, dtype=dtype)
-  size_head = heads.SizeHead(width=sh.width, num_blocks=sh.num_blocks, num_heads=sh.num_heads,
-                             num_bins=sh.num_bins, log_size_range=tuple(sh.log_size_range),
-                             mlp_ratio=m.mlp_ratio, dropout=0.0, dtype=dtype)
-  pnp_head = heads.PnPHead(width=ph.width, num_convs=ph.num_convs, mlp_dims=tuple(ph.mlp_dims),
-                           dropout=0.0, dtype=dtype)
+  # The model's own factories, so every config key (remat, attention, image
+  # branch, ...) reaches the parts exactly as in training; dropout stays off
+  # because every part runs with train=False.
+  backbone = nf.backbone_module(m, dtype)
+  dpt = nf.dpt_module(m, dtype)
+  skip_branch = nf.image_skip_module(m, dtype)
+  head = nf.head_modules(m, dtype)
+  nocs_head, size_head, pnp_head = head["nocs_head"], head["size_head"], head["pnp_head"]
+  nh = m.nocs_head
 
   def total(tree):
     return sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(tree)
@@ -102,8 +94,8 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
     dpt_params = jax.jit(dpt.init)(key, feats["taps"], feats["tap_cls_tokens"])
     fused = jax.jit(dpt.apply)(dpt_params, feats["taps"], feats["tap_cls_tokens"])
     boxes = jnp.asarray(batch["boxes"])
-    rois = ra.roi_align(fused, boxes, m.roi_size, fused.shape[1] / size, int(m.roi_sampling_ratio),
-                        precision=None).reshape(b * r, m.roi_size, m.roi_size, -1)
+    channels = m.dpt.width + 4 * int(m.image_skip.width)  # What the heads read (roi_features).
+    rois = jax.random.normal(key, (b * r, m.roi_size, m.roi_size, channels), dtype)
     nocs_params = jax.jit(lambda k, x: nocs_head.init(k, x, False))(key, rois)
     size_params = jax.jit(lambda k, x: size_head.init(k, x, False))(key, rois)
     pnp_in = jax.random.uniform(key, (b * r, grid, grid, 6), jnp.float32)
@@ -123,6 +115,15 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
       return jnp.sum(ra.roi_align(f, bx, m.roi_size, f.shape[1] / size, int(m.roi_sampling_ratio),
                                   precision=None))
     parts.append(("RoIAlign fwd+bwd", jax.jit(jax.value_and_grad(roi_loss)), (fused, boxes)))
+    if skip_branch is not None:
+      skip_params = jax.jit(lambda k, x, bx: skip_branch.init(
+          k, x, bx, m.roi_size, int(m.roi_sampling_ratio)))(key, images, boxes)
+
+      def skip_loss(params):
+        return total(skip_branch.apply(params, images, boxes, m.roi_size,
+                                       int(m.roi_sampling_ratio)))
+      parts.append(("image branch fwd+bwd", jax.jit(jax.value_and_grad(skip_loss)),
+                    (skip_params,)))
     parts.append(("NOCS head fwd+bwd", fwd_bwd(nocs_head, train=False), (nocs_params, rois)))
     parts.append(("size head fwd+bwd", fwd_bwd(size_head, train=False), (size_params, rois)))
     parts.append(("PnP head fwd+bwd", fwd_bwd(pnp_head, train=False), (pnp_params, pnp_in)))

@@ -62,6 +62,57 @@ def box_center_and_extent(boxes: jax.Array) -> tuple[jax.Array, jax.Array]:
   return center, boxes[..., 2:] - boxes[..., :2]
 
 
+def backbone_module(config, dtype: Any) -> vit.DinoV2:
+  """The DINOv2 backbone `config` (= `config.model`) describes, named `backbone`."""
+  return vit.DinoV2(variant=config.backbone.variant,
+                    tap_blocks=tuple(config.backbone.tap_blocks),
+                    tap_norm=bool(config.dpt.tap_norm), frozen=bool(config.backbone.frozen),
+                    dtype=dtype,
+                    embed_dim=config.backbone.embed_dim, depth=config.backbone.depth,
+                    num_heads=config.backbone.num_heads, mlp_dim=config.backbone.mlp_dim,
+                    layer_scale_init=config.backbone.layer_scale_init,
+                    attention_impl=config.attention_impl,
+                    pad_tokens_to=config.backbone.pad_tokens_to, remat=config.remat,
+                    name="backbone")
+
+
+def dpt_module(config, dtype: Any) -> dpt_lib.DPT:
+  """The DPT neck, named `dpt`."""
+  return dpt_lib.DPT(width=config.dpt.width, reassemble_widths=tuple(config.dpt.reassemble_widths),
+                     readout=config.dpt.readout, dtype=dtype, name="dpt")
+
+
+def image_skip_module(config, dtype: Any) -> image_skip_lib.ImageSkip | None:
+  """The optional image branch, named `image_skip`; None when `image_skip.width` is 0."""
+  if not config.image_skip.width:
+    return None
+  return image_skip_lib.ImageSkip(width=config.image_skip.width,
+                                  num_convs=config.image_skip.num_convs, dtype=dtype,
+                                  name="image_skip")
+
+
+def head_modules(config, dtype: Any) -> dict[str, nn.Module]:
+  """`{"nocs_head", "size_head", "pnp_head"}` modules, named so."""
+  nh, sh, ph = config.nocs_head, config.size_head, config.pnp_head
+  return {
+      "nocs_head": heads.NOCSHead(kind=nh.kind, width=nh.width, num_blocks=nh.num_blocks,
+                                  num_heads=nh.num_heads, num_bins=nh.num_bins,
+                                  mlp_ratio=config.mlp_ratio, dropout=config.dropout,
+                                  hourglass_depth=nh.hourglass_depth, dtype=dtype,
+                                  attention_impl=config.attention_impl, remat=config.remat,
+                                  name="nocs_head"),
+      "size_head": heads.SizeHead(width=sh.width, num_blocks=sh.num_blocks,
+                                  num_heads=sh.num_heads, num_bins=sh.num_bins,
+                                  log_size_range=tuple(sh.log_size_range),
+                                  mlp_ratio=config.mlp_ratio, dropout=config.dropout,
+                                  dtype=dtype, attention_impl=config.attention_impl,
+                                  remat=config.remat, name="size_head"),
+      "pnp_head": heads.PnPHead(width=ph.width, num_convs=ph.num_convs,
+                                mlp_dims=tuple(ph.mlp_dims), dropout=config.dropout,
+                                dtype=dtype, name="pnp_head"),
+  }
+
+
 def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax.Array:
   """Shared feature path (call inside a compact module): images in [0, 1] ->
   `(B, R, roi_size, roi_size, C)` layer-normalised RoI features, C = dpt.width
@@ -71,21 +122,8 @@ def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax
   _, height, width, _ = images.shape
   if height % vit.PATCH_SIZE or width % vit.PATCH_SIZE:
     raise ValueError(f"image size {height}x{width} must be a multiple of {vit.PATCH_SIZE}")
-  backbone = vit.DinoV2(variant=config.backbone.variant,
-                        tap_blocks=tuple(config.backbone.tap_blocks),
-                        tap_norm=bool(config.dpt.tap_norm), frozen=bool(config.backbone.frozen),
-                        dtype=dtype,
-                        embed_dim=config.backbone.embed_dim, depth=config.backbone.depth,
-                        num_heads=config.backbone.num_heads, mlp_dim=config.backbone.mlp_dim,
-                        layer_scale_init=config.backbone.layer_scale_init,
-                        attention_impl=config.attention_impl,
-                        pad_tokens_to=config.backbone.pad_tokens_to, remat=config.remat,
-                        name="backbone")
-  feats = backbone(vit.normalize_images(images))
-  fused = dpt_lib.DPT(width=config.dpt.width,
-                      reassemble_widths=tuple(config.dpt.reassemble_widths),
-                      readout=config.dpt.readout, dtype=dtype,
-                      name="dpt")(feats["taps"], feats["tap_cls_tokens"])
+  feats = backbone_module(config, dtype)(vit.normalize_images(images))
+  fused = dpt_module(config, dtype)(feats["taps"], feats["tap_cls_tokens"])
   # Both axes scale by 8 / 14 (the neck output is exactly 8x the patch grid).
   spatial_scale = fused.shape[1] / height
   rois = roi_align_lib.roi_align(fused, boxes, config.roi_size, spatial_scale,
@@ -100,13 +138,12 @@ def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax
   # the synthetic run). Normalising the RoI features removes the scale
   # direction from the loss altogether.
   rois = nn.LayerNorm(epsilon=1e-6, dtype=dtype, name="roi_norm")(rois)
-  if config.image_skip.width:
+  skip_branch = image_skip_module(config, dtype)
+  if skip_branch is not None:
     # Optional full-resolution branch (models/image_skip.py says why); its own
     # LayerNorm so neither part's scale can swamp the other's.
-    skip = image_skip_lib.ImageSkip(width=config.image_skip.width,
-                                    num_convs=config.image_skip.num_convs, dtype=dtype,
-                                    name="image_skip")(
-        vit.normalize_images(images), boxes, config.roi_size, int(config.roi_sampling_ratio))
+    skip = skip_branch(vit.normalize_images(images), boxes, config.roi_size,
+                       int(config.roi_sampling_ratio))
     skip = nn.LayerNorm(epsilon=1e-6, dtype=dtype, name="image_skip_norm")(skip)
     rois = jnp.concatenate([rois, skip.astype(rois.dtype)], axis=-1)
   return rois
@@ -148,19 +185,9 @@ class NOCSformer(nn.Module):
     rois = rois.reshape(batch * num_boxes, s, s, rois.shape[-1])
     unflat = lambda x: x.reshape(batch, num_boxes, *x.shape[1:])
 
-    nh = cfg.nocs_head
-    nocs_out = heads.NOCSHead(kind=nh.kind, width=nh.width, num_blocks=nh.num_blocks,
-                              num_heads=nh.num_heads, num_bins=nh.num_bins,
-                              mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout,
-                              hourglass_depth=nh.hourglass_depth, dtype=dtype,
-                              attention_impl=cfg.attention_impl, remat=cfg.remat,
-                              name="nocs_head")(rois, train)
-    sh = cfg.size_head
-    size_out = heads.SizeHead(width=sh.width, num_blocks=sh.num_blocks, num_heads=sh.num_heads,
-                              num_bins=sh.num_bins, log_size_range=tuple(sh.log_size_range),
-                              mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout, dtype=dtype,
-                              attention_impl=cfg.attention_impl, remat=cfg.remat,
-                              name="size_head")(rois, train)
+    head = head_modules(cfg, dtype)
+    nocs_out = head["nocs_head"](rois, train)
+    size_out = head["size_head"](rois, train)
     out = {k: unflat(v) for k, v in {**nocs_out, **size_out}.items()}
 
     # Learned PnP on the NOCS head's output grid.
@@ -171,9 +198,7 @@ class NOCSformer(nn.Module):
     if cfg.pnp_head.stop_gradient:
       pnp_in = jax.lax.stop_gradient(pnp_in)
     pnp_in = jnp.concatenate([pnp_in, coords], axis=-1).reshape(batch * num_boxes, grid, grid, 6)
-    ph = cfg.pnp_head
-    pnp_out = heads.PnPHead(width=ph.width, num_convs=ph.num_convs, mlp_dims=tuple(ph.mlp_dims),
-                            dropout=cfg.dropout, dtype=dtype, name="pnp_head")(pnp_in, train)
+    pnp_out = head["pnp_head"](pnp_in, train)
     out.update({k: unflat(v) for k, v in pnp_out.items()})
     out.update(decode_pose(out["rotation_6d_allo"], out["centroid_offset"], boxes, intrinsics))
 
