@@ -71,9 +71,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.backbone.mlp_dim = ml_collections.config_dict.placeholder(int)
   # Initial LayerScale gamma: DINOv2's 1e-5 (pretrained weights replace it). For
   # a backbone trained from scratch 1.0 is the usual start; on `synthetic` the
-  # train curves of 1.0 and 1e-5 agree within noise over 600 steps (mask L2
-  # 0.193 vs 0.190, NOCS L1 0.404 vs 0.407; issue #5 note, session 4), so the
-  # official value stays.
+  # train curves of 1.0 and 1e-5 agree over 600 steps (100-step means at step
+  # 600: mask L2 0.193 for both, NOCS L1 0.404 for both; issue #5 note,
+  # session 4), so the official value stays.
   config.model.backbone.layer_scale_init = 1e-5
   # Pad the 1 + (H/14)(W/14) tokens to a multiple of this (0: off), masking the
   # padded keys: 4097 tokens at 896 px -> 4224 suits flash-attention kernels.
