@@ -51,6 +51,18 @@ def parse_args(argv=None):
   return args
 
 
+def _roi_features_module(model_config, dtype):
+  """A module running `nocsformer.roi_features` alone (flax is imported lazily here)."""
+  import flax.linen as nn  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import nocsformer as nf  # pylint: disable=g-import-not-at-top
+
+  class RoiFeatures(nn.Module):
+    @nn.compact
+    def __call__(self, images, boxes):
+      return nf.roi_features(model_config, images, boxes, dtype)
+  return RoiFeatures()
+
+
 def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
   """Rows {part, ms, GFLOP, GFLOP/s, MB, FLOP/B, transc} of the model's parts at the step's shapes."""
   import jax  # pylint: disable=g-import-not-at-top
@@ -94,8 +106,10 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
     dpt_params = jax.jit(dpt.init)(key, feats["taps"], feats["tap_cls_tokens"])
     fused = jax.jit(dpt.apply)(dpt_params, feats["taps"], feats["tap_cls_tokens"])
     boxes = jnp.asarray(batch["boxes"])
-    channels = m.dpt.width + 4 * int(m.image_skip.width)  # What the heads read (roi_features).
-    rois = jax.random.normal(key, (b * r, m.roi_size, m.roi_size, channels), dtype)
+    # The heads' input as the model makes it (`nocsformer.roi_features`; shape only).
+    rois_shape = jax.eval_shape(
+        lambda: _roi_features_module(m, dtype).init_with_output(key, batch["image"], boxes)[0]).shape
+    rois = jax.random.normal(key, (b * r, *rois_shape[2:]), dtype)
     nocs_params = jax.jit(lambda k, x: nocs_head.init(k, x, False))(key, rois)
     size_params = jax.jit(lambda k, x: size_head.init(k, x, False))(key, rois)
     pnp_in = jax.random.uniform(key, (b * r, grid, grid, 6), jnp.float32)

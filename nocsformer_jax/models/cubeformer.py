@@ -79,7 +79,8 @@ class Cubeformer(nn.Module):
     ch = cfg.cube_head
     raw = CubeHead(width=ch.width, num_blocks=ch.num_blocks, num_heads=ch.num_heads,
                    mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout, dtype=dtype,
-                   attention_impl=cfg.attention_impl, remat=cfg.remat, name="cube_head")(rois, train).reshape(batch, num_boxes, 12)
+                   attention_impl=cfg.attention_impl, remat=cfg.remat,
+                   name="cube_head")(rois, train).reshape(batch, num_boxes, 12)
     identity_6d = jnp.asarray([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], jnp.float32)
     _, extent = nocsformer_lib.box_center_and_extent(boxes)
     diag = jnp.maximum(jnp.hypot(extent[..., 0], extent[..., 1]), 1.0)

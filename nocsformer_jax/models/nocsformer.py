@@ -122,7 +122,8 @@ def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax
   _, height, width, _ = images.shape
   if height % vit.PATCH_SIZE or width % vit.PATCH_SIZE:
     raise ValueError(f"image size {height}x{width} must be a multiple of {vit.PATCH_SIZE}")
-  feats = backbone_module(config, dtype)(vit.normalize_images(images))
+  normalized = vit.normalize_images(images)
+  feats = backbone_module(config, dtype)(normalized)
   fused = dpt_module(config, dtype)(feats["taps"], feats["tap_cls_tokens"])
   # Both axes scale by 8 / 14 (the neck output is exactly 8x the patch grid).
   spatial_scale = fused.shape[1] / height
@@ -142,8 +143,7 @@ def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax
   if skip_branch is not None:
     # Optional full-resolution branch (models/image_skip.py says why); its own
     # LayerNorm so neither part's scale can swamp the other's.
-    skip = skip_branch(vit.normalize_images(images), boxes, config.roi_size,
-                       int(config.roi_sampling_ratio))
+    skip = skip_branch(normalized, boxes, config.roi_size, int(config.roi_sampling_ratio))
     skip = nn.LayerNorm(epsilon=1e-6, dtype=dtype, name="image_skip_norm")(skip)
     rois = jnp.concatenate([rois, skip.astype(rois.dtype)], axis=-1)
   return rois
