@@ -97,6 +97,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.nocs_head.num_heads = 8
   config.model.nocs_head.num_bins = 50  # 0 = continuous regression (ablation).
   config.model.nocs_head.hourglass_depth = 2  # Stride-2 levels of the "hourglass" kind.
+  # > 0: a training-only category classifier on the NOCS head's features
+  # (heads.NOCSHead; loss.w_category). 0 = none, as in the paper.
+  config.model.nocs_head.num_categories = 0
   config.model.size_head = ml_collections.ConfigDict()
   config.model.size_head.num_blocks = 2
   config.model.size_head.width = 512
@@ -130,6 +133,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.loss = ml_collections.ConfigDict()
   config.loss.w_mask = 1.0
   config.loss.w_nocs = 1.0
+  config.loss.w_nocs_l1 = 1.0  # L_nocs = CE + w_nocs_l1 * L1 (paper: the plain sum).
+  config.loss.w_category = 0.0  # CE of the auxiliary category classifier (if any).
   config.loss.w_ss = 0.01
   config.loss.w_size = 1.0
   config.loss.w_pnp = 1.0
@@ -142,6 +147,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.optim.adam_b1 = 0.9
   config.optim.adam_b2 = 0.999
   config.optim.warmup_steps = 1_000
+  # After the warmup (optim.learning_rate_schedule): the paper names no decay.
+  config.optim.decay = "none"  # none | cosine | linear (to the fraction below at total_steps).
+  config.optim.final_learning_rate_fraction = 0.0
   config.optim.conv_weight_decay = 1e-6
   config.optim.dense_weight_decay = 1e-4
   config.optim.grad_clip_norm = 10.0

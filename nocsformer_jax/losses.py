@@ -23,6 +23,7 @@ Choices the paper leaves open (documented here, one place):
     then averaged over `nocs_valid` cells. Target bin `floor(n * num_bins)`
     clipped to `[0, num_bins - 1]` (non-overlapping bins on [0, 1]). With
     `num_bins == 0` (continuous-regression ablation) only the L1 term exists.
+    L_nocs = CE + w_nocs_l1 L1 (`config.loss.w_nocs_l1`, 1 in the paper recipe).
   * Reprojection (C.3): predicted NOCS -> object points with the GT size
     (`geometry.object_from_nocs`, the release's normalisation) -> camera
     frame with the GT *egocentric* pose -> pixels with `K`. The residual to
@@ -45,7 +46,8 @@ Choices the paper leaves open (documented here, one place):
     `centroid_offset` and the GT offset `(centroid_2d - box_centre) / (w, h)`
     — box units from the box centre, the PnP head's output space.
   * total = w_size L_size + w_mask L_mask + w_nocs L_nocs + w_ss L_ss
-    + w_pnp (L_rot + L_centroid).
+    + w_pnp (L_rot + L_centroid) [+ w_category L_category, the softmax CE of
+    the optional auxiliary classifier `category_logits` (not in the paper)].
 
 Cubeformer (`config.model.kind == "cubeformer"`): L1 on the allocentric 6D
 rotation, L2 (Euclidean) on the centroid offset (box units), L1 on log depth
@@ -59,6 +61,7 @@ import jax
 import jax.numpy as jnp
 
 from nocsformer_jax import geometry
+from nocsformer_jax.data import categories
 
 # Camera-frame depth (metres) below which a reprojected NOCS point is ignored.
 _MIN_DEPTH = 1e-3
@@ -143,6 +146,22 @@ def mask_loss(mask_logits, gt_mask, mask_valid, valid):
 def nocs_bin_index(nocs: jax.Array, num_bins: int) -> jax.Array:
   """GT NOCS value in [0, 1] -> target bin `floor(n * num_bins)` in [0, num_bins)."""
   return jnp.clip(jnp.floor(nocs * num_bins), 0, num_bins - 1).astype(jnp.int32)
+
+
+def category_loss(category_logits, category, valid):
+  """Softmax CE of the auxiliary classifier: `(B, R, C)` logits, `(B, R)` int ids.
+
+  Returns `(B, R)`, 0 where not `valid` (padding may hold any id). `C` must
+  cover the category list (ids are `categories.CATEGORIES` indices).
+  """
+  if category_logits.shape[-1] < categories.NUM_CATEGORIES:
+    raise ValueError(f"{category_logits.shape[-1]} category logits cannot score the "
+                     f"{categories.NUM_CATEGORIES} categories: set "
+                     f"model.nocs_head.num_categories = {categories.NUM_CATEGORIES}")
+  logp = jax.nn.log_softmax(category_logits.astype(jnp.float32), axis=-1)
+  ids = jnp.clip(jnp.asarray(category, jnp.int32), 0, category_logits.shape[-1] - 1)
+  ce = -jnp.take_along_axis(logp, ids[..., None], axis=-1)[..., 0]
+  return jnp.where(valid, ce, 0.0)
 
 
 def nocs_loss(nocs_logits, nocs_pred, gt_nocs, nocs_valid, valid):
@@ -313,7 +332,11 @@ def nocsformer_losses(outputs, batch, config):
   l_cen, v_cen = centroid_loss(outputs["centroid_offset"],
                                centroid_offset_target(batch, valid), valid)
 
-  terms = {
+  terms = {}
+  if "category_logits" in outputs:
+    l_cat = category_loss(outputs["category_logits"], jnp.asarray(batch["category"]), valid)
+    terms["category"] = _instance_mean(l_cat, valid)
+  terms.update({
       "mask": _instance_mean(l_mask, v_mask),
       "nocs_ce": _instance_mean(nocs_terms["ce"], v_nocs),
       "nocs_l1": _instance_mean(nocs_terms["l1"], v_nocs),
@@ -322,12 +345,14 @@ def nocsformer_losses(outputs, batch, config):
       "size_l1": _instance_mean(size_terms["l1"], v_size),
       "rot": _instance_mean(l_rot, v_rot),
       "centroid": _instance_mean(l_cen, v_cen),
-  }
-  terms["nocs"] = terms["nocs_ce"] + terms["nocs_l1"]
+  })
+  terms["nocs"] = terms["nocs_ce"] + lw.w_nocs_l1 * terms["nocs_l1"]
   terms["size"] = terms["size_ce"] + terms["size_l1"]
   terms["pnp"] = terms["rot"] + terms["centroid"]
   total = (lw.w_size * terms["size"] + lw.w_mask * terms["mask"] + lw.w_nocs * terms["nocs"]
            + lw.w_ss * terms["ss"] + lw.w_pnp * terms["pnp"])
+  if "category" in terms:
+    total = total + lw.w_category * terms["category"]
   terms["num_instances"] = jnp.sum(valid.astype(f32))
   return total, terms
 

@@ -2,8 +2,11 @@
 
 Adam, base learning rate `config.optim.learning_rate` (1e-4), linear warmup
 over `config.optim.warmup_steps` (1000) and then *constant*: the paper names
-a warmup and 200k steps but no decay, so none is applied (a decay would be an
-undocumented change to the recipe). Decoupled weight decay (AdamW style, the
+a warmup and 200k steps but no decay, so the paper config applies none
+(`config.optim.decay = "none"`). Short runs (the CPU `synthetic` config) can
+anneal after the warmup: `"cosine"` or `"linear"` down to
+`config.optim.final_learning_rate_fraction` of the base rate at
+`config.total_steps`. Decoupled weight decay (AdamW style, the
 decay is added to the Adam direction and scaled by the learning rate):
 `config.optim.conv_weight_decay` (1e-6) on convolution kernels and
 `config.optim.dense_weight_decay` (1e-4) on dense / MLP / attention kernels,
@@ -98,21 +101,39 @@ def param_labels(params: Any, frozen_params: str | None = r"^backbone(/|$)") -> 
   return jax.tree_util.tree_map_with_path(label, params)
 
 
-def learning_rate_schedule(config) -> optax.Schedule:
-  """Linear warmup from `lr / warmup` at step 0 to `lr` at step `warmup - 1`, then constant.
+LR_DECAYS = ("none", "cosine", "linear")
 
-  `lr(step) = base * min((step + 1) / warmup, 1)`: the first update already
-  moves (a schedule that is 0 at step 0 would waste it). `warmup_steps = 0`
-  means constant.
+
+def learning_rate_schedule(config) -> optax.Schedule:
+  """Linear warmup from `lr / warmup` at step 0 to `lr` at step `warmup - 1`, then the decay.
+
+  Warmup: `lr(step) = base * (step + 1) / warmup` (the first update already
+  moves; a schedule that is 0 at step 0 would waste it). `warmup_steps = 0`
+  means no warmup. After it, with `t = (step - warmup) / (total_steps -
+  warmup)` and `f = final_learning_rate_fraction`, the factor is 1 (`none`),
+  `f + (1 - f) (1 + cos(pi t)) / 2` (`cosine`) or `1 - (1 - f) t`
+  (`linear`); so the first post-warmup step has the base rate and the last
+  one (`t < 1`) still moves.
   """
   base = float(config.optim.learning_rate)
   warmup = int(config.optim.warmup_steps)
+  decay = str(config.optim.decay)
+  if decay not in LR_DECAYS:
+    raise ValueError(f"config.optim.decay={decay!r}; expected one of {LR_DECAYS}")
+  final = float(config.optim.final_learning_rate_fraction)
+  decay_steps = max(int(config.total_steps) - max(warmup, 0), 1)
 
   def schedule(step):
-    if warmup <= 0:
-      return jnp.asarray(base, jnp.float32)
-    frac = jnp.minimum((jnp.asarray(step, jnp.float32) + 1.0) / warmup, 1.0)
-    return base * frac
+    step = jnp.asarray(step, jnp.float32)
+    factor = jnp.asarray(1.0, jnp.float32)
+    if warmup > 0:
+      factor = jnp.minimum((step + 1.0) / warmup, 1.0)
+    t = jnp.clip((step - max(warmup, 0)) / decay_steps, 0.0, 1.0)
+    if decay == "cosine":
+      factor = factor * (final + (1.0 - final) * 0.5 * (1.0 + jnp.cos(jnp.pi * t)))
+    elif decay == "linear":
+      factor = factor * (1.0 - (1.0 - final) * t)
+    return base * factor
 
   return schedule
 

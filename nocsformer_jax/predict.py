@@ -405,6 +405,11 @@ ADDED_CONFIG_KEYS = {
     "model.backbone.pad_tokens_to": 0,
     "model.image_skip.width": 0,
     "model.image_skip.num_convs": 2,
+    "optim.decay": "none",
+    "optim.final_learning_rate_fraction": 0.0,
+    "loss.w_nocs_l1": 1.0,
+    "loss.w_category": 0.0,
+    "model.nocs_head.num_categories": 0,
 }
 
 

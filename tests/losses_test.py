@@ -220,6 +220,11 @@ def test_total_hand_computed():
   total2, _ = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
   np.testing.assert_allclose(total2, want_total - expected["mask"] + 1.99 * expected["ss"],
                              rtol=1e-5)
+  config.loss.w_nocs_l1 = 10.0  # Scales only the L1 part of L_nocs.
+  total3, terms3 = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  np.testing.assert_allclose(terms3["nocs"], expected["nocs_ce"] + 10 * expected["nocs_l1"],
+                             rtol=1e-5)
+  np.testing.assert_allclose(total3, total2 + 9 * expected["nocs_l1"], rtol=1e-5)
 
 
 def test_image_valid_masks_instances():
@@ -309,3 +314,24 @@ def test_cubeformer_losses_hand_computed():
   np.testing.assert_allclose(terms["depth"], 0.5, rtol=1e-6)  # (1 + 0) / 2.
   np.testing.assert_allclose(terms["size"], 1.0, rtol=1e-6)  # (0 + (1 + 0 + 1)) / 2.
   np.testing.assert_allclose(total, 2.5 + 0.5 * 0.5 + 1.0, rtol=1e-6)
+
+
+def test_auxiliary_category_loss_hand_computed():
+  outputs, batch = _example()
+  config = _config()
+  c = losses.categories.NUM_CATEGORIES
+  batch["category"] = np.asarray([[2, 5, 9999]])  # Padding (instance 2) may hold any id.
+  logits = np.zeros((1, 3, c), np.float32)
+  logits[0, 1, 5] = math.log(c - 1.0)  # p(5) = (c - 1) / (2c - 2) = 1/2.
+  outputs["category_logits"] = logits
+  total0, _ = losses.compute_losses(_jnp({k: v for k, v in outputs.items()
+                                          if k != "category_logits"}), _jnp(batch), config)
+  config.loss.w_category = 0.5
+  total, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  # Instance 0: uniform, ln c. Instance 1: ln 2. Mean over the 2 valid instances.
+  want = (math.log(c) + math.log(2.0)) / 2
+  np.testing.assert_allclose(terms["category"], want, rtol=1e-5)
+  np.testing.assert_allclose(total, total0 + 0.5 * want, rtol=1e-5)
+  with pytest.raises(ValueError, match="num_categories"):
+    losses.category_loss(jnp.zeros((1, 3, 12)), jnp.zeros((1, 3), jnp.int32),
+                         jnp.ones((1, 3), bool))

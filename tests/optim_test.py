@@ -102,6 +102,33 @@ def test_warmup_schedule_values():
   np.testing.assert_allclose(optim.learning_rate_schedule(config)(0), 1e-4, rtol=1e-6)
 
 
+@pytest.mark.parametrize("decay", ["cosine", "linear"])
+def test_decay_after_warmup(decay):
+  config = _get_config()
+  config.total_steps, config.optim.warmup_steps = 110, 10
+  config.optim.learning_rate, config.optim.final_learning_rate_fraction = 1e-3, 0.1
+  config.optim.decay = decay
+  lr = optim.learning_rate_schedule(config)
+  np.testing.assert_allclose(lr(4), 5e-4, rtol=1e-6)  # Warmup untouched: 1e-3 * 5 / 10.
+  np.testing.assert_allclose(lr(10), 1e-3, rtol=1e-6)  # t = 0.
+  # t = 0.5 at step 60: cosine 0.1 + 0.9 * 0.5 = 0.55; linear 1 - 0.9 * 0.5 = 0.55.
+  np.testing.assert_allclose(lr(60), 5.5e-4, rtol=1e-5)
+  # t = 0.25 at step 35: cosine 0.1 + 0.9 * (1 + cos(pi / 4)) / 2; linear 1 - 0.9 / 4.
+  quarter = 0.1 + 0.9 * (1 + np.sqrt(0.5)) / 2 if decay == "cosine" else 0.775
+  np.testing.assert_allclose(lr(35), 1e-3 * quarter, rtol=1e-5)
+  assert lr(109) > 1e-4  # The last step (t = 0.99) still moves.
+  np.testing.assert_allclose(lr(500), 1e-4, rtol=1e-6)  # Past the end: the final fraction.
+  values = [float(lr(s)) for s in range(10, 110)]
+  assert all(a >= b for a, b in zip(values, values[1:]))
+
+
+def test_unknown_decay_is_an_error():
+  config = _get_config()
+  config.optim.decay = "exponential"
+  with pytest.raises(ValueError, match="exponential"):
+    optim.learning_rate_schedule(config)
+
+
 def test_frozen_backbone_has_no_state_and_no_update():
   params = _tiny_params()
   tx, _ = optim.make_optimizer(_get_config())

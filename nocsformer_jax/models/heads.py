@@ -211,6 +211,10 @@ class NOCSHead(nn.Module):
     dtype: compute dtype.
     attention_impl: `layers.dot_product_attention` implementation (transformer).
     remat: rematerialise the transformer blocks in the backward pass.
+    num_categories: > 0 adds `category_logits (N, num_categories)`, a linear
+      classifier on the mean of the head's last feature map: a training-only
+      auxiliary target (the head stays class-agnostic: nothing reads it at
+      inference). 0 (the paper) = none.
   """
   kind: str = "transformer"
   width: int = 512
@@ -223,13 +227,15 @@ class NOCSHead(nn.Module):
   dtype: Any = jnp.float32
   attention_impl: Optional[str] = None
   remat: bool = False
+  num_categories: int = 0
 
   @nn.compact
   def __call__(self, roi_features: jax.Array, train: bool) -> dict:
     """`(N, S, S, C)` RoI features -> dict (float32):
 
-    `mask_logits (N, 2S, 2S)`, `nocs (N, 2S, 2S, 3)` in [0, 1] and, when
-    `num_bins > 0`, `nocs_logits (N, 2S, 2S, 3, num_bins)`.
+    `mask_logits (N, 2S, 2S)`, `nocs (N, 2S, 2S, 3)` in [0, 1], when
+    `num_bins > 0` `nocs_logits (N, 2S, 2S, 3, num_bins)`, and when
+    `num_categories > 0` `category_logits (N, num_categories)`.
     """
     if self.kind not in NOCS_HEAD_KINDS:
       raise ValueError(f"nocs_head.kind must be one of {NOCS_HEAD_KINDS}, got {self.kind!r}")
@@ -249,6 +255,10 @@ class NOCSHead(nn.Module):
     else:
       x = nn.relu(nn.Conv(self.width, (3, 3), padding=1, dtype=self.dtype, name="stem")(x))
       x = _Hourglass(self.width, self.hourglass_depth, self.dtype, name="hourglass")(x)
+    extra = {}
+    if self.num_categories > 0:
+      extra["category_logits"] = nn.Dense(self.num_categories, dtype=self.dtype,
+                                          name="category")(jnp.mean(x, axis=(1, 2)))
     if self.kind == "transformer":
       # The one final upsampling conv predicts every output channel directly.
       out = layers.PixelShuffleConvTranspose(out_channels, 2, dtype=self.dtype,
@@ -265,6 +275,7 @@ class NOCSHead(nn.Module):
       result["nocs"] = decode_bins(logits, bin_centers(self.num_bins))
     else:
       result["nocs"] = jax.nn.sigmoid(out[..., 1:])
+    result.update({k: v.astype(jnp.float32) for k, v in extra.items()})
     return result
 
 

@@ -100,7 +100,7 @@ def head_modules(config, dtype: Any) -> dict[str, nn.Module]:
                                   mlp_ratio=config.mlp_ratio, dropout=config.dropout,
                                   hourglass_depth=nh.hourglass_depth, dtype=dtype,
                                   attention_impl=config.attention_impl, remat=config.remat,
-                                  name="nocs_head"),
+                                  num_categories=nh.num_categories, name="nocs_head"),
       "size_head": heads.SizeHead(width=sh.width, num_blocks=sh.num_blocks,
                                   num_heads=sh.num_heads, num_bins=sh.num_bins,
                                   log_size_range=tuple(sh.log_size_range),

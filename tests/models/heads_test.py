@@ -159,3 +159,19 @@ def test_remat_changes_neither_outputs_nor_gradients(head_cls):
   np.testing.assert_allclose(got, want, rtol=1e-6)
   for g, w in zip(jax.tree.leaves(got_grad), jax.tree.leaves(want_grad)):
     np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+
+
+def test_auxiliary_category_logits_only_when_asked(run_fast):
+  x = _features(n=3, s=4, c=6)
+  head = heads.NOCSHead(width=8, num_blocks=1, num_heads=2, num_bins=3, num_categories=5)
+  params, out = _init_apply(head, x)
+  assert out["category_logits"].shape == (3, 5) and out["category_logits"].dtype == jnp.float32
+  assert "category" in params["params"]
+  # The classifier reads the features the NOCS / mask outputs are decoded from,
+  # so its loss reaches the encoder.
+  def loss(p):
+    return jnp.sum(head.apply(p, x, train=False)["category_logits"][:, 0])
+  grads = jax.grad(loss)(params)
+  assert float(jnp.abs(jax.tree.leaves(grads["params"]["encoder"])[0]).sum()) > 0
+  params0, out0 = _init_apply(heads.NOCSHead(width=8, num_blocks=1, num_heads=2, num_bins=3), x)
+  assert "category_logits" not in out0 and "category" not in params0["params"]
