@@ -199,9 +199,9 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.total_steps = 1000  # Build + train + eval in ~13 min on 2 cores (issue #5 note).
   config.ckpt_steps = 200
   config.log_train_steps = 10
-  # The version pins the 2000-train-frame build (an older 320-frame 1.0.0 in the
-  # same data_dir is not read; train.ensure_dataset builds 1.1.0 next to it).
-  config.data.name = "omninocs/synthetic:1.1.0"
+  # The version pins the 1.2.0 scenes (an older build, e.g. 1.1.0, in the
+  # same data_dir is not read; train.ensure_dataset builds 1.2.0 next to it).
+  config.data.name = "omninocs/synthetic:1.2.0"
   config.data.train_split = "train"
   config.data.eval_split = "val"
   config.input.image_size = 168  # 12 x 12 patches; DPT features 96 x 96.

@@ -44,15 +44,18 @@ from nocsformer_jax.data import validation
 
 _LOG = logging.getLogger("omninocs")
 
-DATASET_VERSION = "1.1.0"
+DATASET_VERSION = "1.2.0"
 
 # The `synthetic` config (see README): frames per split and (H, W). Rendering
 # takes ~85 ms/frame/core (parallel over cores), validation + encoding ~25 ms/frame
 # (serial). 2000 train frames because 320 were too few: a head trained on them
 # overfits (held-out mask L2 best 0.169, then rising) where 2000 frames keep
-# improving (0.147 at 3000 steps; issue #5 note, session 4).
-SYNTHETIC_FRAMES = {"train": 2000, "val": 48, "test": 48}
-SYNTHETIC_IMAGE_SIZE = (192, 256)
+# improving (0.147 at 3000 steps; issue #5 note, session 4). 96 val frames
+# (~330 objects, ~28 per category): 48 left categories with 1-5 instances.
+# Square images: the model input is square, so a 4:3 frame wastes a quarter
+# of the input on padding.
+SYNTHETIC_FRAMES = {"train": 2000, "val": 96, "test": 96}
+SYNTHETIC_IMAGE_SIZE = (192, 192)
 SYNTHETIC_SEED = 0
 
 # Near plane (metres) used to clip a 3D box before projecting it, so boxes that
@@ -306,6 +309,10 @@ class Builder(tfds.core.GeneratorBasedBuilder):
   RELEASE_NOTES = {
       "1.0.0": "Initial release.",
       "1.1.0": "synthetic: 2000 train frames (was 320); the first 320 and val / test are unchanged.",
+      "1.2.0": ("synthetic: new scenes, 192x192 (was 192x256), "
+                "closer cameras and FOV 35-65 deg (median box 1.5x larger), every category 1/12 "
+                "of the objects, category-typical main colours, fronts mostly towards the camera; "
+                "96 val / 96 test frames."),
   }
   BUILDER_CONFIGS = _configs()
   builder_config_cls = OmniNocsConfig

@@ -1,11 +1,11 @@
 """Procedural ray-cast scenes in release format: the embedded, no-download dataset.
 
-Each frame is a pinhole camera (horizontal FOV 40-90 degrees, principal point
+Each frame is a pinhole camera (horizontal FOV 35-65 degrees, principal point
 jittered) above a ground plane, looking slightly down at 3-6 objects of
 composite shapes with a semantic front. Scenes come in three regimes so object
 sizes stay metric and plausible: `tabletop` (mug, bottle, bowl, can, books,
-laptop, box, monitor), `room` (chair, table, sofa, box) and `street` (car,
-box). Every object is built in its canonical frame (SPEC §2: +X front, +Y
+laptop, monitor), `room` (chair, table, sofa, box) and `street` (car), drawn
+so that every category is 1/12 of the objects. Every object is built in its canonical frame (SPEC §2: +X front, +Y
 left, +Z up) from axis-aligned boxes and cylinders whose union exactly fills
 the object's box (so `size` is the tight box):
 
@@ -22,10 +22,11 @@ the object's box (so `size` is the tight box):
   bowl     foot + body cylinders (Z symmetric)
   can      body + rim cylinders (Z symmetric)
 
-Objects get random size, yaw, position on the ground (no interpenetration,
-occlusion between them), some are tilted (resting on a box corner), random
-colours and procedural textures, Lambertian shading under a random light,
-and varied backgrounds (sky gradient or back wall, textured ground).
+Objects get random size, yaw (mostly front towards the camera), position on
+the ground (no interpenetration, occlusion between them), some are tilted
+(resting on a box corner), colours (the main one usually of a category-typical
+hue) and procedural textures, Lambertian shading under a random light, and
+varied backgrounds (sky gradient or back wall, textured ground).
 
 Rendering is vectorised NumPy ray casting with analytic ray-box and
 ray-cylinder intersections over all pixels at once, giving exact depth (camera
@@ -70,13 +71,25 @@ DEPTH_UNITS = 0.001  # Metres per depth-PNG unit.
 SPLIT_SEEDS = {"train": 0, "val": 1, "test": 2}
 _EPS = 1e-6
 
+# Each of the 12 categories is in one regime and the regime probabilities are
+# proportional to their category counts, so every category is 1/12 of the
+# objects: the benchmark averages per category, and a category seen in 1 % of
+# the objects would be both hard to learn and a noisy term of that mean.
 REGIMES = {
     # name: (probability, camera height m, ground distance m, categories)
-    "tabletop": (0.4, (0.25, 0.6), (0.35, 1.2),
-                 ("mug", "bottle", "bowl", "can", "books", "laptop", "box", "monitor")),
-    "room": (0.35, (1.0, 1.7), (1.6, 5.0), ("chair", "table", "sofa", "box")),
-    "street": (0.25, (1.4, 2.0), (6.0, 22.0), ("car", "car", "box")),
+    "tabletop": (7 / 12, (0.25, 0.5), (0.4, 0.9),
+                 ("mug", "bottle", "bowl", "can", "books", "laptop", "monitor")),
+    "room": (4 / 12, (1.0, 1.6), (2.2, 4.2), ("chair", "table", "sofa", "box")),
+    "street": (1 / 12, (1.4, 2.0), (6.0, 13.0), ("car",)),
 }
+# Photographs favour an object's front: with FACING_PROB its +X faces the
+# camera within +-FACING_SPREAD_DEG of yaw, otherwise the yaw is uniform. With
+# uniform yaw alone the horizontal NOCS of a 40 px object is close to
+# unpredictable (measured on 1.2.0 drafts: a trained model's NOCS X / Y had a
+# std of 0.04 / 0.02 against the ground truth's 0.18 / 0.19).
+FACING_PROB = 0.75
+FACING_SPREAD_DEG = 60.0
+FOV_RANGE_DEG = (35.0, 65.0)  # Horizontal. Median box ~38 x 47 px at the 168 px input.
 CATEGORIES = ("chair", "car", "mug", "table", "sofa", "monitor", "books", "box", "bottle",
               "bowl", "can", "laptop")
 
@@ -328,9 +341,31 @@ def _apply_texture(tex, points):
   return 1 + amp * pattern
 
 
-def _random_colour(rng, dark=False):
-  hsv = np.array([[[rng.integers(0, 180), rng.integers(40, 255), rng.integers(40, 120) if dark else rng.integers(90, 255)]]], np.uint8)
+def _random_colour(rng, dark=False, hue=None):
+  """RGB in [0, 1]; `hue` (OpenCV 0..180) fixes the hue and keeps it saturated."""
+  if hue is None:
+    h, sat = rng.integers(0, 180), rng.integers(40, 255)
+  else:
+    h, sat = hue, rng.integers(120, 255)
+  value = rng.integers(40, 120) if dark else rng.integers(90, 255)
+  hsv = np.array([[[h, sat, value]]], np.uint8)
   return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0].astype(np.float64) / 255
+
+
+# Real images tell categories apart by appearance as well as shape (a pretrained
+# DINOv2 has learned both); random colours would leave only the ~60 px silhouette.
+# So an object's main colour has its category's hue (12 hues around the circle,
+# +-6 OpenCV units) with probability CATEGORY_HUE_PROB, else a random one.
+CATEGORY_HUE_PROB = 0.75
+CATEGORY_HUES = {name: 15 * k for k, name in enumerate(CATEGORIES)}
+
+
+def _object_palette(rng, category):
+  """Main, secondary and dark colours of one object."""
+  hue = None
+  if rng.random() < CATEGORY_HUE_PROB:
+    hue = (CATEGORY_HUES[category] + int(rng.integers(-6, 7))) % 180
+  return [_random_colour(rng, hue=hue), _random_colour(rng), _random_colour(rng, dark=True)]
 
 
 def _sample_scene(rng, image_size, num_objects):
@@ -339,7 +374,7 @@ def _sample_scene(rng, image_size, num_objects):
   probs = np.array([REGIMES[n][0] for n in names])
   regime = names[rng.choice(len(names), p=probs / probs.sum())]
   _, cam_h_range, dist_range, cats = REGIMES[regime]
-  fov = _u(rng, 40, 90)
+  fov = _u(rng, *FOV_RANGE_DEG)
   intr = geometry.intrinsics_from_fov(width, height, fov)
   intr[2:] += rng.uniform(-0.02, 0.02, 2) * np.array([width, height])
   cam_h = _u(rng, *cam_h_range)
@@ -368,13 +403,17 @@ def _sample_scene(rng, image_size, num_objects):
     else:
       continue
     placed.append((pos, footprint))
-    r_ow = _rot_z(_u(rng, 0, 2 * np.pi))
+    if rng.random() < FACING_PROB:  # Front (+X) towards the camera, give or take.
+      yaw = np.arctan2(-pos[1], -pos[0]) + np.deg2rad(_u(rng, -FACING_SPREAD_DEG, FACING_SPREAD_DEG))
+    else:
+      yaw = _u(rng, 0, 2 * np.pi)
+    r_ow = _rot_z(yaw)
     if rng.random() < 0.2:  # Tilted: rests on a box edge or corner.
       axis = np.array([*rng.normal(size=2), 0.])
       r_ow = geometry.axis_angle_to_matrix(axis, np.deg2rad(_u(rng, 8, 30))) @ r_ow
     lift = np.abs(r_ow[2]) @ size / 2  # Lowest box corner on the ground.
     t_w = np.array([pos[0], pos[1], lift])
-    palette = [_random_colour(rng), _random_colour(rng), _random_colour(rng, dark=True)]
+    palette = _object_palette(rng, category)
     objects.append(dict(category=category, size=size, parts=parts, rotation=r_wc @ r_ow,
                         translation=r_wc @ (t_w - cam), palette=palette, texture=_texture(rng)))
   light = np.array([_u(rng, -.6, .6), _u(rng, -1, -.3), _u(rng, -.8, .2)])

@@ -39,7 +39,7 @@ def test_paper_recipe():
 
 def test_synthetic_variant_is_small_and_on_synthetic_data():
   config = load("synthetic")
-  assert config.data.name == "omninocs/synthetic:1.1.0"
+  assert config.data.name == "omninocs/synthetic:1.2.0"
   assert config.input.image_size % 14 == 0
   assert config.batch_size <= 16
   assert config.total_steps <= 1000
