@@ -196,7 +196,7 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   width 192, the DINOv2 code path) with everything else.
   """
   config.batch_size = 8
-  config.total_steps = 1000  # Build + train + eval in ~13 min on 2 cores (issue #5 note).
+  config.total_steps = 1000  # Build + train + eval in ~12.5 min on 2 cores (issue #5 note).
   config.ckpt_steps = 200
   config.log_train_steps = 10
   # The version pins the 1.2.0 scenes (an older build, e.g. 1.1.0, in the
@@ -214,15 +214,18 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   m.backbone.frozen = False
   m.dpt.width = 32
   m.dpt.reassemble_widths = (32, 32, 64, 64)
-  m.roi_size = 7  # NOCS grid 14 x 14 (boxes are ~30 px at 168 px input).
-  # Median box ~31 x 27 px = about two patches: the heads also read the image
-  # at their output grid (models/image_skip.py). Measured (48 val frames): mask
-  # IoU 0.682 with vs 0.676 without (2000 train frames, 1200 steps), 0.671 vs
-  # 0.664 (320 frames, 800 steps); NOCS mAE unchanged (0.120 / 0.121).
+  m.roi_size = 7  # NOCS grid 14 x 14 (median box 38 x 47 px at the 168 px input).
+  # Boxes of about three patches: the heads also read the image at their
+  # output grid (models/image_skip.py). Measured on dataset 1.1.0 (48 val
+  # frames): mask IoU 0.682 with vs 0.676 without (1200 steps); NOCS mAE
+  # unchanged (0.120 / 0.121).
   m.image_skip.width = 16
   for head in (m.nocs_head, m.size_head, m.cube_head):
     head.width, head.num_heads, head.num_blocks = 64, 4, 1
-  m.nocs_head.num_blocks = 2
+  # The NOCS head at 128 x 3 blocks (a 1.2.0 draft without the facing prior,
+  # 96 val frames, 1000 steps): NOCS mAE 0.1145 vs 0.1152 and mask IoU 0.695
+  # vs 0.677 against 64 x 2, for 14 % more step time.
+  m.nocs_head.width, m.nocs_head.num_blocks = 128, 3
   m.pnp_head.width = 32
   m.pnp_head.mlp_dims = (128, 64)
   m.dropout = 0.0
@@ -234,12 +237,19 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.optim.learning_rate = 1e-3
   config.optim.warmup_steps = 20
   config.optim.adam_b2 = 0.99
+  # Anneal over the short run (the paper's 200k steps have no decay).
+  config.optim.decay = "cosine"
   # The size and PnP terms (CE over 3 x 64 bins, L1 on 3 x 3 matrices) are an
   # order of magnitude larger than the mask / NOCS terms; through the shared
   # trunk they held mask / NOCS on the plateau until ~400 steps at unit weight,
   # ~270 at 0.1.
   config.loss.w_size = 0.1
   config.loss.w_pnp = 0.1
+  # The mask's L2 is the smallest term (~0.2 against a NOCS CE of ~10), so at
+  # unit weight it gets little of the shared trunk. Same draft (96 val
+  # frames, 1000 steps): mask IoU 0.677 at w_mask 1, 0.738 at 5 (NOCS mAE
+  # 0.1152 -> 0.1179); 3 with the head and schedule above: 0.734, NOCS 0.1151.
+  config.loss.w_mask = 3.0
   config.eval.split = "val"
   config.eval.batch_size = 8
   return config
