@@ -121,7 +121,8 @@ def learning_rate_schedule(config) -> optax.Schedule:
   if decay not in LR_DECAYS:
     raise ValueError(f"config.optim.decay={decay!r}; expected one of {LR_DECAYS}")
   final = float(config.optim.final_learning_rate_fraction)
-  decay_steps = max(int(config.total_steps) - max(warmup, 0), 1)
+  # Only a decay needs the run length.
+  decay_steps = 1 if decay == "none" else max(int(config.total_steps) - max(warmup, 0), 1)
 
   def schedule(step):
     step = jnp.asarray(step, jnp.float32)

@@ -47,8 +47,8 @@ _LOG = logging.getLogger("omninocs")
 DATASET_VERSION = "1.2.0"
 
 # The `synthetic` config (see README): frames per split and (H, W). Rendering
-# takes ~85 ms/frame/core (parallel over cores), validation + encoding ~25 ms/frame
-# (serial). 2000 train frames because 320 were too few: a head trained on them
+# runs in parallel over cores, validation + encoding serially: 86 s for the 2192
+# frames on 2 cores. 2000 train frames because 320 were too few: a head trained on them
 # overfits (held-out mask L2 best 0.169, then rising) where 2000 frames keep
 # improving (0.147 at 3000 steps; issue #5 note, session 4). 96 val frames
 # (~330 objects, ~28 per category): 48 left categories with 1-5 instances.
