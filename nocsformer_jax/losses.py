@@ -332,11 +332,7 @@ def nocsformer_losses(outputs, batch, config):
   l_cen, v_cen = centroid_loss(outputs["centroid_offset"],
                                centroid_offset_target(batch, valid), valid)
 
-  terms = {}
-  if "category_logits" in outputs:
-    l_cat = category_loss(outputs["category_logits"], jnp.asarray(batch["category"]), valid)
-    terms["category"] = _instance_mean(l_cat, valid)
-  terms.update({
+  terms = {
       "mask": _instance_mean(l_mask, v_mask),
       "nocs_ce": _instance_mean(nocs_terms["ce"], v_nocs),
       "nocs_l1": _instance_mean(nocs_terms["l1"], v_nocs),
@@ -345,13 +341,15 @@ def nocsformer_losses(outputs, batch, config):
       "size_l1": _instance_mean(size_terms["l1"], v_size),
       "rot": _instance_mean(l_rot, v_rot),
       "centroid": _instance_mean(l_cen, v_cen),
-  })
+  }
   terms["nocs"] = terms["nocs_ce"] + lw.w_nocs_l1 * terms["nocs_l1"]
   terms["size"] = terms["size_ce"] + terms["size_l1"]
   terms["pnp"] = terms["rot"] + terms["centroid"]
   total = (lw.w_size * terms["size"] + lw.w_mask * terms["mask"] + lw.w_nocs * terms["nocs"]
            + lw.w_ss * terms["ss"] + lw.w_pnp * terms["pnp"])
-  if "category" in terms:
+  if "category_logits" in outputs:
+    l_cat = category_loss(outputs["category_logits"], jnp.asarray(batch["category"]), valid)
+    terms["category"] = _instance_mean(l_cat, valid)
     total = total + lw.w_category * terms["category"]
   terms["num_instances"] = jnp.sum(valid.astype(f32))
   return total, terms

@@ -5,9 +5,10 @@ jittered) above a ground plane, looking slightly down at 3-6 objects of
 composite shapes with a semantic front. Scenes come in three regimes so object
 sizes stay metric and plausible: `tabletop` (mug, bottle, bowl, can, books,
 laptop, monitor), `room` (chair, table, sofa, box) and `street` (car), drawn
-so that every category is 1/12 of the objects. Every object is built in its canonical frame (SPEC §2: +X front, +Y
-left, +Z up) from axis-aligned boxes and cylinders whose union exactly fills
-the object's box (so `size` is the tight box):
+so that every category is 1/12 of the objects. Every object is built in its
+canonical frame (SPEC §2: +X front, +Y left, +Z up) from axis-aligned boxes
+and cylinders whose union exactly fills the object's box (so `size` is the
+tight box):
 
   chair    seat + 4 legs + back at -X (front = +X)
   table    top + 4 legs (180-degree symmetric)
@@ -71,16 +72,16 @@ DEPTH_UNITS = 0.001  # Metres per depth-PNG unit.
 SPLIT_SEEDS = {"train": 0, "val": 1, "test": 2}
 _EPS = 1e-6
 
-# Each of the 12 categories is in one regime and the regime probabilities are
-# proportional to their category counts, so every category is 1/12 of the
-# objects: the benchmark averages per category, and a category seen in 1 % of
-# the objects would be both hard to learn and a noisy term of that mean.
+# Each of the 12 categories is in one regime and `_sample_scene` draws a regime
+# with probability proportional to its category count, so every category is
+# 1/12 of the objects: the benchmark averages per category, and a category seen
+# in 1 % of the objects would be both hard to learn and a noisy term of that mean.
 REGIMES = {
-    # name: (probability, camera height m, ground distance m, categories)
-    "tabletop": (7 / 12, (0.25, 0.5), (0.4, 0.9),
+    # name: (camera height m, ground distance m, categories)
+    "tabletop": ((0.25, 0.5), (0.4, 0.9),
                  ("mug", "bottle", "bowl", "can", "books", "laptop", "monitor")),
-    "room": (4 / 12, (1.0, 1.6), (2.2, 4.2), ("chair", "table", "sofa", "box")),
-    "street": (1 / 12, (1.4, 2.0), (6.0, 13.0), ("car",)),
+    "room": ((1.0, 1.6), (2.2, 4.2), ("chair", "table", "sofa", "box")),
+    "street": ((1.4, 2.0), (6.0, 13.0), ("car",)),
 }
 # Photographs favour an object's front: with FACING_PROB its +X faces the
 # camera within +-FACING_SPREAD_DEG of yaw, otherwise the yaw is uniform. With
@@ -371,9 +372,9 @@ def _object_palette(rng, category):
 def _sample_scene(rng, image_size, num_objects):
   height, width = image_size
   names = list(REGIMES)
-  probs = np.array([REGIMES[n][0] for n in names])
-  regime = names[rng.choice(len(names), p=probs / probs.sum())]
-  _, cam_h_range, dist_range, cats = REGIMES[regime]
+  counts = np.array([len(REGIMES[n][2]) for n in names], np.float64)
+  regime = names[rng.choice(len(names), p=counts / counts.sum())]
+  cam_h_range, dist_range, cats = REGIMES[regime]
   fov = _u(rng, *FOV_RANGE_DEG)
   intr = geometry.intrinsics_from_fov(width, height, fov)
   intr[2:] += rng.uniform(-0.02, 0.02, 2) * np.array([width, height])

@@ -255,10 +255,10 @@ class NOCSHead(nn.Module):
     else:
       x = nn.relu(nn.Conv(self.width, (3, 3), padding=1, dtype=self.dtype, name="stem")(x))
       x = _Hourglass(self.width, self.hourglass_depth, self.dtype, name="hourglass")(x)
-    extra = {}
-    if self.num_categories > 0:
-      extra["category_logits"] = nn.Dense(self.num_categories, dtype=self.dtype,
-                                          name="category")(jnp.mean(x, axis=(1, 2)))
+    category_logits = None
+    if self.num_categories > 0:  # Read before x is replaced by the upsampling.
+      category_logits = nn.Dense(self.num_categories, dtype=self.dtype,
+                                 name="category")(jnp.mean(x, axis=(1, 2)))
     if self.kind == "transformer":
       # The one final upsampling conv predicts every output channel directly.
       out = layers.PixelShuffleConvTranspose(out_channels, 2, dtype=self.dtype,
@@ -275,7 +275,8 @@ class NOCSHead(nn.Module):
       result["nocs"] = decode_bins(logits, bin_centers(self.num_bins))
     else:
       result["nocs"] = jax.nn.sigmoid(out[..., 1:])
-    result.update({k: v.astype(jnp.float32) for k, v in extra.items()})
+    if category_logits is not None:
+      result["category_logits"] = category_logits.astype(jnp.float32)
     return result
 
 
