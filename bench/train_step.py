@@ -58,8 +58,8 @@ def _roi_features_module(model_config, dtype):
 
   class RoiFeatures(nn.Module):
     @nn.compact
-    def __call__(self, images, boxes):
-      return nf.roi_features(model_config, images, boxes, dtype)
+    def __call__(self, images, boxes, intrinsics):
+      return nf.roi_features(model_config, images, boxes, intrinsics, dtype)
   return RoiFeatures()
 
 
@@ -108,7 +108,8 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
     boxes = jnp.asarray(batch["boxes"])
     # The heads' input as the model makes it (`nocsformer.roi_features`; shape only).
     rois_shape = jax.eval_shape(
-        lambda: _roi_features_module(m, dtype).init_with_output(key, batch["image"], boxes)[0]).shape
+        lambda: _roi_features_module(m, dtype).init_with_output(
+            key, batch["image"], boxes, jnp.asarray(batch["intrinsics"]))[0]).shape
     rois = jax.random.normal(key, (b * r, *rois_shape[2:]), dtype)
     nocs_params = jax.jit(lambda k, x: nocs_head.init(k, x, False))(key, rois)
     size_params = jax.jit(lambda k, x: size_head.init(k, x, False))(key, rois)

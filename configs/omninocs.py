@@ -90,6 +90,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.image_skip.width = 0
   config.model.image_skip.num_convs = 2
   config.model.roi_sampling_ratio = 2
+  # Append the box's aspect ratio, angular size and cell rays to the RoI
+  # features (nocsformer.box_geometry_channels; not in the paper: False).
+  config.model.box_geometry = False
   config.model.nocs_head = ml_collections.ConfigDict()
   config.model.nocs_head.kind = "transformer"  # transformer | maskrcnn | hourglass.
   config.model.nocs_head.num_blocks = 10
@@ -220,6 +223,11 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   # frames): mask IoU 0.682 with vs 0.676 without (1200 steps); NOCS mAE
   # unchanged (0.120 / 0.121).
   m.image_skip.width = 16
+  # RoIAlign warps every box to a square, hiding its aspect ratio and angular
+  # size (cues to category and proportions). Dataset 1.2.0, 96 val frames, 1000
+  # steps, the settings below: NOCS mAE 0.0870 with vs 0.0897 without, mask IoU
+  # 0.742 vs 0.740.
+  m.box_geometry = True
   for head in (m.nocs_head, m.size_head, m.cube_head):
     head.width, head.num_heads, head.num_blocks = 64, 4, 1
   # The NOCS head at 128 x 3 blocks (a 1.2.0 draft without the facing prior,

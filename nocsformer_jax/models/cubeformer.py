@@ -73,7 +73,7 @@ class Cubeformer(nn.Module):
     num_boxes = boxes.shape[1]
     boxes = nocsformer_lib.sanitize_boxes(boxes.astype(jnp.float32), box_valid, height, width)
     intrinsics = intrinsics.astype(jnp.float32)
-    rois = nocsformer_lib.roi_features(cfg, images, boxes, dtype)
+    rois = nocsformer_lib.roi_features(cfg, images, boxes, intrinsics, dtype)
     s = cfg.roi_size
     rois = rois.reshape(batch * num_boxes, s, s, rois.shape[-1])
     ch = cfg.cube_head

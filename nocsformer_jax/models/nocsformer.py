@@ -6,6 +6,7 @@
       -> RoIAlign of each box (aligned, roi_size x roi_size, roi_sampling_ratio)
       -> LayerNorm over channels (`roi_norm`, see `roi_features`)
          [+ optional full-resolution image branch, models/image_skip.py; off in the paper recipe]
+         [+ optional box-geometry channels, `box_geometry_channels`; off in the paper recipe]
       -> NOCS head: mask logits + NOCS (B, R, S, S[, 3, bins]), S = 2 * roi_size
       -> size head: log-size bins + size (B, R, 3)
       -> learned PnP head on [NOCS, mask prob, normalised pixel coords]
@@ -113,10 +114,41 @@ def head_modules(config, dtype: Any) -> dict[str, nn.Module]:
   }
 
 
-def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax.Array:
+BOX_GEOMETRY_CHANNELS = 5
+
+
+def box_geometry_channels(boxes: jax.Array, intrinsics: jax.Array, size: int) -> jax.Array:
+  """What RoIAlign discards about a box, as `(B, R, size, size, 5)` channels.
+
+  RoIAlign warps every box to the same square grid, so the heads cannot see the
+  box's aspect ratio or its angular size, which for a tight box are strong cues to
+  the object's category and proportions (NOCS Z spans h / diag). Per cell: the
+  normalised camera coordinates of its centre (`heads.normalized_grid_coordinates`)
+  and, broadcast over the grid, `log(w / h)`, `log(w / fx)`, `log(h / fy)`.
+  No class-specific information; the boxes are the model's input anyway.
+
+  Args:
+    boxes: `(B, R, 4)` x1, y1, x2, y2 in input pixels (sanitised: positive extent).
+    intrinsics: `(B, 4)` `[fx, fy, cx, cy]`.
+    size: grid side (`roi_size`).
+  """
+  rays = heads.normalized_grid_coordinates(boxes, intrinsics, size)
+  _, extent = box_center_and_extent(boxes)
+  extent = jnp.maximum(extent, 1e-3)  # Degenerate boxes stay finite.
+  focal = intrinsics[:, None, :2]
+  scalars = jnp.stack([jnp.log(extent[..., 0] / extent[..., 1]),
+                       jnp.log(extent[..., 0] / focal[..., 0]),
+                       jnp.log(extent[..., 1] / focal[..., 1])], axis=-1)
+  scalars = jnp.broadcast_to(scalars[:, :, None, None, :], rays.shape[:-1] + (3,))
+  return jnp.concatenate([rays, scalars], axis=-1)
+
+
+def roi_features(config, images: jax.Array, boxes: jax.Array, intrinsics: jax.Array,
+                 dtype: Any) -> jax.Array:
   """Shared feature path (call inside a compact module): images in [0, 1] ->
   `(B, R, roi_size, roi_size, C)` layer-normalised RoI features, C = dpt.width
-  (+ 4 * image_skip.width with the optional image branch).
+  (+ 4 * image_skip.width with the optional image branch, + BOX_GEOMETRY_CHANNELS
+  with `box_geometry`). `boxes` `(B, R, 4)` sanitised, `intrinsics` `(B, 4)`.
   Creates the submodules `backbone`, `dpt`, `roi_norm` [, `image_skip`,
   `image_skip_norm`] in the calling module."""
   _, height, width, _ = images.shape
@@ -146,6 +178,9 @@ def roi_features(config, images: jax.Array, boxes: jax.Array, dtype: Any) -> jax
     skip = skip_branch(normalized, boxes, config.roi_size, int(config.roi_sampling_ratio))
     skip = nn.LayerNorm(epsilon=1e-6, dtype=dtype, name="image_skip_norm")(skip)
     rois = jnp.concatenate([rois, skip.astype(rois.dtype)], axis=-1)
+  if config.box_geometry:
+    geometry_channels = box_geometry_channels(boxes, intrinsics, config.roi_size)
+    rois = jnp.concatenate([rois, geometry_channels.astype(rois.dtype)], axis=-1)
   return rois
 
 
@@ -180,7 +215,7 @@ class NOCSformer(nn.Module):
     num_boxes = boxes.shape[1]
     boxes = sanitize_boxes(boxes.astype(jnp.float32), box_valid, height, width)
     intrinsics = intrinsics.astype(jnp.float32)
-    rois = roi_features(cfg, images, boxes, dtype)
+    rois = roi_features(cfg, images, boxes, intrinsics, dtype)
     s = cfg.roi_size
     rois = rois.reshape(batch * num_boxes, s, s, rois.shape[-1])
     unflat = lambda x: x.reshape(batch, num_boxes, *x.shape[1:])

@@ -152,3 +152,45 @@ def test_backbone_reads_its_config_keys(tiny_model_config, tiny_inputs):
   config.attention_impl = "flash"  # Not an implementation.
   with pytest.raises(ValueError, match="attention implementation"):
     nocsformer.build_model(config).init(jax.random.key(0), **tiny_inputs, train=False)
+
+
+def test_box_geometry_channels_by_hand():
+  """Box (10, 20, 50, 40) with fx = 100, fy = 200, principal point 0, on a 2 x 2 grid:
+  cell centres u = 20, 40 and v = 25, 35, so rays u / fx = 0.2, 0.4 and v / fy = 0.125,
+  0.175; then log(w / h) = log 2, log(w / fx) = log 0.4, log(h / fy) = log 0.1."""
+  boxes = jnp.asarray([[[10.0, 20.0, 50.0, 40.0]]])
+  k = jnp.asarray([[100.0, 200.0, 0.0, 0.0]])
+  out = np.asarray(nocsformer.box_geometry_channels(boxes, k, 2))
+  assert out.shape == (1, 1, 2, 2, nocsformer.BOX_GEOMETRY_CHANNELS)
+  np.testing.assert_allclose(out[0, 0, :, :, 0], [[0.2, 0.4], [0.2, 0.4]], rtol=1e-6)
+  np.testing.assert_allclose(out[0, 0, :, :, 1], [[0.125, 0.125], [0.175, 0.175]], rtol=1e-6)
+  for channel, want in zip((2, 3, 4), (np.log(2.0), np.log(0.4), np.log(0.1))):
+    np.testing.assert_allclose(out[0, 0, :, :, channel], want, rtol=1e-6)
+  # A zero-extent box stays finite (sanitize_boxes only replaces invalid ones).
+  flat = nocsformer.box_geometry_channels(jnp.asarray([[[5.0, 5.0, 5.0, 9.0]]]), k, 2)
+  assert bool(jnp.all(jnp.isfinite(flat)))
+
+
+def test_model_appends_box_geometry_only_when_enabled(tiny_model_config, tiny_inputs, run_fast):
+  """Off: the heads read dpt + image-branch channels, and the NOCS / mask outputs do not
+  depend on the intrinsics (same pixels, same RoI features). On: 5 more input channels,
+  and a different focal length changes those outputs through the geometry channels."""
+  config = tiny_model_config()
+  width = config.dpt.width + 4 * config.image_skip.width
+  other_focal = dict(tiny_inputs, intrinsics=tiny_inputs["intrinsics"] * jnp.asarray([2.0, 2.0, 1, 1]))
+  for enabled, channels in ((False, width), (True, width + nocsformer.BOX_GEOMETRY_CHANNELS)):
+    config.box_geometry = enabled
+    model = nocsformer.build_model(config)
+    params = model.init(jax.random.key(0), **tiny_inputs, train=False)["params"]
+    assert params["nocs_head"]["encoder"]["input_proj"]["kernel"].shape[0] == channels
+    apply = lambda p, x: model.apply({"params": p}, **x, train=False)  # pylint: disable=cell-var-from-loop
+    out, out_other = run_fast(lambda p, a, b: (apply(p, a), apply(p, b)), params, tiny_inputs,
+                              other_focal)
+    valid = np.asarray(tiny_inputs["box_valid"])
+    change = max(float(jnp.max(jnp.abs(out[k][valid] - out_other[k][valid])))
+                 for k in ("nocs", "mask_logits"))
+    assert bool(jnp.all(jnp.isfinite(out_other["nocs"])))
+    if enabled:
+      assert change > 1e-4
+    else:
+      assert change < 1e-6
