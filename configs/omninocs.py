@@ -89,6 +89,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.image_skip = ml_collections.ConfigDict()
   config.model.image_skip.width = 0
   config.model.image_skip.num_convs = 2
+  config.model.image_skip.mode = "image"  # image (convs, then RoIAlign) | roi (RoIAlign, then convs).
   config.model.roi_sampling_ratio = 2
   # Append the box's aspect ratio, angular size and cell rays to the RoI
   # features (nocsformer.box_geometry_channels; not in the paper: False).

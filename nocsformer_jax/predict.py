@@ -405,6 +405,7 @@ ADDED_CONFIG_KEYS = {
     "model.backbone.pad_tokens_to": 0,
     "model.image_skip.width": 0,
     "model.image_skip.num_convs": 2,
+    "model.image_skip.mode": "image",
     "optim.decay": "none",
     "optim.final_learning_rate_fraction": 0.0,
     "loss.w_nocs_l1": 1.0,

@@ -1,8 +1,19 @@
 """Full-resolution image features for the RoI heads (an option, off in the paper recipe).
 
-    images (B, H, W, 3) --num_convs x [3x3 conv, ReLU] at stride 1--> (B, H, W, width)
-      -> RoIAlign on the NOCS head's output grid (2S x 2S, spatial scale 1)
-      -> space-to-depth 2x2 -> (B, R, S, S, 4 * width)
+Two modes (`config.model.image_skip.mode`):
+
+  image  images (B, H, W, 3) --num_convs x [3x3 conv, ReLU] at stride 1--> (B, H, W, width)
+           -> RoIAlign on the NOCS head's output grid (2S x 2S, spatial scale 1)
+           -> space-to-depth 2x2 -> (B, R, S, S, 4 * width)
+  roi    images --RoIAlign at 4S x 4S (the pixels of each box, warped)-->
+           (B * R, 4S, 4S, 3) -> 3x3 conv + ReLU -> 3x3 conv stride 2 + ReLU
+           -> (num_convs - 2) x [3x3 conv + ReLU] at 2S -> space-to-depth 2x2
+           -> (B, R, S, S, 4 * width)
+
+`roi` convolves only the boxes' pixels: at the synthetic sizes (48 RoIs of
+28 x 28 against 8 images of 168 x 168) it touches ~6x fewer pixels, so it can
+afford more width and depth for the same step time. Its filters see each box
+warped to a square (the `box_geometry` channels say what the warp hid).
 
 Why: the paper's heads read a pretrained DINOv2 through the DPT neck, whose
 features already carry the object boundaries. A ViT trained from scratch on
@@ -32,10 +43,14 @@ def space_to_depth(x: jax.Array, block: int) -> jax.Array:
   return x.transpose(0, 1, 3, 2, 4, 5).reshape(n, h // block, w // block, block * block * c)
 
 
+MODES = ("image", "roi")
+
+
 class ImageSkip(nn.Module):
-  """Shallow stride-1 conv features of the image, RoI-sampled at twice `roi_size`."""
+  """Shallow conv features of the image, on the RoI heads' `2 * roi_size` output grid."""
   width: int
   num_convs: int = 2
+  mode: str = "image"
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -45,6 +60,10 @@ class ImageSkip(nn.Module):
 
     Returns `(B, R, roi_size, roi_size, 4 * width)`.
     """
+    if self.mode not in MODES:
+      raise ValueError(f"image_skip.mode must be one of {MODES}, got {self.mode!r}")
+    if self.mode == "roi":
+      return self._roi_first(images, boxes, roi_size, sampling_ratio)
     if self.num_convs < 1:
       raise ValueError(f"image_skip.num_convs must be >= 1, got {self.num_convs}")
     x = images.astype(self.dtype)
@@ -54,3 +73,20 @@ class ImageSkip(nn.Module):
     rois = roi_align_lib.roi_align(x, boxes, 2 * roi_size, 1.0, sampling_ratio, precision=None)
     rois = space_to_depth(rois.reshape(batch * num_boxes, 2 * roi_size, 2 * roi_size, self.width), 2)
     return rois.reshape(batch, num_boxes, roi_size, roi_size, 4 * self.width)
+
+  def _roi_first(self, images, boxes, roi_size, sampling_ratio):
+    """`roi` mode: the convolutions run on each box's pixels, RoI-sampled at 4S first."""
+    if self.num_convs < 2:
+      raise ValueError(f"image_skip.num_convs must be >= 2 in roi mode, got {self.num_convs}")
+    batch, num_boxes = boxes.shape[:2]
+    side = 4 * roi_size
+    x = roi_align_lib.roi_align(images.astype(self.dtype), boxes, side, 1.0, sampling_ratio,
+                                precision=None)
+    x = x.reshape(batch * num_boxes, side, side, images.shape[-1])
+    x = nn.relu(nn.Conv(self.width, (3, 3), padding=1, dtype=self.dtype, name="conv_0")(x))
+    x = nn.relu(nn.Conv(self.width, (3, 3), strides=(2, 2), padding=1, dtype=self.dtype,
+                        name="conv_1")(x))
+    for i in range(2, self.num_convs):
+      x = nn.relu(nn.Conv(self.width, (3, 3), padding=1, dtype=self.dtype, name=f"conv_{i}")(x))
+    x = space_to_depth(x, 2)
+    return x.reshape(batch, num_boxes, roi_size, roi_size, 4 * self.width)

@@ -88,8 +88,8 @@ def image_skip_module(config, dtype: Any) -> image_skip_lib.ImageSkip | None:
   if not config.image_skip.width:
     return None
   return image_skip_lib.ImageSkip(width=config.image_skip.width,
-                                  num_convs=config.image_skip.num_convs, dtype=dtype,
-                                  name="image_skip")
+                                  num_convs=config.image_skip.num_convs,
+                                  mode=config.image_skip.mode, dtype=dtype, name="image_skip")
 
 
 def head_modules(config, dtype: Any) -> dict[str, nn.Module]:

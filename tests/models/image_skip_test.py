@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from nocsformer_jax import geometry
 from nocsformer_jax.models import image_skip
@@ -56,6 +57,7 @@ def test_tokens_hold_the_image_at_the_heads_output_grid():
 
 def test_model_concatenates_the_branch_only_when_enabled(tiny_model_config, tiny_inputs):
   config = tiny_model_config()
+  config.box_geometry = False  # Its channels are counted in nocsformer_test.
   config.image_skip.width = 0
   params = nocsformer.build_model(config).init(jax.random.key(0), **tiny_inputs,
                                                train=False)["params"]
@@ -68,3 +70,42 @@ def test_model_concatenates_the_branch_only_when_enabled(tiny_model_config, tiny
   assert set(params["image_skip"]) == {"conv_0", "conv_1"}
   assert params["image_skip_norm"]["scale"].shape == (16,)
   assert params["nocs_head"]["encoder"]["input_proj"]["kernel"].shape[0] == config.dpt.width + 16
+  config.image_skip.mode, config.image_skip.num_convs = "roi", 3
+  params = nocsformer.build_model(config).init(jax.random.key(0), **tiny_inputs,
+                                               train=False)["params"]
+  assert {k: v["kernel"].shape for k, v in params["image_skip"].items()} == {
+      "conv_0": (3, 3, 3, 4), "conv_1": (3, 3, 4, 4), "conv_2": (3, 3, 4, 4)}
+  assert params["nocs_head"]["encoder"]["input_proj"]["kernel"].shape[0] == config.dpt.width + 16
+
+
+def test_roi_mode_convolves_the_box_pixels_sampled_at_four_times_roi_size():
+  """`roi` mode with identity convs (centre taps): conv_1 (stride 2) keeps the even samples
+  of the 4S grid, so token (a, b), sub-cell (di, dj) holds the image at the centre of cell
+  (2 (2a + di), 2 (2b + dj)) of `geometry.roi_grid_centers(box, 4S)` (sampling ratio 1)."""
+  rng = np.random.default_rng(1)
+  image = rng.uniform(0.0, 1.0, (1, 20, 24, 3)).astype(np.float32)
+  boxes = np.asarray([[[2.3, 3.1, 17.8, 15.2], [0.0, 0.0, 24.0, 20.0]]], np.float32)
+  s, width = 2, 3
+  module = image_skip.ImageSkip(width=width, num_convs=3, mode="roi")
+  identity = np.zeros((3, 3, 3, width), np.float32)
+  identity[1, 1] = np.eye(3)
+  params = {f"conv_{i}": {"kernel": jnp.asarray(identity), "bias": jnp.zeros((width,))}
+            for i in range(3)}
+  out = np.asarray(module.apply({"params": params}, jnp.asarray(image), jnp.asarray(boxes), s, 1))
+  assert out.shape == (1, 2, s, s, 4 * width)
+  centres = geometry.roi_grid_centers(boxes[0], 4 * s)  # (R, 4S, 4S, 2)
+  for r in range(2):
+    for a in range(s):
+      for b in range(s):
+        for k, (di, dj) in enumerate([(0, 0), (0, 1), (1, 0), (1, 1)]):
+          u, v = centres[r, 2 * (2 * a + di), 2 * (2 * b + dj)]
+          np.testing.assert_allclose(out[0, r, a, b, 3 * k:3 * k + 3],
+                                     _bilinear(image[0], u, v), atol=1e-5)
+
+
+def test_roi_mode_rejects_too_few_convs_and_unknown_modes():
+  image, boxes = jnp.zeros((1, 8, 8, 3)), jnp.asarray([[[0.0, 0.0, 8.0, 8.0]]])
+  with pytest.raises(ValueError, match="num_convs must be >= 2"):
+    image_skip.ImageSkip(width=2, num_convs=1, mode="roi").init(jax.random.key(0), image, boxes, 2, 1)
+  with pytest.raises(ValueError, match="mode must be one of"):
+    image_skip.ImageSkip(width=2, mode="crop").init(jax.random.key(0), image, boxes, 2, 1)
