@@ -5,7 +5,7 @@ devices, 200k steps, Adam 1e-4). Variants, selected as
 `--config=configs/omninocs.py:ARG`:
 
   synthetic   CPU-sized end-to-end run on the embedded synthetic scenes
-              (a small ViT trained from scratch, small heads, 1000 steps).
+              (a small ViT trained from scratch, small heads, 1150 steps).
   cubeformer  the paper's Cubeformer baseline (direct box regression).
   tiny        `synthetic` shrunk to a 56 px input and 16-wide layers: the
               same code paths in about a second per step (tests).
@@ -200,7 +200,7 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   width 192, the DINOv2 code path) with everything else.
   """
   config.batch_size = 8
-  config.total_steps = 1000  # Build + train + eval in ~12.5 min on 2 cores (issue #5 note).
+  config.total_steps = 1150  # Build + train + eval in ~14 min on 2 cores (issue #5 note).
   config.ckpt_steps = 200
   config.log_train_steps = 10
   # The version pins the 1.2.0 scenes (an older build, e.g. 1.1.0, in the
@@ -220,14 +220,16 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   m.dpt.reassemble_widths = (32, 32, 64, 64)
   m.roi_size = 7  # NOCS grid 14 x 14 (median box 38 x 47 px at the 168 px input).
   # Boxes of about three patches: the heads also read the image at their
-  # output grid (models/image_skip.py). Measured on dataset 1.1.0 (48 val
-  # frames): mask IoU 0.682 with vs 0.676 without (1200 steps); NOCS mAE
-  # unchanged (0.120 / 0.121).
-  m.image_skip.width = 16
+  # output grid (models/image_skip.py). Dataset 1.2.0, 96 val frames, the
+  # settings below at 1000 steps: without the branch (and L1 weight 1, 1150
+  # steps) NOCS mAE 0.0947 and mask IoU 0.683; the full-resolution `image` mode (width 16,
+  # 2 convs) 0.0835 / 0.738 at 0.67 s/step; this `roi` mode 0.0823 / 0.731 at
+  # 0.48 s/step, and 0.0808 / 0.727 in 1150 steps (the time it saves).
+  m.image_skip.mode, m.image_skip.width, m.image_skip.num_convs = "roi", 32, 3
   # RoIAlign warps every box to a square, hiding its aspect ratio and angular
   # size (cues to category and proportions). Dataset 1.2.0, 96 val frames, 1000
-  # steps, the settings below: NOCS mAE 0.0870 with vs 0.0897 without, mask IoU
-  # 0.742 vs 0.740.
+  # steps, session-5 settings (image mode, lr 1e-3): NOCS mAE 0.0870 with vs
+  # 0.0897 without, mask IoU 0.742 vs 0.740.
   m.box_geometry = True
   for head in (m.nocs_head, m.size_head, m.cube_head):
     head.width, head.num_heads, head.num_blocks = 64, 4, 1
@@ -243,7 +245,9 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   # damping the updates after ~100 steps (measured, unit loss weights: the
   # mask / NOCS losses left the marginal-fit plateau at ~560 steps with
   # b2 = 0.999, at ~400 with 0.99).
-  config.optim.learning_rate = 1e-3
+  # 1.2.0, image mode, 1000 steps: NOCS mAE 0.0870 / 0.0849 / 0.0847 at
+  # lr 1e-3 / 2e-3 / 3e-3 (mask IoU 0.742 / 0.743 / 0.740).
+  config.optim.learning_rate = 2e-3
   config.optim.warmup_steps = 20
   config.optim.adam_b2 = 0.99
   # Anneal over the short run (the paper's 200k steps have no decay).
@@ -259,6 +263,10 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   # frames, 1000 steps): mask IoU 0.677 at w_mask 1, 0.738 at 5 (NOCS mAE
   # 0.1152 -> 0.1179); 3 with the head and schedule above: 0.734, NOCS 0.1151.
   config.loss.w_mask = 3.0
+  # The metric is the L1 error, but the CE term (~9) outweighs the L1 (~0.3).
+  # 1.2.0, image mode, lr 2e-3, 1000 steps: NOCS mAE 0.0835 at 3 vs 0.0849 at
+  # 1, mask IoU 0.738 vs 0.743.
+  config.loss.w_nocs_l1 = 3.0
   config.eval.split = "val"
   config.eval.batch_size = 8
   return config
