@@ -269,6 +269,10 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.loss.w_nocs_l1 = 3.0
   config.eval.split = "val"
   config.eval.batch_size = 8
+  # The baselines' statistics from the whole training split (2000 frames), not
+  # the default 512: the bar is then as high as it gets (category mean: NOCS
+  # mAE 0.0835 vs 0.0844 from 512 frames) for ~20 s more of the main job.
+  config.eval.baseline_frames = 2000
   return config
 
 
