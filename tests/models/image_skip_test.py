@@ -21,6 +21,20 @@ def _bilinear(image, u, v):
           + fy * ((1 - fx) * at(y0 + 1, x0) + fx * at(y0 + 1, x0 + 1)))
 
 
+def _assert_tokens_hold_samples(tokens, image, centres, stride):
+  """Token (a, b) of box r, sub-cell (di, dj) (space-to-depth order), equals the image
+  bilinearly sampled at `centres[r, stride * (2a + di), stride * (2b + dj)]`.
+  tokens `(R, S, S, 4 * 3)`, image `(H, W, 3)`, centres `(R, G, G, 2)`."""
+  num_boxes, s = tokens.shape[:2]
+  for r in range(num_boxes):
+    for a in range(s):
+      for b in range(s):
+        for k, (di, dj) in enumerate([(0, 0), (0, 1), (1, 0), (1, 1)]):
+          u, v = centres[r, stride * (2 * a + di), stride * (2 * b + dj)]
+          np.testing.assert_allclose(tokens[r, a, b, 3 * k:3 * k + 3], _bilinear(image, u, v),
+                                     atol=1e-5)
+
+
 def test_space_to_depth_matches_an_explicit_loop():
   x = np.arange(2 * 4 * 6 * 3, dtype=np.float32).reshape(2, 4, 6, 3)
   out = np.asarray(image_skip.space_to_depth(jnp.asarray(x), 2))
@@ -45,14 +59,7 @@ def test_tokens_hold_the_image_at_the_heads_output_grid():
   params = {"conv_0": {"kernel": jnp.asarray(kernel), "bias": jnp.zeros((width,))}}
   out = np.asarray(module.apply({"params": params}, jnp.asarray(image), jnp.asarray(boxes), s, 1))
   assert out.shape == (1, 2, s, s, 4 * width)
-  centres = geometry.roi_grid_centers(boxes[0], 2 * s)  # (R, 2S, 2S, 2)
-  for r in range(2):
-    for a in range(s):
-      for b in range(s):
-        for k, (di, dj) in enumerate([(0, 0), (0, 1), (1, 0), (1, 1)]):
-          u, v = centres[r, 2 * a + di, 2 * b + dj]
-          np.testing.assert_allclose(out[0, r, a, b, 3 * k:3 * k + 3],
-                                     _bilinear(image[0], u, v), atol=1e-5)
+  _assert_tokens_hold_samples(out[0], image[0], geometry.roi_grid_centers(boxes[0], 2 * s), 1)
 
 
 def test_model_concatenates_the_branch_only_when_enabled(tiny_model_config, tiny_inputs):
@@ -93,14 +100,7 @@ def test_roi_mode_convolves_the_box_pixels_sampled_at_four_times_roi_size():
             for i in range(3)}
   out = np.asarray(module.apply({"params": params}, jnp.asarray(image), jnp.asarray(boxes), s, 1))
   assert out.shape == (1, 2, s, s, 4 * width)
-  centres = geometry.roi_grid_centers(boxes[0], 4 * s)  # (R, 4S, 4S, 2)
-  for r in range(2):
-    for a in range(s):
-      for b in range(s):
-        for k, (di, dj) in enumerate([(0, 0), (0, 1), (1, 0), (1, 1)]):
-          u, v = centres[r, 2 * (2 * a + di), 2 * (2 * b + dj)]
-          np.testing.assert_allclose(out[0, r, a, b, 3 * k:3 * k + 3],
-                                     _bilinear(image[0], u, v), atol=1e-5)
+  _assert_tokens_hold_samples(out[0], image[0], geometry.roi_grid_centers(boxes[0], 4 * s), 2)
 
 
 def test_roi_mode_rejects_too_few_convs_and_unknown_modes():
