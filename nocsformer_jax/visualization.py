@@ -29,9 +29,15 @@ def nocs_to_rgb(nocs: np.ndarray) -> np.ndarray:
 
 
 def _cv_point(uv: np.ndarray) -> tuple[int, int]:
+  """Continuous `(u, v)` -> cv2's fixed point (pixel centres at integers, `_SHIFT` bits).
+
+  Floored, not rounded, onto the 1/16 grid: cv2 rounds the fixed-point value half up, so a
+  point in pixel n (u in [n, n + 1)) then lands in pixel n exactly as `geometry.pixel_index`
+  says. Rounding put u = 148.977 (pixel 148; 148.477 in cv2's coordinates) at 148.5, which
+  cv2 drew in pixel 149."""
   scale = 1 << _SHIFT
-  return (int(round((uv[0] - geometry.PIXEL_CENTER_OFFSET) * scale)),
-          int(round((uv[1] - geometry.PIXEL_CENTER_OFFSET) * scale)))
+  return (int(np.floor((uv[0] - geometry.PIXEL_CENTER_OFFSET) * scale)),
+          int(np.floor((uv[1] - geometry.PIXEL_CENTER_OFFSET) * scale)))
 
 
 def overlay_nocs(image: np.ndarray, nocs: np.ndarray, mask: np.ndarray,
