@@ -1,4 +1,4 @@
-"""Full-resolution image features for the RoI heads (an option, off in the paper recipe).
+"""Image features for the RoI heads at their output grid (an option, off in the paper recipe).
 
 Two modes (`config.model.image_skip.mode`):
 
@@ -68,25 +68,30 @@ class ImageSkip(nn.Module):
       raise ValueError(f"image_skip.num_convs must be >= 1, got {self.num_convs}")
     x = images.astype(self.dtype)
     for i in range(self.num_convs):
-      x = nn.relu(nn.Conv(self.width, (3, 3), padding=1, dtype=self.dtype, name=f"conv_{i}")(x))
-    batch, num_boxes = boxes.shape[:2]
+      x = self._conv_relu(x, i)
     rois = roi_align_lib.roi_align(x, boxes, 2 * roi_size, 1.0, sampling_ratio, precision=None)
-    rois = space_to_depth(rois.reshape(batch * num_boxes, 2 * roi_size, 2 * roi_size, self.width), 2)
-    return rois.reshape(batch, num_boxes, roi_size, roi_size, 4 * self.width)
+    return self._fold(rois, boxes, roi_size)
 
   def _roi_first(self, images, boxes, roi_size, sampling_ratio):
     """`roi` mode: the convolutions run on each box's pixels, RoI-sampled at 4S first."""
     if self.num_convs < 2:
       raise ValueError(f"image_skip.num_convs must be >= 2 in roi mode, got {self.num_convs}")
-    batch, num_boxes = boxes.shape[:2]
     side = 4 * roi_size
     x = roi_align_lib.roi_align(images.astype(self.dtype), boxes, side, 1.0, sampling_ratio,
                                 precision=None)
-    x = x.reshape(batch * num_boxes, side, side, images.shape[-1])
-    x = nn.relu(nn.Conv(self.width, (3, 3), padding=1, dtype=self.dtype, name="conv_0")(x))
-    x = nn.relu(nn.Conv(self.width, (3, 3), strides=(2, 2), padding=1, dtype=self.dtype,
-                        name="conv_1")(x))
-    for i in range(2, self.num_convs):
-      x = nn.relu(nn.Conv(self.width, (3, 3), padding=1, dtype=self.dtype, name=f"conv_{i}")(x))
-    x = space_to_depth(x, 2)
+    x = x.reshape(-1, side, side, images.shape[-1])
+    for i in range(self.num_convs):
+      x = self._conv_relu(x, i, stride=2 if i == 1 else 1)  # conv_1 halves 4S to 2S.
+    return self._fold(x, boxes, roi_size)
+
+  def _conv_relu(self, x, index, stride=1):
+    """3x3 conv (`conv_<index>`, padding 1) + ReLU."""
+    return nn.relu(nn.Conv(self.width, (3, 3), strides=(stride, stride), padding=1,
+                           dtype=self.dtype, name=f"conv_{index}")(x))
+
+  def _fold(self, x, boxes, roi_size):
+    """`(B, R, 2S, 2S, width)` or `(B * R, 2S, 2S, width)` -> space-to-depth 2x2 ->
+    `(B, R, S, S, 4 * width)`."""
+    batch, num_boxes = boxes.shape[:2]
+    x = space_to_depth(x.reshape(batch * num_boxes, 2 * roi_size, 2 * roi_size, self.width), 2)
     return x.reshape(batch, num_boxes, roi_size, roi_size, 4 * self.width)

@@ -128,7 +128,8 @@ def box_geometry_channels(boxes: jax.Array, intrinsics: jax.Array, size: int) ->
   No class-specific information; the boxes are the model's input anyway.
 
   Args:
-    boxes: `(B, R, 4)` x1, y1, x2, y2 in input pixels (sanitised: positive extent).
+    boxes: `(B, R, 4)` x1, y1, x2, y2 in input pixels (sanitised; a zero extent is
+      clamped to 1e-3 px so the logs stay finite).
     intrinsics: `(B, 4)` `[fx, fy, cx, cy]`.
     size: grid side (`roi_size`).
   """
