@@ -38,6 +38,7 @@ class PixelShuffleConvTranspose(nn.Module):
 
 
 ATTENTION_IMPLS = (None, "einsum", "xla", "cudnn")
+_LOG2_E = 1.4426950408889634  # exp(x) = exp2(x log2(e)).
 
 
 def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, *,
@@ -63,6 +64,10 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, *,
   attention core 1.8x slower than two plain batched matmuls in (B, N, T, H)
   layout with a float32 softmax (bench/RESULTS.md, 896 px). Both write the
   `T x S` logits; the einsum layout makes both contractions contiguous GEMMs.
+  The softmax is left unnormalised until after the second matmul (the row sums
+  divide `T x H` outputs instead of `T x S` probabilities) and uses `exp2` with
+  `log2(e)` folded into the query scale: one pass less over the logits, 5-10 %
+  of the core at 1370-4097 tokens (bench/RESULTS.md).
   """
   if implementation not in ATTENTION_IMPLS:
     raise ValueError(f"attention implementation must be one of {ATTENTION_IMPLS}, "
@@ -72,11 +77,16 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, *,
     return jax.nn.dot_product_attention(q, k, v, scale=scale, key_value_seq_lengths=kv_lengths,
                                         implementation=implementation)
   scale = q.shape[-1] ** -0.5 if scale is None else scale
-  q = jnp.swapaxes(q, 1, 2) * jnp.asarray(scale, q.dtype)  # (B, N, T, H)
+  q = jnp.swapaxes(q, 1, 2) * jnp.asarray(scale * _LOG2_E, q.dtype)  # (B, N, T, H)
   k, v = jnp.swapaxes(k, 1, 2), jnp.swapaxes(v, 1, 2)  # (B, N, S, H)
-  logits = jnp.einsum("bnth,bnsh->bnts", q, k, preferred_element_type=jnp.float32)
+  logits = jnp.einsum("bnth,bnsh->bnts", q, k, preferred_element_type=jnp.float32)  # log2 units.
   if kv_lengths is not None:
     keep = jnp.arange(k.shape[2])[None, :] < kv_lengths[:, None]  # (B, S)
     logits = jnp.where(keep[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
-  probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-  return jnp.swapaxes(jnp.einsum("bnts,bnsh->bnth", probs, v), 1, 2)
+  # Softmax is shift-invariant, so the max needs no gradient (as in jax.nn.softmax).
+  row_max = jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
+  weights = jnp.exp2(logits - row_max)  # (B, N, T, S) in [0, 1]; masked keys underflow to 0.
+  row_sum = jnp.sum(weights, axis=-1, keepdims=True)  # >= 1: the max contributes 1.
+  out = jnp.einsum("bnts,bnsh->bnth", weights.astype(v.dtype), v,
+                   preferred_element_type=jnp.float32) / row_sum
+  return jnp.swapaxes(out, 1, 2).astype(v.dtype)
