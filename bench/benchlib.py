@@ -43,6 +43,20 @@ def limit_threads(n: int | None) -> int:
   return len(cpus)
 
 
+def add_host_malloc_arg(parser) -> None:
+  """`--host_malloc=auto|on|off`: `nocsformer_jax.host_memory`'s malloc settings (default auto)."""
+  parser.add_argument("--host_malloc", default="auto", choices=("auto", "on", "off"),
+                      help="glibc malloc settings that let XLA:CPU reuse its large buffers "
+                           "(nocsformer_jax/host_memory.py); auto = on without an accelerator")
+
+
+def apply_host_malloc(mode: str) -> str:
+  """Applies `--host_malloc` (before JAX starts); returns the status for the JSON."""
+  add_repo_to_path()
+  from nocsformer_jax import host_memory  # pylint: disable=g-import-not-at-top
+  return host_memory.maybe_reuse_freed_memory(mode)
+
+
 def cpu_model() -> str:
   try:
     for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():

@@ -46,6 +46,7 @@ def parse_args(argv=None):
   p.add_argument("--core_only", action="store_true",
                  help="time only one block's attention core (B=1, all heads) for each "
                       "--attention kind vs torch F.scaled_dot_product_attention")
+  benchlib.add_host_malloc_arg(p)
   p.add_argument("--json", default=None, help="write the results here")
   p.add_argument("--quick", action="store_true",
                  help="seconds-long smoke run: vits14, 2 blocks, 56 px, 2 repeats")
@@ -60,6 +61,7 @@ def parse_args(argv=None):
 def main(argv=None):
   args = parse_args(argv)
   threads = benchlib.limit_threads(args.threads)
+  args.host_malloc_status = benchlib.apply_host_malloc(args.host_malloc)
   benchlib.add_repo_to_path()
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
@@ -129,8 +131,8 @@ def main(argv=None):
       "reference_gflops_per_s": flops / ref_s / 1e9,
       "resolution": res, "tokens": tokens, "variant": args.variant, "depth": arch["depth"],
       "threads": threads, "repeats": args.repeats, "torch_attention": args.torch_attention,
-      "attention": args.attention, "stats": stats, "machine": benchlib.machine_info(
-          ("torch", "transformers", "flax")),
+      "attention": args.attention, "stats": stats, "host_malloc": args.host_malloc_status,
+      "machine": benchlib.machine_info(("torch", "transformers", "flax")),
   }
   base = compiled[variants[0]](params, images)
   for kind in variants[1:]:
@@ -184,7 +186,8 @@ def core_only(args, arch, tokens, threads, variants):
   first = stats[f"ours[{variants[0]}]"]["median_s"]
   result = {"ours_s": first, "reference_s": ref_s, "ratio": first / ref_s, "flops": flops,
             "ours_gflops_per_s": flops / first / 1e9, "tokens": tokens, "core_only": True,
-            "rows": rows, "threads": threads, "machine": benchlib.machine_info(("torch",))}
+            "rows": rows, "threads": threads, "host_malloc": args.host_malloc_status,
+            "machine": benchlib.machine_info(("torch",))}
   benchlib.write_json(args.json, result)
   return result
 

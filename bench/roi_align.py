@@ -41,6 +41,7 @@ def parse_args(argv=None):
   p.add_argument("--case", default="all", choices=["synthetic", "paper", "all"])
   p.add_argument("--repeats", type=int, default=5)
   p.add_argument("--threads", type=int, default=0)
+  benchlib.add_host_malloc_arg(p)
   p.add_argument("--json", default=None)
   p.add_argument("--quick", action="store_true")
   args = p.parse_args(argv)
@@ -171,13 +172,14 @@ def run_case(name, repeats):
 def main(argv=None):
   args = parse_args(argv)
   threads = benchlib.limit_threads(args.threads)
+  host_malloc = benchlib.apply_host_malloc(args.host_malloc)
   benchlib.add_repo_to_path()
   import tensorflow as tf  # pylint: disable=g-import-not-at-top
   tf.config.threading.set_intra_op_parallelism_threads(threads)
   tf.config.threading.set_inter_op_parallelism_threads(1)
   cases = ["quick"] if args.quick else (["synthetic", "paper"] if args.case == "all" else [args.case])
   result = {"cases": {}, "threads": threads, "repeats": args.repeats,
-            "machine": benchlib.machine_info(("tensorflow",))}
+            "host_malloc": host_malloc, "machine": benchlib.machine_info(("tensorflow",))}
   rows = []
   for name in cases:
     info = run_case(name, args.repeats)

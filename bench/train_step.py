@@ -41,6 +41,7 @@ def parse_args(argv=None):
   p.add_argument("--attention", default="default", choices=["default", "xla", "both"],
                  help="the library's attention (default: einsum on CPU) or jax.nn's XLA "
                       "formulation patched in while tracing (both: the two steps side by side)")
+  benchlib.add_host_malloc_arg(p)
   p.add_argument("--json", default=None)
   p.add_argument("--quick", action="store_true",
                  help="tiny config, 2 repeats, 512 peak matmul, 2 part rows (compile-bound: "
@@ -186,6 +187,7 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
 def main(argv=None):
   args = parse_args(argv)
   threads = benchlib.limit_threads(args.threads)
+  host_malloc = benchlib.apply_host_malloc(args.host_malloc)
   benchlib.add_repo_to_path()
   import jax  # pylint: disable=g-import-not-at-top
 
@@ -224,7 +226,8 @@ def main(argv=None):
             "overrides": args.set, "batch_size": config.batch_size,
             "image_size": config.input.image_size, "threads": threads,
             "repeats": args.repeats, "attention": args.attention,
-            "step_s_by_attention": {k: v["median_s"] for k, v in all_t.items()}, "machine": benchlib.machine_info(("flax", "optax"))}
+            "step_s_by_attention": {k: v["median_s"] for k, v in all_t.items()},
+            "host_malloc": host_malloc, "machine": benchlib.machine_info(("flax", "optax"))}
   print(f"Train step of {args.config} {args.set or ''}: batch {config.batch_size} at "
         f"{config.input.image_size}px, {threads} thread(s), {jax.devices()[0].platform}")
   benchlib.print_table([{

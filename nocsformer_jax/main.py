@@ -18,12 +18,21 @@ _MODE = flags.DEFINE_enum("mode", "train_and_eval", ["train", "eval", "train_and
                           "train_and_eval: train, then evaluate the final model.")
 _EVAL_STEP = flags.DEFINE_integer("eval_step", None,
                                   "With --mode=eval: evaluate only this checkpoint step.")
+_HOST_MALLOC = flags.DEFINE_enum(
+    "host_malloc", "off", ["auto", "on", "off"],
+    "glibc malloc settings that let XLA:CPU reuse its large buffers (host_memory.py): 1.5x on "
+    "the ViT-B forward at 896 px on CPU, no measurable change on the synthetic train step. "
+    "auto = on unless an accelerator backend is installed.")
 flags.mark_flags_as_required(["config", "workdir"])
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
+  # Before anything starts JAX (host_memory.py says why).
+  from nocsformer_jax import host_memory  # pylint: disable=g-import-not-at-top
+  logging.info("host malloc settings: %s",
+               host_memory.maybe_reuse_freed_memory(_HOST_MALLOC.value))
   # Imported here so `--help` answers without initialising JAX.
   from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
   train.run(_CONFIG.value, _WORKDIR.value, mode=_MODE.value, eval_step=_EVAL_STEP.value)

@@ -396,7 +396,8 @@ def test_cli_end_to_end_on_real_photographs(workdir, tmp_path):
 
 
 def _cli(tmp_path, capsys, **flags):
-  args = [f"--{k}={v}" for k, v in flags.items()]
+  # In-process: leave the test process's malloc alone (host_memory_test covers it).
+  args = [f"--{k}={v}" for k, v in {"host_malloc": "off", **flags}.items()]
   status = predict.main(args)
   return status, capsys.readouterr().err
 
