@@ -32,8 +32,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.data = ml_collections.ConfigDict()
   config.data.name = "omninocs/all"  # TFDS name/config.
   config.data.data_dir = ml_collections.config_dict.placeholder(str)
-  config.data.train_split = "train"
-  config.data.eval_split = "val"
+  config.data.train_split = "train"  # The eval split is config.eval.split.
   config.data.nocs_normalization = "diagonal"  # SPEC §2: "diagonal" | "per_axis".
   # Absent dataset: build it with `tfds build` (only `synthetic` needs no manual data).
   config.data.build_if_missing = True
@@ -207,7 +206,6 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   # same data_dir is not read; train.ensure_dataset builds 1.2.0 next to it).
   config.data.name = "omninocs/synthetic:1.2.0"
   config.data.train_split = "train"
-  config.data.eval_split = "val"
   config.input.image_size = 168  # 12 x 12 patches; DPT features 96 x 96.
   config.input.max_instances = 6
   config.input.shuffle_buffer = 256

@@ -683,7 +683,7 @@ def create_eval_iterator(config: ml_collections.ConfigDict, *, data_dir: str | N
   pi = jax.process_index() if process_index is None else process_index
   pc = jax.process_count() if process_count is None else process_count
   builder = dataset_builder(config, data_dir)
-  split = split or config.eval.split or config.data.eval_split
+  split = split or config.eval.split
   split_name, count, max_count = process_split(builder, split, pi, pc)
   batch = _local_batch_size(batch_size or config.eval.batch_size, pc)
   raw = builder.as_dataset(split=split_name, shuffle_files=False, decoders=_decoders(),
