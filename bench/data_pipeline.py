@@ -1,7 +1,8 @@
 """Input-pipeline throughput: examples/s at the model resolution vs raw PNG decode.
 
-  python bench/data_pipeline.py [--data_dir=D --name=omninocs/synthetic] [--image_size=896]
-                                [--batch_size=8 --num_batches=12] [--json=FILE]
+  python bench/data_pipeline.py [--config=configs/omninocs.py[:ARG]] [--image_size=896]
+                                [--data_dir=D --name=omninocs/synthetic] [--no-jitter]
+                                [--batch_size=8 --num_batches=12] [--json=FILE] [--quick]
 
 Without `--data_dir` a small synthetic dataset (`--frames` train frames at
 `--source_size`) is built in a temporary folder first (in-process TFDS
@@ -26,7 +27,6 @@ number on a shared machine.
 """
 
 import argparse
-import importlib.util
 import json
 import pathlib
 import sys
@@ -40,25 +40,30 @@ import tensorflow_datasets as tfds
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "datasets"))
+sys.path.insert(0, str(REPO / "bench"))
+
+import benchlib  # pylint: disable=wrong-import-position
 
 from nocsformer_jax import input_pipeline as ip  # pylint: disable=wrong-import-position
 from nocsformer_jax.data import synthetic  # pylint: disable=wrong-import-position
 
 
-def _config(name: str, data_dir: str, image_size: int, batch_size: int, impl: str = "tf"):
-  spec = importlib.util.spec_from_file_location("omninocs_config", REPO / "configs" / "omninocs.py")
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  config = module.get_config()  # Paper settings: roi_size 28 (S = 56), 16 instances.
+def _config(spec: str, name: str, data_dir: str, image_size: int | None,
+            batch_size: int | None, jitter: bool, impl: str = "tf"):
+  """The config `spec` names, reading `name` from `data_dir`, with the bench's overrides."""
+  config = benchlib.load_config(spec)
   config.data.name = name
   config.data.data_dir = data_dir
-  config.input.image_size = image_size
-  config.input.photometric_jitter = True
-  config.input.box_jitter = 0.05
+  if image_size:
+    config.input.image_size = image_size
+  if jitter:  # The most work the pipeline can do per example.
+    config.input.photometric_jitter = True
+    config.input.box_jitter = 0.05
   config.input.shuffle_buffer = 64
   config.input.targets_impl = impl
-  config.batch_size = batch_size
-  config.eval.batch_size = batch_size
+  if batch_size:
+    config.batch_size = batch_size
+  config.eval.batch_size = config.batch_size
   return config
 
 
@@ -121,13 +126,23 @@ def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--data_dir", default=None, help="prepared TFDS data_dir")
   parser.add_argument("--name", default="omninocs/synthetic")
-  parser.add_argument("--image_size", type=int, default=896)
-  parser.add_argument("--batch_size", type=int, default=8)
+  parser.add_argument("--config", default="configs/omninocs.py",
+                      help="config spec (default: the paper settings, S = 56, 16 instances)")
+  parser.add_argument("--image_size", type=int, default=None, help="default: the config's")
+  parser.add_argument("--batch_size", type=int, default=None, help="default: the config's")
+  parser.add_argument("--jitter", action=argparse.BooleanOptionalAction, default=True,
+                      help="photometric + 5%% box jitter on (default), or the config's settings")
   parser.add_argument("--num_batches", type=int, default=12)
   parser.add_argument("--frames", type=int, default=48, help="train frames if building")
   parser.add_argument("--source_size", type=int, nargs=2, default=(192, 256), help="H W")
   parser.add_argument("--json", default=None, help="also write the numbers here")
+  parser.add_argument("--quick", action="store_true",
+                      help="seconds-long smoke run: 8 frames of 96 x 128, 56 px, batch 2, "
+                           "3 batches")
   args = parser.parse_args()
+  if args.quick:
+    args.frames, args.source_size = 8, (96, 128)
+    args.image_size, args.batch_size, args.num_batches = 56, 2, 3
 
   tmp = None
   data_dir, name = args.data_dir, args.name
@@ -139,15 +154,24 @@ def main() -> None:
                                synthetic_frames={"train": args.frames, "val": 4},
                                synthetic_image_size=tuple(args.source_size))
     ob.Builder(config=config, data_dir=data_dir).download_and_prepare()
-  config = _config(name, data_dir, args.image_size, args.batch_size)
-  numpy_config = _config(name, data_dir, args.image_size, args.batch_size, impl="numpy")
-  b, n = args.batch_size, args.num_batches
+  config = _config(args.config, name, data_dir, args.image_size, args.batch_size, args.jitter)
+  numpy_config = _config(args.config, name, data_dir, args.image_size, args.batch_size,
+                         args.jitter, impl="numpy")
+  b, n, size = config.batch_size, args.num_batches, config.input.image_size
 
   def eval_rate(cfg):
+    # One eval pass may be shorter than warm-up + n batches: start it over when it
+    # ends (`set_state`), so any --frames measures n batches.
     it = ip.create_eval_iterator(cfg, split="train")
-    if it.num_steps < 4:
+    if not it.num_steps:
       return float("nan"), float("nan")
-    return _rate(it, b, min(n, it.num_steps - 2))
+
+    def passes():
+      while True:
+        yield from it
+        it.set_state({"examples": 0})
+
+    return _rate(passes(), b, n)
 
   rows = {
       "raw_png_decode": _raw_decode_rate(config, b, n),
@@ -160,16 +184,21 @@ def main() -> None:
   }
   ratio = rows["pipeline_train"][0] / rows["raw_png_decode"][0]
   units = {"synthetic_render": "frames/s"}
-  print(f"input pipeline at {args.image_size}x{args.image_size}, batch {b}, {n} batches, "
-        f"dataset {name} ({data_dir})")
+  params = ip.Params.from_config(config)
+  print(f"input pipeline of {args.config} at {size}x{size}, batch {b}, {n} batches, "
+        f"targets {params.max_instances} x {params.roi_output_size}^2, "
+        f"jitter {'on' if args.jitter else 'as configured'}, dataset {name} ({data_dir})")
   print(f"{'measure':<22}{'rate':>10}  {'unit':<11}{'CPU ms/item':>12}")
   for key, (rate, cpu) in rows.items():
     print(f"{key:<22}{rate:>10.2f}  {units.get(key, 'examples/s'):<11}{cpu:>12.2f}")
   print(f"{'ratio train/raw':<22}{ratio:>10.3f}")
   if args.json:
-    meta = {"image_size": args.image_size, "batch_size": b, "num_batches": n, "dataset": name,
+    meta = {"config": args.config, "image_size": size, "batch_size": b, "jitter": args.jitter,
+            "max_instances": params.max_instances, "roi_output_size": params.roi_output_size,
+            "num_batches": n, "dataset": name,
             "source_size": list(args.source_size)}
     result = {key: {"rate": rate, "cpu_ms_per_item": cpu} for key, (rate, cpu) in rows.items()}
+    meta["machine"] = benchlib.machine_info(("tensorflow", "tensorflow_datasets"))
     pathlib.Path(args.json).write_text(
         json.dumps({**meta, **result, "ratio": ratio}, indent=2) + "\n")
   if tmp is not None:
