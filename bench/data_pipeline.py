@@ -160,13 +160,13 @@ def main() -> None:
   b, n, size = config.batch_size, args.num_batches, config.input.image_size
 
   def eval_rate(cfg):
-    # One eval pass may be shorter than warm-up + n batches: start it over when it
-    # ends (`set_state`), so any --frames measures n batches.
     it = ip.create_eval_iterator(cfg, split="train")
     if not it.num_steps:
       return float("nan"), float("nan")
+    if it.num_steps >= 4:  # One pass holds the 2 warm-up batches and >= 2 measured ones.
+      return _rate(it, b, min(n, it.num_steps - 2))
 
-    def passes():
+    def passes():  # A short split (--quick): start the pass over (rebuild time included).
       while True:
         yield from it
         it.set_state({"examples": 0})
