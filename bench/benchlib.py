@@ -45,7 +45,9 @@ def limit_threads(n: int | None) -> int:
 
 def add_host_malloc_arg(parser) -> None:
   """`--host_malloc=auto|on|off`: `nocsformer_jax.host_memory`'s malloc settings (default auto)."""
-  parser.add_argument("--host_malloc", default="auto", choices=("auto", "on", "off"),
+  add_repo_to_path()
+  from nocsformer_jax import host_memory  # pylint: disable=g-import-not-at-top
+  parser.add_argument("--host_malloc", default="auto", choices=host_memory.MODES,
                       help="glibc malloc settings that let XLA:CPU reuse its large buffers "
                            "(nocsformer_jax/host_memory.py); auto = on without an accelerator")
 

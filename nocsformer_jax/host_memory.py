@@ -37,7 +37,11 @@ _M_MMAP_MAX = -4
 _M_ARENA_MAX = -8
 TRIM_THRESHOLD = 2**31 - 1  # mallopt takes an int: the largest value, 2 GiB.
 
+MODES = ("auto", "on", "off")  # `maybe_reuse_freed_memory`; the CLIs' --host_malloc.
+# Statuses the functions return (the CLIs log them, the benches store them).
 APPLIED = "applied"
+OFF = "off"
+SKIPPED_ACCELERATOR = "skipped: accelerator"
 NOT_GLIBC = "not glibc"
 TOO_LATE = "too late: JAX backends already initialised"
 REJECTED = "rejected by mallopt"
@@ -84,15 +88,12 @@ def reuse_freed_memory() -> str:
 def maybe_reuse_freed_memory(mode: str) -> str:
   """`mode` "on": apply; "off": do nothing; "auto": apply when no accelerator backend is installed.
 
-  Returns the status (`reuse_freed_memory`'s, or "off" / "skipped: accelerator").
+  Returns the status (`reuse_freed_memory`'s, `OFF` or `SKIPPED_ACCELERATOR`).
   """
   if mode not in MODES:
     raise ValueError(f"host malloc mode must be one of {MODES}, got {mode!r}")
   if mode == "off":
-    return "off"
+    return OFF
   if mode == "auto" and accelerator_plugin_installed():
-    return "skipped: accelerator"
+    return SKIPPED_ACCELERATOR
   return reuse_freed_memory()
-
-
-MODES = ("auto", "on", "off")

@@ -42,7 +42,7 @@ def _probe(mode):
 @pytest.mark.skipif(sys.platform != "linux", reason="glibc malloc settings are Linux-only")
 def test_reused_buffers_do_not_fault_pages_in_again():
   default, tuned = _probe("off"), _probe("auto")
-  assert default["status"] == "off" and tuned["status"] == host_memory.APPLIED
+  assert default["status"] == host_memory.OFF and tuned["status"] == host_memory.APPLIED
   # Default glibc: every call maps its 256 MiB output anew, one fault per 4 KiB page.
   assert min(default["faults"]) > default["pages"] // 2, default
   # Tuned: the heap grows (faulting) until it holds the working set, the input
@@ -57,9 +57,9 @@ def test_reused_buffers_do_not_fault_pages_in_again():
 def test_modes(monkeypatch):
   with pytest.raises(ValueError, match="host malloc mode"):
     host_memory.maybe_reuse_freed_memory("always")
-  assert host_memory.maybe_reuse_freed_memory("off") == "off"
+  assert host_memory.maybe_reuse_freed_memory("off") == host_memory.OFF
   monkeypatch.setenv("JAX_PLATFORMS", "cuda")
   assert host_memory.accelerator_plugin_installed()
-  assert host_memory.maybe_reuse_freed_memory("auto") == "skipped: accelerator"
+  assert host_memory.maybe_reuse_freed_memory("auto") == host_memory.SKIPPED_ACCELERATOR
   monkeypatch.setenv("JAX_PLATFORMS", "cpu")
   assert not host_memory.accelerator_plugin_installed()
