@@ -2,8 +2,10 @@
 
   python bench/gpu_step.py [--batch_per_device=8] [--dtype=bfloat16|float32] [--repeats=10]
                            [--image_size=896] [--peak_n=8192] [--set KEY=VALUE ...]
-                           [--json=FILE] [--quick]
+                           [--json=FILE] [--quick] [--compile_only]
 
+  The paper's batch of 8 per device needs remat (or a flash attention) to fit in 80 GB: its
+  backward keeps 96.9 GiB of residuals without, 14.4 GiB with (`--compile_only`, RESULTS.md).
   e.g. the flash-attention path on an NVIDIA GPU, 4097 tokens padded to 4224, heads rematerialised:
   python bench/gpu_step.py --set model.attention_impl=cudnn --set model.backbone.pad_tokens_to=128 \
                            --set model.remat=True
@@ -16,6 +18,15 @@ the input pipeline's shapes (`benchlib.synthetic_batch`). FLOPs: XLA cost analys
 compiled step. Peak: best of several jitted (n, n) @ (n, n) matmuls in the compute dtype on the
 same device (`--peak_n`), and, when the device kind is in SPEC_PEAKS, the spec-sheet dense
 peak; MFU is given against both.
+
+Memory: XLA's `memory_analysis()` of the compiled step (arguments = the train state and the
+batch, outputs, temps; the state is donated, so its output aliases its input) and, on GPU/TPU,
+the device's peak bytes in use after the run. Also, backend-independent, the bytes of the
+residuals the model's backward keeps (`jax.ad_checkpoint` saved residuals of the forward at
+the step's shapes): the activation memory that `model.remat` and a flash attention remove.
+`--compile_only` stops after compiling and printing these: run on a CPU, it tells which batch
+fits before any accelerator time is spent. XLA:CPU's memory analysis ignores `model.remat` (its
+scheduler is not memory-aware), the saved residuals do not.
 
 `--quick`: the `tiny` config (56 px) at batch 2, float32, 512 peak matmul: seconds on a CPU
 (how tests/bench_test.py keeps this script working on machines without an accelerator).
@@ -43,6 +54,50 @@ def spec_peak(kind: str):
   return None
 
 
+def compiled_memory(compiled) -> dict:
+  """XLA's memory analysis of a compiled step, in bytes (empty where the backend has none).
+
+  `total` = arguments + outputs + temps - aliased (the donated state's outputs reuse its
+  inputs); `peak_memory` is XLA's own peak estimate where the backend reports one.
+  """
+  try:
+    m = compiled.memory_analysis()
+  except Exception:  # pylint: disable=broad-except
+    return {}
+  if m is None:
+    return {}
+  out = {name: int(getattr(m, f"{name}_size_in_bytes"))
+         for name in ("argument", "output", "temp", "alias", "generated_code")
+         if hasattr(m, f"{name}_size_in_bytes")}
+  if getattr(m, "peak_memory_in_bytes", 0):
+    out["peak_memory"] = int(m.peak_memory_in_bytes)
+  if {"argument", "output", "temp", "alias"} <= out.keys():
+    out["total"] = out["argument"] + out["output"] + out["temp"] - out["alias"]
+  return out
+
+
+def saved_residual_bytes(config) -> int | None:
+  """Bytes the backward keeps for the model's forward at `config`'s batch (shapes only)."""
+  import jax  # pylint: disable=g-import-not-at-top
+  import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import nocsformer as nf  # pylint: disable=g-import-not-at-top
+  try:
+    from jax._src.ad_checkpoint import saved_residuals  # pylint: disable=g-import-not-at-top
+  except ImportError:  # Private API: report nothing rather than fail the benchmark.
+    return None
+  b, size, r = config.batch_size, config.input.image_size, config.input.max_instances
+  model = nf.build_model(config.model)
+  spec = nf.model_inputs_spec(b, size, r)
+  params = jax.eval_shape(lambda: nf.init_variables(model, jax.random.PRNGKey(0), b, size, r))
+
+  def loss(p):
+    out = model.apply(p, **{k: jnp.zeros(v.shape, v.dtype) for k, v in spec.items()})
+    return sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(out)
+               if jnp.issubdtype(x.dtype, jnp.floating))
+
+  return sum(int(a.size) * a.dtype.itemsize for a, _ in saved_residuals(loss, params))
+
+
 def parse_args(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--config", default="configs/omninocs.py")
@@ -56,6 +111,8 @@ def parse_args(argv=None):
                  help="config override, e.g. --set model.attention_impl=cudnn (repeatable)")
   p.add_argument("--json", default=None)
   p.add_argument("--quick", action="store_true")
+  p.add_argument("--compile_only", action="store_true",
+                 help="compile, print FLOPs and XLA's memory analysis, do not run")
   args = p.parse_args(argv)
   if args.quick:
     args.config, args.batch_per_device, args.repeats, args.peak_n = (
@@ -81,6 +138,23 @@ def main(argv=None):
   step, state, global_batch, _, _ = benchlib.build_train_step(config, batch, devices=[device])
   compiled = step.lower(state, global_batch).compile()
   c = benchlib.cost(compiled)
+  analysis = compiled_memory(compiled)
+  residuals = saved_residual_bytes(config)
+  if residuals is not None:
+    analysis["saved_residuals"] = residuals
+  head = (f"{device.device_kind} ({device.platform}): {args.config}, batch "
+          f"{args.batch_per_device}, {config.input.image_size}px, {dtype}")
+  if args.compile_only:
+    result = {"device_kind": device.device_kind, "platform": device.platform,
+              "config": args.config, "overrides": args.set,
+              "batch_per_device": args.batch_per_device, "dtype": dtype,
+              "image_size": config.input.image_size, "flops": c["flops"],
+              "memory_analysis": analysis, "machine": benchlib.machine_info(("flax", "optax"))}
+    print(head)
+    print(f"TFLOP/step {c['flops'] / 1e12:.3f}; memory analysis (GiB): "
+          + ", ".join(f"{k} {v / 2**30:.2f}" for k, v in analysis.items()))
+    benchlib.write_json(args.json, result)
+    return result
   holder = {"state": state}
 
   def run():
@@ -106,15 +180,16 @@ def main(argv=None):
             "achieved_flops": achieved, "peak_flops": peak["peak_flops"], "peak": peak,
             "mfu": achieved / peak["peak_flops"], "spec_peak_flops": sheet,
             "mfu_vs_spec": achieved / sheet if sheet else None, "memory": memory,
+            "memory_analysis": analysis,
             "repeats": args.repeats, "machine": benchlib.machine_info(("flax", "optax"))}
-  print(f"{device.device_kind} ({device.platform}): {args.config}, batch {args.batch_per_device}, "
-        f"{config.input.image_size}px, {dtype}")
+  print(head)
   benchlib.print_table([{
       "step_s": t["median_s"], "examples/s": result["examples_per_s"],
       "TFLOP/step": c["flops"] / 1e12, "TFLOP/s": achieved / 1e12,
       f"matmul peak TFLOP/s ({dtype} {args.peak_n}^3)": peak["peak_flops"] / 1e12,
       "MFU": result["mfu"], "spec peak TFLOP/s": (sheet / 1e12) if sheet else "?",
       "MFU vs spec": result["mfu_vs_spec"] if sheet else "?"}])
+  print("memory analysis (GiB): " + ", ".join(f"{k} {v / 2**30:.2f}" for k, v in analysis.items()))
   if memory:
     print(f"device memory: {memory}")
   benchlib.write_json(args.json, result)

@@ -15,7 +15,7 @@ SCRIPTS = {
     "roi_align.py": ("ours_s", "reference_s", "ratio", "cases"),
     "iou_3d.py": ("pairs_per_s", "reference_pairs_per_s", "ratio", "matrix", "max_abs_iou_diff"),
     "evaluator.py": ("frames_per_s", "boxes_only_frames_per_s", "frames"),
-    "gpu_step.py": ("step_s", "flops", "peak_flops", "mfu", "device_kind"),
+    "gpu_step.py": ("step_s", "flops", "peak_flops", "mfu", "device_kind", "memory_analysis"),
     "data_pipeline.py": ("raw_png_decode", "pipeline_train", "pipeline_eval", "targets_numpy",
                          "ratio"),
 }
@@ -39,6 +39,9 @@ def test_quick_run_writes_json(script, tmp_path):
     case = result["cases"]["quick"]
     assert case["max_abs_diff_ours_r1_vs_tf"] < 1e-4
     assert case["max_abs_diff_gather_vs_ours_r2"] < 1e-4
+  if script == "gpu_step.py":  # The state (params + Adam) alone is in the arguments.
+    analysis = result["memory_analysis"]
+    assert analysis["argument"] > 0 and analysis["total"] >= analysis["argument"], analysis
   if script == "data_pipeline.py":  # Every row measured, even when a pass is short.
     for row in ("raw_png_decode", "pipeline_train", "pipeline_eval", "pipeline_eval_numpy"):
       assert result[row]["rate"] > 0 and result[row]["cpu_ms_per_item"] > 0, (row, result[row])
