@@ -19,6 +19,9 @@ builder, no download). Rows of the table:
   pipeline_eval_numpy   the same with NumPy targets
   targets_numpy         `compute_targets` alone, one thread, per example
   synthetic_render      `data.synthetic.render_frame` frames/s at source_size
+  stage_*               (--stages) pipeline_train with one stage replaced, to split its
+                        cost: `no_targets` (targets zeros; the decoded maps still consumed),
+                        `no_resize` (resized image zeros), `no_antialias` (plain bilinear)
 
 `ratio` = pipeline_train examples/s / raw_png_decode examples/s. Rates are
 measured after two warm-up batches, on whatever CPU cores tf.data gets; the
@@ -27,6 +30,7 @@ number on a shared machine.
 """
 
 import argparse
+import contextlib
 import json
 import pathlib
 import sys
@@ -114,6 +118,47 @@ def _targets_rate(config, n: int = 16) -> tuple[float, float]:
   return len(examples) / wall, 1000 * cpu / len(examples)
 
 
+STAGE_VARIANTS = ("full", "no_targets", "no_resize", "no_antialias")
+
+
+@contextlib.contextmanager
+def _stage_replaced(variant: str):
+  """While tracing inside, one stage of `prepare_example` is replaced (bench-only patch)."""
+  targets, resize = ip.compute_targets_tf, tf.image.resize
+
+  def zero_targets(**kw):
+    out = {k: tf.zeros(shape, dt) for k, (dt, shape) in
+           ip._target_signature(kw["params"]).items()}  # pylint: disable=protected-access
+    # Consume the decoded maps, or tf.data prunes their decoding too.
+    # (min(., 0) is 0 for the unsigned maps but, unlike * 0, not folded away.)
+    out["num_dropped"] = tf.minimum(tf.cast(kw["nocs_raw"][0, 0, 0], tf.int32) +
+                                    tf.cast(kw["instances"][0, 0, 0], tf.int32), 0)
+    return out
+
+  if variant == "no_targets":
+    ip.compute_targets_tf = zero_targets
+  elif variant == "no_resize":
+    tf.image.resize = lambda image, size, **kw: tf.zeros(tf.concat([size, [3]], 0), tf.float32)
+  elif variant == "no_antialias":
+    tf.image.resize = lambda image, size, **kw: resize(image, size, method="bilinear",
+                                                       antialias=False)
+  elif variant != "full":
+    raise ValueError(f"unknown stage variant {variant!r}")
+  try:
+    yield
+  finally:
+    ip.compute_targets_tf, tf.image.resize = targets, resize
+
+
+def _stage_rates(config, batch_size: int, num_batches: int) -> dict:
+  rows = {}
+  for variant in STAGE_VARIANTS:
+    with _stage_replaced(variant):  # The map function is traced when the iterator starts.
+      it = ip.create_train_iterator(config)
+      rows[f"stage_{variant}"] = _rate(it, batch_size, num_batches)
+  return rows
+
+
 def _render_rate(size: tuple[int, int], n: int = 8) -> tuple[float, float]:
   wall, cpu = time.perf_counter(), time.process_time()
   for i in range(n):
@@ -136,6 +181,8 @@ def main() -> None:
   parser.add_argument("--frames", type=int, default=48, help="train frames if building")
   parser.add_argument("--source_size", type=int, nargs=2, default=(192, 256), help="H W")
   parser.add_argument("--json", default=None, help="also write the numbers here")
+  parser.add_argument("--stages", action="store_true",
+                      help="also time pipeline_train with one stage replaced (stage_* rows)")
   parser.add_argument("--quick", action="store_true",
                       help="seconds-long smoke run: 8 frames of 96 x 128, 56 px, batch 2, "
                            "3 batches")
@@ -182,6 +229,8 @@ def main() -> None:
       "targets_numpy": _targets_rate(config),
       "synthetic_render": _render_rate(tuple(args.source_size)),
   }
+  if args.stages:
+    rows.update(_stage_rates(config, b, n))
   ratio = rows["pipeline_train"][0] / rows["raw_png_decode"][0]
   units = {"synthetic_render": "frames/s"}
   params = ip.Params.from_config(config)

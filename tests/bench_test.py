@@ -24,7 +24,9 @@ SCRIPTS = {
 @pytest.mark.parametrize("script", sorted(SCRIPTS))
 def test_quick_run_writes_json(script, tmp_path):
   out = tmp_path / "result.json"
-  proc = subprocess.run([sys.executable, str(REPO / "bench" / script), "--quick", f"--json={out}"],
+  extra = ["--stages"] if script == "data_pipeline.py" else []
+  proc = subprocess.run([sys.executable, str(REPO / "bench" / script), "--quick", f"--json={out}",
+                         *extra],
                         capture_output=True, text=True, timeout=180, cwd=REPO)
   assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
   result = json.loads(out.read_text())
@@ -43,6 +45,7 @@ def test_quick_run_writes_json(script, tmp_path):
     analysis = result["memory_analysis"]
     assert analysis["argument"] > 0 and analysis["total"] >= analysis["argument"], analysis
   if script == "data_pipeline.py":  # Every row measured, even when a pass is short.
-    for row in ("raw_png_decode", "pipeline_train", "pipeline_eval", "pipeline_eval_numpy"):
+    for row in ("raw_png_decode", "pipeline_train", "pipeline_eval", "pipeline_eval_numpy",
+                "stage_full", "stage_no_targets", "stage_no_resize", "stage_no_antialias"):
       assert result[row]["rate"] > 0 and result[row]["cpu_ms_per_item"] > 0, (row, result[row])
     assert 0 < result["ratio"] < 10
