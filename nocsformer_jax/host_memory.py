@@ -12,9 +12,13 @@ allocator").
 `reuse_freed_memory()` makes every thread allocate from glibc's main heap
 (`M_ARENA_MAX = 1`), never from `mmap` (`M_MMAP_MAX = 0`), and keeps up to
 2 GiB of freed memory at the heap top (`M_TRIM_THRESHOLD`). A buffer freed by
-one call is then handed to the next without new faults. The price: the
-process keeps its peak heap (freed memory is reused, not returned to the OS),
-and all threads share one malloc arena. On GPU/TPU hosts the device buffers
+one call is then usually handed to the next without new faults. Usually: the
+heap first grows to the working set, and small allocations of other threads
+can later split a freed block, so the heap grows again in bursts (30-34 of 40
+calls of a 96 MiB op were fault-free on a loaded 2-core machine, none without
+the settings; tests/host_memory_test.py). The price: the process keeps its
+peak heap (freed memory is reused, not returned to the OS), and all threads
+share one malloc arena. On GPU/TPU hosts the device buffers
 are not malloc'ed, so there is nothing to gain there.
 
 It must run before JAX creates its CPU client (the first computation or

@@ -9,6 +9,8 @@ from absl import flags
 from absl import logging
 from ml_collections import config_flags
 
+from nocsformer_jax import host_memory  # Standard library only: --help stays fast.
+
 _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Experiment config file, e.g. configs/omninocs.py:synthetic.",
     lock_config=True)
@@ -19,7 +21,7 @@ _MODE = flags.DEFINE_enum("mode", "train_and_eval", ["train", "eval", "train_and
 _EVAL_STEP = flags.DEFINE_integer("eval_step", None,
                                   "With --mode=eval: evaluate only this checkpoint step.")
 _HOST_MALLOC = flags.DEFINE_enum(
-    "host_malloc", "off", ["auto", "on", "off"],
+    "host_malloc", "off", list(host_memory.MODES),
     "glibc malloc settings that let XLA:CPU reuse its large buffers (host_memory.py): 1.5x on "
     "the ViT-B forward at 896 px on CPU, no measurable change on the synthetic train step. "
     "auto = on unless an accelerator backend is installed.")
@@ -30,7 +32,6 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
   # Before anything starts JAX (host_memory.py says why).
-  from nocsformer_jax import host_memory  # pylint: disable=g-import-not-at-top
   logging.info("host malloc settings: %s",
                host_memory.maybe_reuse_freed_memory(_HOST_MALLOC.value))
   # Imported here so `--help` answers without initialising JAX.

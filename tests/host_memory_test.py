@@ -18,11 +18,11 @@ import json, resource, sys
 from nocsformer_jax import host_memory
 status = host_memory.maybe_reuse_freed_memory(sys.argv[1])
 import jax, jax.numpy as jnp
-x = jnp.ones((64, 1024, 1024), jnp.float32)  # 256 MiB: far above glibc's mmap threshold.
+x = jnp.ones((24, 1024, 1024), jnp.float32)  # 96 MiB: above glibc's mmap threshold (32 MiB).
 double = jax.jit(lambda a: a * 2)
 jax.block_until_ready(double(x))
 faults = []
-for _ in range(12):
+for _ in range(40):
   before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
   y = jax.block_until_ready(double(x))
   faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
@@ -43,13 +43,15 @@ def _probe(mode):
 def test_reused_buffers_do_not_fault_pages_in_again():
   default, tuned = _probe("off"), _probe("auto")
   assert default["status"] == host_memory.OFF and tuned["status"] == host_memory.APPLIED
-  # Default glibc: every call maps its 256 MiB output anew, one fault per 4 KiB page.
+  # Default glibc: every call maps its 96 MiB output anew, one fault per 4 KiB page.
   assert min(default["faults"]) > default["pages"] // 2, default
-  # Tuned: the heap grows (faulting) until it holds the working set, the input
-  # and the outputs still being freed (a few buffers); after that a freed output
-  # is the next call's output, without new pages. 12 calls fault <= 6 buffers' worth.
-  assert sum(tuned["faults"]) <= 6 * tuned["pages"], tuned
-  assert min(tuned["faults"][-4:]) < tuned["pages"] // 50, tuned
+  # Tuned: the heap grows (faulting) until it holds the working set: the input,
+  # the outputs still being freed, and room for the alignment of the next one.
+  # Later, other threads' small allocations can split a freed block and the heap
+  # grows again, in bursts. On a 2-core machine with 3 CPU-bound processes beside
+  # it, 30-34 of the 40 calls were fault-free (6 runs); default glibc: none.
+  fault_free = sum(f < tuned["pages"] // 50 for f in tuned["faults"])
+  assert fault_free >= 15 and sum(tuned["faults"]) <= 25 * tuned["pages"], tuned
   # After JAX has started, the call says it is too late instead of half-applying.
   assert tuned["late"] == default["late"] == host_memory.TOO_LATE
 
