@@ -266,6 +266,15 @@ def synthetic_batch(config, batch_size: int | None = None, seed: int = 0) -> dic
   }
 
 
+def sum_of_floats(tree):
+  """Scalar float32 sum of every floating leaf of `tree`: a loss that touches every output
+  (the benches' stand-in for the real loss when timing or tracing a backward)."""
+  import jax  # pylint: disable=g-import-not-at-top
+  import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+  return sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(tree)
+             if jnp.issubdtype(x.dtype, jnp.floating))
+
+
 def build_train_step(config, batch: dict, devices=None):
   """(step_fn, state, global_batch, model, tx) exactly as `train.train` builds them
   (on `devices`, default all)."""

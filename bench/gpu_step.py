@@ -76,8 +76,11 @@ def compiled_memory(compiled) -> dict:
   return out
 
 
-def saved_residual_bytes(config) -> int | None:
-  """Bytes the backward keeps for the model's forward at `config`'s batch (shapes only)."""
+def saved_residual_bytes(model, params, config) -> int | None:
+  """Bytes the backward keeps for `model`'s forward at `config`'s batch (shapes only).
+
+  `params`: the train state's params (arrays or shapes); the loss is the sum of the outputs.
+  """
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.models import nocsformer as nf  # pylint: disable=g-import-not-at-top
@@ -85,17 +88,19 @@ def saved_residual_bytes(config) -> int | None:
     from jax._src.ad_checkpoint import saved_residuals  # pylint: disable=g-import-not-at-top
   except ImportError:  # Private API: report nothing rather than fail the benchmark.
     return None
-  b, size, r = config.batch_size, config.input.image_size, config.input.max_instances
-  model = nf.build_model(config.model)
-  spec = nf.model_inputs_spec(b, size, r)
-  params = jax.eval_shape(lambda: nf.init_variables(model, jax.random.PRNGKey(0), b, size, r))
+  spec = nf.model_inputs_spec(config.batch_size, config.input.image_size,
+                              config.input.max_instances)
 
   def loss(p):
-    out = model.apply(p, **{k: jnp.zeros(v.shape, v.dtype) for k, v in spec.items()})
-    return sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(out)
-               if jnp.issubdtype(x.dtype, jnp.floating))
+    inputs = {k: jnp.zeros(v.shape, v.dtype) for k, v in spec.items()}
+    return benchlib.sum_of_floats(model.apply({"params": p}, **inputs))
 
-  return sum(int(a.size) * a.dtype.itemsize for a, _ in saved_residuals(loss, params))
+  shapes = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params)
+  return sum(int(a.size) * a.dtype.itemsize for a, _ in saved_residuals(loss, shapes))
+
+
+def _gib(analysis: dict) -> str:
+  return ", ".join(f"{k} {v / 2**30:.2f}" for k, v in analysis.items())
 
 
 def parse_args(argv=None):
@@ -135,11 +140,12 @@ def main(argv=None):
   if args.image_size:
     config.input.image_size = args.image_size
   batch = benchlib.synthetic_batch(config)
-  step, state, global_batch, _, _ = benchlib.build_train_step(config, batch, devices=[device])
+  step, state, global_batch, model, _ = benchlib.build_train_step(config, batch,
+                                                                  devices=[device])
   compiled = step.lower(state, global_batch).compile()
   c = benchlib.cost(compiled)
   analysis = compiled_memory(compiled)
-  residuals = saved_residual_bytes(config)
+  residuals = saved_residual_bytes(model, state.params, config)
   if residuals is not None:
     analysis["saved_residuals"] = residuals
   head = (f"{device.device_kind} ({device.platform}): {args.config}, batch "
@@ -151,8 +157,7 @@ def main(argv=None):
               "image_size": config.input.image_size, "flops": c["flops"],
               "memory_analysis": analysis, "machine": benchlib.machine_info(("flax", "optax"))}
     print(head)
-    print(f"TFLOP/step {c['flops'] / 1e12:.3f}; memory analysis (GiB): "
-          + ", ".join(f"{k} {v / 2**30:.2f}" for k, v in analysis.items()))
+    print(f"TFLOP/step {c['flops'] / 1e12:.3f}; memory analysis (GiB): {_gib(analysis)}")
     benchlib.write_json(args.json, result)
     return result
   holder = {"state": state}
@@ -189,7 +194,7 @@ def main(argv=None):
       f"matmul peak TFLOP/s ({dtype} {args.peak_n}^3)": peak["peak_flops"] / 1e12,
       "MFU": result["mfu"], "spec peak TFLOP/s": (sheet / 1e12) if sheet else "?",
       "MFU vs spec": result["mfu_vs_spec"] if sheet else "?"}])
-  print("memory analysis (GiB): " + ", ".join(f"{k} {v / 2**30:.2f}" for k, v in analysis.items()))
+  print(f"memory analysis (GiB): {_gib(analysis)}")
   if memory:
     print(f"device memory: {memory}")
   benchlib.write_json(args.json, result)

@@ -90,9 +90,7 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
   nocs_head, size_head, pnp_head = head["nocs_head"], head["size_head"], head["pnp_head"]
   nh = m.nocs_head
 
-  def total(tree):
-    return sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(tree)
-               if jnp.issubdtype(x.dtype, jnp.floating))
+  total = benchlib.sum_of_floats
 
   def fwd_bwd(module, wrt_input=True, **kw):
     def loss(params, x):
