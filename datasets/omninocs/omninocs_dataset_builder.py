@@ -294,7 +294,11 @@ def _beam_process(item, release_root: str, images_root: str, strict: bool):
   beam = tfds.core.lazy_imports.apache_beam
   subset, split, entry = item
   try:
-    yield process_frame(entry, subset, split, release_root, images_root)
+    key, example = process_frame(entry, subset, split, release_root, images_root)
+    unmasked = sum(not o["has_mask"] for o in example["objects"])
+    if unmasked:
+      beam.metrics.Metrics.counter("omninocs", f"objects_without_mask_{split}").inc(unmasked)
+    yield key, example
   except (BadFrame, release.ReleaseError) as e:
     if strict:
       raise
@@ -402,12 +406,16 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                       split: str) -> Iterator[tuple[str, dict]]:
     config = self.builder_config
     bad, seen = [], set()
+    objects, unmasked = 0, []  # Unmasked: (frame, object_id), no pixels in the instance map.
     for index, (subset, _, entry) in enumerate(entries):
       try:
         key, example = process_frame(entry, subset, split, release_root, images_root)
         if key in seen:  # Its maps would be those of the first frame of that name.
           raise BadFrame(f"frame {example['frame_id']!r}: omninocs_name used by several frames")
         seen.add(key)
+        objects += len(example["objects"])
+        unmasked += [(example["frame_id"], o["object_id"]) for o in example["objects"]
+                     if not o["has_mask"]]
         yield key, example
       except (BadFrame, release.ReleaseError) as e:
         if config.strict:
@@ -419,6 +427,11 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                    len(entries), ", ".join(name for name, _ in bad))
     else:
       _LOG.info("%s/%s: %d frames, none bad", config.name, split, len(entries))
+    if unmasked:  # Kept (has_mask=False, box2d from the projected 3D box): no NOCS/mask loss.
+      shown = ", ".join(f"{f}#{i}" for f, i in unmasked[:10])
+      _LOG.warning("%s/%s: %d of %d object(s) have no pixels in their instance map "
+                   "(has_mask=False; box2d is the projected 3D box): %s%s", config.name, split,
+                   len(unmasked), objects, shown, ", ..." if len(unmasked) > 10 else "")
 
 
 def synthetic_layout(out: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path]:

@@ -5,8 +5,10 @@ Run: `pytest datasets/omninocs -x -q`.
 
 import importlib.util
 import json
+import logging
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -107,6 +109,30 @@ def test_examples_match_the_release(tmp_path):
         expected = [d * cols.min(), d * rows.min(), d * (cols.max() + 1), d * (rows.max() + 1)]
         np.testing.assert_allclose(objs["box2d"][k], expected)
   assert any(len(ex["objects"]["object_id"]) == 0 for ex in examples.values())
+
+
+def test_objects_without_mask_pixels_are_kept_and_counted(tmp_path, caplog):
+  manual = tmp_path / "manual"
+  shutil.copytree(DUMMY, manual)
+  meta = manual / "omninocs" / "kitti_train_metadata.json"
+  entries = json.loads(meta.read_text())
+  first = next(e for e in entries if e["objects"])
+  hidden = dict(first["objects"][0], object_id=4321)  # No pixel of the map carries this id.
+  first["objects"].append(hidden)
+  meta.write_text(json.dumps(entries))
+  with caplog.at_level(logging.WARNING, logger=ob._LOG.name):  # pylint: disable=protected-access
+    builder = _prepare("kitti", tmp_path / "data", manual_dir=manual)
+  examples = {ex["frame_id"].decode(): ex for ex in tfds.as_numpy(builder.as_dataset("train"))}
+  objs = examples[first["omninocs_name"]]["objects"]
+  k = list(objs["object_id"]).index(4321)
+  assert not objs["has_mask"][k]
+  assert np.all(np.isfinite(objs["box2d"][k])) and objs["box2d"][k][2] > objs["box2d"][k][0]
+  unmasked = sum(int((~ex["objects"]["has_mask"]).sum()) for ex in examples.values())
+  total = sum(len(ex["objects"]["object_id"]) for ex in examples.values())
+  warnings = [r.getMessage() for r in caplog.records if "no pixels" in r.getMessage()]
+  assert len(warnings) == 1, warnings
+  assert f"{unmasked} of {total} object(s)" in warnings[0]
+  assert f"{first['omninocs_name']}#4321" in warnings[0]
 
 
 def test_strict_makes_a_bad_frame_fatal(tmp_path):

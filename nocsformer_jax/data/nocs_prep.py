@@ -52,6 +52,7 @@ import numpy as np
 from nocsformer_jax import geometry
 from nocsformer_jax.data import categories
 from nocsformer_jax.data import release
+from nocsformer_jax.data import validation
 
 DEFAULT_BOX_MARGIN = 0.01  # Fraction of the box diagonal added on every side.
 
@@ -278,6 +279,12 @@ def prepare_frame(root: Any, frame: release.Frame, depth: np.ndarray,
   holds the canonical boxes (write it with `release.write_metadata`).
   `frame.nocs_image_downscale` sets the map resolution; `frame.image_size`
   defaults to the depth size.
+
+  Raises:
+    release.ReleaseError: naming the frame, for an unknown category, a depth map of the
+      wrong size, or metadata that breaks the release rules
+      (`validation.check_frame_metadata`: NaN/Inf, non-orthonormal rotation, size <= 0,
+      object_id out of range, ...); nothing is written then.
   """
   offsets = OrientationOffsets() if offsets is None else offsets
   objects = []
@@ -294,6 +301,11 @@ def prepare_frame(root: Any, frame: release.Frame, depth: np.ndarray,
     raise release.ReleaseError(f"frame {frame.omninocs_name!r}: depth is {depth.shape[:2]}, "
                                f"image_size is {tuple(image_size)}")
   out = dataclasses.replace(frame, objects=objects, image_size=tuple(int(v) for v in image_size))
+  # The release rules on the canonical boxes, before any map is computed or written: a NaN
+  # translation or a non-orthonormal rotation would otherwise give a garbage map silently.
+  problems = validation.check_frame_metadata(out)
+  if problems:
+    raise release.ReleaseError(f"frame {frame.omninocs_name!r}: " + "; ".join(problems))
   try:
     raw, inst = compute_maps(depth, frame.intrinsics, objects, instance_mask,
                              downscale=frame.nocs_image_downscale, normalization=normalization,

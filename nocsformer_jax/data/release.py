@@ -209,10 +209,15 @@ def _intrinsics_from_json(value: Any, where: str) -> np.ndarray:
     if missing:
       raise ReleaseError(f"{where}: intrinsics lack {missing}")
     value = [value[k] for k in ("fx", "fy", "cx", "cy")]
-  arr = np.asarray(value, dtype=np.float64) if not isinstance(value, str) else None
-  if arr is not None and arr.shape == (3, 3):
+  if isinstance(value, str):
+    raise ReleaseError(f"{where}: intrinsics is not numeric: {value!r}")
+  try:
+    arr = np.asarray(value, dtype=np.float64)
+  except (TypeError, ValueError):  # Ragged lists, strings or nested lists in fx/fy/cx/cy.
+    raise ReleaseError(f"{where}: intrinsics is not numeric: {value!r}") from None
+  if arr.shape == (3, 3):  # A K matrix.
     arr = np.asarray([arr[0, 0], arr[1, 1], arr[0, 2], arr[1, 2]])
-  return _float_array(arr if arr is not None else value, (4,), "intrinsics", where)
+  return _float_array(arr, (4,), "intrinsics", where)
 
 
 def _object_from_json(d: Any, where: str) -> ObjectAnnotation:
@@ -264,6 +269,10 @@ def frame_from_json(d: Any, subset: str = "", split: str = "") -> Frame:
   downscale = d["nocs_image_downscale"]
   if isinstance(downscale, bool) or not isinstance(downscale, (int, float)):
     raise ReleaseError(f"{where}: nocs_image_downscale {downscale!r} is not a number")
+  try:
+    downscale = float(downscale)
+  except OverflowError:  # A JSON integer beyond float range.
+    raise ReleaseError(f"{where}: nocs_image_downscale {downscale!r} is out of range") from None
   objects = d.get("objects", [])
   if not isinstance(objects, list):
     raise ReleaseError(f"{where}: objects is not a list")
@@ -275,7 +284,7 @@ def frame_from_json(d: Any, subset: str = "", split: str = "") -> Frame:
     image_size = (int(image_size[0]), int(image_size[1]))
   return Frame(
       image_name=d["image_name"], omninocs_name=name,
-      nocs_image_downscale=float(downscale),
+      nocs_image_downscale=downscale,
       intrinsics=_intrinsics_from_json(d["intrinsics"], where),
       objects=[_object_from_json(o, where) for o in objects],
       subset=subset, split=split, image_size=image_size)

@@ -185,3 +185,16 @@ def test_prepare_frame_unknown_category_names_frame(tmp_path):
   frame = release.Frame("i.png", "k/2", 1.0, INTR, [_box(category="spaceship")], subset="kitti")
   with pytest.raises(release.ReleaseError, match="frame 'k/2'.*spaceship"):
     nocs_prep.prepare_frame(tmp_path, frame, _depth())
+
+
+@pytest.mark.parametrize("box, message", [
+    (dict(rot=1.3 * np.eye(3)), "object 7: rotation is not orthonormal"),
+    (dict(trans=[np.nan, 0.0, 5.0]), "object 7: translation .* NaN"),
+    (dict(size=[1.0, 0.0, 2.0]), "object 7: size"),
+    (dict(object_id=0), "object 0: object_id must be in"),
+])
+def test_prepare_frame_refuses_bad_boxes_and_writes_nothing(tmp_path, box, message):
+  frame = release.Frame("i.png", "k/3", 1.0, INTR, [_box(**box)], subset="kitti")
+  with pytest.raises(release.ReleaseError, match="frame 'k/3': .*" + message):
+    nocs_prep.prepare_frame(tmp_path, frame, _depth())
+  assert not list(tmp_path.rglob("*.png"))

@@ -214,6 +214,12 @@ def test_write_rejects_wrong_dtype(tmp_path):
     (lambda d: d["objects"][0].update(object_id="x"), "object_id 'x' is not an integer"),
     (lambda d: d["objects"][0].pop("size"), "lacks 'size'"),
     (lambda d: d.update(nocs_image_downscale="2"), "nocs_image_downscale"),
+    (lambda d: d.update(nocs_image_downscale=10**400), "nocs_image_downscale .* out of range"),
+    (lambda d: d["intrinsics"].update(fx="abc"), "intrinsics is not numeric"),
+    (lambda d: d["intrinsics"].update(fx=[1.0, 2.0]), "intrinsics is not numeric"),
+    (lambda d: d.update(intrinsics=[[1.0, 2.0], [3.0]]), "intrinsics is not numeric"),
+    (lambda d: d.update(intrinsics="K"), "intrinsics is not numeric"),
+    (lambda d: d.update(intrinsics=[1.0, 2.0, 3.0]), r"intrinsics has shape \(3,\)"),
 ])
 def test_frame_from_json_errors_name_the_frame(mutate, message):
   d = release.frame_to_json(_frame("frame/7", [_object(1)]))
