@@ -36,9 +36,9 @@ exact oriented IoU nor the IoU of the axis-aligned bounding boxes, and is
 usually far more lenient than either at tau = 0.5 (issue
 hughw19/NOCS_CVPR2019#47; CPPF and Wild6D re-scored with `axis=1`).
 `legacy_iou_3d(..., axis_fixed=True)` is that later fix (axis-aligned IoU of
-the corners' bounding boxes in the camera frame), for comparison only. The
-NOCS code counts a match at `iou >= tau`; here, as for the exact IoU, a true
-positive needs `iou > tau` (the two differ only on exact ties). The NOCS code
+the corners' bounding boxes in the camera frame), for comparison only. A
+true positive needs `iou > tau`, for both IoUs, as in the NOCS code's
+`compute_3d_matches` (`if iou > iou_thres`). The NOCS code
 also maximises the IoU of bottle/bowl/can (and handle-less mugs) over 20
 rotations of the prediction about the up axis; here that applies to every
 category marked Z-symmetric (`symmetry.SymmetryTable`), about the object +Z
@@ -149,10 +149,15 @@ def yaw_only_rotation(rot_pred, rot_gt) -> np.ndarray:
 
   For protocols that score only the yaw component of the predicted
   orientation (the paper's nuScenes table: "mIoU and orientation error only
-  use the predicted yaw").
+  use the predicted yaw"). When the predicted +X is (nearly) parallel to the
+  GT gravity axis the yaw is undefined (`yaw_error`): the prediction is
+  returned unchanged, so it is scored as predicted (never as the GT).
   """
   rot_gt = np.asarray(rot_gt, np.float64)
-  x_in_gt = rot_gt.T @ np.asarray(rot_pred, np.float64)[:, 0]
+  rot_pred = np.asarray(rot_pred, np.float64)
+  x_in_gt = rot_gt.T @ rot_pred[:, 0]
+  if math.hypot(x_in_gt[0], x_in_gt[1]) < 1e-9:  # atan2(~0, ~0) would be an arbitrary 0.
+    return rot_pred
   return rot_gt @ _rz(math.atan2(x_in_gt[1], x_in_gt[0]))
 
 

@@ -44,6 +44,8 @@ class EvalConfig:
   yaw_only: score query-mode predictions with the GT rotation turned by the
     predicted yaw (IoU and errors see only the yaw component).
   evaluate_nocs: compute the NOCS/mask metrics when maps are given.
+  mask_iou_excluded: classes without GT mask annotations (their instance maps hold
+    other pixels, e.g. projected LiDAR): no `mask_iou` for them, NOCS metrics still.
   """
   symmetry: SymmetryTable = dataclasses.field(default_factory=SymmetryTable.from_vocabulary)
   categories: tuple[str, ...] | None = None
@@ -51,6 +53,7 @@ class EvalConfig:
   symmetric_iou_steps: int = box_metrics.SYMMETRIC_IOU_STEPS
   yaw_only: bool = False
   evaluate_nocs: bool = True
+  mask_iou_excluded: tuple[str, ...] = ()
 
   @property
   def thresholds(self) -> dict[str, float]:
@@ -59,8 +62,15 @@ class EvalConfig:
   def category_set(self) -> set[str] | None:
     if self.categories is None:
       return None
-    return {categories_lib.canonical_category(c) if categories_lib.is_known(c) else c
-            for c in self.categories}
+    return _canonical_names(self.categories)
+
+  def mask_iou_excluded_set(self) -> frozenset[str]:
+    return frozenset(_canonical_names(self.mask_iou_excluded))
+
+
+def _canonical_names(names) -> set[str]:
+  return {categories_lib.canonical_category(c) if categories_lib.is_known(c) else c
+          for c in names}
 
 
 @dataclasses.dataclass
@@ -91,7 +101,8 @@ def validate_objects(objects: Sequence[ObjectAnnotation], frame_name: str, *,
   Raises:
     ReleaseError: naming the frame and object: unknown category, invalid
       rotation (`geometry.rotation_error`), non-finite translation, size not
-      finite and positive, duplicate object_id, missing / non-finite score.
+      finite and positive (non-negative for predictions: a zero extent scores as a
+      zero-volume box), duplicate object_id, missing / non-finite score.
   """
   what = "prediction" if predictions else "ground truth"
   seen = set()
@@ -111,8 +122,12 @@ def validate_objects(objects: Sequence[ObjectAnnotation], frame_name: str, *,
     s = np.asarray(obj.size, np.float64)
     if t.shape != (3,) or not np.all(np.isfinite(t)):
       raise ReleaseError(f"{where}: translation {t.tolist()} is not 3 finite numbers")
-    if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
-      raise ReleaseError(f"{where}: size {s.tolist()} is not 3 finite positive numbers")
+    # A zero extent is a (poor) prediction, scored as a zero-volume box (3D IoU 0, SPEC
+    # `iou_3d`); in the ground truth it is an annotation error.
+    positive = np.all(s >= 0) if predictions else np.all(s > 0)
+    if s.shape != (3,) or not np.all(np.isfinite(s)) or not positive:
+      raise ReleaseError(f"{where}: size {s.tolist()} is not 3 finite "
+                         f"{'non-negative' if predictions else 'positive'} numbers")
     score = obj.score
     if predictions:
       if score is None and require_score:
@@ -204,7 +219,7 @@ class MetricsAccumulator:
       self.nocs.add_frame(
           gt_maps.nocs, gt_maps.valid, gt_maps.instances, pred_maps.nocs, pred_maps.instances,
           [(g.object_id, paired.get(gi), g.category) for gi, g in enumerate(gt)],
-          has_gt_mask=gt_maps.has_masks)
+          has_gt_mask=gt_maps.has_masks, no_mask_categories=config.mask_iou_excluded_set())
     self.num_frames += 1
     return matches
 

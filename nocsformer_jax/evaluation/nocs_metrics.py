@@ -101,7 +101,8 @@ class NocsAccumulator:
 
   def add_frame(self, gt_nocs: np.ndarray, gt_valid: np.ndarray, gt_instances: np.ndarray,
                 pred_nocs: np.ndarray | None, pred_instances: np.ndarray,
-                pairs: Iterable[tuple[int, int | None, str]], has_gt_mask: bool = True) -> None:
+                pairs: Iterable[tuple[int, int | None, str]], has_gt_mask: bool = True,
+                no_mask_categories: frozenset[str] = frozenset()) -> None:
     """All instances of one frame.
 
     Args:
@@ -110,6 +111,8 @@ class NocsAccumulator:
         None: mask IoU only).
       pairs: `(gt_object_id, pred_object_id or None, category)` per GT object.
       has_gt_mask: whether this frame's GT masks are annotations (mask IoU).
+      no_mask_categories: categories whose GT masks are never annotations (no mask IoU
+        in any frame, e.g. `protocols.CLASSES_WITHOUT_TEST_MASKS`).
     """
     gt_instances = np.asarray(gt_instances)
     pred_instances = np.asarray(pred_instances)
@@ -117,7 +120,8 @@ class NocsAccumulator:
     for gt_id, pred_id, category in pairs:
       pred_mask = (pred_instances == pred_id) if pred_id is not None else np.zeros_like(known)
       result = instance_nocs_metrics(gt_nocs, gt_valid, gt_instances == gt_id, pred_nocs,
-                                     pred_mask, known, has_gt_mask)
+                                     pred_mask, known,
+                                     has_gt_mask and category not in no_mask_categories)
       self.add(category, result, evaluate_nocs=pred_nocs is not None)
 
   def merge(self, other: "NocsAccumulator") -> "NocsAccumulator":

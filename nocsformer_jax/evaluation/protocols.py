@@ -57,9 +57,11 @@ class Protocol:
   categories: tuple[str, ...] | None  # Averaged over; None = all with data.
   metrics: tuple[str, ...]  # The keys the paper reports for it.
   yaw_only: bool = False
+  mask_iou_excluded: tuple[str, ...] = ()  # Classes without GT masks in the split.
 
   def eval_config(self, **overrides) -> evaluator.EvalConfig:
-    kwargs = dict(categories=self.categories, yaw_only=self.yaw_only)
+    kwargs = dict(categories=self.categories, yaw_only=self.yaw_only,
+                  mask_iou_excluded=self.mask_iou_excluded)
     kwargs.update(overrides)
     return evaluator.EvalConfig(**kwargs)
 
@@ -71,7 +73,8 @@ PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (
                     "(paper Table 3 and the appendix per-class table), NOCS-Real275 excluded.",
         subsets=("kitti", "vkitti", "nuscenes", "waymo", "cityscapes", "hypersim",
                  "Objectron", "ARKitScenes", "sunrgbd"),
-        split="test", categories=OMNINOCS_75_CLASSES, metrics=NOCS_KEYS),
+        split="test", categories=OMNINOCS_75_CLASSES, metrics=NOCS_KEYS,
+        mask_iou_excluded=CLASSES_WITHOUT_TEST_MASKS),
     Protocol(
         name="nocs_real275",
         description="Zero-shot NOCS-Real275 (held out of training): NOCS quality (Table 3) and "

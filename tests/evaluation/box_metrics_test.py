@@ -204,6 +204,12 @@ def test_yaw_error():
   yo = box_metrics.yaw_only_rotation(pred, r)
   assert np.allclose(yo[:, 2], r[:, 2])
   assert box_metrics.yaw_error(yo, r) == pytest.approx(box_metrics.yaw_error(pred, r))
+  # +X pointing straight up: no yaw. Scored as predicted (pi/2 off), never as the GT itself.
+  up = r @ geometry.axis_angle_to_matrix([0, 1, 0], -math.pi / 2)
+  assert box_metrics.yaw_error(up, r) == pytest.approx(math.pi / 2)
+  np.testing.assert_array_equal(box_metrics.yaw_only_rotation(up, r), up)
+  assert box_metrics.yaw_error(box_metrics.yaw_only_rotation(up, r), r) == pytest.approx(
+      math.pi / 2)
 
 
 def _obj(i, cat, t, size=(1, 1, 1), rot=I3, score=None):

@@ -140,6 +140,24 @@ def test_validation_errors_name_the_frame(scenes):
   dup = pred + [pred[0]]
   with pytest.raises(ReleaseError, match="duplicate object_id"):
     evaluator.evaluate_frame(gt, dup, frame_name=name)
+  bad = list(pred)
+  bad[0] = dataclasses.replace(bad[0], size=np.array([1.0, -1.0, 1.0]))
+  with pytest.raises(ReleaseError, match=r"object 1: size .* non-negative"):
+    evaluator.evaluate_frame(gt, bad, frame_name=name)
+  flat_gt = [dataclasses.replace(gt[0], size=np.array([1.0, 0.0, 1.0]))] + gt[1:]
+  with pytest.raises(ReleaseError, match=r"ground truth object 1: size .* positive"):
+    evaluator.evaluate_frame(flat_gt, pred, frame_name=name)
+
+
+def test_zero_size_prediction_scores_as_an_empty_box(scenes):
+  (name, gt, maps), = _frames(scenes, 1)
+  pred = scenes.as_prediction(gt)
+  pred[0] = dataclasses.replace(pred[0], size=pred[0].size * np.array([1.0, 0.0, 1.0]))
+  out = evaluator.evaluate_frame(gt, pred, frame_name=name).finalize()
+  first = out["per_category"][gt[0].category]
+  assert first["iou3d_mean"] == 0.0 and first["mASE"] == 1.0
+  assert first["mATE"] == pytest.approx(0.0, abs=1e-12)  # The centre is still right.
+  assert first["ap3d@25"] == 0.0  # (The legacy IoU reproduces NOCS' bug and is not checked.)
 
 
 def test_missing_query_prediction_counts_as_miss(scenes):
@@ -164,3 +182,22 @@ def test_yaw_only_protocol_ignores_tilt(scenes):
   assert full["iou3d_mean"] < 0.99
   assert yaw["iou3d_mean"] == pytest.approx(1.0)
   assert yaw["gravity_acc@1"] == 100.0 and full["gravity_acc@5"] == 0.0
+
+
+def test_classes_without_gt_masks_get_no_mask_iou(scenes):
+  """omninocs75: cyclist/tram have no GT masks in the test split, so no mask IoU for them,
+  while their NOCS metrics are still computed (paper appendix: IoU '-' for those rows)."""
+  (name, gt, maps), = _frames(scenes, 1)
+  gt = [dataclasses.replace(gt[0], category="cyclist")] + gt[1:]
+  pred, pred_maps = _noisy(np.random.default_rng(3), gt, maps, scenes)
+  plain = evaluator.evaluate_frame(gt, pred, maps, pred_maps, frame_name=name).finalize()
+  config = evaluator.EvalConfig(mask_iou_excluded=("Cyclist",))  # Canonicalised.
+  excluded = evaluator.evaluate_frame(gt, pred, maps, pred_maps, config=config,
+                                      frame_name=name).finalize()
+  assert plain["per_category"]["cyclist"]["mask_iou"] is not None
+  assert excluded["per_category"]["cyclist"]["mask_iou"] is None  # As for any class without.
+  assert excluded["per_category"]["cyclist"]["nocs_mae"] == plain["per_category"]["cyclist"][
+      "nocs_mae"]
+  others = [c for c in plain["per_category"] if c != "cyclist"]
+  assert excluded["mask_iou"] == pytest.approx(
+      np.mean([plain["per_category"][c]["mask_iou"] for c in others]))

@@ -28,4 +28,6 @@ def test_protocols_are_consistent():
   # NOCS-Real275 is held out of the 75-class protocol.
   assert "NOCSreal275" not in protocols.get_protocol("omninocs75").subsets
   assert protocols.get_protocol("nuscenes_localization").eval_config().yaw_only
+  assert (protocols.get_protocol("omninocs75").eval_config().mask_iou_excluded ==
+          protocols.CLASSES_WITHOUT_TEST_MASKS)
   assert len(protocols.KITTI_ORIENTATION_CLASSES) == 5
