@@ -15,7 +15,9 @@ and `input` a small JSON dict (the input iterator position, e.g.
 * `restore(abstract_state)` restores the latest (or a given) step onto the
   shardings carried by `abstract_state` (`ShapeDtypeStruct`s with
   `.sharding`, e.g. from `sharding.abstract_with_shardings`): a checkpoint
-  written on one mesh restores onto any other mesh / device count.
+  written on one mesh restores onto any other mesh / device count. A latest
+  step that cannot be read (corrupt files) is logged and set aside as
+  `<step>.unreadable`, and the previous one is restored; errors name the step.
 * `load_backbone_params` is the `init_from` hook: it replaces the backbone
   sub-tree of fresh params by converted DINOv2 weights.
 """
@@ -38,6 +40,10 @@ CONFIG_FILE = "config.json"
 _TMP_MARKER = ".orbax-checkpoint-tmp"
 
 
+class CheckpointError(RuntimeError):
+  """A saved step cannot be restored (corrupt files, or another model's state); names it."""
+
+
 class Checkpointer:
   """Wrapper around `ocp.CheckpointManager` for `TrainState` + input position.
 
@@ -57,6 +63,7 @@ class Checkpointer:
     training job saving into the same workdir is not disturbed."""
     self.directory = epath.Path(workdir) / subdir
     self.save_every = int(save_every)
+    self._read_only = read_only
     if not read_only:
       self._remove_interrupted_saves()
     options = ocp.CheckpointManagerOptions(
@@ -127,17 +134,56 @@ class Checkpointer:
       abstract_state: the state's structure as `jax.ShapeDtypeStruct`s (with
         `.sharding` for the target mesh) or concrete arrays (their shardings
         are used).
-      step: a saved step; default the latest.
+      step: a saved step; default the latest readable one (later, unreadable
+        steps are set aside, see the module doc).
+
+    Raises:
+      CheckpointError: naming the step(s), when `step` (or every step) cannot be
+        restored.
     """
-    step = self.latest_step() if step is None else int(step)
-    if step is None:
-      return None
     target = jax.tree.map(_abstract, abstract_state)
-    restored = self.manager.restore(
-        step,
-        args=ocp.args.Composite(**{STATE: ocp.args.StandardRestore(target),
-                                   INPUT: ocp.args.JsonRestore()}))
+    if step is not None:
+      return self._restore_step(int(step), target)
+    steps = self.all_steps()
+    if not steps:
+      return None
+    errors = []
+    for candidate in reversed(steps):  # Latest first; an unreadable one falls back.
+      try:
+        restored = self._restore_step(candidate, target)
+      except CheckpointError as e:
+        errors.append(str(e))
+        logging.error("%s; trying the previous step", e)
+        continue
+      if errors:
+        logging.warning("Restored step %d: the %d later step(s) are unreadable and are set "
+                        "aside", candidate, len(errors))
+        self._set_aside([s for s in steps if s > candidate])
+      return restored
+    raise CheckpointError("no readable checkpoint: " + " | ".join(errors))
+
+  def _restore_step(self, step: int, target: Any) -> tuple[Any, dict[str, Any]]:
+    try:
+      restored = self.manager.restore(
+          step,
+          args=ocp.args.Composite(**{STATE: ocp.args.StandardRestore(target),
+                                     INPUT: ocp.args.JsonRestore()}))
+    except Exception as e:  # pylint: disable=broad-except  # Orbax/TensorStore raise many kinds.
+      raise CheckpointError(f"checkpoint {self.directory / str(step)} cannot be restored: "
+                            f"{type(e).__name__}: {str(e)[:500]}") from e
     return restored[STATE], dict(restored[INPUT] or {})
+
+  def _set_aside(self, steps: list[int]) -> None:
+    """Renames unreadable steps to `<step>.unreadable` (kept for inspection; no longer a
+    step to Orbax, so training can save that step anew). Process 0 only; read-only
+    managers (eval, predict) leave the directory as it is."""
+    if self._read_only or jax.process_index() != 0:
+      return
+    for step in steps:
+      path = self.directory / str(step)
+      if path.exists():
+        path.rename(self.directory / f"{step}.unreadable")
+    self.manager.reload()
 
   def wait_until_finished(self) -> None:
     self.manager.wait_until_finished()

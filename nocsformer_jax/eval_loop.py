@@ -20,9 +20,12 @@ rotation — replace the model's heads; `category_mean` uses the mean mask,
 the 2D box centre and solve the depth with the model's closed form.
 """
 
+import contextlib
 import dataclasses
+import io
 import json
 import pathlib
+import tempfile
 import time
 from typing import Any, Callable, Iterator, Mapping
 
@@ -33,6 +36,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import tensorflow_datasets as tfds
+from etils import epath
 
 from nocsformer_jax import checkpointing
 from nocsformer_jax import geometry
@@ -145,23 +149,38 @@ class BaselineStats:
   size: np.ndarray
   rotation_allo: np.ndarray
 
-  @classmethod
-  def fit(cls, batches: Iterator[Mapping[str, np.ndarray]], num_categories: int,
-          grid: int) -> "BaselineStats":
+  @staticmethod
+  def sums(batches: Iterator[Mapping[str, np.ndarray]], num_categories: int,
+           grid: int) -> dict[str, np.ndarray]:
+    """The per-category sums and counts the statistics are made of (additive: the
+    sums of several processes' shards add up to the sums of the whole)."""
     c = num_categories
-    nocs_sum, nocs_n = np.zeros((c, grid, grid, 3)), np.zeros((c, grid, grid))
-    mask_sum, mask_n = np.zeros((c, grid, grid)), np.zeros((c, grid, grid))
-    size_sum, rot_sum, n = np.zeros((c, 3)), np.zeros((c, 3, 3)), np.zeros(c)
+    out = {"nocs_sum": np.zeros((c, grid, grid, 3)), "nocs_n": np.zeros((c, grid, grid)),
+           "mask_sum": np.zeros((c, grid, grid)), "mask_n": np.zeros((c, grid, grid)),
+           "size_sum": np.zeros((c, 3)), "rot_sum": np.zeros((c, 3, 3)), "n": np.zeros(c)}
     for batch in batches:
       valid = batch["box_valid"] & batch["image_valid"][:, None]
       cats = batch["category"][valid]
-      np.add.at(nocs_sum, cats, batch["nocs"][valid] * batch["nocs_valid"][valid][..., None])
-      np.add.at(nocs_n, cats, batch["nocs_valid"][valid])
-      np.add.at(mask_sum, cats, batch["mask"][valid] * batch["mask_valid"][valid])
-      np.add.at(mask_n, cats, batch["mask_valid"][valid])
-      np.add.at(size_sum, cats, batch["size"][valid])
-      np.add.at(rot_sum, cats, batch["rotation_allo"][valid])
-      np.add.at(n, cats, 1)
+      np.add.at(out["nocs_sum"], cats,
+                batch["nocs"][valid] * batch["nocs_valid"][valid][..., None])
+      np.add.at(out["nocs_n"], cats, batch["nocs_valid"][valid])
+      np.add.at(out["mask_sum"], cats, batch["mask"][valid] * batch["mask_valid"][valid])
+      np.add.at(out["mask_n"], cats, batch["mask_valid"][valid])
+      np.add.at(out["size_sum"], cats, batch["size"][valid])
+      np.add.at(out["rot_sum"], cats, batch["rotation_allo"][valid])
+      np.add.at(out["n"], cats, 1)
+    return out
+
+  @classmethod
+  def fit(cls, batches: Iterator[Mapping[str, np.ndarray]], num_categories: int,
+          grid: int) -> "BaselineStats":
+    return cls.from_sums(cls.sums(batches, num_categories, grid))
+
+  @classmethod
+  def from_sums(cls, sums: Mapping[str, np.ndarray]) -> "BaselineStats":
+    nocs_sum, nocs_n, mask_sum, mask_n = (sums[k] for k in ("nocs_sum", "nocs_n", "mask_sum",
+                                                             "mask_n"))
+    size_sum, rot_sum, n = sums["size_sum"], sums["rot_sum"], sums["n"]
     seen = n > 0
     global_size = size_sum[seen].sum(0) / max(n.sum(), 1) if seen.any() else np.ones(3)
     size = np.where(seen[:, None], size_sum / np.maximum(n, 1)[:, None], global_size)
@@ -205,18 +224,43 @@ def baseline_outputs(stats: BaselineStats, batch: Mapping[str, np.ndarray], kind
 BASELINES = ("category_mean", "box_filling")
 
 
-def fit_baselines(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> BaselineStats:
-  """Fits (or loads the cached) baseline statistics on the training split."""
-  cache = workdir / "baseline_stats.npz"
+def _baseline_settings(config: ml_collections.ConfigDict) -> str:
+  """What the cached statistics depend on (a cache fitted otherwise is refitted)."""
+  return json.dumps({"data": config.data.name, "split": config.data.train_split,
+                     "frames": config.eval.baseline_frames, "grid": 2 * config.model.roi_size,
+                     "image_size": config.input.image_size,
+                     "max_instances": config.input.max_instances,
+                     "normalization": config.model.nocs_normalization,
+                     "batch_size": config.eval.batch_size}, sort_keys=True)
+
+
+def fit_baselines(config: ml_collections.ConfigDict, workdir: Any) -> BaselineStats:
+  """Fits (or loads the cached) baseline statistics on the training split.
+
+  Every process fits on its shard of the first `eval.baseline_frames` frames; the
+  sums are added over processes, so all of them score with the same statistics. The
+  cache (`baseline_stats.npz`) records the settings it was fitted with and is refitted
+  when they change.
+  """
+  cache = epath.Path(workdir) / "baseline_stats.npz"
+  settings = _baseline_settings(config)
   if cache.exists():
-    with np.load(cache) as f:
-      return BaselineStats(**{k: f[k] for k in f.files})
+    with cache.open("rb") as f, np.load(f) as data:
+      if "settings" in data.files and str(data["settings"]) == settings:
+        return BaselineStats(**{k: data[k] for k in data.files if k != "settings"})
+    logging.info("Refitting the baselines: %s was fitted with other settings", cache)
   it = input_pipeline.create_eval_iterator(config, split=config.data.train_split)
   steps = min(it.num_steps, max(1, config.eval.baseline_frames // it.batch_size))
-  stats = BaselineStats.fit((next(it) for _ in range(steps)), categories.NUM_CATEGORIES,
+  sums = BaselineStats.sums((next(it) for _ in range(steps)), categories.NUM_CATEGORIES,
                             2 * config.model.roi_size)
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
+    sums = {k: np.asarray(multihost_utils.process_allgather(v)).sum(0) for k, v in sums.items()}
+  stats = BaselineStats.from_sums(sums)
   if jax.process_index() == 0:
-    np.savez(cache, **stats.state_dict())
+    buffer = io.BytesIO()
+    np.savez(buffer, settings=np.asarray(settings), **stats.state_dict())
+    cache.write_bytes(buffer.getvalue())
   return stats
 
 
@@ -334,6 +378,22 @@ def _write_visualization(path: pathlib.Path, outputs, batch, example, index, gt_
   visualization.write_png(path, np.concatenate([pred, gt], axis=1))
 
 
+@contextlib.contextmanager
+def _local_dir(target: Any):
+  """A local folder for the writers that need one (OpenCV's PNGs): `target` itself when
+  it is local, else a temporary folder copied to `target` (e.g. `gs://...`) at the end."""
+  if target is None or "://" not in str(target):
+    yield None if target is None else pathlib.Path(str(target))
+    return
+  with tempfile.TemporaryDirectory() as tmp:
+    yield pathlib.Path(tmp)
+    for path in sorted(pathlib.Path(tmp).rglob("*")):
+      if path.is_file():
+        dest = epath.Path(target) / path.relative_to(tmp).as_posix()
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        dest.write_bytes(path.read_bytes())
+
+
 def make_predict_fn(model, state_shardings, mesh) -> Callable[[Any, dict], dict]:
   """Jitted `(params, global batch) -> outputs` (batch-sharded outputs)."""
 
@@ -348,7 +408,7 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
                         step: int | None = None) -> dict[str, Any]:
   """Evaluates checkpoint `step` (default latest) of `workdir`; writes `eval_<step>.json`."""
   from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
-  workdir = pathlib.Path(workdir)
+  workdir = train.workdir_path(workdir)
   mesh = sharding.make_mesh(config.mesh)
   model = nocsformer_lib.build_model(config.model)
   tx, _ = optim.make_optimizer(config)
@@ -364,10 +424,12 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
   baselines = fit_baselines(config, workdir) if config.eval.baselines else None
   split = config.eval.split
   start = time.time()
-  metrics = evaluate(
-      config, lambda batch: predict(state.params, batch), mesh, split=split, baselines=baselines,
-      predictions_dir=(workdir / f"predictions_{step}") if config.eval.write_predictions else None,
-      visualization_dir=workdir / f"eval_{step}_vis" if jax.process_index() == 0 else None)
+  predictions = workdir / f"predictions_{step}" if config.eval.write_predictions else None
+  visualizations = workdir / f"eval_{step}_vis" if jax.process_index() == 0 else None
+  with _local_dir(predictions) as predictions_dir, _local_dir(visualizations) as vis_dir:
+    metrics = evaluate(
+        config, lambda batch: predict(state.params, batch), mesh, split=split,
+        baselines=baselines, predictions_dir=predictions_dir, visualization_dir=vis_dir)
   metrics = {"step": step, "split": split, "eval_seconds": time.time() - start, **metrics}
   if jax.process_index() == 0:
     (workdir / f"eval_{step}.json").write_text(json.dumps(metrics, indent=2))
@@ -382,14 +444,22 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
 
 
 def continuous_eval(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
-  """Evaluates every new checkpoint as it appears; stops after `config.total_steps`."""
-  workdir = pathlib.Path(workdir)
+  """Evaluates every new checkpoint as it appears; stops after `config.total_steps`.
+
+  A pending step that training has meanwhile deleted (`keep_checkpoints`) is
+  skipped with a warning."""
+  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
+  workdir = train.workdir_path(workdir)
   ckpt = checkpointing.Checkpointer(workdir, save_every=0, keep=None, read_only=True)
   last: dict[str, Any] = {}
   deadline = time.time() + config.eval.timeout_secs
   while True:
     pending = [s for s in ckpt.all_steps() if not (workdir / f"eval_{s}.json").exists()]
     for step in pending:
+      if step not in ckpt.all_steps():  # Deleted by training while earlier ones ran.
+        logging.warning("Checkpoint %d was deleted before it could be evaluated (raise "
+                        "keep_checkpoints to evaluate every one)", step)
+        continue
       last = evaluate_checkpoint(config, workdir, step)
       deadline = time.time() + config.eval.timeout_secs
     done = [s for s in ckpt.all_steps() if s >= config.total_steps]

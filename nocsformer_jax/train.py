@@ -36,6 +36,8 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
+import tensorflow_datasets as tfds
+from etils import epath
 
 from nocsformer_jax import checkpointing
 from nocsformer_jax import input_pipeline
@@ -132,18 +134,72 @@ def batch_shardings_for(batch: Mapping[str, np.ndarray], mesh) -> dict:
 
 
 class JsonlWriter:
-  """Appends one JSON object per logged step to `workdir/metrics.jsonl`."""
+  """One JSON object per logged step in `workdir/metrics.jsonl`.
 
-  def __init__(self, path: pathlib.Path, enabled: bool):
-    self.path = path
+  A resumed run first drops the records after its checkpoint step (logged by
+  the killed run, and logged again now), so every step appears once. The file
+  is rewritten whole on each write (object stores such as GCS cannot append;
+  one record per log interval keeps it small).
+  """
+
+  def __init__(self, path: epath.Path, enabled: bool, resume_step: int = 0):
+    self.path = epath.Path(path)
     self.enabled = enabled
+    self._lines: list[str] = []
+    if enabled and self.path.exists():
+      for line in self.path.read_text().splitlines():
+        try:
+          if int(json.loads(line)["step"]) <= resume_step:
+            self._lines.append(line)
+        except (ValueError, KeyError, TypeError):  # A line cut by the kill: dropped.
+          continue
 
   def write(self, step: int, scalars: Mapping[str, float]) -> None:
     if not self.enabled:
       return
     record = {"step": int(step), **{k: float(v) for k, v in scalars.items()}}
-    with open(self.path, "a") as f:
-      f.write(json.dumps(record) + "\n")
+    self._lines.append(json.dumps(record))
+    self.path.write_text("\n".join(self._lines) + "\n")
+
+
+def workdir_path(workdir: str | os.PathLike) -> epath.Path:
+  """The workdir as an `epath.Path`: local folders and object stores (`gs://bucket/run`)
+  alike (`pathlib` would collapse `gs://` to `gs:/`)."""
+  return epath.Path(workdir)
+
+
+# Config subtrees that fix the checkpoint's contents: a workdir's checkpoints can only be
+# resumed by a config that agrees on them.
+_STATE_DEFINING = ("model.",)
+
+
+def _flat_config(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+  out = {}
+  for key, value in tree.items():
+    if isinstance(value, Mapping):
+      out.update(_flat_config(value, f"{prefix}{key}."))
+    else:
+      out[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
+  return out
+
+
+def check_resume_config(config: ml_collections.ConfigDict, saved_json: str, where: str) -> list[str]:
+  """Keys (`a.b: old -> new`) where `config` differs from the run's saved config.
+
+  Raises:
+    ValueError: naming the keys, when one that defines the checkpoint (`model.*`)
+      differs: resuming would fail on the shapes (or, worse, restore into a different
+      model). Use a fresh workdir for a different model.
+  """
+  old = _flat_config(json.loads(saved_json))
+  new = _flat_config(json.loads(config.to_json_best_effort()))
+  changed = [f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}"
+             for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+  fatal = [c for c in changed if c.startswith(_STATE_DEFINING)]
+  if fatal:
+    raise ValueError(f"{where} holds checkpoints of another model; the config differs in "
+                     f"{'; '.join(fatal)}. Resume with the saved config or use a new workdir.")
+  return changed
 
 
 def _check_finite(history: list[tuple[int, dict]]) -> None:
@@ -187,8 +243,9 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> None:
   an older build in the same data_dir is then rebuilt, not silently read.
   """
   name, builder_config, version = split_dataset_name(config.data.name)
-  data_dir = config.data.data_dir or os.path.expanduser("~/tensorflow_datasets")
-  prepared = lambda: list(pathlib.Path(data_dir, name, builder_config).glob(
+  # TFDS's own default ($TFDS_DATA_DIR, else ~/tensorflow_datasets): where tfds.builder reads.
+  data_dir = config.data.data_dir or tfds.core.constants.get_default_data_dir()
+  prepared = lambda: list(epath.Path(data_dir, name, builder_config).glob(
       f"{version or '*'}/dataset_info.json"))
   if prepared():
     return
@@ -250,7 +307,7 @@ def _train_loop(config, state, state_shardings, model, tx, schedule, mesh, train
 
 def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   """Trains to `config.total_steps` (resuming from `workdir`); returns the last metrics."""
-  workdir = pathlib.Path(workdir)
+  workdir = workdir_path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   logging.info("Process %d/%d, local devices %s, global devices %d", jax.process_index(),
                jax.process_count(), jax.local_devices(), jax.device_count())
@@ -260,17 +317,28 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   logging.info("Mesh %s; global batch %d (%d per process)", dict(mesh.shape), config.batch_size,
                local_batch)
 
+  config_file = workdir / checkpointing.CONFIG_FILE
+  ckpt = checkpointing.Checkpointer(workdir, save_every=config.ckpt_steps,
+                                    keep=config.keep_checkpoints)
+  resuming_from = ckpt.latest_step()
+  if resuming_from is not None and config_file.exists():
+    # Before anything is overwritten: a different model must not clobber the config the
+    # saved checkpoints need (the eval loop and the predictor rebuild the model from it).
+    saved = config_file.read_text()
+    changes = check_resume_config(config, saved, str(workdir))
+    for change in changes:
+      logging.warning("Resuming from step %d with a changed config: %s", resuming_from, change)
+    if changes and jax.process_index() == 0:  # Kept: what the earlier steps were trained with.
+      (workdir / f"config.before_step_{resuming_from}.json").write_text(saved)
   if jax.process_index() == 0:
     # The predictor and the eval loop rebuild the model from this file.
-    (workdir / checkpointing.CONFIG_FILE).write_text(config.to_json_best_effort(indent=2))
+    config_file.write_text(config.to_json_best_effort(indent=2))
   model = nocsformer_lib.build_model(config.model)
   tx, schedule = optim.make_optimizer(config)
   state, state_shardings = create_train_state(config, model, tx, mesh)
   logging.info("Parameters per part: %s", nocsformer_lib.param_counts(state.params))
 
   train_iter = input_pipeline.create_train_iterator(config)
-  ckpt = checkpointing.Checkpointer(workdir, save_every=config.ckpt_steps,
-                                    keep=config.keep_checkpoints)
   restored = ckpt.restore(sharding.abstract_with_shardings(state, state_shardings))
   if restored is not None:
     state, input_state = restored
@@ -280,7 +348,7 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
 
   is_chief = jax.process_index() == 0
   writer = metric_writers.create_default_writer(str(workdir), just_logging=not is_chief)
-  jsonl = JsonlWriter(workdir / "metrics.jsonl", enabled=is_chief)
+  jsonl = JsonlWriter(workdir / "metrics.jsonl", enabled=is_chief, resume_step=start_step)
   progress = periodic_actions.ReportProgress(num_train_steps=config.total_steps, writer=writer,
                                              every_steps=config.log_train_steps)
   try:

@@ -92,6 +92,66 @@ def test_killed_save_leaves_only_finalized_steps(tmp_path):
   ckpt.close()
 
 
+@pytest.mark.parametrize("damage", ["truncate_arrays", "drop_metadata", "truncate_input"])
+def test_unreadable_latest_step_falls_back_and_is_set_aside(tmp_path, damage):
+  state, tx = _state()
+  grads = jax.tree.map(jnp.ones_like, state.params)
+  step_fn = jax.jit(functools.partial(train_state.apply_gradients, tx=tx))
+  ckpt = checkpointing.Checkpointer(tmp_path, save_every=1, keep=3, async_save=False)
+  saved = {}
+  for step in (1, 2):
+    state = step_fn(state, grads)
+    ckpt.save(step, state, {"examples": 8 * step})
+    saved[step] = state
+  ckpt.close()
+  latest = tmp_path / "checkpoints" / "2"
+  if damage == "truncate_arrays":
+    files = [f for f in (latest / "state").rglob("*") if f.is_file() and "/d/" in str(f)]
+    assert files
+    for f in files:
+      f.write_bytes(b"")
+  elif damage == "drop_metadata":
+    (latest / "state" / "_METADATA").unlink()
+  else:
+    for f in (latest / "input").iterdir():
+      if f.is_file():
+        f.write_text("{")
+
+  abstract = jax.eval_shape(lambda: state)
+  reader = checkpointing.Checkpointer(tmp_path, save_every=0, keep=None, read_only=True)
+  with pytest.raises(checkpointing.CheckpointError, match=r"checkpoints/2 cannot be restored"):
+    reader.restore(abstract, step=2)  # An explicit step does not fall back.
+  restored, input_state = reader.restore(abstract)  # Read-only: falls back, moves nothing.
+  _assert_trees_equal(restored, saved[1])
+  assert input_state == {"examples": 8} and latest.exists()
+  reader.close()
+
+  ckpt = checkpointing.Checkpointer(tmp_path, save_every=1, keep=3, async_save=False)
+  restored, _ = ckpt.restore(abstract)
+  _assert_trees_equal(restored, saved[1])
+  assert ckpt.all_steps() == [1]
+  assert (tmp_path / "checkpoints" / "2.unreadable").is_dir()  # Kept for inspection.
+  assert ckpt.save(2, saved[2], {"examples": 16})  # The step can be saved anew.
+  ckpt.close()
+  reader = checkpointing.Checkpointer(tmp_path, read_only=True)
+  again, _ = reader.restore(abstract)
+  _assert_trees_equal(again, saved[2])
+  reader.close()
+
+
+def test_restore_of_another_models_state_names_the_step(tmp_path):
+  state, _ = _state()
+  ckpt = checkpointing.Checkpointer(tmp_path, async_save=False)
+  ckpt.save(1, state, {}, force=True)
+  ckpt.close()
+  other = jax.eval_shape(lambda: state.replace(
+      params=jax.tree.map(lambda x: jnp.zeros(x.shape + (2,), x.dtype), state.params)))
+  reader = checkpointing.Checkpointer(tmp_path, read_only=True)
+  with pytest.raises(checkpointing.CheckpointError, match="no readable checkpoint.*checkpoints/1"):
+    reader.restore(other)
+  reader.close()
+
+
 def test_restore_on_one_device_a_checkpoint_saved_on_16(tmp_path):
   values = tmp_path / "saved.npz"
   sharding_test.run_worker(["save", str(tmp_path), str(values),

@@ -118,7 +118,11 @@ def test_sigkill_and_restart_ends_like_an_uninterrupted_run(tiny_config, tmp_pat
   subprocess.run(_main_command(tiny_config, killed, *flags), cwd=REPO, env=_env(), check=True,
                  capture_output=True, timeout=300)
 
-  final = {name: [r for r in _records(d) if r["step"] == 6][-1]
+  # Steps logged by the killed run after its checkpoint are not duplicated by the resume.
+  logged = {name: [r["step"] for r in _records(d)]
+            for name, d in (("straight", straight), ("killed", killed))}
+  assert logged["killed"] == logged["straight"], logged
+  final = {name: [r for r in _records(d) if r["step"] == 6][0]
            for name, d in (("straight", straight), ("killed", killed))}
   for key in ("train/loss", *LOSS_TERMS):
     np.testing.assert_allclose(final["killed"][key], final["straight"][key], rtol=1e-5,
@@ -160,3 +164,57 @@ def test_a_pinned_dataset_version_must_be_the_prepared_one(tmp_path):
   config.data.name = "omninocs/synthetic:1.1.0"
   with pytest.raises(FileNotFoundError, match="synthetic:1.1.0 is not prepared"):
     train.ensure_dataset(config)
+
+
+def test_jsonl_writer_keeps_each_step_once_across_a_resume(tmp_path):
+  path = tmp_path / "metrics.jsonl"
+  path.write_text("".join(json.dumps({"step": k, "train/loss": 1.0 / k}) + "\n"
+                          for k in range(1, 6)) + '{"step": 6, "trai')  # Cut by the kill.
+  writer = train.JsonlWriter(path, enabled=True, resume_step=3)
+  writer.write(4, {"train/loss": 0.5})
+  assert [r["step"] for r in _records(tmp_path)] == [1, 2, 3, 4]
+  assert _records(tmp_path)[-1]["train/loss"] == 0.5
+  train.JsonlWriter(tmp_path / "off.jsonl", enabled=False).write(1, {"x": 1.0})
+  assert not (tmp_path / "off.jsonl").exists()  # Non-chief processes write nothing.
+
+
+def test_workdir_keeps_object_store_urls():
+  # pathlib would turn gs://bucket into gs:/bucket (a local folder named "gs:").
+  assert str(train.workdir_path("gs://bucket/runs/a") / "config.json") == \
+      "gs://bucket/runs/a/config.json"
+
+
+def test_ensure_dataset_looks_where_tfds_reads(tmp_path, monkeypatch):
+  import ml_collections  # pylint: disable=g-import-not-at-top
+  info = tmp_path / "omninocs" / "synthetic" / "1.2.0" / "dataset_info.json"
+  info.parent.mkdir(parents=True)
+  info.write_text("{}")
+  monkeypatch.setenv("TFDS_DATA_DIR", str(tmp_path))
+  config = ml_collections.ConfigDict({"data": {
+      "name": "omninocs/synthetic", "data_dir": None, "build_if_missing": False,
+      "builder_dir": None, "manual_dir": None}})
+  train.ensure_dataset(config)  # Found through $TFDS_DATA_DIR, as tfds.builder finds it.
+  monkeypatch.setenv("TFDS_DATA_DIR", str(tmp_path / "elsewhere"))
+  with pytest.raises(FileNotFoundError, match="elsewhere"):
+    train.ensure_dataset(config)
+
+
+def test_resuming_with_another_model_fails_before_touching_the_workdir(tiny_config, tmp_path):
+  # A workdir as a run leaves it: its config and a finalized checkpoint.
+  saved = tiny_config.to_json_best_effort(indent=2)
+  (tmp_path / checkpointing.CONFIG_FILE).write_text(saved)
+  ckpt = checkpointing.Checkpointer(tmp_path, async_save=False)
+  ckpt.save(2, {"w": np.zeros(3, np.float32)}, {"examples": 4}, force=True)
+  ckpt.close()
+  other = tiny_config.copy_and_resolve_references()
+  other.model.nocs_head.width *= 2
+  other.total_steps += 10  # Not state-defining: only logged.
+  with pytest.raises(ValueError, match=r"another model.*model\.nocs_head\.width: 16 -> 32"):
+    train.train(other, str(tmp_path))
+  assert (tmp_path / checkpointing.CONFIG_FILE).read_text() == saved  # Still the run's own.
+  changes = train.check_resume_config(tiny_config, saved, "w")
+  assert changes == []
+  longer = tiny_config.copy_and_resolve_references()
+  longer.total_steps += 10
+  assert train.check_resume_config(longer, saved, "w") == [
+      f"total_steps: {tiny_config.total_steps} -> {tiny_config.total_steps + 10}"]
