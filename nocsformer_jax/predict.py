@@ -102,7 +102,8 @@ Outputs in `--out`:
     overlays/<stem>.png                      NOCS colours in the masks, query boxes (grey),
                                              3D box wireframes and object axes
     point_clouds/<stem>.ply                  all objects, metric, camera frame, NOCS colours
-    point_clouds/<stem>_<object_id>.ply      one object
+    point_clouds/<stem>/object_<id>.ply      one object (a folder per image: no name of
+                                             one image's clouds can be another's)
     summary.json                             checkpoint, camera assumption, every prediction
 
 The release format only knows the released subset names (`data.release.SUBSETS`),
@@ -254,7 +255,8 @@ def check_boxes(boxes: Any, height: int, width: int, where: str = "boxes"
 
 
 def check_intrinsics(intrinsics: Any, where: str = "intrinsics") -> np.ndarray:
-  """`[fx, fy, cx, cy]` float64 from a vector / dict / 3x3; finite, fx, fy > 0."""
+  """`[fx, fy, cx, cy]` float64 from a vector / dict / 3x3 pinhole K
+  (`geometry.intrinsics_vector`); finite, fx, fy > 0."""
   try:
     k = np.asarray(geometry.intrinsics_vector(intrinsics), np.float64)
   except (KeyError, TypeError, ValueError) as e:
@@ -462,6 +464,9 @@ def restore_params(config, workdir: Any, step: int | None = None):
     if step is None:
       raise PredictError(f"no checkpoint in {str(pathlib.Path(workdir) / 'checkpoints')!r}")
     state, _ = ckpt.restore(abstract, step)
+  except checkpointing.CheckpointError as e:  # Corrupt files, or a config.json of another run.
+    raise PredictError(f"{e} (with the model of {str(pathlib.Path(workdir) / CONFIG_FILE)!r})"
+                       ) from None
   finally:
     ckpt.close()
   return model, state.params, step
@@ -800,7 +805,10 @@ def parse_intrinsics_flag(value: str, images: Sequence[pathlib.Path], root: path
   or a text file with 4 (fx fy cx cy) or 9 (3x3 K) numbers."""
   path = pathlib.Path(value)
   if path.is_file():
-    text = path.read_text()
+    try:
+      text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+      raise PredictError(f"--intrinsics file {value!r} cannot be read as text: {e}") from None
     try:
       data = json.loads(text)
     except json.JSONDecodeError:
@@ -874,7 +882,13 @@ def read_depth(value: str, image: pathlib.Path, single: bool, shape: tuple[int, 
   if not path.is_file():
     raise PredictError(f"depth file {value!r} does not exist")
   if path.suffix.lower() == ".npy":
-    depth = np.load(path).astype(np.float64)
+    try:
+      depth = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+      raise PredictError(f"depth file {str(path)!r} is not a readable .npy array: {e}") from None
+    if not (np.issubdtype(depth.dtype, np.floating) or np.issubdtype(depth.dtype, np.integer)):
+      raise PredictError(f"depth file {str(path)!r} holds {depth.dtype}, not numbers")
+    depth = depth.astype(np.float64)
   else:
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None or raw.ndim != 2:
@@ -962,6 +976,9 @@ def run(args: argparse.Namespace) -> dict:
   default_category = categories.canonical_category(args.default_category)
   if not math.isfinite(args.fov_degrees) or not 0 < args.fov_degrees < 180:
     raise PredictError(f"--fov_degrees {args.fov_degrees} must be in (0, 180)")
+  if not math.isfinite(args.depth_scale) or args.depth_scale <= 0:
+    raise PredictError(f"--depth_scale {args.depth_scale} must be finite and > 0 (PNG depth "
+                       "units per metre)")
   if args.pose_solver == "umeyama" and args.depth is None:
     raise PredictError("--pose_solver=umeyama needs --depth")
   cameras = (parse_intrinsics_flag(args.intrinsics, images, root)
@@ -1013,7 +1030,7 @@ def run(args: argparse.Namespace) -> dict:
       objects.append(release.ObjectAnnotation(
           object_id=object_id, category=category, rotation=p.rotation,
           translation=p.translation, size=p.size, score=p.score, box2d=p.box2d))
-      ply = out / "point_clouds" / f"{stem}_{object_id}.ply"
+      ply = out / "point_clouds" / stem / f"object_{object_id}.ply"
       visualization.write_ply(ply, p.points, p.colors)
       all_points.append(p.points)
       all_colors.append(p.colors)

@@ -9,6 +9,7 @@ photographs shipped with scikit-image.
 import importlib.util
 import json
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -367,6 +368,8 @@ def test_cli_end_to_end_on_real_photographs(workdir, tmp_path):
     # PLY clouds load with plyfile; the per-image cloud is the union of the objects'.
     total = 0
     for obj in entry["objects"]:
+      # One folder per image: `a.png`'s object 1 and `a_1.png`'s whole cloud cannot collide.
+      assert obj["point_cloud"] == f"point_clouds/{name}/object_{obj['object_id']}.ply"
       vertex = plyfile.PlyData.read(str(out / obj["point_cloud"]))["vertex"]
       assert len(vertex) == obj["num_points"] > 0
       total += len(vertex)
@@ -402,6 +405,25 @@ def _cli(tmp_path, capsys, **flags):
   return status, capsys.readouterr().err
 
 
+def _write_bytes(path, data: bytes):
+  path.write_bytes(data)
+  return path
+
+
+def _save_npy(path, array):
+  np.save(path, array)
+  return path
+
+
+def _other_model_workdir(workdir, out):
+  """A copy of the test run whose config.json describes another model (wider NOCS head)."""
+  shutil.copytree(workdir, out)
+  config = json.loads((out / "config.json").read_text())
+  config["model"]["nocs_head"]["width"] *= 2
+  (out / "config.json").write_text(json.dumps(config))
+  return out
+
+
 def test_cli_bad_inputs_exit_nonzero_naming_the_problem(workdir, tmp_path, capsys):
   folder, _, _ = _photos(tmp_path)
   image = folder / "000001.png"  # 451 x 300.
@@ -427,6 +449,17 @@ def test_cli_bad_inputs_exit_nonzero_naming_the_problem(workdir, tmp_path, capsy
       (dict(depth=tmp_path / "d.npy", pose_solver="umeyama"), "d.npy' does not exist"),
       (dict(subset="mydata"), "unknown subset 'mydata'"),
       (dict(default_category="thing"), "--default_category 'thing'"),
+      (dict(depth=_write_bytes(tmp_path / "corrupt.npy", b"\x93NUMPY garbage"),
+            pose_solver="umeyama"), "corrupt.npy' is not a readable .npy array"),
+      (dict(depth=_save_npy(tmp_path / "names.npy", np.array([["a"] * 451] * 300)),
+            pose_solver="umeyama"), "names.npy' holds <U1, not numbers"),
+      (dict(depth_scale=0), "--depth_scale 0.0 must be finite and > 0"),
+      (dict(intrinsics=_write_bytes(tmp_path / "k.bin", b"\xff\xfe\x00\x81")),
+       "k.bin' cannot be read as text"),
+      (dict(intrinsics=_write(tmp_path / "k_transposed.json",
+                              [[400, 0, 0], [0, 400, 0], [225, 150, 1]])), "(transposed?)"),
+      (dict(checkpoint=_other_model_workdir(ckpt, tmp_path / "other")),
+       f"checkpoints/{STEP} cannot be restored"),
   ]
   for override, message in cases:
     status, err = _cli(tmp_path, capsys, **{**base, **override})

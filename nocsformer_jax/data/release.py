@@ -38,6 +38,8 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
+from nocsformer_jax import geometry
+
 # Canonical subset names (as released) -> accepted aliases (matched
 # case-insensitively, together with the canonical name itself).
 SUBSETS: dict[str, tuple[str, ...]] = {
@@ -216,7 +218,10 @@ def _intrinsics_from_json(value: Any, where: str) -> np.ndarray:
   except (TypeError, ValueError):  # Ragged lists, strings or nested lists in fx/fy/cx/cy.
     raise ReleaseError(f"{where}: intrinsics is not numeric: {value!r}") from None
   if arr.shape == (3, 3):  # A K matrix.
-    arr = np.asarray([arr[0, 0], arr[1, 1], arr[0, 2], arr[1, 2]])
+    try:
+      arr = geometry.intrinsics_vector(arr)
+    except ValueError as e:
+      raise ReleaseError(f"{where}: intrinsics: {e}") from None
   return _float_array(arr, (4,), "intrinsics", where)
 
 

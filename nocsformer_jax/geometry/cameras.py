@@ -36,13 +36,25 @@ def intrinsics_vector(intrinsics: Any):
   """Returns intrinsics as a `(..., 4)` `[fx, fy, cx, cy]` array.
 
   Accepts a `{fx, fy, cx, cy}` mapping, a `(..., 4)` vector or a `(..., 3, 3)`
-  matrix `K`; NumPy or JAX.
+  pinhole matrix `K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`; NumPy or JAX. A
+  NumPy K of another layout (transposed, skewed, not homogeneous-normalised) is
+  refused: its fx/fy/cx/cy entries would be silently wrong.
+
+  Raises:
+    ValueError: a wrong shape, or a NumPy 3x3 that is not a pinhole K.
   """
   if isinstance(intrinsics, Mapping):
     return np.asarray([intrinsics[k] for k in ("fx", "fy", "cx", "cy")], np.float64)
   xp = array_namespace(intrinsics)
   k = xp.asarray(intrinsics)
   if k.shape[-2:] == (3, 3):
+    if xp is np:  # Traced JAX values cannot be checked; NumPy is where files come in.
+      kf = k.astype(np.float64)
+      zeros = kf[..., [0, 1, 2, 2], [1, 0, 0, 1]]  # Skew, and the zeros below the diagonal.
+      tolerance = 1e-9 * np.maximum(np.abs(kf[..., 0, 0]), 1.0)[..., None]
+      if not (np.all(np.abs(zeros) <= tolerance) and np.all(kf[..., 2, 2] == 1)):
+        raise ValueError(f"a 3x3 K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got "
+                         f"{kf.tolist()} (transposed?)")
     return xp.stack([k[..., 0, 0], k[..., 1, 1], k[..., 0, 2], k[..., 1, 2]], axis=-1)
   if k.shape[-1] != 4:
     raise ValueError(f"intrinsics must be [fx, fy, cx, cy] or 3x3, got shape {k.shape}")

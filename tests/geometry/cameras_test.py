@@ -1,5 +1,6 @@
 """Projection, unprojection and the pixel-centre convention."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -117,3 +118,18 @@ def test_paste_instances_highest_probability_wins():
   np.testing.assert_allclose(values[5, 5], 0.1)
   np.testing.assert_allclose(values[7, 7], 0.2)
   assert (ids == 0).sum() == 100 - 36 - 36 + 4
+
+
+def test_intrinsics_vector_refuses_a_k_that_is_not_pinhole():
+  k = np.array([[500.0, 0.0, 320.0], [0.0, 480.0, 240.0], [0.0, 0.0, 1.0]])
+  np.testing.assert_array_equal(geometry.intrinsics_vector(k), [500, 480, 320, 240])
+  np.testing.assert_array_equal(geometry.intrinsics_vector(np.stack([k, k]))[1],
+                                [500, 480, 320, 240])
+  for bad in (k.T, k * 2, np.array([[500.0, 3.0, 320.0], [0.0, 480.0, 240.0], [0, 0, 1]])):
+    with pytest.raises(ValueError, match=r"\(transposed\?\)"):
+      geometry.intrinsics_vector(bad)
+  with pytest.raises(ValueError, match="transposed"):
+    geometry.intrinsics_vector(np.stack([k, k.T]))  # One bad camera of a batch.
+  # Traced JAX values cannot be checked; they pass through as before.
+  got = jax.jit(geometry.intrinsics_vector)(jnp.asarray(k, jnp.float32))
+  np.testing.assert_allclose(got, [500, 480, 320, 240])
