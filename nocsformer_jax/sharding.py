@@ -169,7 +169,36 @@ def check_batch_divisible(global_batch: int, mesh: Mesh,
   if global_batch % processes:
     raise ValueError(f"config.batch_size={global_batch} is not divisible by the "
                      f"{processes} processes")
+  if processes > 1:
+    check_process_batch_layout(global_batch, mesh, batch_axes)
   return global_batch // processes
+
+
+def check_process_batch_layout(global_batch: int, mesh: Mesh,
+                               batch_axes: Sequence[str] = DEFAULT_BATCH_AXES,
+                               process_of: Callable[[Any], int] | None = None) -> None:
+  """Each process must address its own `1/process_count` of the batch rows.
+
+  `make_global_batch` takes `global_batch / process_count` distinct examples from
+  every process; a mesh whose batch axes do not span the processes (e.g. only
+  `model` across hosts) gives some process rows that others also hold, and
+  building the batch would fail deep in JAX. `process_of(device)` defaults to
+  `device.process_index` (replaceable to test layouts in one process).
+  """
+  process_of = process_of or (lambda d: d.process_index)
+  rows: dict[int, set[int]] = {}
+  spec = batch_sharding(mesh, batch_axes, 1)
+  for device, index in spec.devices_indices_map((global_batch,)).items():
+    rows.setdefault(process_of(device), set()).update(range(*index[0].indices(global_batch)))
+  share = global_batch // max(len(rows), 1)
+  for process, held in sorted(rows.items()):
+    if len(held) != share:
+      raise ValueError(
+          f"mesh {dict(mesh.shape)}: process {process} holds {len(held)} of the "
+          f"{global_batch} batch rows, but every process must hold its own {share}: the batch "
+          f"axes {batch_axes_in(mesh, batch_axes)} must span the {len(rows)} processes (put "
+          "the cross-host dimension on the data axis, e.g. mesh [('data', -1), ('model', k)] "
+          "with k <= the devices per host)")
 
 
 def create_sharded(init_fn: Callable[..., Any], *args, mesh: Mesh,

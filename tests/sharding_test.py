@@ -120,6 +120,16 @@ def test_check_batch_divisible_on_16_devices(tmp_path):
       "  raise SystemExit('no error')\n"
       "m2 = sharding.make_mesh([('data', -1), ('model', 8)])\n"
       "assert sharding.check_batch_divisible(2, m2) == 2\n"
+      "# Two pretend hosts of 8 devices each: the batch must be split between them.\n"
+      "host = lambda d: d.id // 8\n"
+      "sharding.check_process_batch_layout(16, m2, process_of=host)\n"
+      "for axes in ([('data', 1), ('model', 16)], [('model', 2), ('data', 8)]):\n"
+      "  try:\n"
+      "    sharding.check_process_batch_layout(16, sharding.make_mesh(axes), process_of=host)\n"
+      "  except ValueError as e:\n"
+      "    assert 'process 0 holds 16 of the 16 batch rows' in str(e), e\n"
+      "  else:\n"
+      "    raise SystemExit(f'no error for {axes}')\n"
       "print('ok')\n")
   proc = subprocess.run([sys.executable, "-c", code], env=worker_env(16), cwd=ROOT,
                         capture_output=True, text=True, timeout=120)
