@@ -20,6 +20,12 @@ RoIAlign forward+backward (w.r.t. features), NOCS / size / PnP heads forward+bac
 params and inputs; loss = sum of the outputs) — with time, GFLOP/s, XLA's bytes accessed and
 the arithmetic intensity FLOP/byte, and a few single ops of the NOCS head at its shapes
 (which of them is slow tells what limits the head).
+
+Contraction bound (unless --no_contractions): every `dot_general` and `conv_general_dilated`
+of the step's jaxpr (forward, backward and optimizer; scans counted per trip), each distinct
+one jitted alone on random inputs and timed. Their summed time is what the step would take if
+all its other work were free, so `mfu_bound = flops / contraction_s / peak` is the most MFU the
+step can reach with XLA's kernels for these shapes on this machine.
 """
 
 import argparse
@@ -36,6 +42,11 @@ def parse_args(argv=None):
   p.add_argument("--threads", type=int, default=0)
   p.add_argument("--peak_n", type=int, default=2048)
   p.add_argument("--no_parts", action="store_true", help="skip the per-part breakdown")
+  p.add_argument("--no_contractions", action="store_true",
+                 help="skip the contraction bound (every dot/conv of the step timed alone)")
+  p.add_argument("--top", type=int, default=12, help="contraction rows printed (all in the JSON)")
+  p.add_argument("--max_contractions", type=int, default=0,
+                 help="time only the first N distinct dots/convs (0: all; --quick: 6)")
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                  help="config override, e.g. --set model.backbone.frozen=False (repeatable)")
   p.add_argument("--attention", default="default", choices=["default", "xla", "both"],
@@ -49,6 +60,7 @@ def parse_args(argv=None):
   args = p.parse_args(argv)
   if args.quick:
     args.config, args.repeats, args.peak_n = "configs/omninocs.py:tiny", 2, 512
+    args.max_contractions = args.max_contractions or 6
   return args
 
 
@@ -182,6 +194,89 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
   return rows
 
 
+CONTRACTIONS = ("dot_general", "conv_general_dilated")
+
+
+def _sub_jaxprs(value):
+  from jax.extend import core  # pylint: disable=g-import-not-at-top
+  if isinstance(value, core.ClosedJaxpr):
+    yield value.jaxpr
+  elif isinstance(value, core.Jaxpr):
+    yield value
+  elif isinstance(value, (list, tuple)):
+    for v in value:
+      yield from _sub_jaxprs(v)
+
+
+def contraction_ops(jaxpr) -> list[tuple[object, int]]:
+  """[(equation, count)] of the distinct dots/convs in `jaxpr` and all its sub-jaxprs
+  (jit, custom_vjp, remat, cond branches; a scan body counts `length` times)."""
+  counts, first = {}, {}
+
+  def walk(j, times):
+    for eqn in j.eqns:
+      name = eqn.primitive.name
+      if name in CONTRACTIONS:
+        key = (name, tuple((tuple(v.aval.shape), str(v.aval.dtype)) for v in eqn.invars),
+               repr(sorted(eqn.params.items())))
+        counts[key] = counts.get(key, 0) + times
+        first.setdefault(key, eqn)
+      inner = times * int(eqn.params.get("length", 1)) if name == "scan" else times
+      for value in eqn.params.values():
+        for sub in _sub_jaxprs(value):
+          walk(sub, inner)
+
+  walk(jaxpr, 1)
+  return [(first[k], n) for k, n in counts.items()]
+
+
+def _describe(eqn) -> str:
+  shapes = " x ".join("(" + ",".join(map(str, v.aval.shape)) + ")" for v in eqn.invars)
+  kind = "dot" if eqn.primitive.name == "dot_general" else "conv"
+  if kind == "conv" and eqn.params["dimension_numbers"].lhs_spec[0] != 0:
+    # JAX's kernel gradient of a conv swaps the input's batch and feature dims (its "batch"
+    # is the forward's channels); forward and input-gradient convs keep batch leading.
+    kind = "conv (kernel grad)"
+  return f"{kind} {shapes}"
+
+
+def contraction_bound(step_fn, args, repeats: int, limit: int = 0) -> tuple[list[dict], dict]:
+  """Each distinct dot/conv of `step_fn(*args)` jitted alone and timed (see module doc);
+  only the first `limit` (in jaxpr order) when `limit` > 0, a smoke run's partial bound.
+
+  Returns (rows sorted by total time, summary {"contraction_s", "contraction_flops",
+  "count", "distinct", by-primitive seconds/flops})."""
+  import jax  # pylint: disable=g-import-not-at-top
+  import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+  key = jax.random.PRNGKey(0)
+  rows = []
+  ops = contraction_ops(jax.make_jaxpr(step_fn)(*args).jaxpr)
+  for eqn, count in ops[:limit] if limit > 0 else ops:
+    inputs = [jax.random.normal(key, v.aval.shape, v.aval.dtype)
+              if jnp.issubdtype(v.aval.dtype, jnp.floating) else jnp.ones(v.aval.shape, v.aval.dtype)
+              for v in eqn.invars]
+    fn = jax.jit(lambda *xs, _eqn=eqn: _eqn.primitive.bind(*xs, **_eqn.params))
+    compiled = fn.lower(*inputs).compile()
+    flops = benchlib.cost(compiled)["flops"]
+    t = benchlib.time_fn(lambda: jax.block_until_ready(compiled(*inputs)), repeats, warmup=2)
+    rows.append({"op": _describe(eqn), "count": count, "ms_each": 1e3 * t["median_s"],
+                 "ms_total": 1e3 * t["median_s"] * count, "GFLOP/s": flops / t["median_s"] / 1e9,
+                 "flops_each": flops, "primitive": eqn.primitive.name})
+  rows.sort(key=lambda r: -r["ms_total"])
+  summary = {"contraction_s": sum(r["ms_total"] for r in rows) / 1e3,
+             "contraction_flops": sum(r["flops_each"] * r["count"] for r in rows),
+             "count": sum(r["count"] for r in rows), "distinct": len(rows),
+             "distinct_in_step": len(ops), "complete": len(rows) == len(ops)}
+  for prim in CONTRACTIONS:
+    mine = [r for r in rows if r["primitive"] == prim]
+    summary[f"{prim}_s"] = sum(r["ms_total"] for r in mine) / 1e3
+    summary[f"{prim}_flops"] = sum(r["flops_each"] * r["count"] for r in mine)
+  grads = [r for r in rows if "kernel grad" in r["op"]]
+  summary["conv_kernel_grad_s"] = sum(r["ms_total"] for r in grads) / 1e3
+  summary["conv_kernel_grad_flops"] = sum(r["flops_each"] * r["count"] for r in grads)
+  return rows, summary
+
+
 def main(argv=None):
   args = parse_args(argv)
   threads = benchlib.limit_threads(args.threads)
@@ -203,6 +298,7 @@ def main(argv=None):
   c = benchlib.cost(compiled)
   # Donation consumes the state: one copy per variant.
   holders = {k: {"state": jax.tree.map(lambda x: x.copy(), state)} for k in kinds}
+  state_for_trace = jax.eval_shape(lambda: state)  # Tracing needs shapes only (state is donated).
 
   def runner(kind):
     def run():
@@ -236,6 +332,30 @@ def main(argv=None):
     benchlib.print_table([{"attention": k, "step_s": v["median_s"], "cpu_s": v["cpu_s"],
                            "MFU": c["flops"] / v["median_s"] / peak["peak_flops"]}
                           for k, v in all_t.items()], title="Attention formulation")
+  if not args.no_contractions:
+    with benchlib.attention_patch(kinds[0]):
+      c_rows, c_sum = contraction_bound(step, (state_for_trace, global_batch),
+                                        max(args.repeats, 3), args.max_contractions)
+    c_sum["mfu_bound"] = c["flops"] / c_sum["contraction_s"] / peak["peak_flops"]
+    c_sum["contraction_flops_share"] = c_sum["contraction_flops"] / c["flops"]
+    benchlib.print_table(
+        [{k: r[k] for k in ("op", "count", "ms_each", "ms_total", "GFLOP/s")}
+         for r in c_rows[:args.top]],
+        title=f"Contractions of the step, each jitted alone (top {args.top} of "
+              f"{c_sum['distinct']} distinct timed, {c_sum['distinct_in_step']} in the step, "
+              f"{c_sum['count']} calls timed)")
+    benchlib.print_table([{
+        "contractions ms": 1e3 * c_sum["contraction_s"],
+        "dots ms": 1e3 * c_sum["dot_general_s"], "convs ms": 1e3 * c_sum["conv_general_dilated_s"],
+        "kernel-grad convs ms": 1e3 * c_sum["conv_kernel_grad_s"],
+        "share of step FLOPs": c_sum["contraction_flops_share"],
+        "GFLOP/s": c_sum["contraction_flops"] / c_sum["contraction_s"] / 1e9,
+        "step ms": 1e3 * step_s, "MFU bound": c_sum["mfu_bound"]}],
+        title="Contraction bound (MFU if everything but the dots/convs took no time)" +
+        ("" if c_sum["complete"] else " -- PARTIAL: --max_contractions, not a bound"))
+    result["contractions"] = c_rows
+    result.update({f"contraction_{k}" if not k.startswith("contraction") and k != "mfu_bound"
+                   else k: v for k, v in c_sum.items()})
   if not args.no_parts:
     rows = []
     for kind in kinds:

@@ -11,7 +11,8 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 SCRIPTS = {
     "dinov2_forward.py": ("ours_s", "reference_s", "ratio", "flops", "ours_gflops_per_s"),
-    "train_step.py": ("step_s", "flops", "peak_flops", "mfu", "parts"),
+    "train_step.py": ("step_s", "flops", "peak_flops", "mfu", "parts", "contractions",
+                      "contraction_s", "mfu_bound"),
     "roi_align.py": ("ours_s", "reference_s", "ratio", "cases"),
     "iou_3d.py": ("pairs_per_s", "reference_pairs_per_s", "ratio", "matrix", "max_abs_iou_diff"),
     "evaluator.py": ("frames_per_s", "boxes_only_frames_per_s", "frames"),
@@ -49,3 +50,40 @@ def test_quick_run_writes_json(script, tmp_path):
                 "stage_full", "stage_no_targets", "stage_no_resize", "stage_no_antialias"):
       assert result[row]["rate"] > 0 and result[row]["cpu_ms_per_item"] > 0, (row, result[row])
     assert 0 < result["ratio"] < 10
+
+
+def test_contraction_ops_counts_every_dot_and_conv():
+  """The contraction bound sees dots inside jit, grad and scan bodies (counted per trip)."""
+  import jax  # pylint: disable=g-import-not-at-top
+  import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+  sys.path.insert(0, str(REPO / "bench"))
+  import train_step  # pylint: disable=g-import-not-at-top
+
+  def f(w, x, k):
+    inner = jax.jit(lambda a: a @ w)  # 1 dot forward.
+
+    def body(carry, _):
+      return jnp.tanh(carry @ w), None  # 1 dot per trip, 3 trips.
+
+    y, _ = jax.lax.scan(body, inner(x), None, length=3)
+    img = jax.lax.conv_general_dilated(y[None, :, :, None], k, (1, 1), "SAME",
+                                       dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return jnp.sum(img)
+
+  w, x, k = jnp.ones((16, 16)), jnp.ones((16, 16)), jnp.ones((3, 3, 1, 1))
+  forward = train_step.contraction_ops(jax.make_jaxpr(f)(w, x, k).jaxpr)
+  by_prim = {}
+  for eqn, count in forward:
+    by_prim[eqn.primitive.name] = by_prim.get(eqn.primitive.name, 0) + count
+  assert by_prim == {"dot_general": 4, "conv_general_dilated": 1}
+  # Gradient w.r.t. w and k: each dot gets a backward dot per operand that depends on w (2 per
+  # scan trip: w.r.t. carry and w; 1 for `inner`, whose x is a constant); the conv gets one
+  # w.r.t. its input (which depends on w) and one w.r.t. its kernel.
+  grad = train_step.contraction_ops(jax.make_jaxpr(jax.grad(f, argnums=(0, 2)))(w, x, k).jaxpr)
+  by_prim = {}
+  for eqn, count in grad:
+    by_prim[eqn.primitive.name] = by_prim.get(eqn.primitive.name, 0) + count
+  assert by_prim == {"dot_general": 4 + 3 * 2 + 1, "conv_general_dilated": 1 + 2}
+  convs = [train_step._describe(eqn) for eqn, _ in grad  # pylint: disable=protected-access
+           if eqn.primitive.name == "conv_general_dilated"]
+  assert sum(d.startswith("conv (kernel grad)") for d in convs) == 1, convs
