@@ -107,8 +107,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.size_head.num_blocks = 2
   config.model.size_head.width = 512
   config.model.size_head.num_heads = 8
-  config.model.size_head.num_bins = 64
-  config.model.size_head.log_size_range = (-3.0, 3.5)  # log metres: 5 cm .. 33 m.
+  # Bins of log metres (the paper gives no range): 6.7 mm .. 55 m, 0.094 wide (~10 %).
+  # The predicted size is a softmax-weighted bin centre, so nothing outside the
+  # centres can be predicted: the thickness of a picture, a pen or a phone
+  # (1-3 cm) needs the low end (it was 5.2 cm at (-3, 3.5)), a tram the high one.
+  config.model.size_head.num_bins = 96
+  config.model.size_head.log_size_range = (-5.0, 4.0)
   config.model.pnp_head = ml_collections.ConfigDict()
   config.model.pnp_head.width = 128
   config.model.pnp_head.num_convs = 3

@@ -287,8 +287,8 @@ class SizeHead(nn.Module):
   width: int = 512
   num_blocks: int = 2
   num_heads: int = 8
-  num_bins: int = 64
-  log_size_range: Sequence[float] = (-3.0, 3.5)
+  num_bins: int = 96
+  log_size_range: Sequence[float] = (-5.0, 4.0)
   mlp_ratio: float = 4.0
   dropout: float = 0.0
   dtype: Any = jnp.float32
