@@ -120,7 +120,7 @@ def test_paper_config_parameter_counts(get_config):
   assert abs(counts["backbone"] - 86.58e6) / 86.58e6 < 1e-3
   out = jax.eval_shape(lambda v, x: model.apply(v, **x), shapes, spec)
   assert out["nocs_logits"].shape == (1, 1, 56, 56, 3, 50)
-  assert out["size_logits"].shape == (1, 1, 3, 64)
+  assert out["size_logits"].shape == (1, 1, 3, 96)
 
 
 def test_bf16_compute_keeps_fp32_params_and_outputs(tiny_model_config):
