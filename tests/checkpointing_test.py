@@ -1,6 +1,7 @@
 """Tests of nocsformer_jax.checkpointing (Orbax manager wrapper, init_from hook)."""
 
 import functools
+import gc
 import pathlib
 import subprocess
 import sys
@@ -92,6 +93,15 @@ def test_killed_save_leaves_only_finalized_steps(tmp_path):
   ckpt.close()
 
 
+# A failed TensorStore read leaves an un-awaited coroutine behind; it is collected here
+# (gc.collect at the end), not in whichever test happens to run next.
+_FAILED_READ_LEFTOVERS = (
+    pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning"),
+    pytest.mark.filterwarnings("ignore:coroutine .* was never awaited:RuntimeWarning"))
+
+
+@_FAILED_READ_LEFTOVERS[0]
+@_FAILED_READ_LEFTOVERS[1]
 @pytest.mark.parametrize("damage", ["truncate_arrays", "drop_metadata", "truncate_input"])
 def test_unreadable_latest_step_falls_back_and_is_set_aside(tmp_path, damage):
   state, tx = _state()
@@ -137,8 +147,11 @@ def test_unreadable_latest_step_falls_back_and_is_set_aside(tmp_path, damage):
   again, _ = reader.restore(abstract)
   _assert_trees_equal(again, saved[2])
   reader.close()
+  gc.collect()
 
 
+@_FAILED_READ_LEFTOVERS[0]
+@_FAILED_READ_LEFTOVERS[1]
 def test_restore_of_another_models_state_names_the_step(tmp_path):
   state, _ = _state()
   ckpt = checkpointing.Checkpointer(tmp_path, async_save=False)
@@ -150,6 +163,7 @@ def test_restore_of_another_models_state_names_the_step(tmp_path):
   with pytest.raises(checkpointing.CheckpointError, match="no readable checkpoint.*checkpoints/1"):
     reader.restore(other)
   reader.close()
+  gc.collect()
 
 
 def test_restore_on_one_device_a_checkpoint_saved_on_16(tmp_path):
