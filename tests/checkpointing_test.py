@@ -1,7 +1,6 @@
 """Tests of nocsformer_jax.checkpointing (Orbax manager wrapper, init_from hook)."""
 
 import functools
-import gc
 import pathlib
 import subprocess
 import sys
@@ -93,17 +92,27 @@ def test_killed_save_leaves_only_finalized_steps(tmp_path):
   ckpt.close()
 
 
-# A failed TensorStore read leaves an un-awaited coroutine behind; it is collected here
-# (gc.collect at the end), not in whichever test happens to run next.
-_FAILED_READ_LEFTOVERS = (
-    pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning"),
-    pytest.mark.filterwarnings("ignore:coroutine .* was never awaited:RuntimeWarning"))
+# A failed TensorStore read leaves un-awaited coroutines that are collected later, as
+# "Exception ignored" warnings in whichever test runs next: these run in a fresh process.
+def _in_fresh_process(body: str, *args) -> None:
+  code = (f"import pathlib, sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); "
+          f"import checkpointing_test as t; t.{body}(*{args!r})")
+  proc = subprocess.run([sys.executable, "-c", code], env=sharding_test.worker_env(1),
+                        cwd=ROOT, capture_output=True, text=True, timeout=180)
+  assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
 
 
-@_FAILED_READ_LEFTOVERS[0]
-@_FAILED_READ_LEFTOVERS[1]
 @pytest.mark.parametrize("damage", ["truncate_arrays", "drop_metadata", "truncate_input"])
 def test_unreadable_latest_step_falls_back_and_is_set_aside(tmp_path, damage):
+  _in_fresh_process("_unreadable_latest_step_body", str(tmp_path), damage)
+
+
+def test_restore_of_another_models_state_names_the_step(tmp_path):
+  _in_fresh_process("_another_models_state_body", str(tmp_path))
+
+
+def _unreadable_latest_step_body(tmp_path, damage):
+  tmp_path = pathlib.Path(tmp_path)
   state, tx = _state()
   grads = jax.tree.map(jnp.ones_like, state.params)
   step_fn = jax.jit(functools.partial(train_state.apply_gradients, tx=tx))
@@ -147,12 +156,10 @@ def test_unreadable_latest_step_falls_back_and_is_set_aside(tmp_path, damage):
   again, _ = reader.restore(abstract)
   _assert_trees_equal(again, saved[2])
   reader.close()
-  gc.collect()
 
 
-@_FAILED_READ_LEFTOVERS[0]
-@_FAILED_READ_LEFTOVERS[1]
-def test_restore_of_another_models_state_names_the_step(tmp_path):
+def _another_models_state_body(tmp_path):
+  tmp_path = pathlib.Path(tmp_path)
   state, _ = _state()
   ckpt = checkpointing.Checkpointer(tmp_path, async_save=False)
   ckpt.save(1, state, {}, force=True)
@@ -163,7 +170,6 @@ def test_restore_of_another_models_state_names_the_step(tmp_path):
   with pytest.raises(checkpointing.CheckpointError, match="no readable checkpoint.*checkpoints/1"):
     reader.restore(other)
   reader.close()
-  gc.collect()
 
 
 def test_restore_on_one_device_a_checkpoint_saved_on_16(tmp_path):

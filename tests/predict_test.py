@@ -458,8 +458,6 @@ def test_cli_bad_inputs_exit_nonzero_naming_the_problem(workdir, tmp_path, capsy
        "k.bin' cannot be read as text"),
       (dict(intrinsics=_write(tmp_path / "k_transposed.json",
                               [[400, 0, 0], [0, 400, 0], [225, 150, 1]])), "(transposed?)"),
-      (dict(checkpoint=_other_model_workdir(ckpt, tmp_path / "other")),
-       f"checkpoints/{STEP} cannot be restored"),
   ]
   for override, message in cases:
     status, err = _cli(tmp_path, capsys, **{**base, **override})
@@ -471,6 +469,14 @@ def test_cli_bad_inputs_exit_nonzero_naming_the_problem(workdir, tmp_path, capsy
                 f"--image={tmp_path / 'missing.png'}", f"--boxes={good}",
                 f"--out={tmp_path / 'out'}", timeout=120)
   assert result.returncode == 2 and "missing.png' does not exist" in result.stderr
+  # A workdir whose config.json describes another model (in a process of its own: the
+  # failed TensorStore read leaves coroutines that would warn in later tests).
+  other = _other_model_workdir(ckpt, tmp_path / "other")
+  result = _run("nocsformer_jax.predict", f"--checkpoint={other}", f"--image={image}",
+                f"--boxes={good}", f"--out={tmp_path / 'out'}", timeout=180)
+  assert result.returncode == 2, result.stderr[-3000:]
+  assert f"checkpoints/{STEP} cannot be restored" in result.stderr, result.stderr[-3000:]
+  assert not (tmp_path / "out").exists()
 
 
 def test_config_file_name_matches_the_training_loop():
