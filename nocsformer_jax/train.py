@@ -171,6 +171,7 @@ def workdir_path(workdir: str | os.PathLike) -> epath.Path:
 # Config subtrees that fix the checkpoint's contents: a workdir's checkpoints can only be
 # resumed by a config that agrees on them.
 _STATE_DEFINING = ("model.",)
+_ABSENT = "<absent>"
 
 
 def _flat_config(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -193,9 +194,16 @@ def check_resume_config(config: ml_collections.ConfigDict, saved_json: str, wher
   """
   old = _flat_config(json.loads(saved_json))
   new = _flat_config(json.loads(config.to_json_best_effort()))
-  changed = [f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}"
-             for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
-  fatal = [c for c in changed if c.startswith(_STATE_DEFINING)]
+  changed, fatal = [], []
+  for key in sorted(set(old) | set(new)):
+    if old.get(key, _ABSENT) == new.get(key, _ABSENT):
+      continue
+    change = f"{key}: {old.get(key, _ABSENT)!r} -> {new.get(key, _ABSENT)!r}"
+    changed.append(change)
+    # A key only one side has was added or removed by a code change since the run was
+    # saved (new keys default to the old behaviour, predict.ADDED_CONFIG_KEYS): logged only.
+    if key.startswith(_STATE_DEFINING) and key in old and key in new:
+      fatal.append(change)
   if fatal:
     raise ValueError(f"{where} holds checkpoints of another model; the config differs in "
                      f"{'; '.join(fatal)}. Resume with the saved config or use a new workdir.")

@@ -218,3 +218,8 @@ def test_resuming_with_another_model_fails_before_touching_the_workdir(tiny_conf
   longer.total_steps += 10
   assert train.check_resume_config(longer, saved, "w") == [
       f"total_steps: {tiny_config.total_steps} -> {tiny_config.total_steps + 10}"]
+  # A model key the saved config predates (added to the code since): logged, not fatal.
+  older = json.loads(saved)
+  del older["model"]["box_geometry"]
+  assert train.check_resume_config(tiny_config, json.dumps(older), "w") == [
+      f"model.box_geometry: '<absent>' -> {tiny_config.model.box_geometry!r}"]
