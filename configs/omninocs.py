@@ -144,6 +144,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.loss.w_category = 0.0  # CE of the auxiliary category classifier (if any).
   config.loss.w_ss = 0.01
   config.loss.w_size = 1.0
+  # The size head's L1 term: "relative" |s - s_gt| / s_gt (paper) or "log" |log s - log s_gt|.
+  config.loss.size_l1 = "relative"
   config.loss.w_pnp = 1.0
   config.loss.w_depth = 1.0  # Cubeformer only: L1 on log depth.
 
@@ -260,6 +262,12 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   # ~270 at 0.1.
   config.loss.w_size = 0.1
   config.loss.w_pnp = 0.1
+  # The paper's relative L1 on the size caps an under-estimate's cost at 1 and so
+  # pulls uncertain sizes low (sofas, tables, cars came out too small). Main job,
+  # 1150 steps, relative vs log: mASE 0.420 / 0.402, 3D IoU 0.079 / 0.097, AP@25
+  # 0.034 / 0.053, NOCS mAE 0.0802 / 0.0801, mask IoU 0.731 / 0.735. (w_size 1 with
+  # the relative L1: mASE 0.420, NOCS mAE 0.0826, mask IoU 0.719.)
+  config.loss.size_l1 = "log"
   # The mask's L2 is the smallest term (~0.2 against a NOCS CE of ~10), so at
   # unit weight it gets little of the shared trunk. Same draft (96 val
   # frames, 1000 steps): mask IoU 0.677 at w_mask 1, 0.738 at 5 (NOCS mAE

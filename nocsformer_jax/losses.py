@@ -38,7 +38,8 @@ Choices the paper leaves open (documented here, one place):
     camera (z < `_MIN_DEPTH`) are dropped.
   * Size: CE over log-size bins (uniform over `model.size_head.log_size_range`
     in log metres, `model.size_head.num_bins` bins; see `size_bin_index`) +
-    `|s - s_gt| / s_gt`, both summed over the 3 extents.
+    `|s - s_gt| / s_gt` (or `|log s - log s_gt|` with `loss.size_l1 = "log"`),
+    both summed over the 3 extents.
   * Rotation: L1 (entry-wise, summed over the 9 entries) between the
     predicted and GT *allocentric* matrices (`rotation_allo`) — the output
     space of the learned PnP head.
@@ -248,8 +249,16 @@ def size_bin_index(size: jax.Array, num_bins: int, log_size_range) -> jax.Array:
   return jnp.clip(jnp.floor(t * num_bins), 0, num_bins - 1).astype(jnp.int32)
 
 
-def size_loss(size_logits, size_pred, gt_size, valid, log_size_range):
+SIZE_L1_KINDS = ("relative", "log")
+
+
+def size_loss(size_logits, size_pred, gt_size, valid, log_size_range, l1_kind="relative"):
   """Log-size bin CE + |s - s_gt| / s_gt, both summed over the 3 extents.
+
+  `l1_kind="log"` replaces the paper's relative L1 by `|log s - log s_gt|`. The
+  relative error of an under-estimate is at most 1 but grows without bound for an
+  over-estimate, so where the scale is uncertain it pulls predictions low; the
+  log error treats a factor k too small and k too large alike.
 
   Args:
     size_logits: `(B, R, 3, size_bins)` or None.
@@ -261,9 +270,15 @@ def size_loss(size_logits, size_pred, gt_size, valid, log_size_range):
   Returns:
     dict `ce`, `l1` of `(B, R)` values, `(B, R)` bool supervised.
   """
+  if l1_kind not in SIZE_L1_KINDS:
+    raise ValueError(f"loss.size_l1 must be one of {SIZE_L1_KINDS}, got {l1_kind!r}")
   valid = valid & jnp.all(gt_size > 0, axis=-1)
   gt = jnp.where(valid[..., None], gt_size.astype(jnp.float32), 1.0)
-  l1 = jnp.sum(jnp.abs(size_pred.astype(jnp.float32) - gt) / gt, axis=-1)
+  pred = size_pred.astype(jnp.float32)
+  if l1_kind == "log":
+    l1 = jnp.sum(jnp.abs(jnp.log(jnp.maximum(pred, 1e-12)) - jnp.log(gt)), axis=-1)
+  else:
+    l1 = jnp.sum(jnp.abs(pred - gt) / gt, axis=-1)
   if size_logits is None:
     ce = jnp.zeros_like(l1)
   else:
@@ -326,7 +341,8 @@ def nocsformer_losses(outputs, batch, config):
       normalization=config.data.nocs_normalization)
   size_terms, v_size = size_loss(outputs.get("size_logits"), outputs["size"],
                                  jnp.asarray(batch["size"]), valid,
-                                 tuple(config.model.size_head.log_size_range))
+                                 tuple(config.model.size_head.log_size_range),
+                                 lw.size_l1)
   l_rot, v_rot = rotation_loss(outputs["rotation_allo"], jnp.asarray(batch["rotation_allo"]),
                                valid)
   l_cen, v_cen = centroid_loss(outputs["centroid_offset"],

@@ -413,6 +413,7 @@ ADDED_CONFIG_KEYS = {
     "optim.final_learning_rate_fraction": 0.0,
     "loss.w_nocs_l1": 1.0,
     "loss.w_category": 0.0,
+    "loss.size_l1": "relative",
     "model.nocs_head.num_categories": 0,
     "model.box_geometry": False,
 }

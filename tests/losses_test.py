@@ -181,6 +181,22 @@ def test_size_loss_hand_computed():
   np.testing.assert_allclose(terms["ce"][0], [3 * math.log(4), 3 * math.log(2.5)], rtol=1e-6)
   np.testing.assert_allclose(terms["l1"][0], [1.5, 1.5], rtol=1e-6)
   assert bool(jnp.all(sup))
+  # Log L1: instance 0 ln 1.5 + 0 + ln 2; instance 1 3 |ln 1 - ln 2|. The CE is unchanged.
+  log_terms, _ = losses.size_loss(
+      logits, jnp.asarray([[[1.5, math.exp(1.5), 2 * math.exp(-3)], [1, 1, 1]]]),
+      jnp.asarray([[[1.0, math.exp(1.5), math.exp(-3)], [2, 2, 2]]]),
+      jnp.ones((1, 2), bool), (-2.0, 2.0), l1_kind="log")
+  np.testing.assert_allclose(log_terms["l1"][0], [math.log(3.0), 3 * math.log(2.0)], rtol=1e-6)
+  np.testing.assert_allclose(log_terms["ce"], terms["ce"])
+  # Unlike the relative L1, a factor 2 too small costs what a factor 2 too large does.
+  low, _ = losses.size_loss(None, jnp.full((1, 1, 3), 0.5), jnp.ones((1, 1, 3)),
+                            jnp.ones((1, 1), bool), (-2.0, 2.0), l1_kind="log")
+  high, _ = losses.size_loss(None, jnp.full((1, 1, 3), 2.0), jnp.ones((1, 1, 3)),
+                             jnp.ones((1, 1), bool), (-2.0, 2.0), l1_kind="log")
+  np.testing.assert_allclose(low["l1"], high["l1"], rtol=1e-6)
+  with pytest.raises(ValueError, match="loss.size_l1"):
+    losses.size_loss(None, jnp.ones((1, 1, 3)), jnp.ones((1, 1, 3)), jnp.ones((1, 1), bool),
+                     (-2.0, 2.0), l1_kind="squared")
 
 
 def test_total_hand_computed():
