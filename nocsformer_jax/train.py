@@ -174,16 +174,6 @@ _STATE_DEFINING = ("model.",)
 _ABSENT = "<absent>"
 
 
-def _flat_config(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-  out = {}
-  for key, value in tree.items():
-    if isinstance(value, Mapping):
-      out.update(_flat_config(value, f"{prefix}{key}."))
-    else:
-      out[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
-  return out
-
-
 def check_resume_config(config: ml_collections.ConfigDict, saved_json: str, where: str) -> list[str]:
   """Keys (`a.b: old -> new`) where `config` differs from the run's saved config.
 
@@ -192,8 +182,8 @@ def check_resume_config(config: ml_collections.ConfigDict, saved_json: str, wher
       differs: resuming would fail on the shapes (or, worse, restore into a different
       model). Use a fresh workdir for a different model.
   """
-  old = _flat_config(json.loads(saved_json))
-  new = _flat_config(json.loads(config.to_json_best_effort()))
+  old = flax.traverse_util.flatten_dict(json.loads(saved_json), sep=".")
+  new = flax.traverse_util.flatten_dict(json.loads(config.to_json_best_effort()), sep=".")
   changed, fatal = [], []
   for key in sorted(set(old) | set(new)):
     if old.get(key, _ABSENT) == new.get(key, _ABSENT):
