@@ -245,7 +245,8 @@ def contraction_bound(step_fn, args, repeats: int, limit: int = 0) -> tuple[list
   only the first `limit` (in jaxpr order) when `limit` > 0, a smoke run's partial bound.
 
   Returns (rows sorted by total time, summary {"contraction_s", "contraction_flops",
-  "count", "distinct", by-primitive seconds/flops})."""
+  "contraction_count", "contraction_distinct", ..., seconds/flops by primitive and of
+  the conv kernel gradients}, the keys of the JSON)."""
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   key = jax.random.PRNGKey(0)
@@ -263,17 +264,18 @@ def contraction_bound(step_fn, args, repeats: int, limit: int = 0) -> tuple[list
                  "ms_total": 1e3 * t["median_s"] * count, "GFLOP/s": flops / t["median_s"] / 1e9,
                  "flops_each": flops, "primitive": eqn.primitive.name})
   rows.sort(key=lambda r: -r["ms_total"])
-  summary = {"contraction_s": sum(r["ms_total"] for r in rows) / 1e3,
-             "contraction_flops": sum(r["flops_each"] * r["count"] for r in rows),
-             "count": sum(r["count"] for r in rows), "distinct": len(rows),
-             "distinct_in_step": len(ops), "complete": len(rows) == len(ops)}
+
+  def totals(name, selected):  # Seconds and FLOPs of a subset of the rows.
+    return {f"{name}_s": sum(r["ms_total"] for r in selected) / 1e3,
+            f"{name}_flops": sum(r["flops_each"] * r["count"] for r in selected)}
+
+  summary = {**totals("contraction", rows),
+             "contraction_count": sum(r["count"] for r in rows), "contraction_distinct": len(rows),
+             "contraction_distinct_in_step": len(ops), "contraction_complete": len(rows) == len(ops)}
   for prim in CONTRACTIONS:
-    mine = [r for r in rows if r["primitive"] == prim]
-    summary[f"{prim}_s"] = sum(r["ms_total"] for r in mine) / 1e3
-    summary[f"{prim}_flops"] = sum(r["flops_each"] * r["count"] for r in mine)
-  grads = [r for r in rows if "kernel grad" in r["op"]]
-  summary["conv_kernel_grad_s"] = sum(r["ms_total"] for r in grads) / 1e3
-  summary["conv_kernel_grad_flops"] = sum(r["flops_each"] * r["count"] for r in grads)
+    summary.update(totals(f"contraction_{prim}", [r for r in rows if r["primitive"] == prim]))
+  summary.update(totals("contraction_conv_kernel_grad",
+                        [r for r in rows if "kernel grad" in r["op"]]))
   return rows, summary
 
 
@@ -298,7 +300,6 @@ def main(argv=None):
   c = benchlib.cost(compiled)
   # Donation consumes the state: one copy per variant.
   holders = {k: {"state": jax.tree.map(lambda x: x.copy(), state)} for k in kinds}
-  state_for_trace = jax.eval_shape(lambda: state)  # Tracing needs shapes only (state is donated).
 
   def runner(kind):
     def run():
@@ -334,7 +335,7 @@ def main(argv=None):
                           for k, v in all_t.items()], title="Attention formulation")
   if not args.no_contractions:
     with benchlib.attention_patch(kinds[0]):
-      c_rows, c_sum = contraction_bound(step, (state_for_trace, global_batch),
+      c_rows, c_sum = contraction_bound(step, (state, global_batch),
                                         max(args.repeats, 3), args.max_contractions)
     c_sum["mfu_bound"] = c["flops"] / c_sum["contraction_s"] / peak["peak_flops"]
     c_sum["contraction_flops_share"] = c_sum["contraction_flops"] / c["flops"]
@@ -342,20 +343,21 @@ def main(argv=None):
         [{k: r[k] for k in ("op", "count", "ms_each", "ms_total", "GFLOP/s")}
          for r in c_rows[:args.top]],
         title=f"Contractions of the step, each jitted alone (top {args.top} of "
-              f"{c_sum['distinct']} distinct timed, {c_sum['distinct_in_step']} in the step, "
-              f"{c_sum['count']} calls timed)")
+              f"{c_sum['contraction_distinct']} distinct timed, "
+              f"{c_sum['contraction_distinct_in_step']} in the step, "
+              f"{c_sum['contraction_count']} calls timed)")
     benchlib.print_table([{
         "contractions ms": 1e3 * c_sum["contraction_s"],
-        "dots ms": 1e3 * c_sum["dot_general_s"], "convs ms": 1e3 * c_sum["conv_general_dilated_s"],
-        "kernel-grad convs ms": 1e3 * c_sum["conv_kernel_grad_s"],
+        "dots ms": 1e3 * c_sum["contraction_dot_general_s"],
+        "convs ms": 1e3 * c_sum["contraction_conv_general_dilated_s"],
+        "kernel-grad convs ms": 1e3 * c_sum["contraction_conv_kernel_grad_s"],
         "share of step FLOPs": c_sum["contraction_flops_share"],
         "GFLOP/s": c_sum["contraction_flops"] / c_sum["contraction_s"] / 1e9,
         "step ms": 1e3 * step_s, "MFU bound": c_sum["mfu_bound"]}],
         title="Contraction bound (MFU if everything but the dots/convs took no time)" +
-        ("" if c_sum["complete"] else " -- PARTIAL: --max_contractions, not a bound"))
+        ("" if c_sum["contraction_complete"] else " -- PARTIAL: --max_contractions, not a bound"))
     result["contractions"] = c_rows
-    result.update({f"contraction_{k}" if not k.startswith("contraction") and k != "mfu_bound"
-                   else k: v for k, v in c_sum.items()})
+    result.update(c_sum)
   if not args.no_parts:
     rows = []
     for kind in kinds:
