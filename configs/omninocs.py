@@ -256,7 +256,7 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.optim.adam_b2 = 0.99
   # Anneal over the short run (the paper's 200k steps have no decay).
   config.optim.decay = "cosine"
-  # The size and PnP terms (CE over 3 x 64 bins, L1 on 3 x 3 matrices) are an
+  # The size and PnP terms (CE over 3 x 96 bins, L1 on 3 x 3 matrices) are an
   # order of magnitude larger than the mask / NOCS terms; through the shared
   # trunk they held mask / NOCS on the plateau until ~400 steps at unit weight,
   # ~270 at 0.1.

@@ -45,6 +45,29 @@ interleaved runs on a shared 2-core CPU, with CPU time per example within
 noise (`bench/data_pipeline.py`). Decoding, photometric jitter (at source
 resolution) and resizing are TF ops.
 
+The batch dict (what `create_train_iterator` / `create_eval_iterator` yield and
+the model, losses and eval loop consume; NumPy arrays of this process's `B`
+examples, made global by the caller; `R = config.input.max_instances`,
+`S = 2 * config.model.roi_size`):
+
+    image          (B, H, W, 3) float32 in [0, 1], H = W = image_size (padding = 0)
+    intrinsics     (B, 4) float32 [fx, fy, cx, cy] of the model input
+    image_valid    (B,) bool, False for the examples that pad the last eval batch
+    boxes          (B, R, 4) float32 query boxes x1, y1, x2, y2, model-input pixels
+    box_valid      (B, R) bool, False for padded instances
+    category       (B, R) int32 index into `data.categories`
+    object_id      (B, R) int32 release object id
+    nocs           (B, R, S, S, 3) float32 GT NOCS in [0, 1] on the RoI grid
+    nocs_valid     (B, R, S, S) bool: the cell's pixel is valid NOCS of this object
+    mask           (B, R, S, S) float32 {0, 1} GT instance mask on the RoI grid
+    mask_valid     (B, R, S, S) bool: not unknown, and the object has a mask
+    size           (B, R, 3) float32 metres along object X, Y, Z
+    rotation       (B, R, 3, 3) float32 egocentric, object -> camera
+    rotation_allo  (B, R, 3, 3) float32 allocentric (ray through the projected centre)
+    translation    (B, R, 3) float32 box centre, metres, camera frame
+    centroid_2d    (B, R, 2) float32 projected 3D centre, model-input pixels
+    frame_id       (B,) bytes, host only (`HOST_KEYS`), not sent to devices
+
 Determinism and resumption: every random draw is a stateless function of
 `(config.seed, global example index)`, and the training order is a per-epoch
 shuffle seeded by `(config.seed, epoch)`. So the stream is a pure function of
@@ -178,7 +201,7 @@ def compute_targets(*, intrinsics, downscale, nocs_raw, instances, category, obj
     params: pipeline settings.
 
   Returns:
-    Dict with the per-object entries of the batch dict (CONTRACTS.md) for one
+    Dict with the per-object entries of the batch dict (module docstring) for one
     example, `intrinsics (4,)` of the model input, and the counters
     `num_dropped`, `num_truncated` (int32 scalars).
   """
@@ -448,7 +471,7 @@ def prepare_example(index: tf.Tensor, example: Mapping[str, Any], params: Params
     train: augment (random scale/crop, photometric and box jitter) or not.
 
   Returns:
-    One example of the batch dict (CONTRACTS.md) plus the counters.
+    One example of the batch dict (module docstring) plus the counters.
   """
   image = tf.image.decode_image(example["image"], channels=3, dtype=tf.uint8,
                                 expand_animations=False)

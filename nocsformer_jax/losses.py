@@ -1,9 +1,10 @@
 """Training losses of NOCSformer (paper §4.3, appendix C.3) and Cubeformer (C.2).
 
 Entry point: `compute_losses(outputs, batch, config) -> (total, terms)`, where
-`outputs` is the model output dict and `batch` the input-pipeline batch dict
-(both as in CONTRACTS.md), and `terms` maps term names to scalars (the
-weighted parts and their unweighted pieces, plus `num_instances`).
+`outputs` is the model output dict (`models.nocsformer.NOCSformer.__call__`),
+`batch` the batch dict (`input_pipeline`'s module docstring), and `terms` maps
+term names to scalars (the weighted parts and their unweighted pieces, plus
+`num_instances`).
 
 Reduction (every term): a per-instance value is computed first (a mean over
 that instance's supervised RoI-grid cells where the term is dense), then

@@ -1,7 +1,7 @@
 """Entry point: `python -m nocsformer_jax.main --config=configs/omninocs.py[:ARG] --workdir=DIR`.
 
 Thin on purpose (flax examples style): parse flags, log where we run, hand
-the config to `train.train_and_evaluate`. Everything else is in the config.
+the config to `train.run` (which dispatches on `--mode`). Everything else is in the config.
 """
 
 from absl import app

@@ -133,8 +133,8 @@ def yaw_error(rot_pred, rot_gt, period: float = 2 * math.pi) -> float:
 
   The predicted +X axis is expressed in the GT object frame and its heading
   in the GT's XY plane is `atan2(y, x)`. When the predicted +X is (nearly)
-  parallel to the GT gravity axis the yaw is undefined; the error is then
-  pi/2 (a quarter turn; never 0).
+  parallel to the GT gravity axis the yaw is undefined; the error is then a
+  quarter of the period (pi/2, or pi/4 for 180-degree-symmetric classes; never 0).
   """
   x_in_gt = np.asarray(rot_gt, np.float64).T @ np.asarray(rot_pred, np.float64)[:, 0]
   if math.hypot(x_in_gt[0], x_in_gt[1]) < 1e-9:

@@ -297,7 +297,8 @@ class SizeHead(nn.Module):
 
   @nn.compact
   def __call__(self, roi_features: jax.Array, train: bool) -> dict:
-    """`(N, S, S, C)` -> `{"size_logits": (N, 3, num_bins), "size": (N, 3)}` (float32)."""
+    """`(N, S, S, C)` -> `{"size_logits": (N, 3, num_bins), "log_size": (N, 3), "size": (N, 3)}`
+    (float32; `size = exp(log_size)`, metres)."""
     if self.num_bins <= 0:
       raise ValueError(f"size_head.num_bins must be > 0, got {self.num_bins}")
     low, high = (float(v) for v in self.log_size_range)

@@ -208,7 +208,8 @@ class NOCSformer(nn.Module):
         size_logits (B, R, 3, size_bins); log_size (B, R, 3); size (B, R, 3) m;
         rotation_6d_allo (B, R, 6); rotation_allo, rotation (B, R, 3, 3);
         centroid_offset (B, R, 2); centroid_2d (B, R, 2) px;
-        depth (B, R); translation (B, R, 3); pose_valid (B, R) bool.
+        depth (B, R); translation (B, R, 3); pose_valid (B, R) bool;
+        category_logits (B, R, num_categories) when nocs_head.num_categories > 0.
     """
     cfg = self.config
     dtype = compute_dtype(cfg)
