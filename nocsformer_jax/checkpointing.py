@@ -44,6 +44,23 @@ class CheckpointError(RuntimeError):
   """A saved step cannot be restored (corrupt files, or another model's state); names it."""
 
 
+def absolute_path(path: str | os.PathLike) -> epath.Path:
+  """`path` as an absolute `epath.Path`: a relative local path is taken from the current
+  folder (Orbax refuses relative paths); object-store URLs (`gs://...`) are already absolute."""
+  path = epath.Path(path)
+  return path if path.is_absolute() else path.absolute()
+
+
+def write_text_atomic(path: epath.Path, text: str) -> None:
+  """Writes `path` so that a reader (or a resumed run after a kill) sees the old or the new
+  text, never a truncated file: a sibling temporary file renamed over it (on object stores
+  the upload itself is atomic)."""
+  path = epath.Path(path)
+  tmp = path.parent / f"{path.name}.tmp"
+  tmp.write_text(text)
+  tmp.replace(path)
+
+
 class Checkpointer:
   """Wrapper around `ocp.CheckpointManager` for `TrainState` + input position.
 
@@ -61,7 +78,7 @@ class Checkpointer:
                async_save: bool = True, subdir: str = "checkpoints", read_only: bool = False):
     """`read_only=True` (eval loop, predictor): never writes or cleans up, so a
     training job saving into the same workdir is not disturbed."""
-    self.directory = epath.Path(workdir) / subdir
+    self.directory = absolute_path(workdir) / subdir
     self.save_every = int(save_every)
     self._read_only = read_only
     if not read_only:

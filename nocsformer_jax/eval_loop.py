@@ -432,7 +432,8 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
         baselines=baselines, predictions_dir=predictions_dir, visualization_dir=vis_dir)
   metrics = {"step": step, "split": split, "eval_seconds": time.time() - start, **metrics}
   if jax.process_index() == 0:
-    (workdir / f"eval_{step}.json").write_text(json.dumps(metrics, indent=2))
+    # Atomic: the continuous eval takes an existing file as a finished step.
+    checkpointing.write_text_atomic(workdir / f"eval_{step}.json", json.dumps(metrics, indent=2))
     writer = metric_writers.create_default_writer(str(workdir / "eval"), asynchronous=False)
     writer.write_scalars(step, {f"eval/{k}": v for k, v in metrics.items()
                                 if isinstance(v, (int, float)) and v is not None})

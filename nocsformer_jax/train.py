@@ -139,7 +139,8 @@ class JsonlWriter:
   A resumed run first drops the records after its checkpoint step (logged by
   the killed run, and logged again now), so every step appears once. The file
   is rewritten whole on each write (object stores such as GCS cannot append;
-  one record per log interval keeps it small).
+  one record per log interval keeps it small), through a renamed temporary
+  file: a run killed mid-write keeps the previous history.
   """
 
   def __init__(self, path: epath.Path, enabled: bool, resume_step: int = 0):
@@ -159,13 +160,14 @@ class JsonlWriter:
       return
     record = {"step": int(step), **{k: float(v) for k, v in scalars.items()}}
     self._lines.append(json.dumps(record))
-    self.path.write_text("\n".join(self._lines) + "\n")
+    checkpointing.write_text_atomic(self.path, "\n".join(self._lines) + "\n")
 
 
 def workdir_path(workdir: str | os.PathLike) -> epath.Path:
-  """The workdir as an `epath.Path`: local folders and object stores (`gs://bucket/run`)
-  alike (`pathlib` would collapse `gs://` to `gs:/`)."""
-  return epath.Path(workdir)
+  """The workdir as an absolute `epath.Path`: local folders (relative ones from the current
+  folder) and object stores (`gs://bucket/run`) alike (`pathlib` would collapse `gs://` to
+  `gs:/`)."""
+  return checkpointing.absolute_path(workdir)
 
 
 # Config subtrees that fix the checkpoint's contents: a workdir's checkpoints can only be
@@ -330,7 +332,7 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
       (workdir / f"config.before_step_{resuming_from}.json").write_text(saved)
   if jax.process_index() == 0:
     # The predictor and the eval loop rebuild the model from this file.
-    config_file.write_text(config.to_json_best_effort(indent=2))
+    checkpointing.write_text_atomic(config_file, config.to_json_best_effort(indent=2))
   model = nocsformer_lib.build_model(config.model)
   tx, schedule = optim.make_optimizer(config)
   state, state_shardings = create_train_state(config, model, tx, mesh)

@@ -66,6 +66,41 @@ def test_round_trip_keep_n_and_resume_latest(tmp_path):
   ckpt.close()
 
 
+def test_a_relative_workdir_is_taken_from_the_current_folder(tmp_path, monkeypatch):
+  # Orbax refuses relative paths; the quick start passes one (--workdir=workdir/synthetic).
+  state, _ = _state()
+  monkeypatch.chdir(tmp_path)
+  ckpt = checkpointing.Checkpointer("runs/a", save_every=1)
+  assert ckpt.save(1, state, {"examples_seen": 8})
+  ckpt.close()
+  assert (tmp_path / "runs" / "a" / "checkpoints" / "1").is_dir()
+  monkeypatch.chdir(tmp_path / "runs")  # Another folder, another relative path, same run.
+  ckpt = checkpointing.Checkpointer("a", read_only=True)
+  restored, input_state = ckpt.restore(jax.eval_shape(lambda: state))
+  ckpt.close()
+  _assert_trees_equal(restored, state)
+  assert input_state == {"examples_seen": 8}
+
+
+def test_write_text_atomic_keeps_the_old_text_when_the_write_dies(tmp_path, monkeypatch):
+  path = tmp_path / "metrics.jsonl"
+  checkpointing.write_text_atomic(path, "step 1\n")
+  checkpointing.write_text_atomic(path, "step 1\nstep 2\n")
+  assert path.read_text() == "step 1\nstep 2\n"
+  path_type = type(checkpointing.absolute_path(path))
+  write_text = path_type.write_text
+
+  def killed_halfway(self, text, *args, **kwargs):  # A kill in the middle of the write.
+    write_text(self, text[:4], *args, **kwargs)
+    raise KeyboardInterrupt
+
+  monkeypatch.setattr(path_type, "write_text", killed_halfway)
+  with pytest.raises(KeyboardInterrupt):
+    checkpointing.write_text_atomic(path, "step 1\nstep 2\nstep 3\n")
+  monkeypatch.undo()
+  assert path.read_text() == "step 1\nstep 2\n"  # The history is intact.
+
+
 def test_killed_save_leaves_only_finalized_steps(tmp_path):
   proc = subprocess.run([sys.executable, str(sharding_test.WORKER), "save_and_die",
                          str(tmp_path)], env=sharding_test.worker_env(1), cwd=ROOT,

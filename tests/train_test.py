@@ -32,7 +32,7 @@ LOSS_TERMS = ("train/mask", "train/nocs", "train/nocs_ce", "train/nocs_l1", "tra
 
 
 def _main_command(config, workdir, *extra):
-  return [sys.executable, "-m", "nocsformer_jax.main", "--config=configs/omninocs.py:tiny",
+  return [sys.executable, "-m", "nocsformer_jax.main", f"--config={REPO}/configs/omninocs.py:tiny",
           f"--config.data.name={config.data.name}", f"--config.data.data_dir={config.data.data_dir}",
           "--config.data.build_if_missing=False", f"--workdir={workdir}", *extra]
 
@@ -46,16 +46,20 @@ def _records(workdir):
   return [json.loads(line) for line in lines]
 
 
-def test_train_with_a_separate_eval_loop(tiny_config, tmp_path):
+def test_train_with_a_separate_eval_loop(tiny_config, tmp_path, monkeypatch):
   # The eval loop starts first, on an empty workdir, and must pick up the
-  # checkpoints the training run writes afterwards.
-  evaluator = subprocess.Popen(_main_command(tiny_config, tmp_path, "--mode=eval"), cwd=REPO,
-                               env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                               text=True)
+  # checkpoints the training run writes afterwards. Both get the workdir
+  # relative to the current folder, as the README's quick start does (Orbax
+  # itself only takes absolute paths).
+  monkeypatch.chdir(tmp_path.parent)
+  relative = tmp_path.name
+  evaluator = subprocess.Popen(_main_command(tiny_config, relative, "--mode=eval"),
+                               cwd=tmp_path.parent, env=_env(), stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True)
   try:
     time.sleep(2)
     assert evaluator.poll() is None, evaluator.stderr.read()[-3000:]
-    result = train.train(tiny_config, str(tmp_path))
+    result = train.train(tiny_config, relative)
     _, err = evaluator.communicate(timeout=300)
   finally:
     if evaluator.poll() is None:
@@ -178,10 +182,12 @@ def test_jsonl_writer_keeps_each_step_once_across_a_resume(tmp_path):
   assert not (tmp_path / "off.jsonl").exists()  # Non-chief processes write nothing.
 
 
-def test_workdir_keeps_object_store_urls():
+def test_workdir_keeps_object_store_urls_and_makes_local_paths_absolute(tmp_path, monkeypatch):
   # pathlib would turn gs://bucket into gs:/bucket (a local folder named "gs:").
   assert str(train.workdir_path("gs://bucket/runs/a") / "config.json") == \
       "gs://bucket/runs/a/config.json"
+  monkeypatch.chdir(tmp_path)
+  assert str(train.workdir_path("runs/a")) == str(tmp_path / "runs" / "a")
 
 
 def test_ensure_dataset_looks_where_tfds_reads(tmp_path, monkeypatch):
