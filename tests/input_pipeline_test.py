@@ -137,6 +137,77 @@ def test_targets_match_a_direct_computation(data_dir, resample):
   assert checked > 50  # The comparison saw real NOCS.
 
 
+def _hand_frame():
+  """A 16 x 16 frame, NOCS maps at downscale 2 (8 x 8), one object (id 3).
+
+  Instance map: 3 on map rows 2..5, cols 1..6, except unknown (65535) at map
+  pixel (4, 5). NOCS map: constant (0.2, 0.4, 0.6) on the object, valid
+  channel 0 (holes) at map pixels (3, 2) and (5, 6); the background carries
+  valid NOCS 1.0 that must never leak in. Centre t = (2, 0, 2) (ray (1, 0, 1),
+  off-axis), R_ego = Rz(90 deg).
+  """
+  inst = np.zeros((8, 8), np.uint16)
+  inst[2:6, 1:7] = 3
+  inst[4, 5] = 65535
+  nocs = np.full((8, 8, 4), 65535, np.uint16)
+  nocs[2:6, 1:7, :3] = np.round(np.array([0.2, 0.4, 0.6]) * 65535)
+  nocs[3, 2, 3] = nocs[5, 6, 3] = 0
+  rz90 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+  # Full-res box (2, 4, 14, 12); the image is shown at scale 0.5 (model box (1, 2, 7, 6)).
+  return dict(intrinsics=np.array([20.0, 20.0, 8.0, 8.0]), downscale=np.float32(2.0),
+              nocs_raw=nocs, instances=inst[..., None], category=np.array([1]),
+              object_id=np.array([3]), rotation=rz90[None], translation=np.array([[2.0, 0.0, 2.0]]),
+              size=np.ones((1, 3)), box2d=np.array([[2.0, 4.0, 14.0, 12.0]]),
+              has_mask=np.array([True]), scale=np.array([0.5, 0.5]),
+              offset=np.array([0, 0], np.int32), visible=np.array([8, 8], np.int32),
+              box_noise=np.zeros((1, 4)))
+
+
+@pytest.mark.parametrize("impl", ["numpy", "tf"])
+def test_targets_on_a_hand_built_frame(impl):
+  # Pins, on both implementations, that unknown pixels are not mask-supervised
+  # (mask_valid False) and that NOCS holes (valid channel 0) inside the mask
+  # are not NOCS-supervised (nocs_valid False), at exactly the cells whose
+  # nearest map pixel is one of those.
+  params = ip.Params.from_config(_config("unused"))
+  s = params.roi_output_size
+  assert s == 8
+  args = _hand_frame()
+  if impl == "numpy":
+    out = ip.compute_targets(params=params, **args)
+  else:
+    out = {k: v.numpy() for k, v in ip.compute_targets_tf(
+        params=params, **{k: tf.constant(v) for k, v in args.items()}).items()}
+  # Cell centres (geometry.roi_grid_centers) of the box (2, 4, 14, 12) in image
+  # pixels: u_j = 2 + 1.5 (j + .5), v_i = 4 + (i + .5); the nearest map pixel
+  # is (floor(v_i / 2), floor(u_j / 2)):
+  map_col = np.array([1, 2, 2, 3, 4, 5, 5, 6])
+  map_row = np.array([2, 2, 3, 3, 4, 4, 5, 5])
+  grid = geometry.roi_grid_centers(np.array([2.0, 4.0, 14.0, 12.0]), s)
+  np.testing.assert_array_equal(np.floor(grid[0, :, 0] / 2), map_col)
+  np.testing.assert_array_equal(np.floor(grid[:, 0, 1] / 2), map_row)
+  unknown = np.zeros((s, s), bool)
+  unknown[4:6, 5:7] = True  # Rows i with map row 4, cols j with map col 5.
+  hole = np.zeros((s, s), bool)
+  hole[2:4, 1:3] = True  # Map pixel (3, 2).
+  hole[6:8, 7] = True  # Map pixel (5, 6).
+  np.testing.assert_array_equal(out["mask_valid"][0], ~unknown)
+  np.testing.assert_array_equal(out["mask"][0], (~unknown).astype(np.float32))
+  np.testing.assert_array_equal(out["nocs_valid"][0], ~unknown & ~hole)
+  assert not out["mask_valid"][1:].any() and not out["nocs_valid"][1:].any()
+  # Valid cells read the object's constant NOCS (renormalised bilinear: no leak
+  # of the background's 1.0); the others are 0.
+  valid = out["nocs_valid"][0]
+  np.testing.assert_allclose(out["nocs"][0][valid],
+                             np.broadcast_to([0.2, 0.4, 0.6], (valid.sum(), 3)), atol=1e-5)
+  assert not out["nocs"][0][~valid].any()
+  # Allocentric rotation by hand (SPEC §2): the ray (1, 0, 1) gives R_ray = Ry(45 deg),
+  # and R_ray^T Rz(90) = Ry(-45) Rz(90) = [[0, -h, -h], [1, 0, 0], [0, -h, h]], h = 1/sqrt(2).
+  h = 1 / np.sqrt(2)
+  np.testing.assert_allclose(out["rotation_allo"][0], [[0, -h, -h], [1, 0, 0], [0, -h, h]],
+                             atol=1e-6)
+  np.testing.assert_allclose(out["rotation"][0], args["rotation"][0])
+
 def test_degenerate_boxes_are_dropped_and_truncation_counted(data_dir):
   params = ip.Params.from_config(_config(data_dir, max_instances=1, min_box_size=2.0))
   one = dict(category=[3, 4, 5], object_id=[1, 2, 3], rotation=np.tile(np.eye(3), (3, 1, 1)),

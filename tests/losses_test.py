@@ -166,6 +166,38 @@ def test_reprojection_applies_rotation_and_normalization():
   np.testing.assert_allclose(per[0, 0], expected, rtol=1e-6)
 
 
+def test_reprojection_normaliser_is_at_least_one_cell():
+  """Weights summing to less than one cell are divided by 1, not by their sum."""
+  outputs, batch = _example()
+  mask_logits = outputs["mask_logits"].copy()
+  mask_logits[0, 1] = -math.log(15.0)  # Probability 1/16 on each of the 4 cells: sum 1/4.
+  per, _ = losses.reprojection_loss(
+      jnp.asarray(outputs["nocs"]), jnp.asarray(mask_logits), jnp.asarray(batch["boxes"]),
+      jnp.asarray(batch["intrinsics"]), jnp.asarray(batch["rotation"]),
+      jnp.asarray(batch["translation"]), jnp.asarray(batch["size"]),
+      losses.instance_valid(_jnp(batch)))
+  # Instance 1: every distance .25 sqrt2 (test_reprojection_loss_hand_computed);
+  # sum(w d) / max(1/4, 1) = 1/4 * .25 sqrt2.
+  np.testing.assert_allclose(per[0, 1], 0.0625 * SQRT2, rtol=1e-5)
+
+
+def test_reprojection_drops_points_behind_the_camera():
+  """A cell whose point lands behind the camera gets no weight."""
+  outputs, batch = _example()
+  nocs = outputs["nocs"].copy()
+  # Instance 1 (t = (0, 0, 4), diagonal 3): n = (.6, .5, -1) -> object (.3, 0, -4.5)
+  # -> camera (.3, 0, -.5), behind the camera. Kept (with z clamped to 1) it would
+  # project to (80, 50), distance |(55, 25)| / 100 from its cell centre (25, 25).
+  nocs[0, 1, 0, 0] = [0.6, 0.5, -1.0]
+  per, _ = losses.reprojection_loss(
+      jnp.asarray(nocs), jnp.asarray(outputs["mask_logits"]), jnp.asarray(batch["boxes"]),
+      jnp.asarray(batch["intrinsics"]), jnp.asarray(batch["rotation"]),
+      jnp.asarray(batch["translation"]), jnp.asarray(batch["size"]),
+      losses.instance_valid(_jnp(batch)))
+  # The other 3 cells (weights 1/2, distance .25 sqrt2 each) remain: mean .25 sqrt2.
+  np.testing.assert_allclose(per[0, 1], 0.25 * SQRT2, rtol=1e-5)
+
+
 def test_size_loss_hand_computed():
   # Bins of width 1 over log-size [-2, 2): log 1 = 0 -> bin 2, 1.5 -> 3, -3 -> clipped 0.
   np.testing.assert_array_equal(
@@ -330,6 +362,22 @@ def test_cubeformer_losses_hand_computed():
   np.testing.assert_allclose(terms["depth"], 0.5, rtol=1e-6)  # (1 + 0) / 2.
   np.testing.assert_allclose(terms["size"], 1.0, rtol=1e-6)  # (0 + (1 + 0 + 1)) / 2.
   np.testing.assert_allclose(total, 2.5 + 0.5 * 0.5 + 1.0, rtol=1e-6)
+
+
+def test_cubeformer_depth_target_is_camera_z():
+  """The depth target is t_z (camera Z of the box centre), not the range ||t||."""
+  _, batch = _example()
+  batch["translation"][0, 1] = [3.0, 0.0, 4.0]  # t_z = 4, ||t|| = 5.
+  config = _config(kind="cubeformer")
+  outputs = {
+      "rotation_6d_allo": np.zeros((1, 3, 6), np.float32),
+      "centroid_offset": np.zeros((1, 3, 2), np.float32),
+      "depth": np.asarray([[2.0, 5.0, 1.0]], np.float32),
+      "size": np.ones((1, 3, 3), np.float32),
+  }
+  _, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  # Instance 0: |log 2 - log 2| = 0; instance 1: |log 5 - log 4| = log 1.25.
+  np.testing.assert_allclose(terms["depth"], math.log(1.25) / 2, rtol=1e-6)
 
 
 def test_auxiliary_category_loss_hand_computed():

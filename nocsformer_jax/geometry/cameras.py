@@ -248,7 +248,7 @@ def paste_instances(mask_probs: Any, nocs: Any, boxes: Any, object_ids: Any, hei
     height: output map height.
     width: output map width.
     downscale: image resolution / map resolution.
-    mask_threshold: minimum probability for a pixel to be foreground.
+    mask_threshold: a pixel is foreground where its probability is strictly above this.
 
   Returns:
     `(nocs (h, w, 3) float64, instances (h, w) uint16)`, 0 = background.

@@ -98,6 +98,19 @@ def test_downscale_splats_nearest_point():
   np.testing.assert_array_equal(inst, [[7, 7, 0], [7, 7, 0]])  # Column 5 (x = 1.25) misses the box.
 
 
+def test_downscaled_mask_is_read_at_map_pixel_centres():
+  # Map pixel (i, j) at downscale 2 is centred at image (2j + 1, 2i + 1)
+  # (geometry.cameras convention), i.e. inside full-res pixel (2i + 1, 2j + 1).
+  # The mask differs at odd/even rows and columns, so reading any other pixel
+  # of the 2 x 2 block (e.g. the corner (2i, 2j)) gives another id.
+  mask = np.zeros((4, 6), np.uint16)
+  mask[1::2, 1::2] = 7  # Odd row, odd column: the centre pixels.
+  mask[1::2, 0::2] = 3
+  mask[0::2, 1::2] = 5
+  far = [_box(3, trans=[0., 0., 50.]), _box(5, trans=[0., 0., 60.])]  # Listed ids, no points.
+  _, inst = nocs_prep.compute_maps(_depth(), INTR, [_box()] + far, mask, downscale=2)
+  np.testing.assert_array_equal(inst, np.full((2, 3), 7))
+
 def test_random_scene_round_trip():
   # Points on a random box surface seen by the camera: NOCS un-projects to them.
   rng = np.random.default_rng(0)

@@ -243,3 +243,124 @@ def test_match_frame_query_and_detection_modes():
   assert out["per_category"]["car"]["iou3d_mean"] == pytest.approx((1 / 3 + 0.8 / 1.2) / 2)
   assert out["mAOE"] == pytest.approx(0.0)
   assert "chair" not in out["per_category"] or "mATE" not in out["per_category"]["chair"]
+
+
+def test_detection_matching_respects_category():
+  # A car prediction exactly on a chair GT (IoU 1) is not a match: detection
+  # mode pairs only GT of the prediction's category (SPEC §5).
+  sym = SymmetryTable.from_vocabulary()
+  gt = [_obj(1, "chair", [0, 0, 5])]
+  pred = [_obj(70, "car", [0, 0, 5], score=0.9)]
+  m = box_metrics.match_frame(gt, pred, sym)
+  assert m.pairs == []
+  for key, recs in m.ap_records.items():
+    assert recs == [("car", 0.9, False)], key
+  acc = box_metrics.BoxAccumulator()
+  acc.add_frame(gt, pred, m, sym)
+  out = acc.finalize()
+  assert out["ap3d@25"] == 0.0  # chair: 1 GT, no chair prediction; car has no GT.
+  assert out["mATE"] is None and out["iou3d_mean"] is None
+
+
+def test_error_metrics_use_detection_matches_above_a_quarter():
+  # Detection-mode unit cubes offset by 0.5 along X: IoU 0.5 / 1.5 = 1/3, in
+  # (0.25, 0.5]: a match for the error metrics (tau = 0.25), a FP at AP@50.
+  sym = SymmetryTable.from_vocabulary()
+  gt = [_obj(1, "car", [0, 0, 5])]
+  pred = [_obj(70, "car", [0.5, 0, 5], score=0.9)]
+  m = box_metrics.match_frame(gt, pred, sym)
+  assert m.pairs == [(0, 0)]
+  assert m.pair_iou == [pytest.approx(1 / 3, abs=1e-12)]
+  assert m.ap_records["ap3d@25"] == [("car", 0.9, True)]
+  assert m.ap_records["ap3d@50"] == [("car", 0.9, False)]
+  acc = box_metrics.BoxAccumulator()
+  acc.add_frame(gt, pred, m, sym)
+  out = acc.finalize()
+  assert out["iou3d_mean"] == pytest.approx(1 / 3, abs=1e-12)
+  assert out["mATE"] == pytest.approx(0.5, abs=1e-12)
+  assert out["mASE"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_mate_is_the_euclidean_centre_distance():
+  # Query pair offset by (0.3, 0.4, 0): |offset|_2 = 0.5 (3-4-5), not |.|_1 = 0.7.
+  sym = SymmetryTable.from_vocabulary()
+  gt = [_obj(1, "car", [0, 0, 5])]
+  pred = [_obj(1, "car", [0.3, 0.4, 5], score=1.0)]
+  m = box_metrics.match_frame(gt, pred, sym)
+  acc = box_metrics.BoxAccumulator()
+  acc.add_frame(gt, pred, m, sym)
+  assert acc.finalize()["mATE"] == pytest.approx(0.5, abs=1e-12)
+
+
+def test_query_true_positive_needs_iou_strictly_above_tau():
+  # Unit cube centred inside a 2 x 1 x 1 GT box: intersection 1, union 2,
+  # IoU exactly 0.5 (computed exactly). SPEC §5: TP iff IoU > tau, so a TP at
+  # AP@25 but not at AP@50.
+  sym = SymmetryTable.from_vocabulary()
+  gt = [_obj(1, "car", [0, 0, 5], size=(2, 1, 1))]
+  pred = [_obj(1, "car", [0, 0, 5], size=(1, 1, 1), score=0.9)]
+  m = box_metrics.match_frame(gt, pred, sym)
+  assert m.pair_iou == [0.5]
+  assert m.ap_records["ap3d@25"] == [("car", 0.9, True)]
+  assert m.ap_records["ap3d@50"] == [("car", 0.9, False)]
+  acc = box_metrics.BoxAccumulator()
+  acc.add_frame(gt, pred, m, sym)
+  out = acc.finalize()
+  assert out["ap3d@25"] == 1.0 and out["ap3d@50"] == 0.0
+
+
+def test_size_iou_compares_extents_axis_by_axis():
+  # Sizes are extents along object X, Y, Z (SPEC §2), compared per axis after
+  # aligning orientations: [1, 2, 3] vs [3, 2, 1] -> min = (1, 2, 1), inter 2,
+  # union 6 + 6 - 2 = 10, IoU 0.2, mASE 0.8 (not a perfect 0 after sorting).
+  assert box_metrics.size_iou([1, 2, 3], [3, 2, 1]) == pytest.approx(0.2, abs=1e-12)
+  sym = SymmetryTable.from_vocabulary()
+  gt = [_obj(1, "car", [0, 0, 5], size=(3, 2, 1))]
+  pred = [_obj(1, "car", [0, 0, 5], size=(1, 2, 3), score=1.0)]
+  acc = box_metrics.BoxAccumulator()
+  acc.add_frame(gt, pred, box_metrics.match_frame(gt, pred, sym), sym)
+  assert acc.finalize()["mASE"] == pytest.approx(0.8, abs=1e-12)
+
+
+def test_match_frame_maximises_iou_about_the_object_z_of_z_symmetric_classes():
+  # GT turned 90 deg about camera X (object +Z along camera +Y); the prediction
+  # is the GT turned 36 deg about its own +Z. The turn -36 deg (k = 18 of 20)
+  # about the object Z gives the GT box back: IoU 1 for a Z-symmetric bottle,
+  # for both IoUs. Turns about the camera Z would not undo it. A car (not
+  # symmetric) with the same boxes keeps the lower plain IoU.
+  sym = SymmetryTable.from_vocabulary()
+  assert sym.is_z_symmetric("bottle") and not sym.is_z_symmetric("car")
+  rx90 = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # Exact Rx(90 deg).
+  size = (1, 2, 3)  # Non-square footprint: the yaw error matters for the plain IoU.
+  for cat in ("bottle", "car"):
+    gt = [_obj(1, cat, [0, 0, 5], size=size, rot=rx90)]
+    pred = [_obj(1, cat, [0, 0, 5], size=size, rot=rx90 @ _rz(36), score=1.0)]
+    m = box_metrics.match_frame(gt, pred, sym)
+    if cat == "bottle":
+      assert m.pair_iou == [pytest.approx(1.0, abs=1e-9)]
+      # The legacy IoU is maximised too (1 for identical boxes).
+      assert m.ap_records["ap3d_legacy@50"] == [("bottle", 1.0, True)]
+    else:
+      assert m.pair_iou[0] < 0.9
+
+
+def test_maoe_folds_180_symmetric_and_leaves_out_z_symmetric_classes():
+  # Query pairs (far apart), each prediction the GT turned about its +Z:
+  #   car (none) by 30 deg -> 30 deg;  table (z180) by 170 deg -> period pi:
+  #   10 deg;  bottle (z) by 90 deg -> no mAOE.
+  # mAOE = mean over categories with a value = (30 + 10) / 2 = 20 deg.
+  sym = SymmetryTable.from_vocabulary()
+  assert sym.is_z180_symmetric("table") and sym.is_z_symmetric("bottle")
+  gt = [_obj(1, "car", [-5, 0, 10]), _obj(2, "table", [0, 0, 10]),
+        _obj(3, "bottle", [5, 0, 10])]
+  pred = [_obj(1, "car", [-5, 0, 10], rot=_rz(30), score=1.0),
+          _obj(2, "table", [0, 0, 10], rot=_rz(170), score=1.0),
+          _obj(3, "bottle", [5, 0, 10], rot=_rz(90), score=1.0)]
+  acc = box_metrics.BoxAccumulator()
+  acc.add_frame(gt, pred, box_metrics.match_frame(gt, pred, sym), sym)
+  out = acc.finalize()
+  per = out["per_category"]
+  assert per["car"]["mAOE"] == pytest.approx(math.radians(30), abs=1e-12)
+  assert per["table"]["mAOE"] == pytest.approx(math.radians(10), abs=1e-12)
+  assert "mAOE" not in per["bottle"]
+  assert out["mAOE"] == pytest.approx(math.radians(20), abs=1e-12)

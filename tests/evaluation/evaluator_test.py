@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from nocsformer_jax import geometry
-from nocsformer_jax.data.release import ReleaseError
+from nocsformer_jax.data.release import ObjectAnnotation, ReleaseError
 from nocsformer_jax.evaluation import evaluator
 
 TOP_KEYS = ("nocs_mae", "nocs_psnr", "mask_iou", "skipped", "ap3d@25", "ap3d@50",
@@ -201,3 +201,43 @@ def test_classes_without_gt_masks_get_no_mask_iou(scenes):
   others = [c for c in plain["per_category"] if c != "cyclist"]
   assert excluded["mask_iou"] == pytest.approx(
       np.mean([plain["per_category"][c]["mask_iou"] for c in others]))
+
+
+def test_detection_mode_nocs_uses_the_matched_prediction_ids(scenes):
+  # Oracle boxes and maps, but every predicted id is GT id + 100 (detection
+  # mode: paired by category and IoU). The NOCS / mask of a GT object must be
+  # read from the predicted map under its matched prediction's id: mask IoU 1,
+  # NOCS error 0, as for the query-mode oracle (SPEC §5).
+  (name, gt, maps), = _frames(scenes, 1)
+  pred = [dataclasses.replace(o, object_id=o.object_id + 100) for o in
+          scenes.as_prediction(gt)]
+  inst = maps.instances.copy()
+  for o in gt:
+    inst[maps.instances == o.object_id] = o.object_id + 100
+  pmaps = evaluator.FrameMaps(maps.nocs.copy(), None, inst)
+  acc = evaluator.MetricsAccumulator()
+  matches = acc.add_frame(gt, pred, maps, pmaps, frame_name=name)
+  assert sorted(matches.pairs) == [(i, i) for i in range(len(gt))]
+  out = acc.finalize()
+  assert out["mask_iou"] == 1.0
+  assert out["nocs_mae"] == 0.0
+  assert out["skipped"] == 0
+  assert out["ap3d@50"] == pytest.approx(1.0)
+
+
+def test_yaw_only_protocol_scores_the_predicted_yaw():
+  # Prediction = GT turned 30 deg about its +Z, then tilted 0.3 rad about X.
+  # The tilt does not move +X (first column of Rz(30) Rx(.3) = (cos 30, sin 30, 0)),
+  # so the predicted yaw is exactly 30 deg; yaw_only keeps it and drops the tilt:
+  # mAOE 30 deg, heading error 30 deg, gravity error 0.
+  r = geometry.random_rotations(np.random.default_rng(7), 1)[0]
+  gt = [ObjectAnnotation(1, "car", r, np.array([0.0, 0.0, 8.0]), np.array([2.0, 1.0, 1.0]))]
+  rot = (r @ geometry.axis_angle_to_matrix([0, 0, 1], np.radians(30)) @
+         geometry.axis_angle_to_matrix([1, 0, 0], 0.3))
+  pred = [dataclasses.replace(gt[0], rotation=rot, score=1.0)]
+  out = evaluator.evaluate_frame(gt, pred,
+                                 config=evaluator.EvalConfig(yaw_only=True)).finalize()
+  assert out["mAOE"] == pytest.approx(np.radians(30), abs=1e-9)
+  assert out["gravity_acc@1"] == 100.0
+  assert out["heading_acc@10"] == 0.0 and out["heading_acc@90"] == 100.0
+  assert out["iou3d_mean"] < 0.99  # The 30 deg yaw error still costs IoU.

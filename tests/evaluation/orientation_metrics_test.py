@@ -65,3 +65,17 @@ def test_z_symmetric_has_no_heading_and_categories_are_averaged():
   acc = orientation_metrics.OrientationAccumulator()
   acc.add("chair", np.eye(3), np.eye(3), sym)
   assert acc.finalize()["heading_acc@5"] is None
+
+
+def test_accuracy_threshold_is_inclusive():
+  # "at most T degrees" (module docstring; SPEC "within"): an error of exactly
+  # T counts. Exact quarter turns give errors of exactly 90.0 degrees
+  # (arccos(0) = pi / 2).
+  rx90 = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # Z -> -Y.
+  rz90 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # X -> Y.
+  assert orientation_metrics.gravity_error_deg(rx90, np.eye(3)) == 90.0
+  assert orientation_metrics.heading_error_deg(rz90, np.eye(3)) == 90.0
+  out = _accuracies("car", rx90)
+  assert (out["gravity_acc@5"], out["gravity_acc@90"]) == (0, 100)
+  out = _accuracies("car", rz90)
+  assert (out["heading_acc@10"], out["heading_acc@90"]) == (0, 100)

@@ -106,6 +106,37 @@ def test_paste_roi_map_at_downscale_and_degenerate_box():
   assert not inside.any()
 
 
+def test_paste_roi_map_box_is_half_open():
+  # A box is the half-open region [x1, x2) x [y1, y2), like a pixel (module
+  # docstring): a pixel centre exactly on the left/top edge is inside, one on
+  # the right/bottom edge is not. Pixel centres of a 4 x 4 map are 0.5 .. 3.5.
+  _, inside = geometry.paste_roi_map(np.ones((2, 2)), [0.5, 0.5, 2.5, 2.5], 4, 4)
+  expected = np.zeros((4, 4), bool)
+  expected[:2, :2] = True  # Centres 0.5 and 1.5; 2.5 lies on the edge.
+  np.testing.assert_array_equal(inside, expected)
+  # So boxes that share an edge split the pixels: each pixel is in exactly one.
+  for a, b in (([0, 0, 2.5, 4], [2.5, 0, 4, 4]), ([0, 0, 4, 1.5], [0, 1.5, 4, 4])):
+    _, in_a = geometry.paste_roi_map(np.ones((2, 2)), a, 4, 4)
+    _, in_b = geometry.paste_roi_map(np.ones((2, 2)), b, 4, 4)
+    np.testing.assert_array_equal(in_a.astype(int) + in_b, np.ones((4, 4), int))
+  # At downscale 2 the map pixel centres are at image 1 and 3; 3 is on the edge.
+  _, inside = geometry.paste_roi_map(np.ones((2, 2)), [0, 0, 3, 3], 2, 2, downscale=2.0)
+  np.testing.assert_array_equal(inside, [[True, False], [False, False]])
+
+
+def test_paste_instances_probability_at_the_threshold_is_background():
+  # "Highest probability above mask_threshold": strictly above, the same rule
+  # as predict's `mask = prob > mask_threshold`. A probability equal to the
+  # threshold leaves the pixel background; one just above takes it.
+  nocs = np.full((2, 4, 4, 3), 0.3)
+  boxes = np.array([[0, 0, 4, 4], [4, 0, 8, 4]], np.float64)
+  for threshold in (0.5, 0.25):
+    probs = np.stack([np.full((4, 4), threshold), np.full((4, 4), np.nextafter(threshold, 1))])
+    _, ids = geometry.paste_instances(probs, nocs, boxes, [5, 7], 4, 8,
+                                      mask_threshold=threshold)
+    np.testing.assert_array_equal(ids[:, :4], 0)
+    np.testing.assert_array_equal(ids[:, 4:], 7)
+
 def test_paste_instances_highest_probability_wins():
   # Two overlapping boxes with constant probabilities 0.9 and 0.7 and
   # constant NOCS: the overlap goes to the first, pixels below 0.5 stay 0.

@@ -72,6 +72,23 @@ def test_allocentric_same_appearance_for_translated_object():
                              atol=1e-12)
 
 
+
+def test_allocentric_hand_value_with_a_turned_object():
+  # Ray (1, 0, 1): R_ray = Ry(+45 deg) takes +Z onto it (SPEC §2, minimal
+  # rotation about z x ray = +Y). R_ego = Rz(90 deg) = [[0, -1, 0], [1, 0, 0],
+  # [0, 0, 1]]. By hand, with h = 1 / sqrt(2), Ry(-45) = [[h, 0, -h], [0, 1, 0],
+  # [h, 0, h]] and R_allo = R_ray^T R_ego = Ry(-45) Rz(90) (rows of Ry(-45)
+  # times the columns of Rz(90)). The other order, R_ego R_ray^T, gives
+  # [[0, -1, 0], [h, 0, -h], [h, 0, h]] instead.
+  h = 1 / np.sqrt(2)
+  ray = np.array([1.0, 0.0, 1.0])
+  r_ego = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+  r_allo = np.array([[0.0, -h, -h], [1.0, 0.0, 0.0], [0.0, -h, h]])
+  np.testing.assert_allclose(geometry.ray_rotation(ray),
+                             [[h, 0, h], [0, 1, 0], [-h, 0, h]], atol=1e-12)
+  np.testing.assert_allclose(geometry.egocentric_to_allocentric(r_ego, ray), r_allo, atol=1e-12)
+  np.testing.assert_allclose(geometry.allocentric_to_egocentric(r_allo, ray), r_ego, atol=1e-12)
+
 @pytest.mark.parametrize("matrix, message", [
     (np.diag([1.0, 1.0, -1.0]), "det"),
     (np.eye(3) * 1.1, "orthonormal"),
