@@ -199,8 +199,21 @@ def mask_box(instances: np.ndarray, object_id: int, downscale: float,
                      min(d * (cols[-1] + 1), w), min(d * (rows[-1] + 1), h)], np.float32)
 
 
+def _png_bit_depth(path: pathlib.Path) -> int:
+  """Bits per channel from a PNG's IHDR chunk (byte 24 of the file)."""
+  with open(path, "rb") as f:
+    header = f.read(25)
+  return header[24] if len(header) == 25 else 0
+
+
 def _read_image(path: pathlib.Path, name: str):
-  """(PNG path or decoded RGB array, (H, W)) for the TFDS Image feature."""
+  """(PNG path or decoded RGB uint8 array, (H, W)) for the TFDS Image feature.
+
+  8-bit RGB PNGs are stored byte for byte. Everything else is converted to
+  8-bit RGB: 16-bit images are scaled by 255 / 65535 (PIL's own conversion
+  of 16-bit grey clips at 255, which turns a typical image white); 32-bit
+  integer or float images have no defined range and are refused.
+  """
   from PIL import Image  # pylint: disable=g-import-not-at-top
   if not path.is_file():
     raise BadFrame(f"frame {name!r}: image {str(path)!r} is missing")
@@ -208,8 +221,15 @@ def _read_image(path: pathlib.Path, name: str):
     with Image.open(path) as im:
       im.load()  # Decode fully: catches truncated files at build time.
       hw = (im.height, im.width)
-      if im.format == "PNG" and im.mode == "RGB":
+      if im.format == "PNG" and im.mode == "RGB" and _png_bit_depth(path) == 8:
         return path, hw  # Stored byte for byte.
+      if im.mode.startswith("I;16"):
+        grey = (np.asarray(im).astype(np.uint32) * 255 + 32767) // 65535
+        return np.repeat(grey.astype(np.uint8)[..., None], 3, axis=-1), hw
+      if im.mode in ("I", "F"):
+        raise BadFrame(f"frame {name!r}: image {str(path)!r} has 32-bit {im.mode!r} pixels; "
+                       "expected an 8- or 16-bit grey or colour image")
+      # PIL reads 16-bit colour PNGs as 8-bit RGB (their high bytes).
       return np.asarray(im.convert("RGB"), np.uint8), hw
   except (OSError, ValueError) as e:
     raise BadFrame(f"frame {name!r}: image {str(path)!r} cannot be decoded: {e}") from None

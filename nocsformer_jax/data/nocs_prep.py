@@ -43,6 +43,7 @@ the boxes tight.
 
 import dataclasses
 import json
+import logging
 import math
 import pathlib
 from typing import Any
@@ -53,6 +54,8 @@ from nocsformer_jax import geometry
 from nocsformer_jax.data import categories
 from nocsformer_jax.data import release
 from nocsformer_jax.data import validation
+
+_LOG = logging.getLogger(__name__)
 
 DEFAULT_BOX_MARGIN = 0.01  # Fraction of the box diagonal added on every side.
 
@@ -313,6 +316,10 @@ def prepare_frame(root: Any, frame: release.Frame, depth: np.ndarray,
   except ValueError as e:
     raise release.ReleaseError(f"frame {frame.omninocs_name!r}: {e}") from None
   release.write_frame_maps(root, out, raw, inst)
+  empty = [obj.object_id for obj in objects if not np.any(inst == obj.object_id)]
+  if empty:  # Kept (the box is still a label), but the NOCS and mask targets are empty.
+    _LOG.warning("frame %r: object(s) %s have no pixel in the maps (no valid depth inside "
+                 "the box, or an empty mask)", frame.omninocs_name, empty)
   return out
 
 

@@ -43,6 +43,27 @@ from nocsformer_jax.data import nocs_prep
 from nocsformer_jax.data import release
 
 
+def _read_manifest(path: pathlib.Path) -> dict:
+  """The manifest JSON, checked for the layout of the module docstring."""
+  try:
+    manifest = json.loads(path.read_text(encoding="utf-8"))
+  except json.JSONDecodeError as e:
+    raise release.ReleaseError(f"manifest {str(path)!r} is not valid JSON: {e}") from None
+  if not isinstance(manifest, dict):
+    raise release.ReleaseError(f"manifest {str(path)!r}: expected an object with 'subset', "
+                               f"'split' and 'frames', got a {type(manifest).__name__}")
+  missing = [key for key in ("subset", "split", "frames") if key not in manifest]
+  if missing:
+    raise release.ReleaseError(f"manifest {str(path)!r}: lacks {', '.join(map(repr, missing))}")
+  if not isinstance(manifest["frames"], list):
+    raise release.ReleaseError(f"manifest {str(path)!r}: 'frames' must be a list")
+  for index, entry in enumerate(manifest["frames"]):
+    if not isinstance(entry, dict):
+      raise release.ReleaseError(f"manifest {str(path)!r}: frame {index} is a "
+                                 f"{type(entry).__name__}, expected an object")
+  return manifest
+
+
 def _frame_from_manifest(entry: dict, subset: str, split: str, downscale: float) -> release.Frame:
   image = entry.get("image")
   if not isinstance(image, str):
@@ -63,17 +84,26 @@ def prepare(manifest_path: str, out: str, data_root: str | None = None, downscal
             box_margin: float = nocs_prep.DEFAULT_BOX_MARGIN) -> pathlib.Path:
   """Runs the tool; returns the metadata path written."""
   manifest_path = pathlib.Path(manifest_path)
-  with open(manifest_path, "r", encoding="utf-8") as f:
-    manifest = json.load(f)
+  manifest = _read_manifest(manifest_path)
   subset = release.canonical_subset(manifest["subset"])
   split = manifest["split"]
   data_root = pathlib.Path(data_root) if data_root else manifest_path.parent
   depth_scale = manifest.get("depth_scale")
   offsets = (nocs_prep.OrientationOffsets.from_json(offsets_path) if offsets_path
              else nocs_prep.OrientationOffsets())
+  # Every frame's metadata first: a duplicate name must fail before any map is written
+  # (the second frame's maps would overwrite the first's).
+  metadata = [_frame_from_manifest(entry, subset, split, downscale)
+              for entry in manifest["frames"]]
+  seen = {}
+  for index, frame in enumerate(metadata):
+    if frame.omninocs_name in seen:
+      raise release.ReleaseError(
+          f"{str(manifest_path)!r}: frames {seen[frame.omninocs_name]} and {index} are both "
+          f"named {frame.omninocs_name!r} (names must be unique: they name the map files)")
+    seen[frame.omninocs_name] = index
   frames = []
-  for entry in manifest["frames"]:
-    frame = _frame_from_manifest(entry, subset, split, downscale)
+  for entry, frame in zip(manifest["frames"], metadata):
     for obj_json in entry.get("objects", []):
       if "orientation_offset" in obj_json:
         offsets.instances[(subset, frame.omninocs_name, int(obj_json["object_id"]))] = (

@@ -1,5 +1,7 @@
 """NOCS preparation on hand-built scenes; canonical-orientation offsets."""
 
+import logging
+
 import numpy as np
 import pytest
 
@@ -211,3 +213,16 @@ def test_prepare_frame_refuses_bad_boxes_and_writes_nothing(tmp_path, box, messa
   with pytest.raises(release.ReleaseError, match="frame 'k/3': .*" + message):
     nocs_prep.prepare_frame(tmp_path, frame, _depth())
   assert not list(tmp_path.rglob("*.png"))
+
+
+def test_prepare_frame_warns_about_objects_without_pixels(tmp_path, caplog):
+  # Object 8 sits 20 m to the side: no depth point of the 4 x 6 frame falls in its box.
+  far = _box(object_id=8, trans=[20.0, 0.0, 5.0])
+  frame = release.Frame("i.png", "k/3", 1.0, INTR, [_box(), far], subset="kitti")
+  with caplog.at_level(logging.WARNING, logger=nocs_prep.__name__):
+    out = nocs_prep.prepare_frame(tmp_path, frame, _depth())
+  assert [o.object_id for o in out.objects] == [7, 8]  # Kept, as a box label.
+  inst = release.read_instances(tmp_path, out)
+  assert np.any(inst == 7) and not np.any(inst == 8)
+  warnings = [r.getMessage() for r in caplog.records]
+  assert len(warnings) == 1 and "'k/3'" in warnings[0] and "[8]" in warnings[0], warnings

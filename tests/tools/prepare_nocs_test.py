@@ -4,6 +4,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 from nocsformer_jax.data import nocs_prep
 from nocsformer_jax.data import release
@@ -54,3 +55,32 @@ def test_bad_manifest_exit_code(tmp_path, capsys):
        "frames": [{"image": "a.png", "depth": "../x.png", "intrinsics": [1, 1, 1, 1]}]}))
   assert prepare_nocs.main(["--manifest", str(tmp_path / "frames.json"), "--out", str(tmp_path / "o")]) == 1
   assert "escapes" in capsys.readouterr().err
+
+
+def _frame(name, depth="d.png"):
+  return {"image": f"img/{name}.png", "depth": depth, "name": name, "intrinsics": [9, 9, 3, 2],
+          "objects": []}
+
+
+def test_duplicate_frame_names_fail_before_any_map_is_written(tmp_path, capsys):
+  cv2.imwrite(str(tmp_path / "d.png"), np.full((4, 6), 4500, np.uint16))
+  (tmp_path / "frames.json").write_text(json.dumps(
+      {"subset": "kitti", "split": "val", "frames": [_frame("a"), _frame("b"), _frame("a")]}))
+  out = tmp_path / "o"
+  assert prepare_nocs.main(["--manifest", str(tmp_path / "frames.json"), "--out", str(out)]) == 1
+  assert "frames 0 and 2 are both named 'a'" in capsys.readouterr().err
+  assert not out.exists() or not any(out.rglob("*.png"))
+
+
+@pytest.mark.parametrize("manifest, message", [
+    ([], "expected an object with 'subset', 'split' and 'frames', got a list"),
+    ({"subset": "kitti", "frames": []}, "lacks 'split'"),
+    ({"subset": "kitti", "split": "val", "frames": {"a": 1}}, "'frames' must be a list"),
+    ({"subset": "kitti", "split": "val", "frames": ["a.png"]}, "frame 0 is a str"),
+])
+def test_malformed_manifests_are_named_errors(tmp_path, capsys, manifest, message):
+  (tmp_path / "frames.json").write_text(json.dumps(manifest))
+  assert prepare_nocs.main(["--manifest", str(tmp_path / "frames.json"),
+                            "--out", str(tmp_path / "o")]) == 1
+  err = capsys.readouterr().err
+  assert "frames.json" in err and message in err, err
