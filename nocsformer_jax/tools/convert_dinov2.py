@@ -3,7 +3,8 @@ r"""Converts DINOv2 weights to the nocsformer_jax checkpoint directory read by `
   python -m nocsformer_jax.tools.convert_dinov2 --input=dinov2_vitb14_pretrain.pth \
       --output=/path/dinov2_vitb14 [--variant=vitb14]
 
-Inputs:
+Inputs (a file, or a Hugging Face `save_pretrained` folder holding `model.safetensors` or
+`pytorch_model.bin`):
   * official `dinov2_vit{s,b,l,g}14_pretrain.pth` (facebookresearch/dinov2 key layout:
     `blocks.{i}.attn.qkv.weight`, `blocks.{i}.ls1.gamma`, `blocks.{i}.mlp.w12.weight`, ...; also
     the chunked `blocks.{chunk}.{i}.` layout). Read with `torch.load(weights_only=True)`; torch is
@@ -22,6 +23,7 @@ which holds for all official variants).
 
 import pathlib
 import re
+import sys
 from typing import Optional
 
 from absl import app
@@ -43,22 +45,39 @@ class ConversionError(ValueError):
 # Reading.
 
 
+# Weight files of a Hugging Face `save_pretrained` folder, in the order they are looked for.
+_HF_WEIGHT_FILES = ("model.safetensors", "pytorch_model.bin")
+
+
 def read_state_dict(path) -> dict:
-  """{name: float NumPy array} from a .pth / .pt or .safetensors file."""
+  """{name: float NumPy array} from a .pth / .pt / .bin or .safetensors file, or from a Hugging
+  Face `save_pretrained` folder (its `model.safetensors` or `pytorch_model.bin`)."""
   path = pathlib.Path(path)
+  if path.is_dir():
+    found = [path / name for name in _HF_WEIGHT_FILES if (path / name).is_file()]
+    if not found:
+      raise ConversionError(f"{path}: a folder without {' or '.join(_HF_WEIGHT_FILES)} "
+                            "(sharded checkpoints are not supported: pass one file).")
+    path = found[0]
   if not path.is_file():
     raise ConversionError(f"{path}: no such file.")
   suffix = path.suffix.lower()
   if suffix == ".safetensors":
     from safetensors.numpy import load_file  # pylint: disable=g-import-not-at-top
-    tensors = load_file(str(path))
+    try:
+      tensors = load_file(str(path))
+    except Exception as e:  # pylint: disable=broad-except  # SafetensorError is not exported.
+      raise ConversionError(f"{path}: not a readable .safetensors file ({e}).") from None
   elif suffix in (".pth", ".pt", ".bin"):
     try:
       import torch  # pylint: disable=g-import-not-at-top
     except ImportError as e:
       raise ConversionError(f"{path}: reading .pth checkpoints needs PyTorch (pip install torch); "
                             "or convert a .safetensors file instead.") from e
-    state = torch.load(str(path), map_location="cpu", weights_only=True)
+    try:
+      state = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as e:  # pylint: disable=broad-except  # Truncated zip, pickle, OSError ...
+      raise ConversionError(f"{path}: not a readable PyTorch checkpoint ({e}).") from None
     for wrapper in ("teacher", "model", "state_dict"):  # Training checkpoints wrap the weights.
       if isinstance(state, dict) and isinstance(state.get(wrapper), dict):
         state = state[wrapper]
@@ -274,7 +293,11 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
   f = flags.FLAGS
-  config = convert_dinov2(f.input, f.output, f.variant, f.num_heads)
+  try:
+    config = convert_dinov2(f.input, f.output, f.variant, f.num_heads)
+  except ConversionError as e:
+    print(f"convert_dinov2: error: {e}", file=sys.stderr)
+    return 1
   logging.info("Wrote %s (%s).", flags.FLAGS.output, config)
   print(f"Wrote {flags.FLAGS.output}: variant {config['variant']}, depth {config['depth']}, "
         f"embed_dim {config['embed_dim']}.")

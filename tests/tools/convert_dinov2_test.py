@@ -117,7 +117,8 @@ def test_all_layouts_give_identical_params(tmp_path, swiglu):
 def test_hf_safetensors_end_to_end(tmp_path):
   model = _hf_model(swiglu=False, seed=5)
   model.save_pretrained(tmp_path / "hf")
-  conv.convert_dinov2(tmp_path / "hf" / "model.safetensors", tmp_path / "out", num_heads=HEADS)
+  # The save_pretrained folder itself (its model.safetensors).
+  conv.convert_dinov2(tmp_path / "hf", tmp_path / "out", num_heads=HEADS)
   module, variables = vit.load_dinov2(tmp_path / "out", tap_blocks=(1, 2, 3))
   images = np.random.default_rng(0).normal(size=(1, 518, 518, 3)).astype(np.float32)
   with torch.no_grad():
@@ -161,7 +162,8 @@ def test_cli(tmp_path):
       [sys.executable, "-m", "nocsformer_jax.tools.convert_dinov2", f"--input={tmp_path / 'w.pth'}",
        f"--output={tmp_path / 'out2'}", "--variant=vitb14"],
       capture_output=True, text=True, timeout=120, env=dict(os.environ, JAX_PLATFORMS="cpu"))
-  assert bad.returncode != 0 and "--variant=vitb14" in bad.stderr
+  assert bad.returncode == 1 and "convert_dinov2: error:" in bad.stderr, bad.stderr[-2000:]
+  assert "--variant=vitb14" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_errors(tmp_path, monkeypatch):
@@ -184,6 +186,16 @@ def test_errors(tmp_path, monkeypatch):
     conv.convert_dinov2(tmp_path / "w.ckpt", tmp_path / "o")
   with pytest.raises(conv.ConversionError, match="no such file"):
     conv.convert_dinov2(tmp_path / "absent.pth", tmp_path / "o")
+  data = (tmp_path / "w.pth").read_bytes()
+  (tmp_path / "cut.pth").write_bytes(data[:len(data) // 2])  # A download cut short.
+  with pytest.raises(conv.ConversionError, match="cut.pth: not a readable PyTorch checkpoint"):
+    conv.convert_dinov2(tmp_path / "cut.pth", tmp_path / "o")
+  (tmp_path / "cut.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{")
+  with pytest.raises(conv.ConversionError, match="cut.safetensors: not a readable .safetensors"):
+    conv.convert_dinov2(tmp_path / "cut.safetensors", tmp_path / "o")
+  (tmp_path / "empty_dir").mkdir()
+  with pytest.raises(conv.ConversionError, match="empty_dir: a folder without model.safetensors"):
+    conv.convert_dinov2(tmp_path / "empty_dir", tmp_path / "o")
   monkeypatch.setitem(sys.modules, "torch", None)  # import torch -> ImportError.
   with pytest.raises(conv.ConversionError, match="needs PyTorch"):
     conv.read_state_dict(tmp_path / "w.pth")
