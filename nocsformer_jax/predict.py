@@ -5,7 +5,7 @@ Command line:
     python -m nocsformer_jax.predict --checkpoint=PATH --image=FILE|DIR --boxes=FILE --out=DIR \
         [--intrinsics=fx,fy,cx,cy|FILE] [--fov_degrees=60] \
         [--pose_solver=learned|pnp|umeyama [--depth=FILE|DIR --depth_scale=1000]] \
-        [--step=N] [--subset=synthetic --split=test] [--default_category=box]
+        [--step=N] [--subset=synthetic --split=test] [--name_prefix=P] [--default_category=box]
 
 Python:
 
@@ -78,8 +78,9 @@ Box files (`--boxes`, JSON), any of:
   (`"cat.png"`), stem (`"cat"`), COCO `file_name`, or numerically for digit
   stems (`image_id` 42 matches `000042.jpg`). With a single `--image`, entries
   without `image_id` (or all with the same one) belong to that image. Keys that
-  match no image are an error; images of a folder without boxes get a frame
-  without objects.
+  match no image (other images of a larger COCO file) are skipped with a
+  warning, and it is an error when none matches; images of a folder without
+  boxes get a frame without objects.
 
 Boxes use the `(x1, y1, x2, y2)` pixel convention of SPEC §2 on the image as
 given. A box reaching past the border is clipped to the image (with a
@@ -95,8 +96,8 @@ category only labels the output). The original string is kept in the summary.
 Outputs in `--out`:
 
     release/<subset>_<split>_metadata.json   release format (SPEC §3): one frame per image,
-    release/<stem>_nocs.png                  omninocs_name = image stem, maps at the image
-    release/<stem>_instances.png             resolution (downscale 1), objects with score, box2d;
+    release/<name>_nocs.png                  omninocs_name = --name_prefix + image stem, maps at the image
+    release/<name>_instances.png             resolution (downscale 1), objects with score, box2d;
                                              object_id = 1 + box index; instance pixels go to
                                              the box with the highest mask probability
     overlays/<stem>.png                      NOCS colours in the masks, query boxes (grey),
@@ -109,8 +110,9 @@ Outputs in `--out`:
 The release format only knows the released subset names (`data.release.SUBSETS`),
 so predictions go to `--subset` (default `synthetic`, the one subset not tied
 to a source dataset) and `--split` (default `test`); to score them with
-`python -m nocsformer_jax.benchmark`, pass the GT folder's subset and split
-and name the images like the GT frames.
+`python -m nocsformer_jax.benchmark`, pass the GT folder's subset and split,
+and `--name_prefix` so that prefix + image stem is the GT frame's name (for
+the synthetic release: `--name_prefix=synthetic/val/` on its `val/` images).
 
 Exit status: 0 on success, 2 when an input is bad (the message names the file,
 box or flag and what is wrong).
@@ -952,6 +954,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="release subset name of the predictions metadata file")
   parser.add_argument("--split", default=DEFAULT_SPLIT, choices=release.SPLITS,
                       help="release split of the predictions metadata file")
+  parser.add_argument("--name_prefix", default="",
+                      help="prepended to each image stem to give its release frame name "
+                           "(omninocs_name), e.g. 'synthetic/val/' to score the predictions "
+                           "against a release whose frames are named so")
   parser.add_argument("--default_category", default=DEFAULT_CATEGORY,
                       help="vocabulary category for boxes without a known category")
   parser.add_argument("--host_malloc", default="auto", choices=host_memory.MODES,
@@ -982,6 +988,13 @@ def run(args: argparse.Namespace) -> dict:
                        "units per metre)")
   if args.pose_solver == "umeyama" and args.depth is None:
     raise PredictError("--pose_solver=umeyama needs --depth")
+  prefix = pathlib.PurePosixPath(args.name_prefix or ".")
+  if args.name_prefix and (prefix.is_absolute() or ".." in prefix.parts or "\\" in args.name_prefix):
+    raise PredictError(f"--name_prefix {args.name_prefix!r} must be a relative name without "
+                       "'..' (it names files under OUT/release)")
+  out = pathlib.Path(args.out)
+  if out.exists() and not out.is_dir():
+    raise PredictError(f"--out {args.out!r} exists and is not a folder")
   cameras = (parse_intrinsics_flag(args.intrinsics, images, root)
              if args.intrinsics is not None else {})
   loaded = {}
@@ -1002,7 +1015,6 @@ def run(args: argparse.Namespace) -> dict:
   resolve_checkpoint(checkpoint, args.step)  # Names a missing checkpoint before JAX starts.
 
   predictor = NOCSformerPredictor.from_checkpoint(checkpoint, args.step, args.fov_degrees)
-  out = pathlib.Path(args.out)
   release_root = out / "release"
   frames, summary_images = [], []
   for path in images:
@@ -1020,6 +1032,10 @@ def run(args: argparse.Namespace) -> dict:
                               box_scores=[1.0 if q.score is None else q.score
                                           for q in queries_here], paste=False)
     stem = path.stem
+    frame_name = f"{args.name_prefix}{stem}"
+    # A rerun into the same --out: clouds of objects the new run does not have must go.
+    for stale in (out / "point_clouds" / stem).glob("object_*.ply"):
+      stale.unlink()
     nocs_map, instances = compose_maps(preds, height, width, predictor.mask_threshold)
     objects, summary_objects, all_points, all_colors = [], [], [], []
     for index, (q, p) in enumerate(zip(queries_here, preds)):
@@ -1043,7 +1059,7 @@ def run(args: argparse.Namespace) -> dict:
           "centroid_2d": p.centroid_2d, "pose_valid": p.pose_valid,
           "pose_source": p.pose_source, "num_points": int(len(p.points)),
           "point_cloud": ply.relative_to(out).as_posix()})
-    frame = release.Frame(image_name=path.relative_to(root).as_posix(), omninocs_name=stem,
+    frame = release.Frame(image_name=path.relative_to(root).as_posix(), omninocs_name=frame_name,
                           nocs_image_downscale=1.0, intrinsics=k, objects=objects,
                           image_size=(height, width))
     release.write_frame_maps(release_root, frame, release.raw_from_nocs(nocs_map, instances > 0),
@@ -1055,7 +1071,7 @@ def run(args: argparse.Namespace) -> dict:
     visualization.write_ply(cloud, np.concatenate(all_points or [np.zeros((0, 3))]),
                             np.concatenate(all_colors or [np.zeros((0, 3), np.uint8)]))
     summary_images.append({
-        "image": str(path), "omninocs_name": stem, "height": height, "width": width,
+        "image": str(path), "omninocs_name": frame_name, "height": height, "width": width,
         "intrinsics": k, "intrinsics_source": camera_source,
         "overlay": overlay.relative_to(out).as_posix(),
         "point_cloud": cloud.relative_to(out).as_posix(), "objects": summary_objects})

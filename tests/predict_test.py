@@ -458,6 +458,8 @@ def test_cli_bad_inputs_exit_nonzero_naming_the_problem(workdir, tmp_path, capsy
        "k.bin' cannot be read as text"),
       (dict(intrinsics=_write(tmp_path / "k_transposed.json",
                               [[400, 0, 0], [0, 400, 0], [225, 150, 1]])), "(transposed?)"),
+      (dict(name_prefix="../elsewhere/"), "--name_prefix '../elsewhere/' must be a relative"),
+      (dict(out=_write(tmp_path / "a_file", [])), "a_file' exists and is not a folder"),
   ]
   for override, message in cases:
     status, err = _cli(tmp_path, capsys, **{**base, **override})
@@ -477,6 +479,45 @@ def test_cli_bad_inputs_exit_nonzero_naming_the_problem(workdir, tmp_path, capsy
   assert result.returncode == 2, result.stderr[-3000:]
   assert f"checkpoints/{STEP} cannot be restored" in result.stderr, result.stderr[-3000:]
   assert not (tmp_path / "out").exists()
+
+
+def test_name_prefix_makes_predictions_a_release_the_benchmark_scores(workdir, tmp_path,
+                                                                     capsys):
+  from nocsformer_jax import benchmark  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+  gt_root = synthetic.generate_release(tmp_path / "syn", {"val": 2}, image_size=(64, 64))
+  gt = {f.omninocs_name: f for f in release.read_frames(gt_root, "synthetic", "val")}
+  assert sorted(gt) == ["synthetic/val/000000", "synthetic/val/000001"]
+  # Boxes around the GT masks, one list per image stem (map pixel (i, j) covers image
+  # [d j, d (j + 1)) x [d i, d (i + 1))).
+  per_stem = {}
+  for name, frame in gt.items():
+    instances, d = release.read_instances(gt_root, frame), frame.nocs_image_downscale
+    entries = []
+    for obj in frame.objects:
+      rows, cols = np.nonzero(instances == obj.object_id)
+      if rows.size:
+        entries.append({"box2d": [d * cols.min(), d * rows.min(), d * (cols.max() + 1),
+                                  d * (rows.max() + 1)], "category": obj.category})
+    per_stem[name.split("/")[-1]] = entries
+  boxes = _write(tmp_path / "boxes.json", per_stem)
+  out = tmp_path / "out"
+  stale = out / "point_clouds" / "000000" / "object_99.ply"  # Left by an earlier run.
+  stale.parent.mkdir(parents=True)
+  stale.write_text("ply")
+  images = synthetic.images_root(tmp_path / "syn") / "val"
+  status, err = _cli(tmp_path, capsys, checkpoint=workdir[0], image=images, boxes=boxes,
+                     out=out, subset="synthetic", split="val", name_prefix="synthetic/val/")
+  assert status == 0, err
+  frames = {f.omninocs_name: f for f in release.read_frames(out / "release", "synthetic", "val")}
+  assert sorted(frames) == sorted(gt)
+  assert not stale.exists()
+  # Every GT frame has its predictions: the benchmark scores all GT objects.
+  metrics = benchmark.evaluate_folders(out / "release", gt_root, subset="synthetic",
+                                       split="val").finalize()
+  assert metrics["num_frames"] == 2
+  assert metrics["num_gt"] == sum(len(f.objects) for f in gt.values())
+  assert metrics["num_pred"] == sum(len(entries) for entries in per_stem.values()) > 0
 
 
 def test_config_file_name_matches_the_training_loop():
