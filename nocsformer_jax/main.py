@@ -1,8 +1,11 @@
 """Entry point: `python -m nocsformer_jax.main --config=configs/omninocs.py[:ARG] --workdir=DIR`.
 
 Thin on purpose (flax examples style): parse flags, log where we run, hand
-the config to `train.run` (which dispatches on `--mode`). Everything else is in the config.
+the config to `train.run` (which dispatches on `--mode`). Everything else is in the
+config. Exit status 2 for config values no run can use (`train.check_config`).
 """
+
+import sys
 
 from absl import app
 from absl import flags
@@ -36,7 +39,12 @@ def main(argv):
                host_memory.maybe_reuse_freed_memory(_HOST_MALLOC.value))
   # Imported here so `--help` answers without initialising JAX.
   from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
-  train.run(_CONFIG.value, _WORKDIR.value, mode=_MODE.value, eval_step=_EVAL_STEP.value)
+  try:
+    train.run(_CONFIG.value, _WORKDIR.value, mode=_MODE.value, eval_step=_EVAL_STEP.value)
+  except train.ConfigError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  return 0
 
 
 if __name__ == "__main__":

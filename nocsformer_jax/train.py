@@ -20,6 +20,7 @@ and the checkpoints; `main.py` only parses flags and calls `run`.
 """
 
 import json
+import math
 import os
 import pathlib
 import subprocess
@@ -373,9 +374,45 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
   return {"train": train_metrics, "eval": eval_metrics}
 
 
+class ConfigError(ValueError):
+  """Config values no run can use; the message lists every one."""
+
+
+def check_config(config: ml_collections.ConfigDict) -> None:
+  """Refuses values that would otherwise fail deep inside JAX / tf.data, or exit 0 having
+  done nothing (`total_steps=-1`), before the workdir is touched.
+
+  Raises:
+    ConfigError: naming each bad field and its value.
+  """
+  problems = []
+
+  def need(ok: bool, field: str, value: Any, rule: str) -> None:
+    if not ok:
+      problems.append(f"config.{field}={value!r} {rule}")
+
+  counts = {"batch_size": config.batch_size, "ckpt_steps": config.ckpt_steps,
+            "log_train_steps": config.log_train_steps,
+            "input.max_instances": config.input.max_instances,
+            "eval.batch_size": config.eval.batch_size, "model.roi_size": config.model.roi_size}
+  for field, value in counts.items():
+    need(isinstance(value, int) and value > 0, field, value, "must be a positive integer")
+  need(isinstance(config.total_steps, int) and config.total_steps >= 0, "total_steps",
+       config.total_steps, "must be an integer >= 0")
+  size = config.input.image_size
+  need(isinstance(size, int) and size > 0 and size % 14 == 0, "input.image_size", size,
+       "must be a positive multiple of the 14-pixel patch")
+  lr = config.optim.learning_rate
+  need(isinstance(lr, (int, float)) and math.isfinite(lr) and lr >= 0, "optim.learning_rate",
+       lr, "must be finite and >= 0")
+  if problems:
+    raise ConfigError("; ".join(problems))
+
+
 def run(config: ml_collections.ConfigDict, workdir: str, mode: str = "train_and_eval",
         eval_step: int | None = None) -> dict[str, Any]:
-  """What `main.py` calls: multi-host init, then train / eval / both."""
+  """What `main.py` calls: config check, multi-host init, then train / eval / both."""
+  check_config(config)
   sharding.initialize_multihost(config)
   if mode == "train":
     return train(config, workdir)

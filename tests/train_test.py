@@ -229,3 +229,20 @@ def test_resuming_with_another_model_fails_before_touching_the_workdir(tiny_conf
   del older["model"]["box_geometry"]
   assert train.check_resume_config(tiny_config, json.dumps(older), "w") == [
       f"model.box_geometry: '<absent>' -> {tiny_config.model.box_geometry!r}"]
+
+
+def test_config_values_no_run_can_use_are_refused_before_the_workdir(tiny_config, tmp_path):
+  train.check_config(tiny_config)  # The shipped variants pass.
+  bad = tiny_config.copy_and_resolve_references()
+  bad.batch_size, bad.total_steps, bad.input.image_size = 0, -1, 50
+  with pytest.raises(train.ConfigError) as raised:
+    train.run(bad, str(tmp_path / "wd"), mode="train")
+  message = str(raised.value)
+  assert "config.batch_size=0 must be a positive integer" in message
+  assert "config.total_steps=-1 must be an integer >= 0" in message
+  assert "config.input.image_size=50 must be a positive multiple of the 14-pixel patch" in message
+  assert not (tmp_path / "wd").exists()
+  result = subprocess.run(_main_command(tiny_config, tmp_path / "wd2", "--config.batch_size=-2"),
+                          cwd=REPO, env=_env(), capture_output=True, text=True, timeout=120)
+  assert result.returncode == 2 and "config.batch_size=-2" in result.stderr, result.stderr[-2000:]
+  assert "Traceback" not in result.stderr and not (tmp_path / "wd2").exists()

@@ -52,3 +52,9 @@ def test_cubeformer_variant():
 def test_unknown_variant():
   with pytest.raises(ValueError, match="synthetic"):
     load("nope")
+
+
+@pytest.mark.parametrize("arg", ["", "synthetic", "cubeformer", "tiny"])
+def test_every_variant_passes_the_config_check(arg):
+  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
+  train.check_config(load(arg))
