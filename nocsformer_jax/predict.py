@@ -628,11 +628,13 @@ class NOCSformerPredictor:
       points = geometry.camera_from_nocs(nocs[mask], pose["rotation"], pose["translation"],
                                          pose["size"], self.normalization)
       image_nocs = image_mask = None
-      if paste:
-        image_nocs, inside = geometry.paste_roi_map(nocs, box, height, width)
-        pasted_prob, _ = geometry.paste_roi_map(prob, box, height, width)
-        image_nocs = image_nocs.astype(np.float32)
-        image_mask = inside & (pasted_prob > self.mask_threshold)
+      if paste:  # Whole-image arrays, filled in the box's window only.
+        rows, cols, window_nocs = geometry.paste_roi_window(nocs, box, height, width)
+        _, _, window_prob = geometry.paste_roi_window(prob, box, height, width)
+        image_nocs = np.zeros((height, width, 3), np.float32)
+        image_mask = np.zeros((height, width), bool)
+        image_nocs[rows, cols] = window_nocs
+        image_mask[rows, cols] = window_prob > self.mask_threshold
       mask_score = float(prob.mean())
       results.append(BoxPrediction(
           box2d=np.asarray(box, np.float64), nocs=nocs, mask_prob=prob, mask=mask,

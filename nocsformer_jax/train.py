@@ -209,8 +209,8 @@ def _check_finite(history: list[tuple[int, dict]]) -> None:
       raise NonFiniteLossError(
           f"non-finite loss at step {step}: train/loss={float(metrics['train/loss'])}, "
           f"train/grad_norm={float(metrics['train/grad_norm'])}; stopping. The update of "
-          f"that step was not applied and no checkpoint after it was written; the last "
-          f"good checkpoint is kept in the workdir.")
+          f"that step was not applied and no checkpoint after it was written; the "
+          f"checkpoints before it (if any were due) stay in the workdir.")
 
 
 def _mean_metrics(history: list[tuple[int, dict]]) -> dict[str, float]:
@@ -328,7 +328,8 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
     saved = config_file.read_text()
     changes = check_resume_config(config, saved, str(workdir))
     for change in changes:
-      logging.warning("Resuming from step %d with a changed config: %s", resuming_from, change)
+      logging.warning("Resuming (latest saved step %d) with a changed config: %s", resuming_from,
+                      change)
     if changes and jax.process_index() == 0:  # Kept: what the earlier steps were trained with.
       (workdir / f"config.before_step_{resuming_from}.json").write_text(saved)
   if jax.process_index() == 0:

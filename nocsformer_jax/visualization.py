@@ -53,10 +53,12 @@ def overlay_nocs(image: np.ndarray, nocs: np.ndarray, mask: np.ndarray,
   Returns:
     `(H, W, 3)` uint8 RGB.
   """
-  out = image.astype(np.float32)
-  colors = nocs_to_rgb(nocs).astype(np.float32)
-  out[mask] = (1 - alpha) * out[mask] + alpha * colors[mask]
-  return np.clip(np.round(out), 0, 255).astype(np.uint8)
+  out = np.array(image, np.uint8)  # Only the masked pixels are converted and blended.
+  mask = np.asarray(mask, bool)
+  colors = nocs_to_rgb(np.asarray(nocs)[mask]).astype(np.float32)
+  blended = (1 - alpha) * out[mask].astype(np.float32) + alpha * colors
+  out[mask] = np.clip(np.round(blended), 0, 255).astype(np.uint8)
+  return out
 
 
 def draw_box(image: np.ndarray, rotation: Any, translation: Any, size: Any,

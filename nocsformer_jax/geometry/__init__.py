@@ -16,6 +16,7 @@ from nocsformer_jax.geometry.cameras import intrinsics_vector
 from nocsformer_jax.geometry.cameras import pixel_centers
 from nocsformer_jax.geometry.cameras import paste_instances
 from nocsformer_jax.geometry.cameras import paste_roi_map
+from nocsformer_jax.geometry.cameras import paste_roi_window
 from nocsformer_jax.geometry.cameras import pixel_index
 from nocsformer_jax.geometry.cameras import project
 from nocsformer_jax.geometry.cameras import roi_grid_centers

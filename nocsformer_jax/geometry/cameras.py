@@ -177,13 +177,15 @@ def roi_grid_centers(boxes: Any, output_size: int):
   return xp.stack([uu, vv], axis=-1)
 
 
-def paste_roi_map(roi_map: Any, box: Any, height: int, width: int,
-                  downscale: float = 1.0):
-  """Resamples a map on an RoI grid back onto image (or NOCS-map) pixels.
+def paste_roi_window(roi_map: Any, box: Any, height: int, width: int,
+                     downscale: float = 1.0) -> tuple[slice, slice, np.ndarray]:
+  """Resamples a map on an RoI grid onto the map pixels inside `box` only.
 
   The inverse of sampling on `roi_grid_centers`: every map pixel whose
-  centre lies inside `box` reads the RoI map bilinearly at its position on
-  the grid (cell centres at `(j + 0.5) * w / S`, edges clamped).
+  centre lies inside `box` (half-open: `x1 <= u < x2`, `y1 <= v < y2`) reads
+  the RoI map bilinearly at its position on the grid (cell centres at
+  `(j + 0.5) * w / S`, edges clamped). Those pixels form one rectangle, so
+  the cost is the box's area, not the image's.
 
   Args:
     roi_map: `(S, S)` or `(S, S, C)` values on the RoI grid (NumPy).
@@ -193,8 +195,9 @@ def paste_roi_map(roi_map: Any, box: Any, height: int, width: int,
     downscale: image resolution / output map resolution.
 
   Returns:
-    `(values, inside)`: `(height, width[, C])` float array (0 outside the
-    box) and `(height, width)` bool, True for pixels whose centre is inside.
+    `(rows, cols, values)`: the slices of the output map inside the box and
+    `values (h, w[, C])` float64 there (`h` or `w` is 0 for a box covering no
+    pixel centre).
   """
   roi_map = np.asarray(roi_map, np.float64)
   squeeze = roi_map.ndim == 2
@@ -202,19 +205,20 @@ def paste_roi_map(roi_map: Any, box: Any, height: int, width: int,
     roi_map = roi_map[..., None]
   size = roi_map.shape[0]
   x1, y1, x2, y2 = (float(b) for b in box)
-  out = np.zeros((height, width, roi_map.shape[-1]), np.float64)
-  inside = np.zeros((height, width), bool)
-  if x2 <= x1 or y2 <= y1:
-    return (out[..., 0] if squeeze else out), inside
-  # Map pixel rows/cols whose centres fall inside the box.
-  cols = np.arange(width)
-  rows = np.arange(height)
-  u = (cols + PIXEL_CENTER_OFFSET) * downscale
-  v = (rows + PIXEL_CENTER_OFFSET) * downscale
-  cols, u = cols[(u >= x1) & (u < x2)], u[(u >= x1) & (u < x2)]
-  rows, v = rows[(v >= y1) & (v < y2)], v[(v >= y1) & (v < y2)]
-  if not len(cols) or not len(rows):
-    return (out[..., 0] if squeeze else out), inside
+
+  def pixel_range(lo, hi, count):
+    # Indices n with lo <= (n + 0.5) * downscale < hi, and those centres.
+    centres = (np.arange(count) + PIXEL_CENTER_OFFSET) * downscale
+    index = np.flatnonzero((centres >= lo) & (centres < hi))
+    if hi <= lo or not index.size:
+      return slice(0, 0), centres[:0]
+    return slice(int(index[0]), int(index[-1]) + 1), centres[index]
+
+  rows, v = pixel_range(y1, y2, height)
+  cols, u = pixel_range(x1, x2, width)
+  if not len(u) or not len(v):
+    empty = np.zeros((len(v), len(u), roi_map.shape[-1]))
+    return rows, cols, (empty[..., 0] if squeeze else empty)
 
   def weights(coords, lo, hi):
     g = np.clip((coords - lo) / (hi - lo) * size - PIXEL_CENTER_OFFSET, 0, size - 1)
@@ -224,18 +228,36 @@ def paste_roi_map(roi_map: Any, box: Any, height: int, width: int,
 
   c0, c1, fc = weights(u, x1, x2)
   r0, r1, fr = weights(v, y1, y2)
-  top = roi_map[r0][:, c0] * (1 - fc)[None, :, None] + roi_map[r0][:, c1] * fc[None, :, None]
-  bottom = roi_map[r1][:, c0] * (1 - fc)[None, :, None] + roi_map[r1][:, c1] * fc[None, :, None]
-  out[np.ix_(rows, cols)] = top * (1 - fr)[:, None, None] + bottom * fr[:, None, None]
-  inside[np.ix_(rows, cols)] = True
-  return (out[..., 0] if squeeze else out), inside
+  # Separable: along the columns on the S grid rows first (S x w), then along the rows:
+  # two gathers of the window instead of four, with the same operations in the same order.
+  along_cols = roi_map[:, c0] * (1 - fc)[None, :, None] + roi_map[:, c1] * fc[None, :, None]
+  values = along_cols[r0] * (1 - fr)[:, None, None] + along_cols[r1] * fr[:, None, None]
+  return rows, cols, (values[..., 0] if squeeze else values)
+
+
+def paste_roi_map(roi_map: Any, box: Any, height: int, width: int,
+                  downscale: float = 1.0):
+  """`paste_roi_window` written into a whole `(height, width)` map.
+
+  Args: as `paste_roi_window`.
+
+  Returns:
+    `(values, inside)`: `(height, width[, C])` float array (0 outside the
+    box) and `(height, width)` bool, True for pixels whose centre is inside.
+  """
+  rows, cols, window = paste_roi_window(roi_map, box, height, width, downscale)
+  out = np.zeros((height, width) + window.shape[2:], np.float64)
+  inside = np.zeros((height, width), bool)
+  out[rows, cols] = window
+  inside[rows, cols] = True
+  return out, inside
 
 
 def paste_instances(mask_probs: Any, nocs: Any, boxes: Any, object_ids: Any, height: int,
                     width: int, downscale: float = 1.0, mask_threshold: float = 0.5):
   """Per-box RoI predictions -> one image's NOCS and instance maps.
 
-  Each box's mask probability and NOCS are pasted with `paste_roi_map`; a
+  Each box's mask probability and NOCS are pasted with `paste_roi_window`; a
   pixel belongs to the box with the highest probability above
   `mask_threshold` (the rule of the eval loop, `predict` and the release
   folders they write).
@@ -257,10 +279,12 @@ def paste_instances(mask_probs: Any, nocs: Any, boxes: Any, object_ids: Any, hei
   nocs_map = np.zeros((height, width, 3))
   instances = np.zeros((height, width), np.uint16)
   for prob_roi, nocs_roi, box, object_id in zip(mask_probs, nocs, boxes, object_ids):
-    prob, inside = paste_roi_map(prob_roi, box, height, width, downscale)
-    values, _ = paste_roi_map(nocs_roi, box, height, width, downscale)
-    wins = inside & (prob > best)
-    best[wins] = prob[wins]
-    nocs_map[wins] = values[wins]
-    instances[wins] = int(object_id)
+    # Only the box's window is touched: cost ~ box area (a 6000 x 4000 image with a few
+    # boxes took seconds per box when every box was pasted onto a whole-image array).
+    rows, cols, prob = paste_roi_window(prob_roi, box, height, width, downscale)
+    _, _, values = paste_roi_window(nocs_roi, box, height, width, downscale)
+    wins = prob > best[rows, cols]
+    best[rows, cols][wins] = prob[wins]
+    nocs_map[rows, cols][wins] = values[wins]
+    instances[rows, cols][wins] = int(object_id)
   return nocs_map, instances

@@ -164,3 +164,17 @@ def test_intrinsics_vector_refuses_a_k_that_is_not_pinhole():
   # Traced JAX values cannot be checked; they pass through as before.
   got = jax.jit(geometry.intrinsics_vector)(jnp.asarray(k, jnp.float32))
   np.testing.assert_allclose(got, [500, 480, 320, 240])
+
+
+def test_paste_roi_window_is_the_inside_rectangle_of_the_whole_map():
+  roi_map = np.random.default_rng(3).random((5, 5, 3))
+  box = [3.2, 1.7, 17.9, 11.4]
+  rows, cols, window = geometry.paste_roi_window(roi_map, box, 12, 20, downscale=1.0)
+  # Centres j + 0.5 in [3.2, 17.9): columns 3..17; i + 0.5 in [1.7, 11.4): rows 2..10.
+  assert (rows, cols) == (slice(2, 11), slice(3, 18)) and window.shape == (9, 15, 3)
+  values, inside = geometry.paste_roi_map(roi_map, box, 12, 20)
+  np.testing.assert_array_equal(values[rows, cols], window)
+  assert inside[rows, cols].all() and inside.sum() == 9 * 15
+  assert not values[~inside].any()
+  rows, cols, window = geometry.paste_roi_window(roi_map, [5.6, 1, 5.9, 4], 12, 20)
+  assert window.shape == (3, 0, 3)  # No column centre in [5.6, 5.9).
