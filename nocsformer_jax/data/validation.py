@@ -78,6 +78,8 @@ class ValidationReport:
   frames_per_file: dict[str, int] = dataclasses.field(default_factory=dict)
   categories: collections.Counter = dataclasses.field(default_factory=collections.Counter)
   convention_votes: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+  # "<omninocs_name>#<object_id>" of objects with no pixel in their instance map (allowed).
+  objects_without_pixels: list[str] = dataclasses.field(default_factory=list)
   problems: list[Problem] = dataclasses.field(default_factory=list)
 
   @property
@@ -100,6 +102,11 @@ class ValidationReport:
       lines.append(f"  {name}: {self.frames_per_file.get(name, 0)} frames")
     lines.append(f"frames: {self.num_frames} ({self.num_frames_without_objects} without objects)")
     lines.append(f"objects: {self.num_objects}")
+    if self.objects_without_pixels:
+      shown = ", ".join(self.objects_without_pixels[:5])
+      more = " ..." if len(self.objects_without_pixels) > 5 else ""
+      lines.append(f"  without a pixel in the instance map (kept as box labels, no mask "
+                   f"or NOCS targets): {len(self.objects_without_pixels)} ({shown}{more})")
     lines.append(f"categories: {len(self.categories)}")
     for name, count in sorted(self.categories.items(), key=lambda kv: (-kv[1], kv[0])):
       lines.append(f"  {name}: {count}")
@@ -208,8 +215,13 @@ def object_convention_vote(nocs: np.ndarray, size: np.ndarray) -> str | None:
   return "per_axis" if outside.mean() > _OUTSIDE_FRACTION else "diagonal"
 
 
-def check_frame_maps(root: Any, frame: release.Frame) -> tuple[list[str], list[str]]:
-  """(problems, convention votes) of one frame's maps."""
+def check_frame_maps(root: Any, frame: release.Frame
+                     ) -> tuple[list[str], list[str], list[int]]:
+  """(problems, convention votes, ids of objects without a pixel) of one frame's maps.
+
+  An object without pixels is allowed (a box label, e.g. fully occluded: the
+  TFDS build keeps it with `has_mask = False`), so it is counted, not a problem.
+  """
   try:
     raw = release.read_nocs_raw(root, frame)
   except release.ReleaseError as e:
@@ -226,12 +238,12 @@ def check_frame_maps(root: Any, frame: release.Frame) -> tuple[list[str], list[s
       err = expected_map_size_problem(frame, image.shape[:2])
       if err is not None:
         problems.append(f"{what} {err}")
-  votes = []
+  votes, empty = [], []
   if raw is not None and inst is not None:
     if raw.shape[:2] != inst.shape:
       problems.append(f"NOCS map is {raw.shape[0]}x{raw.shape[1]} but instances map is "
                       f"{inst.shape[0]}x{inst.shape[1]}")
-      return problems, votes
+      return problems, votes, empty
     known = {o.object_id for o in frame.objects}
     ids = set(np.unique(inst).tolist()) - {release.BACKGROUND_ID, release.UNKNOWN_ID}
     unknown = sorted(ids - known)
@@ -239,11 +251,13 @@ def check_frame_maps(root: Any, frame: release.Frame) -> tuple[list[str], list[s
       problems.append(f"instances map has object ids {unknown[:10]} not in the metadata")
     nocs, valid = release.nocs_from_raw(raw)
     for obj in frame.objects:
-      sel = valid & (inst == obj.object_id)
-      vote = object_convention_vote(nocs[sel], obj.size)
+      pixels = inst == obj.object_id
+      if not pixels.any():
+        empty.append(obj.object_id)
+      vote = object_convention_vote(nocs[valid & pixels], obj.size)
       if vote is not None:
         votes.append(vote)
-  return problems, votes
+  return problems, votes, empty
 
 
 def _strip_frame(message: str, frame: release.Frame) -> str:
@@ -318,9 +332,10 @@ def validate_release(root: Any, subset: str | None = None, split: str | None = N
                           if categories.is_known(obj.category) else obj.category] += 1
       problems = check_frame_metadata(frame)
       if check_maps and not any(p.startswith("omninocs_name:") for p in problems):
-        map_problems, votes = check_frame_maps(root, frame)
+        map_problems, votes, empty = check_frame_maps(root, frame)
         problems += map_problems
         report.convention_votes.update(votes)
+        report.objects_without_pixels += [f"{frame.omninocs_name}#{i}" for i in empty]
       report.problems.extend(Problem(frame.omninocs_name, p) for p in problems)
     report.frames_per_file[path.name] = count
   for name, count in sorted(names.items()):

@@ -51,6 +51,19 @@ def test_valid_release_has_no_problems_and_detects_diagonal(tmp_path):
   assert "NOCS convention detected: diagonal" in report.format()
 
 
+def test_objects_without_pixels_are_counted_not_failed(tmp_path):
+  frame, raw, inst = _box_frame("f/a")
+  hidden = release.ObjectAnnotation(9, "box", frame.objects[0].rotation,
+                                    frame.objects[0].translation, frame.objects[0].size)
+  frame.objects.append(hidden)  # Metadata only: no pixel of the map carries id 9.
+  _write(tmp_path, [(frame, raw, inst), _box_frame("f/b")])
+  report = validation.validate_release(tmp_path)
+  assert report.ok, report.format()
+  assert report.objects_without_pixels == ["f/a#9"]
+  assert "without a pixel in the instance map (kept as box labels, no mask or NOCS targets): " \
+         "1 (f/a#9)" in report.format()
+
+
 def test_detects_per_axis(tmp_path):
   _write(tmp_path, [_box_frame("f/a", normalization="per_axis"),
                     _box_frame("f/b", normalization="per_axis", object_id=2)])
