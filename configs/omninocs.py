@@ -241,6 +241,12 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   # 96 val frames, 1000 steps): NOCS mAE 0.1145 vs 0.1152 and mask IoU 0.695
   # vs 0.677 against 64 x 2, for 14 % more step time.
   m.nocs_head.width, m.nocs_head.num_blocks = 128, 3
+  # A wider size head helps the metric sizes but costs step time the main job's 15
+  # minutes do not have. Main job, prebuilt data, 1150 steps, one run each (64 x 1 /
+  # 128 x 1 / 128 x 2): mASE 0.402 / 0.388 / 0.382, 3D IoU 0.097 / 0.102 / 0.100, AP@25
+  # 0.053 / 0.060 / 0.067, mATE 1.04 / 0.94 / 0.96 m, car mASE 0.63 / 0.45 / 0.46,
+  # NOCS mAE 0.0801 / 0.0804 / 0.0805, mask IoU 0.735 / 0.740 / 0.746; step FLOPs +15 %
+  # and step time +10 % at 128 x 2 (bench/train_step.py, same machine).
   m.pnp_head.width = 32
   m.pnp_head.mlp_dims = (128, 64)
   m.dropout = 0.0
