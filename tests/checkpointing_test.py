@@ -90,12 +90,15 @@ def test_write_text_atomic_keeps_the_old_text_when_the_write_dies(tmp_path, monk
   path_type = type(checkpointing.absolute_path(path))
   write_text = path_type.write_text
 
-  def killed_halfway(self, text, *args, **kwargs):  # A kill in the middle of the write.
+  class Killed(Exception):
+    pass
+
+  def killed_halfway(self, text, *args, **kwargs):  # The process dies mid-write.
     write_text(self, text[:4], *args, **kwargs)
-    raise KeyboardInterrupt
+    raise Killed
 
   monkeypatch.setattr(path_type, "write_text", killed_halfway)
-  with pytest.raises(KeyboardInterrupt):
+  with pytest.raises(Killed):
     checkpointing.write_text_atomic(path, "step 1\nstep 2\nstep 3\n")
   monkeypatch.undo()
   assert path.read_text() == "step 1\nstep 2\n"  # The history is intact.
