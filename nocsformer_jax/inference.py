@@ -562,12 +562,12 @@ class NOCSformerPredictor:
                                          pose["size"], self.normalization)
       image_nocs = image_mask = None
       if paste:  # Whole-image arrays, filled in the box's window only.
-        rows, cols, window_nocs = geometry.paste_roi_window(nocs, box, height, width)
-        _, _, window_prob = geometry.paste_roi_window(prob, box, height, width)
+        rows, cols, window = geometry.paste_roi_window(
+            np.concatenate([nocs, prob[..., None]], -1), box, height, width)
         image_nocs = np.zeros((height, width, 3), np.float32)
         image_mask = np.zeros((height, width), bool)
-        image_nocs[rows, cols] = window_nocs
-        image_mask[rows, cols] = window_prob > self.mask_threshold
+        image_nocs[rows, cols] = window[..., :3]
+        image_mask[rows, cols] = window[..., 3] > self.mask_threshold
       mask_score = float(prob.mean())
       results.append(BoxPrediction(
           box2d=np.asarray(box, np.float64), nocs=nocs, mask_prob=prob, mask=mask,

@@ -281,8 +281,11 @@ def paste_instances(mask_probs: Any, nocs: Any, boxes: Any, object_ids: Any, hei
   for prob_roi, nocs_roi, box, object_id in zip(mask_probs, nocs, boxes, object_ids):
     # Only the box's window is touched: cost ~ box area (a 6000 x 4000 image with a few
     # boxes took seconds per box when every box was pasted onto a whole-image array).
-    rows, cols, prob = paste_roi_window(prob_roi, box, height, width, downscale)
-    _, _, values = paste_roi_window(nocs_roi, box, height, width, downscale)
+    # Probability and NOCS share the box's window and weights: pasted as one 4-channel map.
+    rows, cols, window = paste_roi_window(
+        np.concatenate([np.asarray(prob_roi)[..., None], nocs_roi], -1), box, height, width,
+        downscale)
+    prob, values = window[..., 0], window[..., 1:]
     wins = prob > best[rows, cols]
     best[rows, cols][wins] = prob[wins]
     nocs_map[rows, cols][wins] = values[wins]
