@@ -28,7 +28,6 @@ by name and `data_dir`.
 import dataclasses
 import json
 import logging
-import math
 import os
 import pathlib
 from typing import Any, Iterator
@@ -39,6 +38,7 @@ import tensorflow_datasets as tfds
 
 from nocsformer_jax import geometry
 from nocsformer_jax.data import categories
+from nocsformer_jax.data import images
 from nocsformer_jax.data import release
 from nocsformer_jax.data import validation
 
@@ -199,42 +199,6 @@ def mask_box(instances: np.ndarray, object_id: int, downscale: float,
                      min(d * (cols[-1] + 1), w), min(d * (rows[-1] + 1), h)], np.float32)
 
 
-def _png_bit_depth(path: pathlib.Path) -> int:
-  """Bits per channel from a PNG's IHDR chunk (byte 24 of the file)."""
-  with open(path, "rb") as f:
-    header = f.read(25)
-  return header[24] if len(header) == 25 else 0
-
-
-def _read_image(path: pathlib.Path, name: str):
-  """(PNG path or decoded RGB uint8 array, (H, W)) for the TFDS Image feature.
-
-  8-bit RGB PNGs are stored byte for byte. Everything else is converted to
-  8-bit RGB: 16-bit images are scaled by 255 / 65535 (PIL's own conversion
-  of 16-bit grey clips at 255, which turns a typical image white); 32-bit
-  integer or float images have no defined range and are refused.
-  """
-  from PIL import Image  # pylint: disable=g-import-not-at-top
-  if not path.is_file():
-    raise BadFrame(f"frame {name!r}: image {str(path)!r} is missing")
-  try:
-    with Image.open(path) as im:
-      im.load()  # Decode fully: catches truncated files at build time.
-      hw = (im.height, im.width)
-      if im.format == "PNG" and im.mode == "RGB" and _png_bit_depth(path) == 8:
-        return path, hw  # Stored byte for byte.
-      if im.mode.startswith("I;16"):
-        grey = (np.asarray(im).astype(np.uint32) * 255 + 32767) // 65535
-        return np.repeat(grey.astype(np.uint8)[..., None], 3, axis=-1), hw
-      if im.mode in ("I", "F"):
-        raise BadFrame(f"frame {name!r}: image {str(path)!r} has 32-bit {im.mode!r} pixels; "
-                       "expected an 8- or 16-bit grey or colour image")
-      # PIL reads 16-bit colour PNGs as 8-bit RGB (their high bytes).
-      return np.asarray(im.convert("RGB"), np.uint8), hw
-  except (OSError, ValueError) as e:
-    raise BadFrame(f"frame {name!r}: image {str(path)!r} cannot be decoded: {e}") from None
-
-
 def process_frame(entry: dict, subset: str, split: str, release_root: str,
                   images_root: str) -> tuple[str, dict]:
   """One metadata entry -> (key, TFDS example); raises BadFrame naming the frame."""
@@ -247,22 +211,15 @@ def process_frame(entry: dict, subset: str, split: str, release_root: str,
   if problems:
     raise BadFrame(f"frame {name!r}: " + "; ".join(problems))
   try:
-    image_path = release.resolve(pathlib.Path(images_root) / subset, frame.image_name,
-                                 frame_name=name)
+    image_path = images.image_path(images_root, frame)
+    rgb, image_hw = images.read_image(image_path, name)
   except release.ReleaseError as e:
     raise BadFrame(str(e)) from None
-  image, image_hw = _read_image(image_path, name)
-  if frame.image_size is not None and tuple(frame.image_size) != image_hw:
-    raise BadFrame(f"frame {name!r}: image {str(image_path)!r} is {image_hw[0]}x{image_hw[1]} "
-                   f"but the metadata image_size is {frame.image_size[0]}x{frame.image_size[1]}")
   instances = release.read_instances(release_root, frame)
+  problems = validation.image_problems(frame, image_hw, instances.shape)
+  if problems:
+    raise BadFrame(f"frame {name!r} ({str(image_path)!r}): " + "; ".join(problems))
   d = frame.nocs_image_downscale
-  h, w = instances.shape
-  ok_h = {math.floor(image_hw[0] / d + 1e-6), math.ceil(image_hw[0] / d - 1e-6)}
-  ok_w = {math.floor(image_hw[1] / d + 1e-6), math.ceil(image_hw[1] / d - 1e-6)}
-  if h not in ok_h or w not in ok_w:
-    raise BadFrame(f"frame {name!r}: image {image_hw[0]}x{image_hw[1]} / downscale {d:g} does "
-                   f"not fit the {h}x{w} maps")
   objects = []
   for obj in frame.objects:
     box = mask_box(instances, obj.object_id, d, image_hw)
@@ -282,7 +239,7 @@ def process_frame(entry: dict, subset: str, split: str, release_root: str,
       "frame_id": name,
       "subset": subset,
       "image_name": frame.image_name,
-      "image": image,
+      "image": image_path if rgb is None else rgb,  # 8-bit RGB PNGs byte for byte.
       "intrinsics": frame.intrinsics.astype(np.float32),
       "nocs_image_downscale": np.float32(d),
       "nocs": release.nocs_path(release_root, frame),  # Bytes as released.

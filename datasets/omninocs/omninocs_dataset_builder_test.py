@@ -19,6 +19,7 @@ import tensorflow_datasets as tfds
 from nocsformer_jax import geometry
 from nocsformer_jax.data import categories
 from nocsformer_jax.data import release
+from nocsformer_jax.data import validation
 
 from . import make_dummy_data
 from . import omninocs_dataset_builder as ob
@@ -135,24 +136,13 @@ def test_objects_without_mask_pixels_are_kept_and_counted(tmp_path, caplog):
   assert f"{first['omninocs_name']}#4321" in warnings[0]
 
 
-def test_images_of_other_depths_become_8_bit_rgb(tmp_path):
-  import cv2  # pylint: disable=g-import-not-at-top
-  # 16-bit grey 0, 100 * 257, 65535 -> 0, 100, 255 (x 255 / 65535), not clipped at 255.
-  cv2.imwrite(str(tmp_path / "grey16.png"), np.array([[0, 25700, 65535]], np.uint16))
-  colour = np.zeros((1, 3, 3), np.uint16)
-  colour[0, :, 2] = [0, 25700, 65535]  # cv2 writes BGR: the red channel.
-  cv2.imwrite(str(tmp_path / "rgb16.png"), colour)
-  grey, hw = ob._read_image(tmp_path / "grey16.png", "f")  # pylint: disable=protected-access
-  assert hw == (1, 3) and grey.dtype == np.uint8
-  np.testing.assert_array_equal(grey[0], [[0, 0, 0], [100, 100, 100], [255, 255, 255]])
-  rgb, _ = ob._read_image(tmp_path / "rgb16.png", "f")  # pylint: disable=protected-access
-  np.testing.assert_array_equal(rgb[0], [[0, 0, 0], [100, 0, 0], [255, 0, 0]])
-  cv2.imwrite(str(tmp_path / "rgb8.png"), np.zeros((2, 2, 3), np.uint8))
-  stored, _ = ob._read_image(tmp_path / "rgb8.png", "f")  # pylint: disable=protected-access
-  assert stored == tmp_path / "rgb8.png"  # 8-bit RGB PNGs are passed through.
-  cv2.imwrite(str(tmp_path / "float.tiff"), np.zeros((2, 2), np.float32))
-  with pytest.raises(ob.BadFrame, match="frame 'f'.*float.tiff.*32-bit 'F'"):
-    ob._read_image(tmp_path / "float.tiff", "f")  # pylint: disable=protected-access
+def test_validate_release_with_images_names_the_frames_the_build_skips():
+  # The validator reads images as the build does (`data.images`), so it flags
+  # exactly the frame the build skips, before a build is started.
+  report = validation.validate_release(DUMMY / "omninocs", images_root=DUMMY / "images")
+  assert report.bad_frames == {make_dummy_data.BAD_FRAME}, report.format()
+  assert "missing" in str(report.problems[0])
+  assert report.num_images_checked == report.num_frames
 
 
 def test_strict_makes_a_bad_frame_fatal(tmp_path):

@@ -27,6 +27,11 @@ bad entry never hides the others. Checks, per frame:
         tolerates off-centre principal points (KITTI's is ~2% off) and still
         catches a wrong downscale (a factor of 1.5 or more).
 
+  * the source image (only with `images_root`, `check_frame_image`): it exists
+    under `<images_root>/<subset>/<image_name>`, decodes as `data.images`
+    reads it for the TFDS build, matches `image_size` when present, and fits
+    the maps at the downscale (the first rule above, with the decoded size).
+
   Frames with no objects are valid. Across frames, `omninocs_name` must be
   unique (the maps would overwrite each other).
 
@@ -44,12 +49,13 @@ import dataclasses
 import json
 import math
 import pathlib
-from typing import Any, Iterable
+from typing import Any, Iterable, NamedTuple
 
 import numpy as np
 
 from nocsformer_jax import geometry
 from nocsformer_jax.data import categories
+from nocsformer_jax.data import images
 from nocsformer_jax.data import release
 
 MIN_CONVENTION_POINTS = 20
@@ -80,6 +86,7 @@ class ValidationReport:
   convention_votes: collections.Counter = dataclasses.field(default_factory=collections.Counter)
   # "<omninocs_name>#<object_id>" of objects with no pixel in their instance map (allowed).
   objects_without_pixels: list[str] = dataclasses.field(default_factory=list)
+  num_images_checked: int = 0  # Source images decoded (only with `images_root`).
   problems: list[Problem] = dataclasses.field(default_factory=list)
 
   @property
@@ -102,6 +109,8 @@ class ValidationReport:
       lines.append(f"  {name}: {self.frames_per_file.get(name, 0)} frames")
     lines.append(f"frames: {self.num_frames} ({self.num_frames_without_objects} without objects)")
     lines.append(f"objects: {self.num_objects}")
+    if self.num_images_checked:
+      lines.append(f"source images decoded: {self.num_images_checked}")
     if self.objects_without_pixels:
       shown = ", ".join(self.objects_without_pixels[:5])
       more = " ..." if len(self.objects_without_pixels) > 5 else ""
@@ -179,18 +188,25 @@ def check_frame_metadata(frame: release.Frame) -> list[str]:
   return out
 
 
-def expected_map_size_problem(frame: release.Frame, map_hw: tuple[int, int]) -> str | None:
-  """Why a map of size `map_hw` does not fit the frame (the rule in the module doc)."""
+def expected_map_size_problem(frame: release.Frame, map_hw: tuple[int, int],
+                              image_hw: tuple[int, int] | None = None) -> str | None:
+  """Why a map of size `map_hw` does not fit the frame (the rule in the module doc).
+
+  `image_hw`, the decoded image's `(H, W)`, takes the place of the metadata
+  `image_size` when given.
+  """
   h, w = map_hw
   d = frame.nocs_image_downscale
   if not math.isfinite(d) or d < 1:
     return None  # Reported by check_frame_metadata.
-  if frame.image_size is not None:
-    big_h, big_w = frame.image_size
+  known_hw, what = ((image_hw, "the image") if image_hw is not None
+                    else (frame.image_size, "image_size"))
+  if known_hw is not None:
+    big_h, big_w = known_hw
     ok_h = {math.floor(big_h / d + 1e-6), math.ceil(big_h / d - 1e-6)}
     ok_w = {math.floor(big_w / d + 1e-6), math.ceil(big_w / d - 1e-6)}
     if h not in ok_h or w not in ok_w:
-      return (f"map size {h}x{w} does not match image_size {big_h}x{big_w} / downscale {d:g} "
+      return (f"map size {h}x{w} does not match {what} {big_h}x{big_w} / downscale {d:g} "
               f"(expected {sorted(ok_h)}x{sorted(ok_w)})")
     return None
   _, _, cx, cy = np.asarray(frame.intrinsics, np.float64)
@@ -201,6 +217,28 @@ def expected_map_size_problem(frame: release.Frame, map_hw: tuple[int, int]) -> 
       return (f"map {axis} {size} x downscale {d:g} = {size * d:g} px is inconsistent with the "
               f"intrinsics (2 * c = {2 * centre:g} px); wrong nocs_image_downscale or intrinsics?")
   return None
+
+
+def image_problems(frame: release.Frame, image_hw: tuple[int, int],
+                   map_hw: tuple[int, int] | None) -> list[str]:
+  """Why a decoded `(H, W)` image does not fit its frame: the metadata
+  `image_size`, then the maps (`map_hw`, None if unreadable) at the downscale."""
+  if frame.image_size is not None and tuple(frame.image_size) != tuple(image_hw):
+    return [f"image is {image_hw[0]}x{image_hw[1]} but the metadata image_size is "
+            f"{frame.image_size[0]}x{frame.image_size[1]}"]
+  err = None if map_hw is None else expected_map_size_problem(frame, map_hw, image_hw)
+  return [] if err is None else [err]
+
+
+def check_frame_image(images_root: Any, frame: release.Frame,
+                      map_hw: tuple[int, int] | None) -> list[str]:
+  """Problems of the frame's source image (`data.images`): its path, decoding, size."""
+  try:
+    path = images.image_path(images_root, frame)
+    _, image_hw = images.read_image(path, frame.omninocs_name)
+  except release.ReleaseError as e:
+    return [_strip_frame(str(e), frame)]
+  return image_problems(frame, image_hw, map_hw)
 
 
 def object_convention_vote(nocs: np.ndarray, size: np.ndarray) -> str | None:
@@ -215,9 +253,17 @@ def object_convention_vote(nocs: np.ndarray, size: np.ndarray) -> str | None:
   return "per_axis" if outside.mean() > _OUTSIDE_FRACTION else "diagonal"
 
 
-def check_frame_maps(root: Any, frame: release.Frame
-                     ) -> tuple[list[str], list[str], list[int]]:
-  """(problems, convention votes, ids of objects without a pixel) of one frame's maps.
+class MapCheck(NamedTuple):
+  """What `check_frame_maps` found in one frame's maps."""
+  problems: list[str]
+  convention_votes: list[str]
+  ids_without_pixels: list[int]
+  # (h, w) of the instance map (else of the NOCS map); None if neither decodes.
+  map_hw: tuple[int, int] | None
+
+
+def check_frame_maps(root: Any, frame: release.Frame) -> MapCheck:
+  """Problems, NOCS convention votes and objects without a pixel of one frame's maps.
 
   An object without pixels is allowed (a box label, e.g. fully occluded: the
   TFDS build keeps it with `has_mask = False`), so it is counted, not a problem.
@@ -239,11 +285,12 @@ def check_frame_maps(root: Any, frame: release.Frame
       if err is not None:
         problems.append(f"{what} {err}")
   votes, empty = [], []
+  map_hw = inst.shape[:2] if inst is not None else raw.shape[:2] if raw is not None else None
   if raw is not None and inst is not None:
     if raw.shape[:2] != inst.shape:
       problems.append(f"NOCS map is {raw.shape[0]}x{raw.shape[1]} but instances map is "
                       f"{inst.shape[0]}x{inst.shape[1]}")
-      return problems, votes, empty
+      return MapCheck(problems, votes, empty, map_hw)
     known = {o.object_id for o in frame.objects}
     ids = set(np.unique(inst).tolist()) - {release.BACKGROUND_ID, release.UNKNOWN_ID}
     unknown = sorted(ids - known)
@@ -257,7 +304,7 @@ def check_frame_maps(root: Any, frame: release.Frame
       vote = object_convention_vote(nocs[valid & pixels], obj.size)
       if vote is not None:
         votes.append(vote)
-  return problems, votes, empty
+  return MapCheck(problems, votes, empty, map_hw)
 
 
 def _strip_frame(message: str, frame: release.Frame) -> str:
@@ -270,7 +317,7 @@ def validate_frame(root: Any, frame: release.Frame, check_maps: bool = True) -> 
   problems = check_frame_metadata(frame)
   path_ok = not any(p.startswith("omninocs_name:") for p in problems)
   if check_maps and path_ok:
-    problems += check_frame_maps(root, frame)[0]
+    problems += check_frame_maps(root, frame).problems
   return problems
 
 
@@ -301,8 +348,13 @@ def _strip_prefix(message: str) -> str:
 
 
 def validate_release(root: Any, subset: str | None = None, split: str | None = None,
-                     check_maps: bool = True) -> ValidationReport:
-  """Validates every frame of a release folder; never raises on bad entries."""
+                     check_maps: bool = True, images_root: Any = None) -> ValidationReport:
+  """Validates every frame of a release folder; never raises on bad entries.
+
+  With `images_root` (the TFDS build's `<manual_dir>/images`), also decodes every
+  frame's source image and checks its size against the metadata and the maps
+  (`check_frame_image`): the checks the build would otherwise make hours in.
+  """
   report = ValidationReport(root=str(root))
   try:
     files = release.metadata_files(root, subset, split)
@@ -331,11 +383,17 @@ def validate_release(root: Any, subset: str | None = None, split: str | None = N
         report.categories[categories.canonical_category(obj.category)
                           if categories.is_known(obj.category) else obj.category] += 1
       problems = check_frame_metadata(frame)
+      map_hw = None
       if check_maps and not any(p.startswith("omninocs_name:") for p in problems):
-        map_problems, votes, empty = check_frame_maps(root, frame)
-        problems += map_problems
-        report.convention_votes.update(votes)
-        report.objects_without_pixels += [f"{frame.omninocs_name}#{i}" for i in empty]
+        maps = check_frame_maps(root, frame)
+        problems += maps.problems
+        map_hw = maps.map_hw
+        report.convention_votes.update(maps.convention_votes)
+        report.objects_without_pixels += [f"{frame.omninocs_name}#{i}"
+                                          for i in maps.ids_without_pixels]
+      if images_root is not None and not any(p.startswith("image_name:") for p in problems):
+        problems += check_frame_image(images_root, frame, map_hw)
+        report.num_images_checked += 1
       report.problems.extend(Problem(frame.omninocs_name, p) for p in problems)
     report.frames_per_file[path.name] = count
   for name, count in sorted(names.items()):

@@ -1,12 +1,14 @@
 r"""Validates an OmniNOCS release-format folder and prints a report.
 
   python -m nocsformer_jax.tools.validate_release ROOT [--subset=NAME] [--split=NAME]
-      [--no_maps] [--max_problems=N]
+      [--no_maps] [--images=DIR] [--max_problems=N]
 
 Prints frames, objects, categories, the NOCS convention the data matches
 ("diagonal" or "per_axis", see `nocsformer_jax.data.validation`) and every bad
-entry as `BAD <frame omninocs_name>: <what is wrong>`. Exit status 1 when any
-entry is bad, 0 otherwise (2 for command-line errors).
+entry as `BAD <frame omninocs_name>: <what is wrong>`. With `--images=DIR` (the
+TFDS build's `<manual_dir>/images`, holding `<subset>/<image_name>`) it also
+decodes every source image, as the build will, and checks its size. Exit
+status 1 when any entry is bad, 0 otherwise (2 for command-line errors).
 """
 
 import argparse
@@ -23,10 +25,12 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("--subset", default=None, help="only this subset (aliases accepted)")
   parser.add_argument("--split", default=None, help="only this split (train/val/test)")
   parser.add_argument("--no_maps", action="store_true", help="check metadata only, not the PNG maps")
+  parser.add_argument("--images", default=None, metavar="DIR",
+                      help="also check the source images under DIR/<subset>/<image_name>")
   parser.add_argument("--max_problems", type=int, default=None, help="print at most N bad entries")
   args = parser.parse_args(argv)
   report = validation.validate_release(args.root, subset=args.subset, split=args.split,
-                                       check_maps=not args.no_maps)
+                                       check_maps=not args.no_maps, images_root=args.images)
   print(report.format(max_problems=args.max_problems))
   return 0 if report.ok else 1
 

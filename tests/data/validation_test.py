@@ -167,3 +167,42 @@ def test_validate_frame_api(tmp_path):
   assert validation.validate_frame(tmp_path, frame) == []
   frame.objects[0].size[0] = -1
   assert any("must be > 0" in p for p in validation.validate_frame(tmp_path, frame, check_maps=False))
+
+
+def test_source_images_are_checked_when_an_images_root_is_given(tmp_path):
+  import cv2  # pylint: disable=g-import-not-at-top
+  root, images_root = tmp_path / "release", tmp_path / "images"
+  frames = [_box_frame("f/good"), _box_frame("f/small"), _box_frame("f/missing"),
+            _box_frame("f/corrupt"), _box_frame("f/half", downscale=2.0)]
+  for frame, _, _ in frames:
+    frame.image_name = f"img/{frame.omninocs_name[2:]}.png"
+  # f/half: metadata without image_size, 8x12 maps at downscale 2; its image is
+  # 16x12, which fits the principal point rule's tolerance but not the maps.
+  frames[4][0].image_size = None
+  _write(root, frames)
+  (images_root / "kitti" / "img").mkdir(parents=True)
+  for name, hw in (("good", (16, 24)), ("small", (15, 24)), ("half", (16, 12))):
+    cv2.imwrite(str(images_root / "kitti" / "img" / f"{name}.png"), np.zeros(hw + (3,), np.uint8))
+  (images_root / "kitti" / "img" / "corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"x" * 40)
+
+  assert validation.validate_release(root).ok  # The maps alone are fine.
+  report = validation.validate_release(root, images_root=images_root)
+  assert report.num_images_checked == 5
+  problems = {p.where: p.message for p in report.problems}
+  assert set(problems) == {"f/small", "f/missing", "f/corrupt", "f/half"}, report.format()
+  assert "image is 15x24 but the metadata image_size is 16x24" in problems["f/small"]
+  assert "is missing" in problems["f/missing"] and "missing.png" in problems["f/missing"]
+  assert "cannot be decoded" in problems["f/corrupt"]
+  assert "does not match the image 16x12 / downscale 2" in problems["f/half"]
+  assert "source images decoded: 5" in report.format()
+
+
+def test_an_escaping_image_name_is_reported_once_and_never_opened(tmp_path):
+  frame, raw, inst = _box_frame("f/a")
+  frame.image_name = "../../outside.png"
+  (tmp_path / "outside.png").write_bytes(b"")  # Would be 'cannot be decoded' if opened.
+  _write(tmp_path / "release", [(frame, raw, inst)])
+  report = validation.validate_release(tmp_path / "release", images_root=tmp_path / "images")
+  assert [p.message for p in report.problems] == [
+      "image_name: path '../../outside.png' escapes the release root"]
+  assert report.num_images_checked == 0

@@ -32,3 +32,20 @@ def test_exit_codes(tmp_path):
   assert "frames: 1" in good.stdout and "OK" in good.stdout
   assert bad.returncode == 1, bad.stdout + bad.stderr
   assert "BAD s/frame_0: object 1: size [1.0, -1.0, 1.0] must be > 0" in bad.stdout
+
+
+def test_images_flag_checks_the_source_images(tmp_path):
+  import cv2  # pylint: disable=g-import-not-at-top
+  _write(tmp_path / "release", [1, 1, 1])
+  images_root = tmp_path / "images"
+  run = lambda: subprocess.run(  # pylint: disable=g-long-lambda
+      [sys.executable, "-m", "nocsformer_jax.tools.validate_release", str(tmp_path / "release"),
+       f"--images={images_root}"], capture_output=True, text=True, timeout=120)
+  missing = run()
+  assert missing.returncode == 1 and "BAD s/frame_0: image" in missing.stdout, missing.stdout
+  assert "i.png" in missing.stdout and "is missing" in missing.stdout
+  (images_root / "sunrgbd").mkdir(parents=True)
+  cv2.imwrite(str(images_root / "sunrgbd" / "i.png"), np.zeros((4, 4, 3), np.uint8))
+  found = run()
+  assert found.returncode == 0, found.stdout + found.stderr
+  assert "source images decoded: 1" in found.stdout
