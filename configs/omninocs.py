@@ -113,6 +113,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # (1-3 cm) needs the low end (it was 5.2 cm at (-3, 3.5)), a tram the high one.
   config.model.size_head.num_bins = 96
   config.model.size_head.log_size_range = (-5.0, 4.0)
+  # > 0: a training-only category classifier on the size head's pooled token
+  # (heads.SizeHead; loss.w_category). 0 = none, as in the paper.
+  config.model.size_head.num_categories = 0
   config.model.pnp_head = ml_collections.ConfigDict()
   config.model.pnp_head.width = 128
   config.model.pnp_head.num_convs = 3

@@ -49,7 +49,8 @@ Choices the paper leaves open (documented here, one place):
     — box units from the box centre, the PnP head's output space.
   * total = w_size L_size + w_mask L_mask + w_nocs L_nocs + w_ss L_ss
     + w_pnp (L_rot + L_centroid) [+ w_category L_category, the softmax CE of
-    the optional auxiliary classifier `category_logits` (not in the paper)].
+    the optional auxiliary classifiers `category_logits` (NOCS head) and
+    `size_category_logits` (size head), summed (not in the paper)].
 
 Cubeformer (`config.model.kind == "cubeformer"`): L1 on the allocentric 6D
 rotation, L2 (Euclidean) on the centroid offset (box units), L1 on log depth
@@ -150,6 +151,10 @@ def nocs_bin_index(nocs: jax.Array, num_bins: int) -> jax.Array:
   return jnp.clip(jnp.floor(nocs * num_bins), 0, num_bins - 1).astype(jnp.int32)
 
 
+# The optional training-only classifiers' outputs (NOCS head, size head).
+CATEGORY_LOGIT_KEYS = ("category_logits", "size_category_logits")
+
+
 def category_loss(category_logits, category, valid):
   """Softmax CE of the auxiliary classifier: `(B, R, C)` logits, `(B, R)` int ids.
 
@@ -159,7 +164,8 @@ def category_loss(category_logits, category, valid):
   if category_logits.shape[-1] < categories.NUM_CATEGORIES:
     raise ValueError(f"{category_logits.shape[-1]} category logits cannot score the "
                      f"{categories.NUM_CATEGORIES} categories: set "
-                     f"model.nocs_head.num_categories = {categories.NUM_CATEGORIES}")
+                     f"model.nocs_head.num_categories (or size_head.num_categories) = "
+                     f"{categories.NUM_CATEGORIES}")
   logp = jax.nn.log_softmax(category_logits.astype(jnp.float32), axis=-1)
   ids = jnp.clip(jnp.asarray(category, jnp.int32), 0, category_logits.shape[-1] - 1)
   ce = -jnp.take_along_axis(logp, ids[..., None], axis=-1)[..., 0]
@@ -364,8 +370,10 @@ def nocsformer_losses(outputs, batch, config):
   terms["pnp"] = terms["rot"] + terms["centroid"]
   total = (lw.w_size * terms["size"] + lw.w_mask * terms["mask"] + lw.w_nocs * terms["nocs"]
            + lw.w_ss * terms["ss"] + lw.w_pnp * terms["pnp"])
-  if "category_logits" in outputs:
-    l_cat = category_loss(outputs["category_logits"], jnp.asarray(batch["category"]), valid)
+  classifiers = [k for k in CATEGORY_LOGIT_KEYS if k in outputs]
+  if classifiers:
+    l_cat = sum(category_loss(outputs[k], jnp.asarray(batch["category"]), valid)
+                for k in classifiers)
     terms["category"] = _instance_mean(l_cat, valid)
     total = total + lw.w_category * terms["category"]
   terms["num_instances"] = jnp.sum(valid.astype(f32))

@@ -396,6 +396,12 @@ def test_auxiliary_category_loss_hand_computed():
   want = (math.log(c) + math.log(2.0)) / 2
   np.testing.assert_allclose(terms["category"], want, rtol=1e-5)
   np.testing.assert_allclose(total, total0 + 0.5 * want, rtol=1e-5)
+  # The size head's classifier adds its own CE to the same term: uniform logits,
+  # ln c for each valid instance.
+  outputs["size_category_logits"] = np.zeros((1, 3, c), np.float32)
+  total2, terms2 = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  np.testing.assert_allclose(terms2["category"], want + math.log(c), rtol=1e-5)
+  np.testing.assert_allclose(total2, total0 + 0.5 * (want + math.log(c)), rtol=1e-5)
   with pytest.raises(ValueError, match="num_categories"):
     losses.category_loss(jnp.zeros((1, 3, 12)), jnp.zeros((1, 3), jnp.int32),
                          jnp.ones((1, 3), bool))

@@ -283,7 +283,12 @@ class NOCSHead(nn.Module):
 class SizeHead(nn.Module):
   """Metric 3D size from RoI tokens: blocks over [pooled token, RoI tokens],
   per-axis logits over `num_bins` log-size bins on `log_size_range` (natural
-  log of metres); value = `exp(softmax-weighted bin centres)`."""
+  log of metres); value = `exp(softmax-weighted bin centres)`.
+
+  `num_categories > 0` adds `size_category_logits (N, num_categories)`, a
+  linear classifier on the pooled token: a training-only auxiliary target, as
+  on `NOCSHead` (nothing reads it at inference). 0 (the paper) = none.
+  """
   width: int = 512
   num_blocks: int = 2
   num_heads: int = 8
@@ -294,11 +299,12 @@ class SizeHead(nn.Module):
   dtype: Any = jnp.float32
   attention_impl: Optional[str] = None
   remat: bool = False
+  num_categories: int = 0
 
   @nn.compact
   def __call__(self, roi_features: jax.Array, train: bool) -> dict:
     """`(N, S, S, C)` -> `{"size_logits": (N, 3, num_bins), "log_size": (N, 3), "size": (N, 3)}`
-    (float32; `size = exp(log_size)`, metres)."""
+    (float32; `size = exp(log_size)`, metres) [+ `size_category_logits (N, num_categories)`]."""
     if self.num_bins <= 0:
       raise ValueError(f"size_head.num_bins must be > 0, got {self.num_bins}")
     low, high = (float(v) for v in self.log_size_range)
@@ -311,7 +317,11 @@ class SizeHead(nn.Module):
                       name="logits")(x[:, 0]).astype(jnp.float32)
     logits = logits.reshape(-1, 3, self.num_bins)
     log_size = decode_bins(logits, bin_centers(self.num_bins, low, high))
-    return {"size_logits": logits, "log_size": log_size, "size": jnp.exp(log_size)}
+    result = {"size_logits": logits, "log_size": log_size, "size": jnp.exp(log_size)}
+    if self.num_categories > 0:
+      result["size_category_logits"] = nn.Dense(
+          self.num_categories, dtype=self.dtype, name="category")(x[:, 0]).astype(jnp.float32)
+    return result
 
 
 def normalized_grid_coordinates(boxes: jax.Array, intrinsics: jax.Array, size: int) -> jax.Array:

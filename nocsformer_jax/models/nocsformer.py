@@ -107,7 +107,8 @@ def head_modules(config, dtype: Any) -> dict[str, nn.Module]:
                                   log_size_range=tuple(sh.log_size_range),
                                   mlp_ratio=config.mlp_ratio, dropout=config.dropout,
                                   dtype=dtype, attention_impl=config.attention_impl,
-                                  remat=config.remat, name="size_head"),
+                                  remat=config.remat, num_categories=sh.num_categories,
+                                  name="size_head"),
       "pnp_head": heads.PnPHead(width=ph.width, num_convs=ph.num_convs,
                                 mlp_dims=tuple(ph.mlp_dims), dropout=config.dropout,
                                 dtype=dtype, name="pnp_head"),
@@ -209,7 +210,8 @@ class NOCSformer(nn.Module):
         rotation_6d_allo (B, R, 6); rotation_allo, rotation (B, R, 3, 3);
         centroid_offset (B, R, 2); centroid_2d (B, R, 2) px;
         depth (B, R); translation (B, R, 3); pose_valid (B, R) bool;
-        category_logits (B, R, num_categories) when nocs_head.num_categories > 0.
+        category_logits (B, R, num_categories) when nocs_head.num_categories > 0;
+        size_category_logits (B, R, num_categories) when size_head.num_categories > 0.
     """
     cfg = self.config
     dtype = compute_dtype(cfg)

@@ -175,3 +175,18 @@ def test_auxiliary_category_logits_only_when_asked(run_fast):
   assert float(jnp.abs(jax.tree.leaves(grads["params"]["encoder"])[0]).sum()) > 0
   params0, out0 = _init_apply(heads.NOCSHead(width=8, num_blocks=1, num_heads=2, num_bins=3), x)
   assert "category_logits" not in out0 and "category" not in params0["params"]
+
+
+def test_size_head_category_logits_read_the_pooled_token(run_fast):
+  x = _features(n=3, s=4, c=6)
+  head = heads.SizeHead(width=8, num_blocks=1, num_heads=2, num_bins=5, num_categories=7)
+  params, out = _init_apply(head, x)
+  assert out["size_category_logits"].shape == (3, 7)
+  # The token the size logits are read from: its classifier's loss reaches the
+  # pooled embedding and the encoder, and leaves the size logits' layer alone.
+  grads = jax.grad(lambda p: jnp.sum(head.apply(p, x, train=False)["size_category_logits"]))(
+      params)["params"]
+  assert float(jnp.abs(grads["encoder"]["pooled_embed"]).sum()) > 0
+  assert float(jnp.abs(grads["logits"]["kernel"]).sum()) == 0
+  params0, out0 = _init_apply(heads.SizeHead(width=8, num_blocks=1, num_heads=2, num_bins=5), x)
+  assert "size_category_logits" not in out0 and "category" not in params0["params"]
