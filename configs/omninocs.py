@@ -250,6 +250,15 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   # 0.053 / 0.060 / 0.067, mATE 1.04 / 0.94 / 0.96 m, car mASE 0.63 / 0.45 / 0.46,
   # NOCS mAE 0.0801 / 0.0804 / 0.0805, mask IoU 0.735 / 0.740 / 0.746; step FLOPs +15 %
   # and step time +10 % at 128 x 2 (bench/train_step.py, same machine).
+  # The size errors are confusions between categories: on val the per-category mean
+  # predicted size is close for most classes, but single instances scatter (log-size
+  # std 0.2-1.2 against the GT's < 0.1) and cars, ~30 px wide at 168 px, average
+  # 1.7 m long instead of 4.4 m. Training-only classifiers (loss.w_category 0.1, main
+  # job, one run each): on the size head's token (model.size_head.num_categories 83) it
+  # recognises 64-93 % of val instances per class, yet mASE 0.393, AP@25 0.062, NOCS
+  # mAE 0.0794, mask IoU 0.740; on the NOCS head 0.402 / 0.071 / 0.0803 / 0.738; both
+  # 0.400 / 0.052 / 0.0804 / 0.736. The default with seed 1 gives 0.421 / 0.066 /
+  # 0.0797 / 0.734, so none of them is beyond the seed-to-seed spread: left off.
   m.pnp_head.width = 32
   m.pnp_head.mlp_dims = (128, 64)
   m.dropout = 0.0
