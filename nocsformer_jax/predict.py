@@ -305,7 +305,9 @@ def list_images(value: str) -> tuple[list[pathlib.Path], pathlib.Path, bool]:
 
 
 def read_image(path: pathlib.Path) -> np.ndarray:
-  """`(H, W, 3)` uint8 RGB."""
+  """`(H, W, 3)` uint8 RGB, as displayed: OpenCV applies EXIF orientation, so the
+  boxes and intrinsics a user gives refer to the image a viewer shows (16-bit
+  images are divided by 256)."""
   image = cv2.imread(str(path), cv2.IMREAD_COLOR)
   if image is None:
     raise PredictError(f"image {str(path)!r} cannot be decoded")
