@@ -314,3 +314,12 @@ def test_name_prefix_makes_predictions_a_release_the_benchmark_scores(workdir, t
   assert metrics["num_frames"] == 2
   assert metrics["num_gt"] == sum(len(f.objects) for f in gt.values())
   assert metrics["num_pred"] == sum(len(entries) for entries in per_stem.values()) > 0
+
+
+def test_read_image_applies_exif_orientation(tmp_path):
+  """Images are read as a viewer displays them (what the README promises)."""
+  from PIL import Image  # pylint: disable=g-import-not-at-top
+  exif = Image.Exif()
+  exif[0x0112] = 6  # "Rotate 90 CW to display".
+  Image.fromarray(np.zeros((20, 40, 3), np.uint8)).save(tmp_path / "r.jpg", exif=exif.tobytes())
+  assert predict.read_image(tmp_path / "r.jpg").shape == (40, 20, 3)
