@@ -86,7 +86,7 @@ class ValidationReport:
   convention_votes: collections.Counter = dataclasses.field(default_factory=collections.Counter)
   # "<omninocs_name>#<object_id>" of objects with no pixel in their instance map (allowed).
   objects_without_pixels: list[str] = dataclasses.field(default_factory=list)
-  num_images_checked: int = 0  # Source images decoded (only with `images_root`).
+  num_images_checked: int = 0  # Frames whose source image was looked for (`images_root`).
   problems: list[Problem] = dataclasses.field(default_factory=list)
 
   @property
@@ -110,7 +110,7 @@ class ValidationReport:
     lines.append(f"frames: {self.num_frames} ({self.num_frames_without_objects} without objects)")
     lines.append(f"objects: {self.num_objects}")
     if self.num_images_checked:
-      lines.append(f"source images decoded: {self.num_images_checked}")
+      lines.append(f"source images checked: {self.num_images_checked}")
     if self.objects_without_pixels:
       shown = ", ".join(self.objects_without_pixels[:5])
       more = " ..." if len(self.objects_without_pixels) > 5 else ""
@@ -221,9 +221,16 @@ def expected_map_size_problem(frame: release.Frame, map_hw: tuple[int, int],
 
 def image_problems(frame: release.Frame, image_hw: tuple[int, int],
                    map_hw: tuple[int, int] | None) -> list[str]:
-  """Why a decoded `(H, W)` image does not fit its frame: the metadata
-  `image_size`, then the maps (`map_hw`, None if unreadable) at the downscale."""
-  if frame.image_size is not None and tuple(frame.image_size) != tuple(image_hw):
+  """Why a decoded `(H, W)` image does not fit its frame.
+
+  With a metadata `image_size`, the image must have that size (`check_frame_maps`
+  already holds the maps to it). Without one, the maps (`map_hw`, None if
+  unreadable) must fit the decoded size at the downscale: the exact rule, where
+  the maps alone could only be checked against the principal point.
+  """
+  if frame.image_size is not None:
+    if tuple(frame.image_size) == tuple(image_hw):
+      return []
     return [f"image is {image_hw[0]}x{image_hw[1]} but the metadata image_size is "
             f"{frame.image_size[0]}x{frame.image_size[1]}"]
   err = None if map_hw is None else expected_map_size_problem(frame, map_hw, image_hw)

@@ -194,7 +194,7 @@ def test_source_images_are_checked_when_an_images_root_is_given(tmp_path):
   assert "is missing" in problems["f/missing"] and "missing.png" in problems["f/missing"]
   assert "cannot be decoded" in problems["f/corrupt"]
   assert "does not match the image 16x12 / downscale 2" in problems["f/half"]
-  assert "source images decoded: 5" in report.format()
+  assert "source images checked: 5" in report.format()
 
 
 def test_an_escaping_image_name_is_reported_once_and_never_opened(tmp_path):
@@ -206,3 +206,21 @@ def test_an_escaping_image_name_is_reported_once_and_never_opened(tmp_path):
   assert [p.message for p in report.problems] == [
       "image_name: path '../../outside.png' escapes the release root"]
   assert report.num_images_checked == 0
+
+
+def test_a_map_that_misfits_image_size_is_reported_by_the_map_check_only(tmp_path):
+  # The maps are 8x12 but image_size says 16x24 at downscale 1: check_frame_maps
+  # reports it (NOCS and instances). The image matches image_size, so the image
+  # check adds nothing: one fact, reported once per map.
+  import cv2  # pylint: disable=g-import-not-at-top
+  frame, raw, inst = _box_frame("f/a", image_size=(16, 24), downscale=2.0)
+  frame.nocs_image_downscale = 1.0
+  frame.image_name = "img/a.png"
+  _write(tmp_path / "release", [(frame, raw, inst)])
+  (tmp_path / "images" / "kitti" / "img").mkdir(parents=True)
+  cv2.imwrite(str(tmp_path / "images" / "kitti" / "img" / "a.png"), np.zeros((16, 24, 3), np.uint8))
+  report = validation.validate_release(tmp_path / "release", images_root=tmp_path / "images")
+  messages = [p.message for p in report.problems]
+  assert len(messages) == 2, messages
+  assert messages[0].startswith("NOCS map size 8x12 does not match image_size 16x24")
+  assert messages[1].startswith("instances map size 8x12 does not match image_size 16x24")

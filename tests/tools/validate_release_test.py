@@ -48,4 +48,4 @@ def test_images_flag_checks_the_source_images(tmp_path):
   cv2.imwrite(str(images_root / "sunrgbd" / "i.png"), np.zeros((4, 4, 3), np.uint8))
   found = run()
   assert found.returncode == 0, found.stdout + found.stderr
-  assert "source images decoded: 1" in found.stdout
+  assert "source images checked: 1" in found.stdout
