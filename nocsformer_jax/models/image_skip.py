@@ -20,11 +20,11 @@ features already carry the object boundaries. A ViT trained from scratch on
 CPU (the `synthetic` variant) has to learn them first, and at 168 px input a
 typical synthetic object spans about three 14-px patches (median box 40 x 49
 px), below the regime the paper itself reports as weak (appendix, "less
-accurate at longer ranges"): silhouette detail finer than a patch must then be decoded from the patch
-tokens. This branch gives each cell of the head's output grid the local
-colour / edge features of its own pixels; sampling it on the output grid
-(2S, then folded into the S x S tokens) keeps the sub-token detail that a
-plain S x S RoIAlign would average away.
+accurate at longer ranges"): silhouette detail finer than a patch must then
+be decoded from the patch tokens. This branch gives each cell of the head's
+output grid the local colour / edge features of its own pixels; sampling it
+on the output grid (2S, then folded into the S x S tokens) keeps the
+sub-token detail that a plain S x S RoIAlign would average away.
 """
 
 from typing import Any
