@@ -10,11 +10,9 @@ flags abort). Torch gets `torch.set_num_threads(n)` from the caller.
 """
 
 import contextlib
-import datetime
 import json
 import os
 import pathlib
-import platform
 import statistics
 import subprocess
 import sys
@@ -60,29 +58,16 @@ def apply_host_malloc(mode: str) -> str:
 
 
 def cpu_model() -> str:
-  try:
-    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-      if line.startswith("model name"):
-        return line.split(":", 1)[1].strip()
-  except OSError:
-    pass
-  return platform.processor() or "unknown"
+  add_repo_to_path()
+  from nocsformer_jax import machine  # pylint: disable=g-import-not-at-top
+  return machine.cpu_model()
 
 
 def machine_info(extra_modules: Sequence[str] = ()) -> dict:
-  """nproc, CPU model, load average, versions of jax/jaxlib (+ extra modules), date."""
-  info = {"nproc": os.cpu_count(), "affinity_cpus": len(os.sched_getaffinity(0)),
-          "cpu_model": cpu_model(), "loadavg_1m": os.getloadavg()[0],
-          "date": datetime.datetime.now().isoformat(timespec="seconds"),
-          "python": platform.python_version()}
-  for name in ("jax", "jaxlib", *extra_modules):
-    module = sys.modules.get(name)
-    if module is None:
-      try:
-        module = __import__(name)
-      except ImportError:
-        continue
-    info[name] = getattr(module, "__version__", "?")
+  """`nocsformer_jax.machine.machine_info` (CPU model and ISA, versions, date) + the git commit."""
+  add_repo_to_path()
+  from nocsformer_jax import machine  # pylint: disable=g-import-not-at-top
+  info = machine.machine_info(extra_modules)
   try:
     info["git_commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO,
                                         capture_output=True, text=True, timeout=10).stdout.strip()

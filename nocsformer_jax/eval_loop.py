@@ -41,6 +41,7 @@ from etils import epath
 from nocsformer_jax import checkpointing
 from nocsformer_jax import geometry
 from nocsformer_jax import input_pipeline
+from nocsformer_jax import machine
 from nocsformer_jax import optim
 from nocsformer_jax import sharding
 from nocsformer_jax import visualization
@@ -430,7 +431,9 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
     metrics = evaluate(
         config, lambda batch: predict(state.params, batch), mesh, split=split,
         baselines=baselines, predictions_dir=predictions_dir, visualization_dir=vis_dir)
-  metrics = {"step": step, "split": split, "eval_seconds": time.time() - start, **metrics}
+  # The CPU goes with the figures: their last digits are reproducible only on it.
+  metrics = {"step": step, "split": split, "eval_seconds": time.time() - start, **metrics,
+             "machine": machine.machine_info()}
   if jax.process_index() == 0:
     # Atomic: the continuous eval takes an existing file as a finished step.
     checkpointing.write_text_atomic(workdir / f"eval_{step}.json", json.dumps(metrics, indent=2))

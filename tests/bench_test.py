@@ -26,9 +26,11 @@ SCRIPTS = {
 def test_quick_run_writes_json(script, tmp_path):
   out = tmp_path / "result.json"
   extra = ["--stages"] if script == "data_pipeline.py" else []
+  # The timeout only guards against a hang: train_step --quick took 143 s alone
+  # on a 2-core AMD EPYC (2026-12-17) and more beside another xdist worker.
   proc = subprocess.run([sys.executable, str(REPO / "bench" / script), "--quick", f"--json={out}",
                          *extra],
-                        capture_output=True, text=True, timeout=180, cwd=REPO)
+                        capture_output=True, text=True, timeout=900, cwd=REPO)
   assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
   result = json.loads(out.read_text())
   missing = [k for k in SCRIPTS[script] if k not in result]

@@ -19,6 +19,8 @@ def test_written_predictions_rescore_to_the_eval_metrics(tiny_config, tiny_data_
   metrics = eval_loop.evaluate_checkpoint(tiny_config, str(tmp_path), step=2)
   assert json.loads((tmp_path / "eval_2.json").read_text())["num_frames"] == 4
   assert "baselines" not in metrics
+  # The figures name the CPU they were computed on (their last bits depend on it).
+  assert metrics["machine"]["cpu_model"] and "jax" in metrics["machine"]
 
   predictions = tmp_path / "predictions_2"
   report = validation.validate_release(predictions)

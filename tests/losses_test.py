@@ -107,8 +107,10 @@ def test_mask_loss_hand_computed():
 
 
 def test_nocs_bins():
+  # Edges only where the product is exact (0.5 * 50 = 25): float32 0.02 * 50
+  # lands on 1.0 only by rounding.
   np.testing.assert_array_equal(
-      losses.nocs_bin_index(jnp.asarray([0.0, 0.019, 0.02, 0.5, 0.999, 1.0, -0.1]), 50),
+      losses.nocs_bin_index(jnp.asarray([0.0, 0.019, 0.021, 0.5, 0.999, 1.0, -0.1]), 50),
       [0, 0, 1, 25, 49, 49, 0])
 
 
@@ -199,9 +201,11 @@ def test_reprojection_drops_points_behind_the_camera():
 
 
 def test_size_loss_hand_computed():
-  # Bins of width 1 over log-size [-2, 2): log 1 = 0 -> bin 2, 1.5 -> 3, -3 -> clipped 0.
+  # Bins of width 1 over log-size [-2, 2): log 1 = 0 -> bin 2, 1.5 -> 3, -3 -> clipped 0,
+  # -0.5 -> 1. (Not log s = -1, a bin edge: float32 log(exp(-1)) may come back an
+  # ulp low on another CPU's exp/log and fall in bin 0.)
   np.testing.assert_array_equal(
-      losses.size_bin_index(jnp.exp(jnp.asarray([0.0, 1.5, -3.0, 5.0, -1.0])), 4, (-2, 2)),
+      losses.size_bin_index(jnp.exp(jnp.asarray([0.0, 1.5, -3.0, 5.0, -0.5])), 4, (-2, 2)),
       [2, 3, 0, 3, 1])
   logits = jnp.zeros((1, 2, 3, 4)).at[0, 1, :, 2].set(math.log(2.0))
   terms, sup = losses.size_loss(

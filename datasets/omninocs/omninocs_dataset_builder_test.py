@@ -12,6 +12,7 @@ import shutil
 import subprocess
 import sys
 
+import cv2
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
@@ -72,13 +73,94 @@ def test_configs_cover_every_subset():
   assert ob.Builder.builder_configs["kitti"].subsets == ("kitti",)
 
 
+# The generator's floats (trigonometry, BLAS products, libm) differ in their
+# last bits between CPUs (OpenBLAS and NumPy pick other kernels on AVX2 and on
+# AVX-512), so regenerated dummy data is compared by what the files mean, not
+# by their bytes: metadata floats to 1e-9 relative (the work is a few dozen
+# float64 operations deep, ~1e-14), quantised map values to one step (a value
+# within a last bit of a rounding boundary may round either way), labels
+# exactly (a flip needs a pixel ray within ~1e-15 of a box edge).
+_METADATA_RTOL = 1e-9
+_METADATA_ATOL = 1e-12
+
+
+def _assert_same_json(ours, committed, where):
+  assert type(ours) is type(committed), f"{where}: {type(ours)} vs {type(committed)}"
+  if isinstance(ours, dict):
+    assert ours.keys() == committed.keys(), where
+    for key in ours:
+      _assert_same_json(ours[key], committed[key], f"{where}.{key}")
+  elif isinstance(ours, list):
+    assert len(ours) == len(committed), where
+    for i, (a, b) in enumerate(zip(ours, committed)):
+      _assert_same_json(a, b, f"{where}[{i}]")
+  elif isinstance(ours, float):
+    assert abs(ours - committed) <= _METADATA_ATOL + _METADATA_RTOL * abs(committed), (
+        f"{where}: {ours!r} vs committed {committed!r}")
+  else:
+    assert ours == committed, f"{where}: {ours!r} vs committed {committed!r}"
+
+
+def _assert_same_png(ours_path, committed_path, rel):
+  ours = cv2.imread(str(ours_path), cv2.IMREAD_UNCHANGED)
+  committed = cv2.imread(str(committed_path), cv2.IMREAD_UNCHANGED)
+  assert ours is not None and committed is not None, rel
+  assert ours.dtype == committed.dtype and ours.shape == committed.shape, rel
+  name = str(rel)
+  if name.endswith(release.INSTANCES_SUFFIX):
+    np.testing.assert_array_equal(ours, committed, err_msg=name)
+    return
+  ours, committed = ours.astype(np.int64), committed.astype(np.int64)
+  if name.endswith(release.NOCS_SUFFIX):
+    # cv2 order B, G, R, A = file Z, Y, X, valid: the valid channel exactly
+    # (the writer zeroes X, Y, Z where it is 0).
+    np.testing.assert_array_equal(ours[..., 3], committed[..., 3], err_msg=name)
+  assert np.abs(ours - committed).max() <= 1, f"{name}: values differ by more than one step"
+
+
 def test_dummy_data_is_what_the_writer_writes(tmp_path):
   out = make_dummy_data.write_dummy_data(tmp_path / "dummy")
   ours = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
   committed = sorted(p.relative_to(DUMMY) for p in DUMMY.rglob("*") if p.is_file())
   assert ours == committed
   for rel in ours:
-    assert (out / rel).read_bytes() == (DUMMY / rel).read_bytes(), rel
+    if rel.suffix == ".json":
+      _assert_same_json(json.loads((out / rel).read_text()),
+                        json.loads((DUMMY / rel).read_text()), str(rel))
+    else:
+      assert rel.suffix == ".png", rel
+      _assert_same_png(out / rel, DUMMY / rel, rel)
+
+
+def test_dummy_data_comparison_catches_real_changes(tmp_path):
+  # The tolerances above must still see a stale copy: a moved object, a
+  # NOCS value two steps off, a relabelled pixel.
+  meta = DUMMY / "omninocs" / "kitti_train_metadata.json"
+  entries = json.loads(meta.read_text())
+  moved = json.loads(meta.read_text())
+  first = next(e for e in moved if e["objects"])
+  first["objects"][0]["translation"][0] += 1e-6
+  with pytest.raises(AssertionError, match="translation"):
+    _assert_same_json(moved, entries, "kitti")
+  _assert_same_json(json.loads(json.dumps(entries)), entries, "kitti")
+  rel = pathlib.Path("omninocs/kitti/train/000000_nocs.png")
+  raw = cv2.imread(str(DUMMY / rel), cv2.IMREAD_UNCHANGED)
+  valid = np.argwhere((raw[..., 3] > 0) & (raw[..., 0] > 2) & (raw[..., 0] < 65533))[0]
+  for delta, fails in ((1, False), (2, True)):
+    changed = raw.copy()
+    changed[valid[0], valid[1], 0] += delta
+    cv2.imwrite(str(tmp_path / "nocs.png"), changed)
+    if fails:
+      with pytest.raises(AssertionError, match="more than one step"):
+        _assert_same_png(tmp_path / "nocs.png", DUMMY / rel, rel)
+    else:
+      _assert_same_png(tmp_path / "nocs.png", DUMMY / rel, rel)
+  rel = pathlib.Path("omninocs/kitti/train/000000_instances.png")
+  labels = cv2.imread(str(DUMMY / rel), cv2.IMREAD_UNCHANGED)
+  labels[0, 0] += 1
+  cv2.imwrite(str(tmp_path / "instances.png"), labels)
+  with pytest.raises(AssertionError):
+    _assert_same_png(tmp_path / "instances.png", DUMMY / rel, rel)
 
 
 def test_examples_match_the_release(tmp_path):

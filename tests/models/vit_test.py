@@ -155,9 +155,12 @@ def test_parity_with_transformers(converted, height, width):
   np.testing.assert_allclose(np.asarray(out["cls_token"]), ref_cls, atol=1e-4, rtol=1e-4)
   diffs.append(float(np.max(np.abs(np.asarray(out["cls_token"]) - ref_cls))))
   print(f"{height}x{width}: max |diff| taps {diffs[:4]}, cls {diffs[4]:.2e}")
-  # Taps 12 and cls both come from the last block after the final norm.
+  # Taps 12 and cls both come from the last block after the final norm, in two
+  # XLA fusions (all tokens vs the first): their reductions and rsqrt differ
+  # by CPU (8- vs 16-wide, AVX-512's own rsqrt). |x| reaches ~6, where a
+  # float32 ulp is 4.8e-7 (1 ulp seen on AVX2): allow ~4 ulp.
   np.testing.assert_allclose(np.asarray(out["tap_cls_tokens"][3]), np.asarray(out["cls_token"]),
-                             atol=1e-6)
+                             atol=2e-6)
 
 
 def test_swiglu_parity(tmp_path):
@@ -198,7 +201,8 @@ def test_interpolation_matrices_match_torch(m, out_h, out_w):
   grid32 = grid.astype(np.float32)
   mats32 = [vit.bicubic_matrix(m, n, s) for n, s in zip((out_h, out_w), scale)]
   got32 = np.einsum("hi,wj,bcij->bchw", *mats32, grid32.astype(np.float64))
-  np.testing.assert_allclose(got32, interp(grid32), atol=5e-6)
+  # float32 coordinates on both sides (torch's kernel is built per ISA): 2.4e-6 seen.
+  np.testing.assert_allclose(got32, interp(grid32), atol=1e-5)
 
 
 def test_interpolate_pos_embed_native_grid_is_identity_and_matches_torch():
@@ -208,7 +212,8 @@ def test_interpolate_pos_embed_native_grid_is_identity_and_matches_torch():
   table = torch.from_numpy(pos[:, 1:].reshape(1, 37, 37, 8)).permute(0, 3, 1, 2)
   ref = torch.nn.functional.interpolate(table, scale_factor=(64.1 / 37, 30.1 / 37), mode="bicubic",
                                         align_corners=False).permute(0, 2, 3, 1).reshape(1, -1, 8)
-  np.testing.assert_allclose(got[:, 1:], ref.numpy(), atol=5e-6)
+  # float32 on both sides (an XLA dot here, torch's per-ISA kernel there): 1.9e-6 seen.
+  np.testing.assert_allclose(got[:, 1:], ref.numpy(), atol=1e-5)
   np.testing.assert_array_equal(got[:, 0], pos[:, 0])
 
 
