@@ -201,7 +201,12 @@ def load_config(spec: str):
   module_spec = importlib.util.spec_from_file_location("bench_config", path)
   module = importlib.util.module_from_spec(module_spec)
   module_spec.loader.exec_module(module)
-  return module.get_config(arg or None)
+  config = module.get_config(arg or None)
+  if config.data.nocs_normalization == "auto":
+    # The benches feed generated batches, with no prepared dataset to measure
+    # the convention from; either one costs the same.
+    config.data.nocs_normalization = "diagonal"
+  return config
 
 
 def synthetic_batch(config, batch_size: int | None = None, seed: int = 0) -> dict:

@@ -33,7 +33,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.data.name = "omninocs/all"  # TFDS name/config.
   config.data.data_dir = ml_collections.config_dict.placeholder(str)
   config.data.train_split = "train"  # The eval split is config.eval.split.
-  config.data.nocs_normalization = "diagonal"  # SPEC §2: "diagonal" | "per_axis".
+  # SPEC §2: "diagonal" | "per_axis", or "auto": what the TFDS build measured in the maps.
+  config.data.nocs_normalization = "auto"
   # Absent dataset: build it with `tfds build` (only `synthetic` needs no manual data).
   config.data.build_if_missing = True
   config.data.builder_dir = ml_collections.config_dict.placeholder(str)  # None: datasets/omninocs.
@@ -313,6 +314,9 @@ def _tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.input.image_size = 56
   config.input.max_instances = 4
   config.input.shuffle_buffer = 16
+  # Explicit, so model tests run without a prepared dataset to resolve "auto"
+  # from; runs on the (synthetic, diagonal) tiny data check it against the record.
+  config.data.nocs_normalization = "diagonal"
   m = config.model
   m.backbone.embed_dim, m.backbone.depth, m.backbone.num_heads, m.backbone.mlp_dim = 16, 4, 2, 32
   m.backbone.tap_blocks = (1, 2, 3, 4)

@@ -410,6 +410,7 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
   """Evaluates checkpoint `step` (default latest) of `workdir`; writes `eval_<step>.json`."""
   from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
   workdir = train.workdir_path(workdir)
+  config = input_pipeline.with_data_conventions(config)
   mesh = sharding.make_mesh(config.mesh)
   model = nocsformer_lib.build_model(config.model)
   tx, _ = optim.make_optimizer(config)

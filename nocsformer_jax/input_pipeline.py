@@ -20,7 +20,11 @@ Geometry of one example (all exact, SPEC §2 half-pixel convention):
   * boxes map as `x -> sx x - ox`, `y -> sy y - oy`, then are (optionally)
     jittered and clipped to the visible image region; objects whose box is
     narrower or shorter than `config.input.min_box_size` pixels, or whose
-    centre is behind the camera, are dropped (counted in `iterator.stats`).
+    centre is behind the camera, are dropped (counted in `iterator.stats`);
+  * a frame with more usable objects than `config.input.max_instances` trains
+    on another subset of them every epoch (`selection_keys`: every object
+    within `ceil(N / max_instances)` epochs); the eval pipeline keeps the
+    first ones in file order (the rest counted as `truncated_objects`).
 
 Per-object targets on the `S x S` RoI grid (`S = 2 * config.model.roi_size`)
 at `geometry.roi_grid_centers(box, S)`: each cell centre is mapped back to
@@ -87,6 +91,7 @@ import tensorflow as tf
 import tensorflow_datasets as tfds
 
 from nocsformer_jax import geometry
+from nocsformer_jax.data import conventions
 
 UNKNOWN_ID = 65535  # Instance-map label "unknown" (release format, SPEC §3).
 NOCS_MAX = 65535.0  # uint16 value of NOCS coordinate 1.0.
@@ -98,6 +103,9 @@ _STAT_KEYS = ("num_dropped", "num_truncated")
 
 _ENCODED = ("image", "nocs", "instances")
 _AUG_STREAMS = 4  # Scale, crop, photometric, box jitter.
+# Offsets the seed of the object order (`selection_keys`), which is keyed by
+# frame, not by example index, so the four streams above are unchanged.
+_SELECTION_STREAM = 7919
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,7 +192,7 @@ def _sample_maps(grid_uv: np.ndarray, object_ids: np.ndarray, has_mask: np.ndarr
 
 def compute_targets(*, intrinsics, downscale, nocs_raw, instances, category, object_id, rotation,
                     translation, size, box2d, has_mask, scale, offset, visible, box_noise,
-                    params: Params) -> dict[str, np.ndarray]:
+                    params: Params, selection_keys=None) -> dict[str, np.ndarray]:
   """Per-object targets of one augmented example (NumPy), padded to `max_instances`.
 
   Args:
@@ -199,6 +207,10 @@ def compute_targets(*, intrinsics, downscale, nocs_raw, instances, category, obj
     box_noise: `(N, 4)` standard normal draws (scaled by `params.box_jitter`
       and the box's width/height), or zeros.
     params: pipeline settings.
+    selection_keys: `(N,)` floats, or None (= zeros). When more than
+      `max_instances` objects are usable, those with the smallest keys are
+      kept (ties and None: the first in file order), in file order. Training
+      draws them per example index, so each epoch trains on another subset.
 
   Returns:
     Dict with the per-object entries of the batch dict (module docstring) for one
@@ -223,7 +235,9 @@ def compute_targets(*, intrinsics, downscale, nocs_raw, instances, category, obj
           (boxes[:, 3] - boxes[:, 1] >= params.min_box_size) & (translation[:, 2] > 0))
   kept = np.flatnonzero(good)
   num_dropped, num_truncated = n - kept.size, max(0, kept.size - r_max)
-  kept = kept[:r_max]
+  keys = np.zeros(n) if selection_keys is None else np.asarray(selection_keys, np.float64)
+  chosen = np.argsort(keys.reshape(n)[kept], kind="stable")[:r_max]
+  kept = kept[np.sort(chosen)]
   m = kept.size
   rot = np.asarray(rotation, np.float64).reshape(n, 3, 3)[kept]
   t = translation[kept]
@@ -305,7 +319,7 @@ def _tf_ray_rotation(ray: tf.Tensor) -> tf.Tensor:
 
 def compute_targets_tf(*, intrinsics, downscale, nocs_raw, instances, category, object_id,
                        rotation, translation, size, box2d, has_mask, scale, offset, visible,
-                       box_noise, params: Params) -> dict[str, tf.Tensor]:
+                       box_noise, params: Params, selection_keys=None) -> dict[str, tf.Tensor]:
   """`compute_targets` in TF graph ops (runs inside tf.data without the GIL).
 
   Same arguments and outputs as `compute_targets` (TF tensors). The
@@ -333,7 +347,11 @@ def compute_targets_tf(*, intrinsics, downscale, nocs_raw, instances, category, 
           (boxes[:, 3] - boxes[:, 1] >= params.min_box_size) & (t_all[:, 2] > 0))
   kept = tf.where(good)[:, 0]
   num_good = tf.size(kept)
-  kept = kept[:r_max]
+  if selection_keys is None:
+    kept = kept[:r_max]
+  else:  # The r_max smallest keys (stable: ties in file order), kept in file order.
+    keys = tf.gather(tf.reshape(tf.cast(selection_keys, f64), [n]), kept)
+    kept = tf.gather(kept, tf.sort(tf.argsort(keys, stable=True)[:r_max]))
   m = tf.size(kept)
   pad = r_max - m
   box = tf.gather(boxes, kept)
@@ -460,12 +478,34 @@ def _photometric(image: tf.Tensor, seeds: tf.Tensor) -> tf.Tensor:
   return tf.clip_by_value(image, 0.0, 1.0)
 
 
+def selection_keys(frame_id: tf.Tensor, num_objects: tf.Tensor, epoch: tf.Tensor,
+                   params: Params) -> tf.Tensor:
+  """`(N,)` keys choosing which of a crowded frame's objects train in `epoch` (smallest first).
+
+  A fixed random order of the frame's objects (seeded by `params.seed` and the
+  frame id) read from position `epoch * max_instances` on, cyclically: each
+  epoch takes the next `max_instances`, so every usable object is trained on
+  within `ceil(N / max_instances)` epochs, in an order no two frames share.
+  A pure function of (seed, frame, epoch): the same after a resume.
+  """
+  frame_hash = tf.strings.to_hash_bucket_fast(frame_id, 2**62)
+  seed = tf.stack([tf.cast(params.seed, tf.int64) + _SELECTION_STREAM, frame_hash])
+  order = tf.argsort(tf.random.stateless_uniform([num_objects], seed, dtype=tf.float64))
+  rank = tf.math.invert_permutation(tf.cast(order, tf.int32))
+  count = tf.maximum(num_objects, 1)
+  start = (tf.cast(epoch, tf.int32) * params.max_instances) % count
+  return tf.cast((rank - start) % count, tf.float64)
+
+
 def prepare_example(index: tf.Tensor, example: Mapping[str, Any], params: Params,
-                    train: bool) -> dict[str, tf.Tensor]:
+                    train: bool, epoch: tf.Tensor | int = 0) -> dict[str, tf.Tensor]:
   """Encoded TFDS example (images undecoded) -> model-input example.
 
   Args:
     index: global example index (int64 scalar): seeds every random draw.
+    epoch: the training epoch (`index // examples per epoch`): which subset of a
+      frame with more than `max_instances` usable objects is trained on
+      (`selection_keys`).
     example: the TFDS features with `image`, `nocs`, `instances` still PNG bytes.
     params: pipeline settings.
     train: augment (random scale/crop, photometric and box jitter) or not.
@@ -501,13 +541,15 @@ def prepare_example(index: tf.Tensor, example: Mapping[str, Any], params: Params
     noise = tf.random.stateless_normal([num_objects, 4], aug["seeds"][3], dtype=tf.float64)
   else:
     noise = tf.zeros([num_objects, 4], tf.float64)
+  selection = selection_keys(example["frame_id"], num_objects, epoch, params) if train else (
+      tf.zeros([num_objects], tf.float64))  # Eval: the first usable objects, in file order.
   inputs = dict(
       intrinsics=example["intrinsics"], downscale=example["nocs_image_downscale"],
       nocs_raw=nocs_raw, instances=instances, category=objects["category"],
       object_id=objects["object_id"], rotation=objects["rotation"],
       translation=objects["translation"], size=objects["size"], box2d=objects["box2d"],
       has_mask=objects["has_mask"], scale=aug["scale"], offset=aug["offset"],
-      visible=aug["visible"], box_noise=noise)
+      visible=aug["visible"], box_noise=noise, selection_keys=selection)
   signature = _target_signature(params)
   if params.targets_impl == "tf":
     out = compute_targets_tf(params=params, **inputs)
@@ -594,7 +636,8 @@ def train_dataset(raw: tf.data.Dataset, num_examples: int, params: Params, batch
 
   ds = tf.data.Dataset.range(start_epoch, 2**62).flat_map(epoch)
   ds = ds.skip(within)  # Still-encoded records: cheap.
-  ds = ds.map(lambda i, ex: prepare_example(i, ex, params, train=True),
+  ds = ds.map(lambda i, ex: prepare_example(i, ex, params, train=True,
+                                            epoch=i // num_examples),
               num_parallel_calls=_num_parallel(), deterministic=True)
   ds = ds.batch(batch_size, drop_remainder=True)
   return ds.with_options(_options()).prefetch(params.prefetch)
@@ -671,6 +714,33 @@ def _local_batch_size(global_batch: int, process_count: int) -> int:
 def dataset_builder(config: ml_collections.ConfigDict, data_dir: str | None = None):
   """The prepared TFDS dataset `config.data.name`, read by name (never imports the builder)."""
   return tfds.builder(config.data.name, data_dir=data_dir or config.data.data_dir)
+
+
+def with_data_conventions(config: ml_collections.ConfigDict,
+                          data_dir: str | None = None) -> ml_collections.ConfigDict:
+  """A copy of `config` whose NOCS normalisation is the prepared dataset's (`data.conventions`).
+
+  `config.data.nocs_normalization = "auto"` takes the convention the TFDS build
+  measured and recorded; an explicit value is checked against that record. Both
+  `data.nocs_normalization` and `model.nocs_normalization` (the localization's)
+  hold the result, so the run's `config.json` does too and the predictor and
+  later evals use the same one.
+
+  Raises:
+    conventions.ConventionError: no usable record for `auto`, or a contradiction.
+  """
+  record = conventions.recorded_convention(dataset_builder(config, data_dir).info.metadata)
+  value = conventions.resolve(str(config.data.nocs_normalization), record, config.data.name)
+  if config.model.nocs_normalization not in (conventions.AUTO, config.data.nocs_normalization):
+    raise conventions.ConventionError(
+        f"config.model.nocs_normalization={config.model.nocs_normalization!r} differs from "
+        f"config.data.nocs_normalization={config.data.nocs_normalization!r}; the model must "
+        "read NOCS as the data writes it (leave it a reference to data's)")
+  resolved = config.copy_and_resolve_references()
+  with resolved.unlocked():
+    resolved.data.nocs_normalization = value
+    resolved.model.nocs_normalization = value
+  return resolved
 
 
 def create_train_iterator(config: ml_collections.ConfigDict, *, data_dir: str | None = None,

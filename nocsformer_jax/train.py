@@ -46,6 +46,7 @@ from nocsformer_jax import losses
 from nocsformer_jax import optim
 from nocsformer_jax import sharding
 from nocsformer_jax import train_state as train_state_lib
+from nocsformer_jax.data import conventions
 from nocsformer_jax.models import nocsformer as nocsformer_lib
 
 
@@ -313,6 +314,9 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   logging.info("Process %d/%d, local devices %s, global devices %d", jax.process_index(),
                jax.process_count(), jax.local_devices(), jax.device_count())
   ensure_dataset(config)
+  # Before config.json is written: the run records the convention it trains with.
+  config = input_pipeline.with_data_conventions(config)
+  logging.info("NOCS normalisation: %s", config.data.nocs_normalization)
   mesh = sharding.make_mesh(config.mesh)
   local_batch = sharding.check_batch_divisible(config.batch_size, mesh)
   logging.info("Mesh %s; global batch %d (%d per process)", dict(mesh.shape), config.batch_size,
@@ -403,6 +407,8 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   size = config.input.image_size
   need(isinstance(size, int) and size > 0 and size % 14 == 0, "input.image_size", size,
        "must be a positive multiple of the 14-pixel patch")
+  need(config.data.nocs_normalization in conventions.CHOICES, "data.nocs_normalization",
+       config.data.nocs_normalization, f"must be one of {conventions.CHOICES}")
   lr = config.optim.learning_rate
   need(isinstance(lr, (int, float)) and math.isfinite(lr) and lr >= 0, "optim.learning_rate",
        lr, "must be finite and >= 0")

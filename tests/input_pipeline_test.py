@@ -1,5 +1,6 @@
 """Tests of nocsformer_jax.input_pipeline on the builder's dummy data (tiny, CPU)."""
 
+import collections
 import importlib.util
 import math
 import pathlib
@@ -331,6 +332,64 @@ def test_resume_gives_the_same_next_batch(data_dir):
   names = np.concatenate([b["frame_id"] for b in seen[:3]])
   assert sorted(names) == sorted(_decoded(data_dir))  # First epoch = every frame once.
   assert {"dropped_objects", "truncated_objects"} <= set(it.stats)
+
+
+def _objects_per_epoch(config, epochs):
+  """{frame_id: [set of object ids trained on in epoch e, ...]} over `epochs` epochs."""
+  it = ip.create_train_iterator(config)
+  per_epoch = 6 // config.batch_size  # The dummy train split holds 6 frames.
+  seen = collections.defaultdict(list)
+  for _ in range(epochs):
+    epoch = collections.defaultdict(set)
+    for _ in range(per_epoch):
+      batch = next(it)
+      for name, ids, valid in zip(batch["frame_id"], batch["object_id"], batch["box_valid"]):
+        epoch[name] |= set(ids[valid].tolist())
+    for name, ids in epoch.items():
+      seen[name].append(ids)
+  return seen
+
+
+def test_crowded_frames_train_on_every_object_over_epochs(data_dir):
+  # Dummy frames hold up to 4 objects; at max_instances = 1 each is up to 4x over
+  # the cap (a dense Hypersim or Waymo frame at 16). No scale/crop so the usable
+  # set is the same every epoch.
+  def config(max_instances):
+    return _config(data_dir, max_instances=max_instances, scale_range=(1.0, 1.0))
+  usable = {name: epochs[0] for name, epochs in _objects_per_epoch(config(8), 1).items()}
+  decoded = _decoded(data_dir)
+  most = max(len(ex["objects"]["object_id"]) for ex in decoded.values())
+  assert max(len(ids) for ids in usable.values()) >= 3
+  capped = _objects_per_epoch(config(1), most)  # ceil(N / max_instances) epochs.
+  for name, ids in usable.items():
+    if not ids:
+      continue
+    epochs = capped[name]
+    assert all(len(e) == 1 for e in epochs), (name, epochs)  # One object per epoch ...
+    assert set().union(*epochs) == ids, (name, epochs, ids)  # ... and every one of them.
+    if len(ids) == len(decoded[name]["objects"]["object_id"]):  # All usable: a new one each time.
+      assert len(set(map(frozenset, epochs[:len(ids)]))) == len(ids), (name, epochs)
+  # A pure function of (seed, frame, epoch): the same stream again, and after a resume.
+  assert _objects_per_epoch(config(1), most) == capped
+  it = ip.create_train_iterator(config(1))
+  for _ in range(4):
+    next(it)
+  resumed = ip.create_train_iterator(config(1))
+  resumed.set_state(it.get_state())
+  np.testing.assert_array_equal(next(resumed)["object_id"], next(it)["object_id"])
+
+
+def test_selection_keys_cycle_through_a_fixed_order():
+  params = ip.Params.from_config(_config("unused", max_instances=2))
+  keys = [ip.selection_keys(tf.constant(b"kitti/train/7"), tf.constant(5), e, params).numpy()
+          for e in range(3)]
+  # The same order, read from positions 0, 2, 4 (mod 5): the two chosen objects move on.
+  chosen = [set(np.argsort(k, kind="stable")[:2].tolist()) for k in keys]
+  assert set().union(*chosen) == set(range(5))
+  np.testing.assert_array_equal((keys[1] - keys[0]) % 5, np.full(5, 3.0))  # Shifted by -2.
+  other = ip.selection_keys(tf.constant(b"kitti/train/8"), tf.constant(5), 0, params).numpy()
+  assert sorted(other.tolist()) == sorted(keys[0].tolist()) == [0, 1, 2, 3, 4]
+  assert ip.selection_keys(tf.constant(b"x"), tf.constant(0), 3, params).numpy().shape == (0,)
 
 
 def test_eval_batches_are_padded_and_equal_across_processes(data_dir):

@@ -241,14 +241,58 @@ def test_config_values_no_run_can_use_are_refused_before_the_workdir(tiny_config
   train.check_config(tiny_config)  # The shipped variants pass.
   bad = tiny_config.copy_and_resolve_references()
   bad.batch_size, bad.total_steps, bad.input.image_size = 0, -1, 50
+  bad.data.nocs_normalization = "unit_cube"
   with pytest.raises(train.ConfigError) as raised:
     train.run(bad, str(tmp_path / "wd"), mode="train")
   message = str(raised.value)
   assert "config.batch_size=0 must be a positive integer" in message
   assert "config.total_steps=-1 must be an integer >= 0" in message
   assert "config.input.image_size=50 must be a positive multiple of the 14-pixel patch" in message
+  assert "config.data.nocs_normalization='unit_cube' must be one of ('auto'" in message
   assert not (tmp_path / "wd").exists()
   result = subprocess.run(_main_command(tiny_config, tmp_path / "wd2", "--config.batch_size=-2"),
                           cwd=REPO, env=_env(), capture_output=True, text=True, timeout=120)
   assert result.returncode == 2 and "config.batch_size=-2" in result.stderr, result.stderr[-2000:]
   assert "Traceback" not in result.stderr and not (tmp_path / "wd2").exists()
+
+
+@pytest.fixture(scope="module")
+def per_axis_data_dir(tmp_path_factory) -> str:
+  """`omninocs/synthetic_tiny_per_axis`: the tiny dataset's scenes with per-axis NOCS maps."""
+  sys.path.insert(0, str(REPO / "datasets"))
+  from omninocs import omninocs_dataset_builder as ob  # pylint: disable=g-import-not-at-top
+  out = tmp_path_factory.mktemp("tfds_per_axis")
+  config = ob.OmniNocsConfig(name="synthetic_tiny_per_axis", synthetic=True,
+                             synthetic_frames={"train": 4, "val": 2},
+                             synthetic_image_size=(48, 64), synthetic_normalization="per_axis")
+  ob.Builder(config=config, data_dir=str(out)).download_and_prepare(
+      download_dir=str(out / "downloads"))
+  return str(out)
+
+
+@pytest.mark.parametrize("convention", ["diagonal", "per_axis"])
+def test_auto_normalization_trains_with_the_datasets_own_convention(
+    tiny_config, per_axis_data_dir, tmp_path, convention):
+  if convention == "per_axis":
+    tiny_config.data.name = "omninocs/synthetic_tiny_per_axis"
+    tiny_config.data.data_dir = per_axis_data_dir
+  tiny_config.data.nocs_normalization = "auto"
+  tiny_config.total_steps = 1
+  train.train(tiny_config, str(tmp_path))
+  saved = json.loads((tmp_path / checkpointing.CONFIG_FILE).read_text())
+  # What the predictor and later evals rebuild the model with.
+  assert saved["data"]["nocs_normalization"] == convention
+  assert saved["model"]["nocs_normalization"] == convention
+  assert tiny_config.data.nocs_normalization == "auto"  # The caller's config is not changed.
+
+
+def test_an_explicit_normalization_that_contradicts_the_data_stops_before_training(
+    tiny_config, per_axis_data_dir, tmp_path):
+  tiny_config.data.name = "omninocs/synthetic_tiny_per_axis"
+  tiny_config.data.data_dir = per_axis_data_dir
+  tiny_config.data.nocs_normalization = "diagonal"
+  with pytest.raises(ValueError, match="'diagonal' contradicts dataset "
+                     "omninocs/synthetic_tiny_per_axis.*measured 'per_axis'"):
+    train.train(tiny_config, str(tmp_path))
+  assert not (tmp_path / checkpointing.CONFIG_FILE).exists()
+  assert not (tmp_path / "checkpoints").exists()

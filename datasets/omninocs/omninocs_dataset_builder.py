@@ -15,6 +15,14 @@ frame (malformed entry, failed validation, missing or undecodable image,
 image size that does not fit the maps) is skipped, counted and named in the
 build log; with `strict=True` the first one aborts the build with its error.
 
+NOCS normalisation: the local build tallies every object's vote
+(`nocsformer_jax.data.conventions`) per subset and records the result in the
+prepared dataset's metadata (`builder.info.metadata["nocs_normalization"]`),
+which runs with `config.data.nocs_normalization = "auto"` use. A subset whose
+frames disagree is named in the log and recorded `"mixed"`; with `strict=True`
+it aborts the build. The Beam build records nothing (runs then need an
+explicit convention; `validate_release` measures it).
+
 Large subsets: with `use_beam=True` in the config (a custom config needs a
 name of its own, e.g.
 `--config='{"name": "waymo_beam", "subsets": ["waymo"], "use_beam": true}'`)
@@ -38,6 +46,7 @@ import tensorflow_datasets as tfds
 
 from nocsformer_jax import geometry
 from nocsformer_jax.data import categories
+from nocsformer_jax.data import conventions
 from nocsformer_jax.data import images
 from nocsformer_jax.data import release
 from nocsformer_jax.data import validation
@@ -91,6 +100,8 @@ class OmniNocsConfig(tfds.core.BuilderConfig):
     synthetic_frames: frames per split for `synthetic`.
     synthetic_image_size: `(H, W)` of the synthetic images.
     synthetic_seed: seed of the synthetic generator.
+    synthetic_normalization: NOCS convention of the synthetic maps,
+      `"diagonal"` (paper eq. 1) or `"per_axis"`.
     strict: a bad frame aborts the build (default: skipped and logged).
     use_beam: generate with Apache Beam (large subsets).
   """
@@ -100,6 +111,7 @@ class OmniNocsConfig(tfds.core.BuilderConfig):
       default_factory=lambda: dict(SYNTHETIC_FRAMES))
   synthetic_image_size: tuple[int, int] = SYNTHETIC_IMAGE_SIZE
   synthetic_seed: int = SYNTHETIC_SEED
+  synthetic_normalization: str = "diagonal"
   strict: bool = False
   use_beam: bool = False
 
@@ -108,6 +120,10 @@ class OmniNocsConfig(tfds.core.BuilderConfig):
     self.subsets = tuple(release.canonical_subset(s) for s in self.subsets)
     self.synthetic_image_size = tuple(int(v) for v in self.synthetic_image_size)
     self.synthetic_frames = {str(k): int(v) for k, v in dict(self.synthetic_frames).items()}
+    if self.synthetic_normalization not in geometry.NORMALIZATIONS:
+      raise ValueError(f"OmniNOCS config {self.name!r}: synthetic_normalization="
+                       f"{self.synthetic_normalization!r}; expected one of "
+                       f"{geometry.NORMALIZATIONS}")
     if self.version is None:
       self.version = DATASET_VERSION
 
@@ -200,14 +216,22 @@ def mask_box(instances: np.ndarray, object_id: int, downscale: float,
 
 
 def process_frame(entry: dict, subset: str, split: str, release_root: str,
-                  images_root: str) -> tuple[str, dict]:
-  """One metadata entry -> (key, TFDS example); raises BadFrame naming the frame."""
+                  images_root: str) -> tuple[str, dict, list[str]]:
+  """One metadata entry -> (key, TFDS example, NOCS convention votes of its objects).
+
+  Raises:
+    BadFrame: naming the frame and what is wrong.
+  """
   try:
     frame = release.frame_from_json(entry, subset, split)
   except release.ReleaseError as e:
     raise BadFrame(str(e)) from None
   name = frame.omninocs_name
-  problems = validation.validate_frame(release_root, frame, check_maps=True)
+  problems = validation.check_frame_metadata(frame)
+  votes = []
+  if not any(p.startswith("omninocs_name:") for p in problems):  # Else no path to read.
+    maps = validation.check_frame_maps(release_root, frame)
+    problems, votes = problems + maps.problems, maps.convention_votes
   if problems:
     raise BadFrame(f"frame {name!r}: " + "; ".join(problems))
   try:
@@ -246,7 +270,7 @@ def process_frame(entry: dict, subset: str, split: str, release_root: str,
       "instances": release.instances_path(release_root, frame),
       "objects": objects,
   }
-  return f"{subset}/{name}", example
+  return f"{subset}/{name}", example, votes
 
 
 def read_entries(subset: str, split: str, path: pathlib.Path) -> list[tuple[str, str, Any]]:
@@ -271,7 +295,7 @@ def _beam_process(item, release_root: str, images_root: str, strict: bool):
   beam = tfds.core.lazy_imports.apache_beam
   subset, split, entry = item
   try:
-    key, example = process_frame(entry, subset, split, release_root, images_root)
+    key, example, _ = process_frame(entry, subset, split, release_root, images_root)
     unmasked = sum(not o["has_mask"] for o in example["objects"])
     if unmasked:
       beam.metrics.Metrics.counter("omninocs", f"objects_without_mask_{split}").inc(unmasked)
@@ -313,6 +337,7 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         supervised_keys=None,
         homepage="https://omninocs.github.io",
         disable_shuffling=False,
+        metadata=tfds.core.MetadataDict(),  # conventions.METADATA_KEY, set by the build.
     )
 
   # -- Sources ----------------------------------------------------------------
@@ -323,13 +348,17 @@ class Builder(tfds.core.GeneratorBasedBuilder):
     config = self.builder_config
     h, w = config.synthetic_image_size
     frames = "_".join(f"{k}{v}" for k, v in sorted(config.synthetic_frames.items()))
+    convention = ("" if config.synthetic_normalization == "diagonal"
+                  else f"_{config.synthetic_normalization}")
     out = pathlib.Path(dl_manager.download_dir) / (
-        f"omninocs_synthetic_v{DATASET_VERSION}_s{config.synthetic_seed}_{h}x{w}_{frames}")
+        f"omninocs_synthetic_v{DATASET_VERSION}_s{config.synthetic_seed}_{h}x{w}_{frames}"
+        f"{convention}")
     done = out / "DONE"
     if not done.exists():
       _LOG.info("generating synthetic scenes into %s", out)
       synthetic.generate_release(out, config.synthetic_frames, (h, w), config.synthetic_seed,
-                                 num_workers=min(os.cpu_count() or 1, 8))
+                                 num_workers=min(os.cpu_count() or 1, 8),
+                                 normalization=config.synthetic_normalization)
       done.write_text("ok\n")
     return synthetic_layout(out)
 
@@ -358,6 +387,8 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         _LOG.warning("ignoring %s: unknown split %r", path, split)
         continue
       by_split.setdefault(split, []).extend(read_entries(subset, split, path))
+    # Filled by _generate_local while the splits are written; recorded after each.
+    self._convention_tallies = {}
     if not by_split:
       raise release.ReleaseError(
           f"OmniNOCS config {config.name!r}: no metadata files for subsets "
@@ -383,13 +414,16 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                       split: str) -> Iterator[tuple[str, dict]]:
     config = self.builder_config
     bad, seen = [], set()
+    tallies = self._convention_tallies  # Per subset, over every split written so far.
     objects, unmasked = 0, []  # Unmasked: (frame, object_id), no pixels in the instance map.
     for index, (subset, _, entry) in enumerate(entries):
       try:
-        key, example = process_frame(entry, subset, split, release_root, images_root)
+        key, example, votes = process_frame(entry, subset, split, release_root, images_root)
         if key in seen:  # Its maps would be those of the first frame of that name.
           raise BadFrame(f"frame {example['frame_id']!r}: omninocs_name used by several frames")
         seen.add(key)
+        tallies.setdefault(subset, conventions.ConventionTally(subset)).add_frame(
+            example["frame_id"], votes)
         objects += len(example["objects"])
         unmasked += [(example["frame_id"], o["object_id"]) for o in example["objects"]
                      if not o["has_mask"]]
@@ -404,11 +438,30 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                    len(entries), ", ".join(name for name, _ in bad))
     else:
       _LOG.info("%s/%s: %d frames, none bad", config.name, split, len(entries))
+    self._record_conventions(config.strict)
     if unmasked:  # Kept (has_mask=False, box2d from the projected 3D box): no NOCS/mask loss.
       shown = ", ".join(f"{f}#{i}" for f, i in unmasked[:10])
       _LOG.warning("%s/%s: %d of %d object(s) have no pixels in their instance map "
                    "(has_mask=False; box2d is the projected 3D box): %s%s", config.name, split,
                    len(unmasked), objects, shown, ", ..." if len(unmasked) > 10 else "")
+
+
+  def _record_conventions(self, strict: bool) -> None:
+    """Writes the NOCS convention tallies into the dataset metadata; refuses a mixed subset."""
+    tallies = self._convention_tallies
+    self.info.metadata[conventions.METADATA_KEY] = conventions.dataset_record(tallies)
+    for tally in tallies.values():
+      problem = tally.disagreement()
+      if problem is None:
+        continue
+      if strict:
+        raise BadFrame(f"{self.builder_config.name} (strict): {problem}")
+      _LOG.warning("%s: %s; recorded as 'mixed' (runs need an explicit "
+                   "config.data.nocs_normalization)", self.builder_config.name, problem)
+    summary = ", ".join(f"{name}: {t.convention} {dict(t.object_votes)}"
+                        for name, t in sorted(tallies.items()))
+    _LOG.info("%s: NOCS normalisation measured per subset: %s", self.builder_config.name,
+              summary or "no objects with NOCS")
 
 
 def synthetic_layout(out: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path]:

@@ -3,6 +3,7 @@
 Run: `pytest datasets/omninocs -x -q`.
 """
 
+import dataclasses
 import importlib.util
 import json
 import logging
@@ -19,7 +20,9 @@ import tensorflow_datasets as tfds
 
 from nocsformer_jax import geometry
 from nocsformer_jax.data import categories
+from nocsformer_jax.data import conventions
 from nocsformer_jax.data import release
+from nocsformer_jax.data import synthetic
 from nocsformer_jax.data import validation
 
 from . import make_dummy_data
@@ -301,3 +304,56 @@ def test_beam_direct_runner_matches_local(tmp_path):
   def frames(b):
     return {ex["frame_id"]: ex["nocs"].tobytes() for ex in tfds.as_numpy(b.as_dataset("train"))}
   assert frames(builder) == frames(local)
+
+
+@pytest.mark.parametrize("normalization", ["diagonal", "per_axis"])
+def test_build_records_the_measured_nocs_convention(tmp_path, normalization):
+  config = ob.OmniNocsConfig(name=f"synthetic_{normalization}", synthetic=True,
+                             synthetic_frames={"train": 3, "val": 1},
+                             synthetic_image_size=(64, 80), synthetic_normalization=normalization)
+  ob.Builder(config=config, data_dir=str(tmp_path)).download_and_prepare()
+  # Read back by name, as runs read it (not from the builder object that wrote it).
+  reread = tfds.builder(f"omninocs/synthetic_{normalization}", data_dir=str(tmp_path))
+  record = conventions.recorded_convention(reread.info.metadata)
+  assert record["convention"] == normalization
+  subset = record["subsets"]["synthetic"]
+  assert subset["convention"] == normalization and set(subset["object_votes"]) == {normalization}
+  assert sum(subset["frame_votes"].values()) == 4  # Every frame of both splits voted.
+
+
+def _mixed_release(tmp_path):
+  """A manual dir whose synthetic subset has 3 diagonal frames and 2 per-axis ones."""
+  manual = tmp_path / "manual"
+  synthetic.generate_release(manual, {"train": 3}, (64, 80), seed=0, write_depth=False)
+  other = synthetic.generate_release(tmp_path / "per_axis", {"train": 2}, (64, 80), seed=5,
+                                     write_depth=False, normalization="per_axis")
+  frames = list(release.read_frames(manual / "omninocs", "synthetic", "train"))
+  for frame in release.read_frames(other, "synthetic", "train"):
+    renamed = dataclasses.replace(frame, omninocs_name=frame.omninocs_name + "_pa",
+                                  image_name=frame.image_name.replace(".png", "_pa.png"))
+    release.write_frame_maps(manual / "omninocs", renamed, release.read_nocs_raw(other, frame),
+                             release.read_instances(other, frame))
+    shutil.copy(tmp_path / "per_axis" / "images" / "synthetic" / frame.image_name,
+                manual / "images" / "synthetic" / renamed.image_name)
+    frames.append(renamed)
+  release.write_metadata(manual / "omninocs", "synthetic", "train", frames)
+  return manual
+
+
+def test_a_subset_of_mixed_conventions_is_refused_naming_frames_of_both(tmp_path, caplog):
+  manual = _mixed_release(tmp_path)
+  strict = ob.OmniNocsConfig(name="mixed_strict", subsets=("synthetic",), strict=True)
+  with pytest.raises(ob.BadFrame, match=r"disagree.*diagonal: 3 frame.*synthetic/train/000000"
+                     r".*per_axis: 2 frame.*synthetic/train/000000_pa"):
+    _prepare(strict, tmp_path / "strict", manual_dir=manual)
+  lenient = ob.OmniNocsConfig(name="mixed", subsets=("synthetic",))
+  with caplog.at_level(logging.WARNING, logger=ob._LOG.name):  # pylint: disable=protected-access
+    builder = _prepare(lenient, tmp_path / "lenient", manual_dir=manual)
+  assert builder.info.splits["train"].num_examples == 5
+  assert any("disagree" in r.getMessage() and "000001_pa" in r.getMessage()
+             for r in caplog.records)
+  record = conventions.recorded_convention(
+      tfds.builder("omninocs/mixed", data_dir=str(tmp_path / "lenient")).info.metadata)
+  assert record["convention"] == "mixed"
+  with pytest.raises(conventions.ConventionError, match="'mixed'"):
+    conventions.resolve("auto", record, "omninocs/mixed")

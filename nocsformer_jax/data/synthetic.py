@@ -573,7 +573,8 @@ def depth_root(out_dir: Any) -> pathlib.Path:
 def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
                      image_size: tuple[int, int] = (256, 256), seed: int = 0, *,
                      nocs_downscale: float = 1.0, num_objects: tuple[int, int] = (3, 6),
-                     write_depth: bool = True, num_workers: int = 1) -> pathlib.Path:
+                     write_depth: bool = True, num_workers: int = 1,
+                     normalization: str = "diagonal") -> pathlib.Path:
   """Renders and writes a synthetic release (layout in the module doc).
 
   Args:
@@ -586,6 +587,8 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
     write_depth: also write the 16-bit millimetre depth PNGs.
     num_workers: rendering processes (frames are independent; the output is
       the same for any count). 1 renders in this process.
+    normalization: NOCS convention of the written maps, `"diagonal"` (paper
+      eq. 1) or `"per_axis"` (the unit cube); the scenes are the same.
 
   Returns:
     The release root `out_dir/omninocs`.
@@ -595,8 +598,9 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
   for split in num_frames_per_split:
     if split not in release.SPLITS:
       raise ValueError(f"unknown split {split!r}; expected one of {release.SPLITS}")
+  geometry.nocs_scale(np.ones(3), normalization)  # Refuses an unknown name before any work.
   jobs = [_FrameJob(out_dir, seed, split, index, tuple(image_size), tuple(num_objects),
-                    float(nocs_downscale), bool(write_depth))
+                    float(nocs_downscale), bool(write_depth), normalization)
           for split, count in num_frames_per_split.items() for index in range(int(count))]
   if num_workers > 1 and len(jobs) > 1:
     # "spawn": the caller (e.g. the `tfds build` CLI) may hold TensorFlow / JAX
@@ -623,13 +627,15 @@ class _FrameJob:
   num_objects: tuple[int, int]
   nocs_downscale: float
   write_depth: bool
+  normalization: str = "diagonal"
 
 
 def _render_and_write(job: _FrameJob) -> release.Frame:
   """Renders frame `job.index` of `job.split` and writes its maps, image and depth."""
   cv2.setNumThreads(1)  # One frame per process; the pool provides the parallelism.
   out = render_frame(frame_rng(job.seed, job.split, job.index), job.image_size,
-                     num_objects=job.num_objects, nocs_downscale=job.nocs_downscale)
+                     num_objects=job.num_objects, nocs_downscale=job.nocs_downscale,
+                     normalization=job.normalization)
   image_name, omninocs_name = frame_names(job.split, job.index)
   frame = release.Frame(image_name=image_name, omninocs_name=omninocs_name,
                         nocs_image_downscale=job.nocs_downscale,

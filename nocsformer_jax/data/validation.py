@@ -84,6 +84,9 @@ class ValidationReport:
   frames_per_file: dict[str, int] = dataclasses.field(default_factory=dict)
   categories: collections.Counter = dataclasses.field(default_factory=collections.Counter)
   convention_votes: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+  # The same votes per subset: the TFDS build records one convention per subset.
+  subset_convention_votes: dict[str, collections.Counter] = dataclasses.field(
+      default_factory=lambda: collections.defaultdict(collections.Counter))
   # "<omninocs_name>#<object_id>" of objects with no pixel in their instance map (allowed).
   objects_without_pixels: list[str] = dataclasses.field(default_factory=list)
   num_images_checked: int = 0  # Frames whose source image was looked for (`images_root`).
@@ -121,6 +124,12 @@ class ValidationReport:
       lines.append(f"  {name}: {count}")
     votes = ", ".join(f"{k} {v}" for k, v in sorted(self.convention_votes.items())) or "no objects with NOCS"
     lines.append(f"NOCS convention detected: {self.convention} ({votes})")
+    for subset, subset_votes in sorted(self.subset_convention_votes.items()):
+      total = sum(subset_votes.values())
+      shares = ", ".join(f"{k} {v} = {100 * v / total:.1f} %"
+                         for k, v in sorted(subset_votes.items()))
+      lines.append(f"  {subset}: {convention_from_votes(subset_votes)} ({shares} of the "
+                   "objects with NOCS)")
     lines.append(f"bad entries: {len(self.problems)}")
     shown = self.problems if max_problems is None else self.problems[:max_problems]
     lines.extend(f"  BAD {p}" for p in shown)
@@ -396,6 +405,8 @@ def validate_release(root: Any, subset: str | None = None, split: str | None = N
         problems += maps.problems
         map_hw = maps.map_hw
         report.convention_votes.update(maps.convention_votes)
+        if maps.convention_votes:
+          report.subset_convention_votes[file_subset].update(maps.convention_votes)
         report.objects_without_pixels += [f"{frame.omninocs_name}#{i}"
                                           for i in maps.ids_without_pixels]
       if images_root is not None and not any(p.startswith("image_name:") for p in problems):

@@ -21,6 +21,10 @@ def nocs_scale(size: Any, normalization: str = "diagonal"):
     return xp.linalg.norm(size, axis=-1, keepdims=True)
   if normalization == "per_axis":
     return size
+  if normalization == "auto":  # data.conventions.AUTO (not imported: geometry depends on nothing).
+    raise ValueError("NOCS normalization 'auto' is resolved from the prepared dataset "
+                     "before use (input_pipeline.with_data_conventions); pass 'diagonal' or "
+                     "'per_axis' where no dataset is read")
   raise ValueError(f"unknown NOCS normalization {normalization!r}; expected one of {NORMALIZATIONS}")
 
 

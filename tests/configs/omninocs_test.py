@@ -33,6 +33,8 @@ def test_paper_recipe():
   assert config.model.nocs_head.num_bins == 50
   assert config.model.roi_size == 28
   assert config.model.dpt.width == 512
+  # The NOCS convention is the data's, measured by the TFDS build (data.conventions).
+  assert config.data.nocs_normalization == config.model.nocs_normalization == "auto"
   for key in ("batch_size", "total_steps", "ckpt_steps", "log_train_steps"):
     assert key in config
 

@@ -72,6 +72,19 @@ def test_detects_per_axis(tmp_path):
   assert report.convention == "per_axis"
 
 
+def test_report_names_the_convention_of_each_subset_with_its_votes(tmp_path):
+  # What the TFDS build will record per subset, with the numbers behind the vote.
+  _write(tmp_path, [_box_frame("k/a", normalization="per_axis"),
+                    _box_frame("k/b", normalization="per_axis", object_id=2)], subset="kitti")
+  _write(tmp_path, [_box_frame("h/a")], subset="hypersim")
+  report = validation.validate_release(tmp_path)
+  assert report.convention == "mixed"
+  assert report.subset_convention_votes == {"kitti": {"per_axis": 2}, "hypersim": {"diagonal": 1}}
+  text = report.format()
+  assert "  kitti: per_axis (per_axis 2 = 100.0 % of the objects with NOCS)" in text
+  assert "  hypersim: diagonal (diagonal 1 = 100.0 % of the objects with NOCS)" in text
+
+
 def _bad_rotation(frame):
   frame.objects[0].rotation = frame.objects[0].rotation * 1.1
 

@@ -33,6 +33,7 @@ def _tiny_model_config(kind="nocsformer"):
   (4 taps, as DPT needs), 28 px input (2x2 patches)."""
   c = get_config("synthetic").model
   c.kind = kind
+  c.nocs_normalization = "diagonal"  # No dataset here to resolve "auto" from.
   c.backbone.variant = "vits14"  # overridden below (MLP FFN)
   c.backbone.embed_dim, c.backbone.depth, c.backbone.num_heads, c.backbone.mlp_dim = 16, 2, 2, 32
   c.backbone.tap_blocks = (1, 1, 2, 2)

@@ -106,6 +106,7 @@ def test_heads_do_not_see_the_scale_of_the_neck(tiny, run_fast):
 def test_paper_config_parameter_counts(get_config):
   """eval_shape of the paper model (B/14 at 896, DPT 512, 10 NOCS blocks): counts per part."""
   config = get_config()
+  config.data.nocs_normalization = "diagonal"  # "auto" needs a dataset; the counts do not.
   model = nocsformer.build_model(config.model)
   spec = nocsformer.model_inputs_spec(1, config.input.image_size, 1)
   shapes = jax.eval_shape(lambda x: model.init(jax.random.key(0), **x, train=False), spec)

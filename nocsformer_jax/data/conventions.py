@@ -1,0 +1,134 @@
+"""A dataset's NOCS normalisation: measured from its maps, recorded by the build, resolved by a run.
+
+Paper eq. 1 divides by the box diagonal (`"diagonal"`); the maps of the
+official release look per-axis (`"per_axis"`, the unit cube: real frames of
+the official notebook span ~0.95 of NOCS on a car's short axes, which the
+diagonal rule cannot). Which one a release uses decides every metric
+coordinate the model derives (localization, point clouds, the reprojection
+loss), so it is a property of the data, not a guess of the config:
+
+  * each object with enough valid NOCS votes (`validation.object_convention_vote`);
+  * the TFDS build tallies the votes per subset (`ConventionTally`) and records
+    them in the prepared dataset's metadata under `METADATA_KEY`
+    (`dataset_record`); a subset whose frames disagree is refused (strict) or
+    named in the log and recorded as `"mixed"`;
+  * a run's `config.data.nocs_normalization` is `"auto"` by default and takes
+    the recorded value (`resolve`); an explicit value that contradicts the
+    record stops the run, naming both.
+"""
+
+import collections
+import dataclasses
+from typing import Any, Mapping
+
+from nocsformer_jax import geometry
+from nocsformer_jax.data import validation
+
+AUTO = "auto"
+METADATA_KEY = "nocs_normalization"
+CHOICES = (AUTO,) + tuple(geometry.NORMALIZATIONS)
+_SHOWN_FRAMES = 5  # Example frames of each kind kept in the record and in messages.
+
+
+class ConventionError(ValueError):
+  """A dataset's recorded convention and the config disagree, or none can be resolved."""
+
+
+@dataclasses.dataclass
+class ConventionTally:
+  """Votes of one subset: per object, and per frame (the majority of its objects)."""
+  subset: str
+  object_votes: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+  frame_votes: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+  example_frames: dict[str, list[str]] = dataclasses.field(
+      default_factory=lambda: collections.defaultdict(list))
+
+  def add_frame(self, frame_name: str, votes: list[str]) -> None:
+    """Adds one frame's object votes (`validation.MapCheck.convention_votes`)."""
+    if not votes:
+      return
+    self.object_votes.update(votes)
+    counts = collections.Counter(votes)
+    kind = max(sorted(counts), key=counts.__getitem__)
+    self.frame_votes[kind] += 1
+    if len(self.example_frames[kind]) < _SHOWN_FRAMES:
+      self.example_frames[kind].append(frame_name)
+
+  @property
+  def convention(self) -> str:
+    """`"diagonal"`, `"per_axis"`, `"mixed"` or `"unknown"` (no object with enough NOCS)."""
+    return validation.convention_from_votes(self.object_votes)
+
+  def disagreement(self) -> str | None:
+    """None unless `convention` is `"mixed"`; else a message naming frames of each kind."""
+    if self.convention != "mixed":
+      return None
+    kinds = "; ".join(f"{kind}: {self.frame_votes[kind]} frame(s), "
+                      f"{self.object_votes[kind]} object(s), e.g. "
+                      + ", ".join(self.example_frames[kind]) for kind in sorted(self.frame_votes))
+    return (f"subset {self.subset!r}: its frames disagree on the NOCS normalisation ({kinds}); "
+            "a subset must use one convention")
+
+  def record(self) -> dict[str, Any]:
+    """JSON-able summary: the convention and the numbers behind the vote."""
+    total = sum(self.object_votes.values())
+    return {"convention": self.convention,
+            "object_votes": dict(sorted(self.object_votes.items())),
+            "object_fractions": {k: v / total for k, v in sorted(self.object_votes.items())},
+            "frame_votes": dict(sorted(self.frame_votes.items())),
+            "example_frames": {k: list(v) for k, v in sorted(self.example_frames.items())}}
+
+
+def dataset_record(tallies: Mapping[str, ConventionTally]) -> dict[str, Any]:
+  """The metadata entry of a prepared dataset: overall convention + one record per subset.
+
+  Overall: the one convention of every subset that has one; `"mixed"` if a
+  subset is mixed or two subsets differ; `"unknown"` if no subset has votes.
+  """
+  subsets = {name: tally.record() for name, tally in sorted(tallies.items())}
+  kinds = {r["convention"] for r in subsets.values()} - {"unknown"}
+  overall = kinds.pop() if len(kinds) == 1 else "mixed" if kinds else "unknown"
+  return {"convention": overall, "subsets": subsets}
+
+
+def recorded_convention(metadata: Mapping[str, Any] | None) -> dict[str, Any] | None:
+  """The `METADATA_KEY` record of a prepared dataset's `info.metadata`, None if absent."""
+  if metadata is None:
+    return None
+  items = dict(metadata.items())  # Loads a lazy TFDS MetadataDict.
+  record = items.get(METADATA_KEY)
+  return record if isinstance(record, Mapping) else None
+
+
+def resolve(requested: str, record: Mapping[str, Any] | None, dataset: str) -> str:
+  """The NOCS normalisation a run uses: `requested` (`CHOICES`) checked against `record`.
+
+  Raises:
+    ConventionError: `auto` with no usable record (none, `mixed`, `unknown`), or
+      an explicit value that contradicts a definite record; the message names
+      the dataset, both values and the fix.
+  """
+  if requested not in CHOICES:
+    raise ConventionError(f"config.data.nocs_normalization={requested!r}; expected one of "
+                          f"{CHOICES}")
+  recorded = record.get("convention") if record else None
+  definite = recorded in geometry.NORMALIZATIONS
+  votes = ""
+  if record:
+    votes = "; ".join(f"{name}: {r.get('convention')} (object votes {r.get('object_votes')})"
+                      for name, r in record.get("subsets", {}).items())
+  if requested == AUTO:
+    if definite:
+      return recorded
+    why = ("records no NOCS convention (prepared before the build measured it, or with Beam): "
+           "rebuild it, or check it with `python -m nocsformer_jax.tools.validate_release` "
+           "and set it" if record is None else f"records the NOCS convention {recorded!r} "
+           f"({votes}): fix the release or set it")
+    raise ConventionError(f"dataset {dataset} {why} explicitly with "
+                          "--config.data.nocs_normalization=diagonal|per_axis")
+  if definite and requested != recorded:
+    raise ConventionError(
+        f"config.data.nocs_normalization={requested!r} contradicts dataset {dataset}, whose "
+        f"maps were measured {recorded!r} by its build ({votes}); use "
+        f"--config.data.nocs_normalization={AUTO} (or {recorded})")
+  return requested
