@@ -207,6 +207,10 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   cores. No pretrained weights exist offline and a frozen *random* DINOv2 gives
   features the heads cannot use, so this variant trains a small ViT (4 blocks,
   width 192, the DINOv2 code path) with everything else.
+
+  The figures in the comments below were measured on the Intel Xeon
+  (AVX-512/AMX) machine, before 2026-12-17; another CPU gives them within the
+  spread in README "Reproducibility", not bit for bit.
   """
   config.batch_size = 8
   config.total_steps = 1150  # Build + train + eval in ~14 min on 2 cores (issue #5 note).
