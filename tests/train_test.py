@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from nocsformer_jax import checkpointing
+from nocsformer_jax import input_pipeline
 from nocsformer_jax import train
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -270,19 +271,20 @@ def per_axis_data_dir(tmp_path_factory) -> str:
   return str(out)
 
 
-@pytest.mark.parametrize("convention", ["diagonal", "per_axis"])
 def test_auto_normalization_trains_with_the_datasets_own_convention(
-    tiny_config, per_axis_data_dir, tmp_path, convention):
-  if convention == "per_axis":
-    tiny_config.data.name = "omninocs/synthetic_tiny_per_axis"
-    tiny_config.data.data_dir = per_axis_data_dir
+    tiny_config, per_axis_data_dir, tmp_path):
+  # The tiny dataset is diagonal: "auto" resolves to it (no training needed to show that).
   tiny_config.data.nocs_normalization = "auto"
+  resolved = input_pipeline.with_data_conventions(tiny_config)
+  assert resolved.data.nocs_normalization == resolved.model.nocs_normalization == "diagonal"
+  # Its per-axis twin trains (losses and the eval's localization read per-axis NOCS).
+  tiny_config.data.name = "omninocs/synthetic_tiny_per_axis"
+  tiny_config.data.data_dir = per_axis_data_dir
   tiny_config.total_steps = 1
   train.train(tiny_config, str(tmp_path))
   saved = json.loads((tmp_path / checkpointing.CONFIG_FILE).read_text())
   # What the predictor and later evals rebuild the model with.
-  assert saved["data"]["nocs_normalization"] == convention
-  assert saved["model"]["nocs_normalization"] == convention
+  assert saved["data"]["nocs_normalization"] == saved["model"]["nocs_normalization"] == "per_axis"
   assert tiny_config.data.nocs_normalization == "auto"  # The caller's config is not changed.
 
 
