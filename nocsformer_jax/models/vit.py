@@ -92,7 +92,7 @@ def _cubic_weights(t: np.ndarray, a: float = -0.75) -> np.ndarray:
 
 
 def bicubic_matrix(in_size: int, out_size: int, scale: float,
-                   coord_dtype: Any = np.float32) -> np.ndarray:
+                   coord_dtype: Any = np.float32, fused: bool = True) -> np.ndarray:
   """1-D matrix of torch's bicubic upsampling with an explicit `scale_factor`. -> (out, in) float64.
 
   Reproduces `upsample_bicubic2d` (align_corners=False, antialias=False) when called with
@@ -106,12 +106,17 @@ def bicubic_matrix(in_size: int, out_size: int, scale: float,
   of a 64-wide grid the float32 coordinate is off by ~2e-6 px, which moves the result by ~1e-5 for
   unit-variance tables; emulating it brings the match to the ~1e-6 level of float32 weights.
   coord_dtype=np.float64 gives the exact real-arithmetic rule (matches torch on float64 inputs).
+  fused=False rounds the float32 product before the subtraction, as torch's kernels without
+  FMA do (its DEFAULT CPU capability, e.g. `ATEN_CPU_CAPABILITY=default`).
   """
   dst = np.arange(out_size, dtype=np.float64)
   if np.dtype(coord_dtype) == np.float32:
     inv_scale = np.float64(np.float32(1.0 / scale))
     # The product of two float32 values is exact in float64; one rounding to float32 ~ fma.
-    src = (inv_scale * (dst + 0.5) - 0.5).astype(np.float32).astype(np.float64)
+    product = inv_scale * (dst + 0.5)
+    if not fused:
+      product = product.astype(np.float32).astype(np.float64)
+    src = (product - 0.5).astype(np.float32).astype(np.float64)
   elif np.dtype(coord_dtype) == np.float64:
     src = (dst + 0.5) * (1.0 / scale) - 0.5
   else:

@@ -199,10 +199,17 @@ def test_interpolation_matrices_match_torch(m, out_h, out_w):
   np.testing.assert_allclose(np.einsum("hi,wj,bcij->bchw", *mats64, grid), ref64, atol=1e-12)
   np.testing.assert_allclose(mats64[0].sum(axis=1), 1.0, atol=1e-12)  # Partition of unity.
   grid32 = grid.astype(np.float32)
-  mats32 = [vit.bicubic_matrix(m, n, s) for n, s in zip((out_h, out_w), scale)]
-  got32 = np.einsum("hi,wj,bcij->bchw", *mats32, grid32.astype(np.float64))
-  # float32 coordinates on both sides (torch's kernel is built per ISA): 2.4e-6 seen.
-  np.testing.assert_allclose(got32, interp(grid32), atol=1e-5)
+  ref32 = interp(grid32)
+  # torch computes the float32 source coordinate with an FMA (its AVX2/AVX-512
+  # kernels, CUDA) or without one (its DEFAULT CPU kernel): the two differ by an
+  # ulp of the coordinate, up to 1.2e-5 in the result here. Each element must
+  # match one of the two emulations (2.4e-6 seen against the right one).
+  errors = []
+  for fused in (True, False):
+    mats32 = [vit.bicubic_matrix(m, n, s, fused=fused) for n, s in zip((out_h, out_w), scale)]
+    errors.append(np.abs(np.einsum("hi,wj,bcij->bchw", *mats32, grid32.astype(np.float64))
+                         - ref32))
+  assert np.minimum(*errors).max() <= 5e-6, (errors[0].max(), errors[1].max())
 
 
 def test_interpolate_pos_embed_native_grid_is_identity_and_matches_torch():
