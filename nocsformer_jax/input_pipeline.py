@@ -210,7 +210,8 @@ def compute_targets(*, intrinsics, downscale, nocs_raw, instances, category, obj
     selection_keys: `(N,)` floats, or None (= zeros). When more than
       `max_instances` objects are usable, those with the smallest keys are
       kept (ties and None: the first in file order), in file order. Training
-      draws them per example index, so each epoch trains on another subset.
+      passes `selection_keys(frame_id, N, epoch)`, so each epoch trains on
+      another subset.
 
   Returns:
     Dict with the per-object entries of the batch dict (module docstring) for one
@@ -485,7 +486,7 @@ def selection_keys(frame_id: tf.Tensor, num_objects: tf.Tensor, epoch: tf.Tensor
   A fixed random order of the frame's objects (seeded by `params.seed` and the
   frame id) read from position `epoch * max_instances` on, cyclically: each
   epoch takes the next `max_instances`, so every usable object is trained on
-  within `ceil(N / max_instances)` epochs, in an order no two frames share.
+  within `ceil(N / max_instances)` epochs, in an order drawn for each frame.
   A pure function of (seed, frame, epoch): the same after a resume.
   """
   frame_hash = tf.strings.to_hash_bucket_fast(frame_id, 2**62)
