@@ -206,6 +206,8 @@ def load_config(spec: str):
     # The benches feed generated batches, with no prepared dataset to measure
     # the convention from; either one costs the same.
     config.data.nocs_normalization = "diagonal"
+  if config.data.map_alignment == "auto":
+    config.data.map_alignment = "block"  # Likewise.
   return config
 
 

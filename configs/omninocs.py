@@ -35,6 +35,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.data.train_split = "train"  # The eval split is config.eval.split.
   # SPEC §2: "diagonal" | "per_axis", or "auto": what the TFDS build measured in the maps.
   config.data.nocs_normalization = "auto"
+  # How the maps sit on the image grid, "block" | "subsample" (geometry.cameras), or "auto":
+  # what the TFDS build measured (the same at nocs_image_downscale 1).
+  config.data.map_alignment = "auto"
   # Absent dataset: build it with `tfds build` (only `synthetic` needs no manual data).
   config.data.build_if_missing = True
   config.data.builder_dir = ml_collections.config_dict.placeholder(str)  # None: datasets/omninocs.
@@ -216,9 +219,10 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.total_steps = 1150  # Build + train + eval in ~14 min on 2 cores (issue #5 note).
   config.ckpt_steps = 200
   config.log_train_steps = 10
-  # The version pins the 1.2.0 scenes (an older build, e.g. 1.1.0, in the
-  # same data_dir is not read; train.ensure_dataset builds 1.2.0 next to it).
-  config.data.name = "omninocs/synthetic:1.2.0"
+  # The version pins the 1.3.0 build (the 1.2.0 scenes, OpenCV-convention
+  # metadata intrinsics, recorded map alignment); an older build in the same
+  # data_dir is not read: train.ensure_dataset builds 1.3.0 next to it.
+  config.data.name = "omninocs/synthetic:1.3.0"
   config.data.train_split = "train"
   config.input.image_size = 168  # 12 x 12 patches; DPT features 96 x 96.
   config.input.max_instances = 6
@@ -321,6 +325,7 @@ def _tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   # Explicit, so model tests run without a prepared dataset to resolve "auto"
   # from; runs on the (synthetic, diagonal) tiny data check it against the record.
   config.data.nocs_normalization = "diagonal"
+  config.data.map_alignment = "block"
   m = config.model
   m.backbone.embed_dim, m.backbone.depth, m.backbone.num_heads, m.backbone.mlp_dim = 16, 4, 2, 32
   m.backbone.tap_blocks = (1, 2, 3, 4)

@@ -79,7 +79,8 @@ def _local_numpy(x: jax.Array) -> np.ndarray:
 
 def frame_predictions(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.ndarray],
                       example: Mapping[str, Any], index: int,
-                      map_downscale: float | None = None) -> tuple[list, np.ndarray, np.ndarray]:
+                      map_downscale: float | None = None, map_alignment: str = "block"
+                      ) -> tuple[list, np.ndarray, np.ndarray]:
   """One example's predictions as release objects and maps at NOCS resolution.
 
   Args:
@@ -89,6 +90,8 @@ def frame_predictions(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.
     index: the example's row in the batch.
     map_downscale: image / map resolution of the output maps (default: the
       frame's `nocs_image_downscale`).
+    map_alignment: how the output maps sit on the image grid (the dataset's
+      `config.data.map_alignment`, so predictions land on the GT's pixels).
 
   Returns:
     `(objects, nocs (h, w, 3), instances (h, w) uint16)`.
@@ -117,7 +120,7 @@ def frame_predictions(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.
         score=float(mask_prob[r].mean()), box2d=box))
   nocs_map, instances = geometry.paste_instances(
       mask_prob[slots], outputs["nocs"][index][slots], boxes,
-      [o.object_id for o in objects], h, w, downscale, _MASK_THRESHOLD)
+      [o.object_id for o in objects], h, w, downscale, _MASK_THRESHOLD, map_alignment)
   return objects, nocs_map, instances
 
 
@@ -328,7 +331,8 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
                            f"ground truth {frame_id!r}")
       gt_objects, gt_maps = gt_frame(example)
       for kind, out in per_kind.items():
-        objects, nocs, instances = frame_predictions(out, batch, example, i)
+        objects, nocs, instances = frame_predictions(out, batch, example, i,
+                                                     map_alignment=config.data.map_alignment)
         pred_maps = evaluator.FrameMaps(nocs, instances > 0, instances)
         accs[kind].add_frame(gt_objects, objects, gt_maps, pred_maps, frame_name=frame_id)
         if kind == "model" and predictions_dir is not None:

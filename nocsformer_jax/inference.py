@@ -112,7 +112,8 @@ class BoxPrediction:
     mask_score: mean of `mask_prob` over the RoI grid.
     box_score: the detector's score (1.0 when not given).
     centroid_2d: `(2,)` projected 3D centre predicted by the model, pixels.
-    intrinsics: `(4,)` `[fx, fy, cx, cy]` used for this image.
+    intrinsics: `(4,)` `[fx, fy, cx, cy]` used for this image, in the OpenCV
+      convention `predict` takes them in (SPEC §2).
   """
   box2d: np.ndarray
   nocs: np.ndarray
@@ -281,7 +282,10 @@ def compose_maps(predictions: Sequence[BoxPrediction], height: int, width: int,
 
 def render(image: np.ndarray, predictions: Sequence[BoxPrediction], intrinsics: Any,
            mask_threshold: float = 0.5) -> np.ndarray:
-  """The overlay: NOCS colours in the masks, query boxes (grey), 3D boxes and axes."""
+  """The overlay: NOCS colours in the masks, query boxes (grey), 3D boxes and axes.
+
+  `intrinsics` as `Predictor.predict` takes them (OpenCV convention).
+  """
   height, width = image.shape[:2]
   nocs, instances = compose_maps(predictions, height, width, mask_threshold)
   out = image
@@ -290,7 +294,8 @@ def render(image: np.ndarray, predictions: Sequence[BoxPrediction], intrinsics: 
   out = visualization.overlay_nocs(out, nocs, instances > 0)
   objects = [{"rotation": p.rotation, "translation": p.translation, "size": p.size,
               "valid": p.pose_valid} for p in predictions]
-  return visualization.render_predictions(out, intrinsics, objects)
+  return visualization.render_predictions(out, geometry.intrinsics_from_opencv(intrinsics),
+                                          objects)
 
 
 # -- Checkpoints -------------------------------------------------------------------------
@@ -352,6 +357,7 @@ ADDED_CONFIG_KEYS = {
     "model.nocs_head.num_categories": 0,
     "model.size_head.num_categories": 0,
     "model.box_geometry": False,
+    "data.map_alignment": "auto",  # Resolved from the dataset where a run reads one.
 }
 
 
@@ -442,8 +448,10 @@ class NOCSformerPredictor:
     return cls(config, model, params, step=step, fov_degrees=fov_degrees, checkpoint=str(path))
 
   def default_intrinsics(self, width: int, height: int) -> np.ndarray:
-    """`[fx, fy, cx, cy]` assumed when none are given (horizontal FOV `fov_degrees`)."""
-    return geometry.intrinsics_from_fov(width, height, self.fov_degrees)
+    """OpenCV `[fx, fy, cx, cy]` assumed when none are given (horizontal FOV
+    `fov_degrees`, principal point at the image centre, `((W - 1) / 2, (H - 1) / 2)`)."""
+    return geometry.intrinsics_to_opencv(
+        geometry.intrinsics_from_fov(width, height, self.fov_degrees))
 
   # Compiled functions, cached by padded shapes.
 
@@ -514,8 +522,9 @@ class NOCSformerPredictor:
       image: `(H, W, 3)` uint8 RGB.
       boxes: `(N, 4)` `x1, y1, x2, y2` in image pixels (clipped to the image;
         see `check_boxes` for what is refused).
-      intrinsics: `[fx, fy, cx, cy]` (dict / 3x3 accepted) of `image`; None =
-        `default_intrinsics` (horizontal FOV `fov_degrees`).
+      intrinsics: `[fx, fy, cx, cy]` (dict / 3x3 accepted) of `image` in the
+        OpenCV convention of calibrations (pixel `(i, j)` centred at `(j, i)`,
+        SPEC §2); None = `default_intrinsics` (horizontal FOV `fov_degrees`).
       depth: `(H, W)` metric depth, for `pose_solver="umeyama"`.
       pose_solver: "learned", "pnp" or "umeyama".
       box_scores: `(N,)` detector scores (default 1).
@@ -537,8 +546,9 @@ class NOCSformerPredictor:
         raise PredictError(f"depth map is {depth.shape}, the image is {(height, width)}")
     elif pose_solver == "umeyama":
       raise PredictError("pose solver 'umeyama' needs a depth map (--depth)")
-    k = (self.default_intrinsics(width, height) if intrinsics is None
-         else check_intrinsics(intrinsics))
+    k_opencv = (self.default_intrinsics(width, height) if intrinsics is None
+                else check_intrinsics(intrinsics))
+    k = geometry.intrinsics_from_opencv(k_opencv)  # The one conversion at this boundary.
     boxes, _ = check_boxes(boxes, height, width)
     if box_scores is None:
       box_scores = np.ones(len(boxes))
@@ -580,5 +590,5 @@ class NOCSformerPredictor:
           pose_valid=bool(pose["pose_valid"]), pose_source=pose["pose_source"],
           score=float(box_scores[i]) * mask_score, mask_score=mask_score,
           box_score=float(box_scores[i]),
-          centroid_2d=np.asarray(out["centroid_2d"][i], np.float64), intrinsics=k))
+          centroid_2d=np.asarray(out["centroid_2d"][i], np.float64), intrinsics=k_opencv))
     return results

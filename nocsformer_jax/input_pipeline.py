@@ -123,6 +123,8 @@ class Params:
   shuffle_buffer: int
   prefetch: int
   seed: int
+  # How the release's maps sit on the image grid (geometry.MAP_ALIGNMENTS), as measured.
+  map_alignment: str = "block"
 
   @classmethod
   def from_config(cls, config: ml_collections.ConfigDict) -> "Params":
@@ -133,6 +135,11 @@ class Params:
     impl = inp.targets_impl
     if impl not in ("tf", "numpy"):
       raise ValueError(f"config.input.targets_impl={impl!r}; expected tf or numpy")
+    alignment = config.data.map_alignment
+    if alignment not in geometry.MAP_ALIGNMENTS:
+      raise ValueError(f"config.data.map_alignment={alignment!r}; expected one of "
+                       f"{geometry.MAP_ALIGNMENTS} ('auto' is resolved from the dataset by "
+                       "with_data_conventions first)")
     lo, hi = (float(v) for v in inp.scale_range)
     if not 0 < lo <= hi:
       raise ValueError(f"config.input.scale_range={inp.scale_range!r} must be 0 < lo <= hi")
@@ -142,7 +149,7 @@ class Params:
                min_box_size=float(inp.min_box_size), nocs_resample=resample,
                targets_impl=impl,
                shuffle_buffer=int(inp.shuffle_buffer), prefetch=int(inp.prefetch),
-               seed=int(config.seed))
+               seed=int(config.seed), map_alignment=str(alignment))
 
 
 # -- Targets (NumPy) -----------------------------------------------------------
@@ -150,11 +157,12 @@ class Params:
 
 def _sample_maps(grid_uv: np.ndarray, object_ids: np.ndarray, has_mask: np.ndarray,
                  nocs_raw: np.ndarray, instances: np.ndarray, downscale: float,
-                 resample: str) -> dict[str, np.ndarray]:
+                 resample: str, alignment: str = "block") -> dict[str, np.ndarray]:
   """Samples the released maps at image points; `grid_uv (R, S, S, 2)` full-res image pixels."""
   h, w = instances.shape
-  xm = grid_uv[..., 0] / downscale  # Continuous map coordinates (pixel j covers [j, j+1)).
-  ym = grid_uv[..., 1] / downscale
+  shift = geometry.map_pixel_shift(downscale, alignment)
+  xm = grid_uv[..., 0] / downscale + shift  # Continuous map coordinates (pixel j: [j, j+1)).
+  ym = grid_uv[..., 1] / downscale + shift
   col, row = np.floor(xm).astype(np.int64), np.floor(ym).astype(np.int64)
   inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
   rc, cc = np.clip(row, 0, h - 1), np.clip(col, 0, w - 1)
@@ -276,7 +284,7 @@ def compute_targets(*, intrinsics, downscale, nocs_raw, instances, category, obj
   grid_image = (grid + [ox, oy]) / [sx, sy]  # -> full-res image pixels.
   sampled = _sample_maps(grid_image, ids, np.asarray(has_mask, bool).reshape(n)[kept],
                          np.asarray(nocs_raw), instances, float(downscale),
-                         params.nocs_resample)
+                         params.nocs_resample, params.map_alignment)
   for key, value in sampled.items():
     out[key][:m] = value
   return out
@@ -368,8 +376,10 @@ def compute_targets_tf(*, intrinsics, downscale, nocs_raw, instances, category, 
   u = box[:, 0:1] + steps[None] * (box[:, 2:3] - box[:, 0:1])  # (m, S)
   v = box[:, 1:2] + steps[None] * (box[:, 3:4] - box[:, 1:2])
   d = tf.cast(downscale, f64)
-  xm = tf.broadcast_to(((u + ox) / sx / d)[:, None, :], [m, s, s])
-  ym = tf.broadcast_to(((v + oy) / sy / d)[:, :, None], [m, s, s])
+  # geometry.map_pixel_shift, spelled in TF (d is a tensor here).
+  shift = 0.5 - 0.5 / d if params.map_alignment == "subsample" else tf.zeros([], f64)
+  xm = tf.broadcast_to(((u + ox) / sx / d + shift)[:, None, :], [m, s, s])
+  ym = tf.broadcast_to(((v + oy) / sy / d + shift)[:, :, None], [m, s, s])
   inst_map = tf.reshape(instances, tf.shape(instances)[:2])
   h, w = tf.shape(inst_map)[0], tf.shape(inst_map)[1]
   oid = ids[:, None, None]
@@ -719,19 +729,25 @@ def dataset_builder(config: ml_collections.ConfigDict, data_dir: str | None = No
 
 def with_data_conventions(config: ml_collections.ConfigDict,
                           data_dir: str | None = None) -> ml_collections.ConfigDict:
-  """A copy of `config` whose NOCS normalisation is the prepared dataset's (`data.conventions`).
+  """A copy of `config` with the prepared dataset's conventions (`data.conventions`).
 
-  `config.data.nocs_normalization = "auto"` takes the convention the TFDS build
-  measured and recorded; an explicit value is checked against that record. Both
-  `data.nocs_normalization` and `model.nocs_normalization` (the localization's)
-  hold the result, so the run's `config.json` does too and the predictor and
-  later evals use the same one.
+  `config.data.nocs_normalization = "auto"` and `config.data.map_alignment =
+  "auto"` take what the TFDS build measured and recorded; an explicit value is
+  checked against that record. `data.nocs_normalization` and
+  `model.nocs_normalization` (the localization's) hold the normalisation, and
+  `data.map_alignment` the alignment, so the run's `config.json` does too and the
+  predictor and later evals use the same ones.
 
   Raises:
     conventions.ConventionError: no usable record for `auto`, or a contradiction.
   """
-  record = conventions.recorded_convention(dataset_builder(config, data_dir).info.metadata)
+  metadata = dataset_builder(config, data_dir).info.metadata
+  record = conventions.recorded_convention(metadata)
   value = conventions.resolve(str(config.data.nocs_normalization), record, config.data.name)
+  alignment = conventions.resolve(
+      str(config.data.map_alignment),
+      conventions.recorded_convention(metadata, conventions.ALIGNMENT_METADATA_KEY),
+      config.data.name, conventions.ALIGNMENT_METADATA_KEY)
   if config.model.nocs_normalization not in (conventions.AUTO, config.data.nocs_normalization):
     raise conventions.ConventionError(
         f"config.model.nocs_normalization={config.model.nocs_normalization!r} differs from "
@@ -741,6 +757,7 @@ def with_data_conventions(config: ml_collections.ConfigDict,
   with resolved.unlocked():
     resolved.data.nocs_normalization = value
     resolved.model.nocs_normalization = value
+    resolved.data.map_alignment = alignment
   return resolved
 
 

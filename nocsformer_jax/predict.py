@@ -74,6 +74,7 @@ from typing import Any, Mapping, Sequence
 import cv2
 import numpy as np
 
+from nocsformer_jax import geometry
 from nocsformer_jax import host_memory
 from nocsformer_jax import inference
 from nocsformer_jax import visualization
@@ -382,8 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument("--boxes", required=True, help="JSON box file (formats: module doc)")
   parser.add_argument("--out", required=True, help="output folder")
   parser.add_argument("--intrinsics", default=None,
-                      help="fx,fy,cx,cy or a file (JSON camera / {image: camera} / 4 or 9 "
-                           "numbers); default: assumed from --fov_degrees")
+                      help="fx,fy,cx,cy in the OpenCV convention of calibrations (pixel "
+                           "(i, j) centred at (j, i)), or a file (JSON camera / {image: "
+                           "camera} / 4 or 9 numbers); default: assumed from --fov_degrees")
   parser.add_argument("--fov_degrees", type=float, default=inference.DEFAULT_FOV_DEGREES,
                       help="assumed horizontal field of view without --intrinsics")
   parser.add_argument("--pose_solver", choices=inference.POSE_SOLVERS, default="learned",
@@ -505,7 +507,8 @@ def run(args: argparse.Namespace) -> dict:
           "pose_source": p.pose_source, "num_points": int(len(p.points)),
           "point_cloud": ply.relative_to(out).as_posix()})
     frame = release.Frame(image_name=path.relative_to(root).as_posix(), omninocs_name=frame_name,
-                          nocs_image_downscale=1.0, intrinsics=k, objects=objects,
+                          nocs_image_downscale=1.0, intrinsics=geometry.intrinsics_from_opencv(k),
+                          objects=objects,
                           image_size=(height, width))
     release.write_frame_maps(release_root, frame, release.raw_from_nocs(nocs_map, instances > 0),
                              instances)

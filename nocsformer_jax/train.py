@@ -316,7 +316,8 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   ensure_dataset(config)
   # Before config.json is written: the run records the convention it trains with.
   config = input_pipeline.with_data_conventions(config)
-  logging.info("NOCS normalisation: %s", config.data.nocs_normalization)
+  logging.info("NOCS normalisation: %s; map pixel alignment: %s",
+               config.data.nocs_normalization, config.data.map_alignment)
   mesh = sharding.make_mesh(config.mesh)
   local_batch = sharding.check_batch_divisible(config.batch_size, mesh)
   logging.info("Mesh %s; global batch %d (%d per process)", dict(mesh.shape), config.batch_size,
@@ -409,6 +410,8 @@ def check_config(config: ml_collections.ConfigDict) -> None:
        "must be a positive multiple of the 14-pixel patch")
   need(config.data.nocs_normalization in conventions.CHOICES, "data.nocs_normalization",
        config.data.nocs_normalization, f"must be one of {conventions.CHOICES}")
+  need(config.data.map_alignment in conventions.ALIGNMENT_CHOICES, "data.map_alignment",
+       config.data.map_alignment, f"must be one of {conventions.ALIGNMENT_CHOICES}")
   lr = config.optim.learning_rate
   need(isinstance(lr, (int, float)) and math.isfinite(lr) and lr >= 0, "optim.learning_rate",
        lr, "must be finite and >= 0")

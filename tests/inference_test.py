@@ -104,7 +104,9 @@ def test_predict_outputs_are_consistent_and_compiled_once_per_bucket(predictor):
   again = predictor.predict(other, boxes[:1].tolist() * 3)
   assert predictor.trace_counts["model"] == counts["model"]
   assert predictor.trace_counts["resize"] == counts["resize"] + 1
-  np.testing.assert_allclose(again[0].intrinsics, geometry.intrinsics_from_fov(200, 300, 60.0))
+  # OpenCV convention, as `predict` takes them: the centre of a 200 x 300 image is (99.5, 149.5).
+  np.testing.assert_allclose(again[0].intrinsics,
+                             [*geometry.intrinsics_from_fov(200, 300, 60.0)[:2], 99.5, 149.5])
   # The same image again: nothing is traced; the outputs are deterministic.
   repeat = predictor.predict(image, boxes, k, box_scores=[0.5, 1.0])
   assert predictor.trace_counts["model"] == counts["model"]

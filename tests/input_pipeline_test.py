@@ -50,7 +50,17 @@ def _config(data_dir: str, **input_overrides) -> ml_collections.ConfigDict:
   config.input.shuffle_buffer = 8
   for key, value in input_overrides.items():
     config.input[key] = value
+  # What the build measures in the dummy release (test_dummy_release_conventions_resolve).
+  config.data.map_alignment = "block"
   return config
+
+
+def test_dummy_release_conventions_resolve(data_dir):
+  config = _config(data_dir)
+  config.data.nocs_normalization = config.data.map_alignment = "auto"
+  resolved = ip.with_data_conventions(config)
+  # kitti: block-centred maps at downscale 2; synthetic: downscale 1.
+  assert (resolved.data.nocs_normalization, resolved.data.map_alignment) == ("diagonal", "block")
 
 
 def _decoded(data_dir: str, split: str = "train") -> dict[bytes, dict]:

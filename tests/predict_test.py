@@ -139,8 +139,9 @@ def test_cli_end_to_end_on_real_photographs(workdir, tmp_path):
   assert [o["category"] for o in by_name["astronaut"]["objects"]] == ["box"]
   assert by_name["astronaut"]["objects"][0]["input_category"] == "zebra"
   np.testing.assert_allclose(by_name["000001"]["objects"][1]["box2d"], [0, 100, 120, 290])
+  # Reported as given, in the OpenCV convention: the image centre is ((W - 1) / 2, (H - 1) / 2).
   np.testing.assert_allclose(by_name["000001"]["intrinsics"],
-                             geometry.intrinsics_from_fov(451, 300, 60.0))
+                             [*geometry.intrinsics_from_fov(451, 300, 60.0)[:2], 225.0, 149.5])
 
   # Release-format predictions pass the validator and read back.
   check = _run("nocsformer_jax.tools.validate_release", str(out / "release"))
@@ -176,7 +177,7 @@ def test_cli_end_to_end_on_real_photographs(workdir, tmp_path):
     overlay = release.cv2.cvtColor(release.cv2.imread(str(out / entry["overlay"])),
                                    release.cv2.COLOR_BGR2RGB)
     assert overlay.shape == image.shape
-    k = np.asarray(entry["intrinsics"])
+    k = geometry.intrinsics_from_opencv(np.asarray(entry["intrinsics"]))  # Summary: OpenCV's.
     for obj in entry["objects"]:
       corners = np.asarray(obj["corners"])
       np.testing.assert_allclose(corners, geometry.box_corners(

@@ -275,8 +275,10 @@ def test_auto_normalization_trains_with_the_datasets_own_convention(
     tiny_config, per_axis_data_dir, tmp_path):
   # The tiny dataset is diagonal: "auto" resolves to it (no training needed to show that).
   tiny_config.data.nocs_normalization = "auto"
+  tiny_config.data.map_alignment = "auto"
   resolved = input_pipeline.with_data_conventions(tiny_config)
   assert resolved.data.nocs_normalization == resolved.model.nocs_normalization == "diagonal"
+  assert resolved.data.map_alignment == "block"  # Downscale-1 maps: recorded "block".
   # Its per-axis twin trains (losses and the eval's localization read per-axis NOCS).
   tiny_config.data.name = "omninocs/synthetic_tiny_per_axis"
   tiny_config.data.data_dir = per_axis_data_dir
@@ -285,6 +287,7 @@ def test_auto_normalization_trains_with_the_datasets_own_convention(
   saved = json.loads((tmp_path / checkpointing.CONFIG_FILE).read_text())
   # What the predictor and later evals rebuild the model with.
   assert saved["data"]["nocs_normalization"] == saved["model"]["nocs_normalization"] == "per_axis"
+  assert saved["data"]["map_alignment"] == "block"
   assert tiny_config.data.nocs_normalization == "auto"  # The caller's config is not changed.
 
 

@@ -15,13 +15,17 @@ frame (malformed entry, failed validation, missing or undecodable image,
 image size that does not fit the maps) is skipped, counted and named in the
 build log; with `strict=True` the first one aborts the build with its error.
 
-NOCS normalisation: the local build tallies every object's vote
-(`nocsformer_jax.data.conventions`) per subset and records the result in the
-prepared dataset's metadata (`builder.info.metadata["nocs_normalization"]`),
-which runs with `config.data.nocs_normalization = "auto"` use. A subset whose
-frames disagree is named in the log and recorded `"mixed"`; with `strict=True`
-it aborts the build. The Beam build records nothing (runs then need an
-explicit convention; `validate_release` measures it).
+NOCS normalisation and map pixel alignment: the local build measures both in
+every frame (`nocsformer_jax.data.conventions`), per subset, and records the
+result in the prepared dataset's metadata
+(`builder.info.metadata["nocs_normalization"]`, `["map_alignment"]`), which
+runs with `config.data.nocs_normalization = "auto"` and
+`config.data.map_alignment = "auto"` use. A subset whose frames disagree (or
+whose maps fit no alignment rule) is named in the log and recorded `"mixed"`
+(`"other"`); with `strict=True` it aborts the build. The Beam build records
+nothing (runs then need explicit conventions; `validate_release` measures
+them). Intrinsics in the metadata files are in the OpenCV convention and are
+converted once, by `data.release` (SPEC §2).
 
 Large subsets: with `use_beam=True` in the config (a custom config needs a
 name of its own, e.g.
@@ -53,7 +57,7 @@ from nocsformer_jax.data import validation
 
 _LOG = logging.getLogger("omninocs")
 
-DATASET_VERSION = "1.2.0"
+DATASET_VERSION = "1.3.0"
 
 # The `synthetic` config (see README): frames per split and (H, W). Rendering
 # runs in parallel over cores, validation + encoding serially: 86 s for the 2192
@@ -216,8 +220,11 @@ def mask_box(instances: np.ndarray, object_id: int, downscale: float,
 
 
 def process_frame(entry: dict, subset: str, split: str, release_root: str,
-                  images_root: str) -> tuple[str, dict, list[str]]:
-  """One metadata entry -> (key, TFDS example, NOCS convention votes of its objects).
+                  images_root: str) -> tuple[str, dict, validation.MapCheck | None]:
+  """One metadata entry -> (key, TFDS example, what `check_frame_maps` measured).
+
+  The check's `convention_votes` and `alignment` are the frame's evidence of the
+  NOCS normalisation and map alignment the build records.
 
   Raises:
     BadFrame: naming the frame and what is wrong.
@@ -228,10 +235,10 @@ def process_frame(entry: dict, subset: str, split: str, release_root: str,
     raise BadFrame(str(e)) from None
   name = frame.omninocs_name
   problems = validation.check_frame_metadata(frame)
-  votes = []
+  maps = None
   if not any(p.startswith("omninocs_name:") for p in problems):  # Else no path to read.
     maps = validation.check_frame_maps(release_root, frame)
-    problems, votes = problems + maps.problems, maps.convention_votes
+    problems = problems + maps.problems
   if problems:
     raise BadFrame(f"frame {name!r}: " + "; ".join(problems))
   try:
@@ -270,7 +277,7 @@ def process_frame(entry: dict, subset: str, split: str, release_root: str,
       "instances": release.instances_path(release_root, frame),
       "objects": objects,
   }
-  return f"{subset}/{name}", example, votes
+  return f"{subset}/{name}", example, maps
 
 
 def read_entries(subset: str, split: str, path: pathlib.Path) -> list[tuple[str, str, Any]]:
@@ -318,6 +325,11 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                 "closer cameras and FOV 35-65 deg (median box 1.5x larger), every category 1/12 "
                 "of the objects, category-typical main colours, fronts mostly towards the camera; "
                 "96 val / 96 test frames."),
+      "1.3.0": ("metadata intrinsics read in the OpenCV convention (pixel (i, j) centred at "
+                "(j, i); stored examples: the principal point +0.5 px, the library's "
+                "convention); the build records the measured map pixel alignment "
+                "(metadata 'map_alignment') next to the NOCS normalisation. Synthetic "
+                "examples are unchanged."),
   }
   BUILDER_CONFIGS = _configs()
   builder_config_cls = OmniNocsConfig
@@ -337,7 +349,8 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         supervised_keys=None,
         homepage="https://omninocs.github.io",
         disable_shuffling=False,
-        metadata=tfds.core.MetadataDict(),  # conventions.METADATA_KEY, set by the build.
+        # conventions.METADATA_KEY and ALIGNMENT_METADATA_KEY, set by the build.
+        metadata=tfds.core.MetadataDict(),
     )
 
   # -- Sources ----------------------------------------------------------------
@@ -388,7 +401,7 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         continue
       by_split.setdefault(split, []).extend(read_entries(subset, split, path))
     # Filled by _generate_local while the splits are written; recorded after each.
-    self._convention_tallies = {}
+    self._convention_tallies, self._alignment_tallies = {}, {}
     if not by_split:
       raise release.ReleaseError(
           f"OmniNOCS config {config.name!r}: no metadata files for subsets "
@@ -415,15 +428,18 @@ class Builder(tfds.core.GeneratorBasedBuilder):
     config = self.builder_config
     bad, seen = [], set()
     tallies = self._convention_tallies  # Per subset, over every split written so far.
+    alignments = self._alignment_tallies
     objects, unmasked = 0, []  # Unmasked: (frame, object_id), no pixels in the instance map.
     for index, (subset, _, entry) in enumerate(entries):
       try:
-        key, example, votes = process_frame(entry, subset, split, release_root, images_root)
+        key, example, maps = process_frame(entry, subset, split, release_root, images_root)
         if key in seen:  # Its maps would be those of the first frame of that name.
           raise BadFrame(f"frame {example['frame_id']!r}: omninocs_name used by several frames")
         seen.add(key)
         tallies.setdefault(subset, conventions.ConventionTally(subset)).add_frame(
-            example["frame_id"], votes)
+            example["frame_id"], maps.convention_votes)
+        alignments.setdefault(subset, conventions.AlignmentTally(subset)).add_frame(
+            example["frame_id"], example["nocs_image_downscale"], maps.alignment)
         objects += len(example["objects"])
         unmasked += [(example["frame_id"], o["object_id"]) for o in example["objects"]
                      if not o["has_mask"]]
@@ -447,20 +463,29 @@ class Builder(tfds.core.GeneratorBasedBuilder):
 
 
   def _record_conventions(self, strict: bool) -> None:
-    """Writes the NOCS convention tallies into the dataset metadata; refuses a mixed subset."""
-    tallies = self._convention_tallies
-    self.info.metadata[conventions.METADATA_KEY] = conventions.dataset_record(tallies)
-    for tally in tallies.values():
-      problem = tally.disagreement()
-      if problem is None:
-        continue
-      if strict:
-        raise BadFrame(f"{self.builder_config.name} (strict): {problem}")
-      _LOG.warning("%s: %s; recorded as 'mixed' (runs need an explicit "
-                   "config.data.nocs_normalization)", self.builder_config.name, problem)
-    summary = ", ".join(f"{name}: {t.convention} {dict(t.object_votes)}"
-                        for name, t in sorted(tallies.items()))
-    _LOG.info("%s: NOCS normalisation measured per subset: %s", self.builder_config.name,
+    """Writes the convention tallies into the dataset metadata; refuses a subset that has none."""
+    name = self.builder_config.name
+    for key, tallies in ((conventions.METADATA_KEY, self._convention_tallies),
+                         (conventions.ALIGNMENT_METADATA_KEY, self._alignment_tallies)):
+      self.info.metadata[key] = conventions.dataset_record(tallies)
+      for tally in tallies.values():
+        problem = tally.disagreement()
+        if problem is None:
+          continue
+        if strict:
+          raise BadFrame(f"{name} (strict): {problem}")
+        _LOG.warning("%s: %s; recorded as %r (runs need an explicit config.data.%s)", name,
+                     problem, tally.convention, key)
+    summary = ", ".join(f"{subset}: {t.convention} {dict(t.object_votes)}"
+                        for subset, t in sorted(self._convention_tallies.items()))
+    _LOG.info("%s: NOCS normalisation measured per subset: %s", name,
+              summary or "no objects with NOCS")
+    summary = ", ".join(
+        f"{subset}: {t.convention} (" + ", ".join(
+            f"d={d:g} offset ({t.mean_offset(d)[0]:+.4f}, {t.mean_offset(d)[1]:+.4f}) px"
+            for d in sorted(t.frame_votes)) + ")"
+        for subset, t in sorted(self._alignment_tallies.items()))
+    _LOG.info("%s: map pixel alignment measured per subset: %s", name,
               summary or "no objects with NOCS")
 
 

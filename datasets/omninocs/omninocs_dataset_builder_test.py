@@ -319,14 +319,51 @@ def test_build_records_the_measured_nocs_convention(tmp_path, normalization):
   subset = record["subsets"]["synthetic"]
   assert subset["convention"] == normalization and set(subset["object_votes"]) == {normalization}
   assert sum(subset["frame_votes"].values()) == 4  # Every frame of both splits voted.
+  # Downscale 1: every alignment rule reads the same pixels; recorded "block", offset ~0.
+  alignment = conventions.recorded_convention(reread.info.metadata,
+                                              conventions.ALIGNMENT_METADATA_KEY)
+  assert alignment["convention"] == "block"
+  offset = alignment["subsets"]["synthetic"]["downscales"]["1"]["mean_offset_px"]
+  np.testing.assert_allclose(offset, [0.0, 0.0], atol=1e-3)
 
 
-def _mixed_release(tmp_path):
-  """A manual dir whose synthetic subset has 3 diagonal frames and 2 per-axis ones."""
+def test_build_records_the_measured_map_alignment(tmp_path):
   manual = tmp_path / "manual"
-  synthetic.generate_release(manual, {"train": 3}, (64, 80), seed=0, write_depth=False)
+  synthetic.generate_release(manual, {"train": 2}, (64, 80), seed=0, write_depth=False,
+                             nocs_downscale=2, map_alignment="subsample")
+  _prepare(ob.OmniNocsConfig(name="subsampled", subsets=("synthetic",)), tmp_path / "data",
+           manual_dir=manual)
+  record = conventions.recorded_convention(
+      tfds.builder("omninocs/subsampled", data_dir=str(tmp_path / "data")).info.metadata,
+      conventions.ALIGNMENT_METADATA_KEY)
+  assert record["convention"] == "subsample"
+  evidence = record["subsets"]["synthetic"]["downscales"]["2"]
+  np.testing.assert_allclose(evidence["mean_offset_px"], [-0.5, -0.5], atol=1e-3)  # -(d-1)/2
+  assert evidence["frame_votes"] == {"subsample": 2}
+  key = conventions.ALIGNMENT_METADATA_KEY
+  assert conventions.resolve("auto", record, "omninocs/subsampled", key) == "subsample"
+  with pytest.raises(conventions.ConventionError, match="map_alignment='block' contradicts"):
+    conventions.resolve("block", record, "omninocs/subsampled", key)
+
+
+def test_a_subset_of_mixed_map_alignments_is_refused(tmp_path):
+  manual = _mixed_release(tmp_path, {"nocs_downscale": 2, "map_alignment": "block"},
+                          {"nocs_downscale": 2, "map_alignment": "subsample"})
+  strict = ob.OmniNocsConfig(name="mixed_alignment", subsets=("synthetic",), strict=True)
+  with pytest.raises(ob.BadFrame, match=r"no single pixel alignment.*downscale 2.*block: 3 "
+                     r"frame.*subsample: 2 frame.*000000_pa"):
+    _prepare(strict, tmp_path / "strict", manual_dir=manual)
+
+
+def _mixed_release(tmp_path, first=None, second=None):
+  """A manual dir whose synthetic subset has 3 frames written with `first` and 2 (named
+  `*_pa`) with `second` (generate_release keywords; default: diagonal, then per-axis)."""
+  first = {} if first is None else first
+  second = {"normalization": "per_axis"} if second is None else second
+  manual = tmp_path / "manual"
+  synthetic.generate_release(manual, {"train": 3}, (64, 80), seed=0, write_depth=False, **first)
   other = synthetic.generate_release(tmp_path / "per_axis", {"train": 2}, (64, 80), seed=5,
-                                     write_depth=False, normalization="per_axis")
+                                     write_depth=False, **second)
   frames = list(release.read_frames(manual / "omninocs", "synthetic", "train"))
   for frame in release.read_frames(other, "synthetic", "train"):
     renamed = dataclasses.replace(frame, omninocs_name=frame.omninocs_name + "_pa",

@@ -1,4 +1,10 @@
-"""A dataset's NOCS normalisation: measured from its maps, recorded by the build, resolved by a run.
+"""A dataset's conventions: measured from its maps, recorded by the build, resolved by a run.
+
+Two conventions decide the numbers and are not stated by a release's files:
+its NOCS normalisation and how its maps sit on the image grid (the map
+alignment, `geometry.MAP_ALIGNMENTS`). Both are measured the same way.
+
+NOCS normalisation.
 
 Paper eq. 1 divides by the box diagonal (`"diagonal"`); the maps of the
 official release look per-axis (`"per_axis"`, the unit cube: real frames of
@@ -15,6 +21,18 @@ loss), so it is a property of the data, not a guess of the config:
   * a run's `config.data.nocs_normalization` is `"auto"` by default and takes
     the recorded value (`resolve`); an explicit value that contradicts the
     record stops the run, naming both.
+
+Map alignment. With OpenCV-convention intrinsics (SPEC §2), each valid NOCS
+pixel's point (NOCS + box) projects to where the map pixel was sampled; its
+mean offset from the block centre `(d (j + 0.5), d (i + 0.5))` is 0 for
+`"block"` maps and `-(d - 1) / 2` image pixels for `"subsample"` maps
+(`validation.object_alignment_offset`, summed per frame into
+`MapCheck.alignment`). `AlignmentTally` keeps the offsets per
+subset and downscale; the build records them under `ALIGNMENT_METADATA_KEY`,
+and `config.data.map_alignment = "auto"` takes the recorded rule. At downscale
+1 every rule reads the same pixels (recorded `"block"`); an offset there, or
+one that fits no rule, is `"other"`: intrinsics not in the OpenCV convention
+or maps of an unknown rule, refused like a mixed subset.
 """
 
 import collections
@@ -27,6 +45,8 @@ from nocsformer_jax.data import validation
 AUTO = "auto"
 METADATA_KEY = "nocs_normalization"
 CHOICES = (AUTO,) + tuple(geometry.NORMALIZATIONS)
+ALIGNMENT_METADATA_KEY = "map_alignment"
+ALIGNMENT_CHOICES = (AUTO,) + tuple(geometry.MAP_ALIGNMENTS)
 _SHOWN_FRAMES = 5  # Example frames of each kind kept in the record and in messages.
 
 
@@ -79,7 +99,11 @@ class ConventionTally:
             "example_frames": {k: list(v) for k, v in sorted(self.example_frames.items())}}
 
 
-def dataset_record(tallies: Mapping[str, ConventionTally]) -> dict[str, Any]:
+# Defined next to the measurement, so the validator's report keeps the same tallies.
+AlignmentTally = validation.AlignmentTally
+
+
+def dataset_record(tallies: Mapping[str, Any]) -> dict[str, Any]:
   """The metadata entry of a prepared dataset: overall convention + one record per subset.
 
   Overall: the one convention of every subset that has one; `"mixed"` if a
@@ -91,44 +115,63 @@ def dataset_record(tallies: Mapping[str, ConventionTally]) -> dict[str, Any]:
   return {"convention": overall, "subsets": subsets}
 
 
-def recorded_convention(metadata: Mapping[str, Any] | None) -> dict[str, Any] | None:
-  """The `METADATA_KEY` record of a prepared dataset's `info.metadata`, None if absent."""
+def recorded_convention(metadata: Mapping[str, Any] | None,
+                        key: str = METADATA_KEY) -> dict[str, Any] | None:
+  """The `key` record of a prepared dataset's `info.metadata`, None if absent."""
   if metadata is None:
     return None
   items = dict(metadata.items())  # Loads a lazy TFDS MetadataDict.
-  record = items.get(METADATA_KEY)
+  record = items.get(key)
   return record if isinstance(record, Mapping) else None
 
 
-def resolve(requested: str, record: Mapping[str, Any] | None, dataset: str) -> str:
-  """The NOCS normalisation a run uses: `requested` (`CHOICES`) checked against `record`.
+def _evidence(subset_record: Mapping[str, Any]) -> str:
+  if "object_votes" in subset_record:
+    return f"object votes {subset_record.get('object_votes')}"
+  return "mean offsets " + ", ".join(
+      f"d={d}: {[round(x, 3) for x in r.get('mean_offset_px', [])]} px"
+      for d, r in subset_record.get("downscales", {}).items())
+
+
+def resolve(requested: str, record: Mapping[str, Any] | None, dataset: str,
+            field: str = METADATA_KEY) -> str:
+  """The convention a run uses: `requested` checked against the dataset's `record`.
+
+  Args:
+    requested: `config.data.<field>`: `"auto"` or one of the field's values.
+    record: the dataset's record of the field (`recorded_convention`).
+    dataset: the dataset's name, for messages.
+    field: `METADATA_KEY` (NOCS normalisation) or `ALIGNMENT_METADATA_KEY`.
 
   Raises:
-    ConventionError: `auto` with no usable record (none, `mixed`, `unknown`), or
-      an explicit value that contradicts a definite record; the message names
-      the dataset, both values and the fix.
+    ConventionError: `auto` with no usable record (none, `mixed`, `other`,
+      `unknown`), or an explicit value that contradicts a definite record; the
+      message names the dataset, both values and the fix.
   """
-  if requested not in CHOICES:
-    raise ConventionError(f"config.data.nocs_normalization={requested!r}; expected one of "
-                          f"{CHOICES}")
+  values = {METADATA_KEY: tuple(geometry.NORMALIZATIONS),
+            ALIGNMENT_METADATA_KEY: tuple(geometry.MAP_ALIGNMENTS)}[field]
+  what = {METADATA_KEY: "NOCS convention", ALIGNMENT_METADATA_KEY: "map pixel alignment"}[field]
+  if requested not in (AUTO,) + values:
+    raise ConventionError(f"config.data.{field}={requested!r}; expected one of "
+                          f"{(AUTO,) + values}")
   recorded = record.get("convention") if record else None
-  definite = recorded in geometry.NORMALIZATIONS
+  definite = recorded in values
   votes = ""
   if record:
-    votes = "; ".join(f"{name}: {r.get('convention')} (object votes {r.get('object_votes')})"
+    votes = "; ".join(f"{name}: {r.get('convention')} ({_evidence(r)})"
                       for name, r in record.get("subsets", {}).items())
   if requested == AUTO:
     if definite:
       return recorded
-    why = ("records no NOCS convention (prepared before the build measured it, or with Beam): "
+    why = (f"records no {what} (prepared before the build measured it, or with Beam): "
            "rebuild it, or check it with `python -m nocsformer_jax.tools.validate_release` "
-           "and set it" if record is None else f"records the NOCS convention {recorded!r} "
+           "and set it" if record is None else f"records the {what} {recorded!r} "
            f"({votes}): fix the release or set it")
     raise ConventionError(f"dataset {dataset} {why} explicitly with "
-                          "--config.data.nocs_normalization=diagonal|per_axis")
+                          f"--config.data.{field}={'|'.join(values)}")
   if definite and requested != recorded:
     raise ConventionError(
-        f"config.data.nocs_normalization={requested!r} contradicts dataset {dataset}, whose "
+        f"config.data.{field}={requested!r} contradicts dataset {dataset}, whose "
         f"maps were measured {recorded!r} by its build ({votes}); use "
-        f"--config.data.nocs_normalization={AUTO} (or {recorded})")
+        f"--config.data.{field}={AUTO} (or {recorded})")
   return requested

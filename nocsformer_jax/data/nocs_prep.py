@@ -19,9 +19,12 @@ Algorithm (`compute_maps`), for a full-resolution depth map `(H, W)`:
   3. NOCS of owned points by `geometry.nocs_from_camera` (paper eq. 1,
      `normalization` switch), quantised to uint16 (`release.raw_from_nocs`).
   4. Points are splatted into the map at `downscale d` (map pixel
-     `(floor(v / d), floor(u / d))` of their projection); where several land
-     in one map pixel the nearest (smallest depth) wins (z-buffer), so with
-     `d = 1` each pixel keeps its own point.
+     `(floor(v / d), floor(u / d))` of their projection: block-centred maps,
+     `geometry.MAP_ALIGNMENTS`); where several land in one map pixel the
+     nearest (smallest depth) wins (z-buffer), so with `d = 1` each pixel
+     keeps its own point. With `d > 1` the winner is anywhere in its block,
+     not at its centre: the build's alignment measurement sees such maps as
+     block-centred on average (within a fraction of a pixel), not exactly.
   5. Instance map: with a mask, the mask sampled (nearest) at the map pixel
      centres `(d (j + .5), d (i + .5))`; mask ids that are not objects of the
      frame become unknown (65535). Without a mask, the owner of the winning

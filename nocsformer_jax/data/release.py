@@ -6,7 +6,7 @@ a JSON list with one entry per frame,
   {"image_name": str,                 # RGB path inside the source dataset
    "omninocs_name": str,              # prefix (relative to root) of the maps
    "nocs_image_downscale": float,     # image resolution / map resolution
-   "intrinsics": {"fx", "fy", "cx", "cy"},  # of the full-resolution image
+   "intrinsics": {"fx", "fy", "cx", "cy"},  # full-res image, OpenCV convention (SPEC §2)
    "image_size": [H, W],              # optional (written by this project)
    "objects": [{"object_id": int, "category": str, "rotation": 3x3,
                 "translation": [3], "size": [3],
@@ -106,7 +106,9 @@ class Frame:
   image_name: str
   omninocs_name: str
   nocs_image_downscale: float
-  intrinsics: np.ndarray  # (4,) [fx, fy, cx, cy] float64 of the full-res image.
+  # (4,) [fx, fy, cx, cy] float64 of the full-res image, in the library's pixel-centre
+  # convention (geometry.cameras); the metadata file holds them in OpenCV's.
+  intrinsics: np.ndarray
   objects: list[ObjectAnnotation]
   subset: str = ""
   split: str = ""
@@ -290,7 +292,8 @@ def frame_from_json(d: Any, subset: str = "", split: str = "") -> Frame:
   return Frame(
       image_name=d["image_name"], omninocs_name=name,
       nocs_image_downscale=downscale,
-      intrinsics=_intrinsics_from_json(d["intrinsics"], where),
+      # The file holds OpenCV-convention intrinsics (SPEC §2); a Frame holds the library's.
+      intrinsics=geometry.intrinsics_from_opencv(_intrinsics_from_json(d["intrinsics"], where)),
       objects=[_object_from_json(o, where) for o in objects],
       subset=subset, split=split, image_size=image_size)
 
@@ -301,7 +304,8 @@ def _to_list(x: np.ndarray) -> list:
 
 def frame_to_json(frame: Frame) -> dict:
   """The metadata entry of `frame` (subset/split live in the file name)."""
-  fx, fy, cx, cy = (float(v) for v in np.asarray(frame.intrinsics, np.float64).reshape(4))
+  opencv = geometry.intrinsics_to_opencv(np.asarray(frame.intrinsics, np.float64).reshape(4))
+  fx, fy, cx, cy = (float(v) for v in opencv)
   out = {
       "image_name": frame.image_name,
       "omninocs_name": frame.omninocs_name,

@@ -427,36 +427,14 @@ def _sample_scene(rng, image_size, num_objects):
               light=light / np.linalg.norm(light), background=background)
 
 
-def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 256), *,
-                 num_objects: tuple[int, int] = (3, 6), nocs_downscale: float = 1.0,
-                 min_pixels: int | None = None, first_object_id: int | None = None,
-                 normalization: str = "diagonal") -> dict:
-  """Renders one random scene and its release-format maps.
+def _cast_rays(scene: dict, uv: np.ndarray, height: int) -> dict[str, np.ndarray]:
+  """Casts the camera rays through image points `uv (N, 2)` into the scene.
 
-  Args:
-    rng: the frame's generator (all randomness comes from it).
-    image_size: `(H, W)` of the rendered image.
-    num_objects: inclusive range of objects tried per scene (placement may drop some).
-    nocs_downscale: image / NOCS-map resolution.
-    min_pixels: objects with fewer visible pixels are dropped (their pixels
-      become unknown); default `max(10, H * W / 2000)`.
-    first_object_id: ids are `first, first + 1, ...`; default random in
-      [1, 1000] so ids are not always 1..K.
-    normalization: NOCS normalisation for `nocs_prep`.
-
-  Returns:
-    dict with `image` uint8 `(H, W, 3)`, `depth` float32 `(H, W)` metres
-    (0 = no surface), `instance_ids` uint16 `(H, W)` rendered ids (0 sky/ground,
-    65535 dropped objects), `intrinsics` `(4,)`, `objects`
-    (list[release.ObjectAnnotation], canonical boxes), `nocs_raw` uint16
-    `(h, w, 4)` and `instances` uint16 `(h, w)` (from `nocs_prep`),
-    `object_coords` float32 `(H, W, 3)` the renderer's hit points in the
-    object frame (for tests; NaN off objects), `regime` str.
+  Returns (in this order) `depth (N,)` (inf: no surface), `owner (N,)` (object
+  index, -1: none), `normal (N, 3)`, `colour (N, 3)` (unshaded), `local (N, 3)`
+  (object-frame hit points, NaN off objects) and the ray directions `d (N, 3)`.
   """
-  height, width = image_size
-  scene = _sample_scene(rng, image_size, num_objects)
   intr = scene["intrinsics"]
-  uv = geometry.pixel_centers(height, width).reshape(-1, 2)
   d = np.stack([(uv[:, 0] - intr[2]) / intr[0], (uv[:, 1] - intr[3]) / intr[1],
                 np.ones(len(uv))], -1)  # d_z = 1: the ray parameter is the depth.
   n_rays = len(d)
@@ -516,6 +494,44 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
     colour_idx = np.array([p.colour for p in obj["parts"]])[part]
     colour[sel] = palette[colour_idx] * _apply_texture(obj["texture"], hit)[:, None]
 
+  return dict(depth=depth, owner=owner, normal=normal, colour=colour, local=local, d=d)
+
+
+def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 256), *,
+                 num_objects: tuple[int, int] = (3, 6), nocs_downscale: float = 1.0,
+                 min_pixels: int | None = None, first_object_id: int | None = None,
+                 normalization: str = "diagonal", map_alignment: str = "block") -> dict:
+  """Renders one random scene and its release-format maps.
+
+  Args:
+    rng: the frame's generator (all randomness comes from it).
+    image_size: `(H, W)` of the rendered image.
+    num_objects: inclusive range of objects tried per scene (placement may drop some).
+    nocs_downscale: image / NOCS-map resolution.
+    min_pixels: objects with fewer visible pixels are dropped (their pixels
+      become unknown); default `max(10, H * W / 2000)`.
+    first_object_id: ids are `first, first + 1, ...`; default random in
+      [1, 1000] so ids are not always 1..K.
+    normalization: NOCS normalisation for `nocs_prep`.
+    map_alignment: where the maps' pixels sit at `nocs_downscale > 1`
+      (`geometry.MAP_ALIGNMENTS`); the NOCS of a map pixel is the surface
+      point seen through its centre.
+
+  Returns:
+    dict with `image` uint8 `(H, W, 3)`, `depth` float32 `(H, W)` metres
+    (0 = no surface), `instance_ids` uint16 `(H, W)` rendered ids (0 sky/ground,
+    65535 dropped objects), `intrinsics` `(4,)`, `objects`
+    (list[release.ObjectAnnotation], canonical boxes), `nocs_raw` uint16
+    `(h, w, 4)` and `instances` uint16 `(h, w)` (from `nocs_prep`),
+    `object_coords` float32 `(H, W, 3)` the renderer's hit points in the
+    object frame (for tests; NaN off objects), `regime` str.
+  """
+  height, width = image_size
+  scene = _sample_scene(rng, image_size, num_objects)
+  intr = scene["intrinsics"]
+  uv = geometry.pixel_centers(height, width).reshape(-1, 2)
+  depth, owner, normal, colour, local, d = _cast_rays(scene, uv, height).values()
+
   # Lambertian shading (normals facing the camera).
   hit_any = np.isfinite(depth)
   flip = np.sum(normal * d, -1) > 0
@@ -532,18 +548,36 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
   owner = owner.reshape(height, width)
   instance_ids = np.zeros((height, width), np.uint16)
   objects = []
+  id_of_owner = np.full(len(scene["objects"]) + 1, release.BACKGROUND_ID, np.int64)  # [-1]: none.
   for k, obj in enumerate(scene["objects"]):
     pixels = owner == k
     if pixels.sum() < min_pixels:
       instance_ids[pixels] = release.UNKNOWN_ID
+      id_of_owner[k] = release.UNKNOWN_ID
       continue
     object_id = first + len(objects)
     instance_ids[pixels] = object_id
+    id_of_owner[k] = object_id
     objects.append(release.ObjectAnnotation(
         object_id=object_id, category=obj["category"], rotation=obj["rotation"],
         translation=obj["translation"], size=obj["size"]))
-  nocs_raw, instances = nocs_prep.compute_maps(
-      depth, intr, objects, instance_ids, downscale=nocs_downscale, normalization=normalization)
+  if nocs_downscale == 1:
+    nocs_raw, instances = nocs_prep.compute_maps(
+        depth, intr, objects, instance_ids, normalization=normalization)
+  else:
+    # Maps at 1/d: rays through the map pixels' own centres (`map_alignment`), so each map
+    # pixel's NOCS is the surface seen exactly there (a block-splat of the full-res points
+    # would be off its block centre by up to (d - 1) / 2 px). The maps are then computed on
+    # the map grid as an image of its own: intrinsics in map pixels.
+    h, w = nocs_prep.map_size(image_size, nocs_downscale)
+    map_uv = geometry.pixel_centers(h, w, nocs_downscale, map_alignment).reshape(-1, 2)
+    cast = _cast_rays(scene, map_uv, height)
+    map_depth = np.where(np.isfinite(cast["depth"]), cast["depth"], 0.0).reshape(h, w)
+    map_ids = id_of_owner[cast["owner"]].reshape(h, w)
+    shift = geometry.map_pixel_shift(nocs_downscale, map_alignment)
+    map_k = np.asarray(intr, np.float64) / nocs_downscale + [0.0, 0.0, shift, shift]
+    nocs_raw, instances = nocs_prep.compute_maps(
+        map_depth, map_k, objects, map_ids, normalization=normalization)
   return dict(image=image, depth=depth.astype(np.float32), instance_ids=instance_ids,
               intrinsics=intr, objects=objects, nocs_raw=nocs_raw, instances=instances,
               object_coords=local.reshape(height, width, 3).astype(np.float32),
@@ -574,7 +608,8 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
                      image_size: tuple[int, int] = (256, 256), seed: int = 0, *,
                      nocs_downscale: float = 1.0, num_objects: tuple[int, int] = (3, 6),
                      write_depth: bool = True, num_workers: int = 1,
-                     normalization: str = "diagonal") -> pathlib.Path:
+                     normalization: str = "diagonal",
+                     map_alignment: str = "block") -> pathlib.Path:
   """Renders and writes a synthetic release (layout in the module doc).
 
   Args:
@@ -589,6 +624,8 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
       the same for any count). 1 renders in this process.
     normalization: NOCS convention of the written maps, `"diagonal"` (paper
       eq. 1) or `"per_axis"` (the unit cube); the scenes are the same.
+    map_alignment: where the map pixels sit at `nocs_downscale > 1`
+      (`geometry.MAP_ALIGNMENTS`: block-centred or a `[::d]` subsample).
 
   Returns:
     The release root `out_dir/omninocs`.
@@ -599,8 +636,9 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
     if split not in release.SPLITS:
       raise ValueError(f"unknown split {split!r}; expected one of {release.SPLITS}")
   geometry.nocs_scale(np.ones(3), normalization)  # Refuses an unknown name before any work.
+  geometry.map_pixel_shift(nocs_downscale, map_alignment)  # Likewise.
   jobs = [_FrameJob(out_dir, seed, split, index, tuple(image_size), tuple(num_objects),
-                    float(nocs_downscale), bool(write_depth), normalization)
+                    float(nocs_downscale), bool(write_depth), normalization, map_alignment)
           for split, count in num_frames_per_split.items() for index in range(int(count))]
   if num_workers > 1 and len(jobs) > 1:
     # "spawn": the caller (e.g. the `tfds build` CLI) may hold TensorFlow / JAX
@@ -628,6 +666,7 @@ class _FrameJob:
   nocs_downscale: float
   write_depth: bool
   normalization: str = "diagonal"
+  map_alignment: str = "block"
 
 
 def _render_and_write(job: _FrameJob) -> release.Frame:
@@ -635,7 +674,7 @@ def _render_and_write(job: _FrameJob) -> release.Frame:
   cv2.setNumThreads(1)  # One frame per process; the pool provides the parallelism.
   out = render_frame(frame_rng(job.seed, job.split, job.index), job.image_size,
                      num_objects=job.num_objects, nocs_downscale=job.nocs_downscale,
-                     normalization=job.normalization)
+                     normalization=job.normalization, map_alignment=job.map_alignment)
   image_name, omninocs_name = frame_names(job.split, job.index)
   frame = release.Frame(image_name=image_name, omninocs_name=omninocs_name,
                         nocs_image_downscale=job.nocs_downscale,

@@ -42,6 +42,14 @@ NOCS pixels, under `"diagonal"` its NOCS must lie inside the box
 by more than `CONVENTION_TOLERANCE` on some axis, else `"diagonal"`. The
 folder's convention is the vote of >= 90% of the objects, `"mixed"` otherwise,
 `"unknown"` with no votes.
+
+Map pixel alignment: each voting object's valid NOCS pixels, taken back to the
+camera (its vote's normalisation) and projected with the frame's intrinsics,
+land where the release sampled them; `object_alignment_offset` sums their
+offset from the block centres `(d (j + 0.5), d (i + 0.5))`. A frame's mean
+offset votes `"block"` (0) or `"subsample"` (`-(d - 1) / 2`) within
+`ALIGNMENT_TOLERANCE_PX`, else `"other"` (`alignment_from_offset`);
+`AlignmentTally` keeps them per subset and downscale (`data.conventions`).
 """
 
 import collections
@@ -62,6 +70,56 @@ MIN_CONVENTION_POINTS = 20
 CONVENTION_TOLERANCE = 0.01  # NOCS units; > uint16 quantisation and resampling noise.
 _OUTSIDE_FRACTION = 0.02
 _MAJORITY = 0.9
+# A frame's mean map offset within this of a rule's (image pixels) votes for that rule; the
+# rules differ by (d - 1) / 2 >= 0.5 px at d >= 2. Dense maps measure to ~1e-4 px; LiDAR maps
+# splatted to the nearest pixel scatter +-d/2 per point and average out over a frame.
+ALIGNMENT_TOLERANCE_PX = 0.2
+_SHOWN_ALIGNMENT_FRAMES = 5
+
+
+class AlignmentOffset(NamedTuple):
+  """Sums over one frame's valid NOCS pixels of (projected point - block centre), pixels."""
+  sum_du: float
+  sum_dv: float
+  pixels: int
+
+  @property
+  def mean(self) -> tuple[float, float]:
+    return self.sum_du / self.pixels, self.sum_dv / self.pixels
+
+
+def alignment_from_offset(offset: tuple[float, float], downscale: float) -> str:
+  """The rule a mean offset (image pixels, from the block centre) fits at `downscale`.
+
+  `"block"` (0) or `"subsample"` (`-(d - 1) / 2` on both axes); `"any"` at
+  `d = 1`, where both are the same; `"other"` if it fits neither.
+  """
+  rules = {"block": 0.0, "subsample": -(float(downscale) - 1.0) / 2.0}
+  fits = [name for name, r in rules.items()
+          if max(abs(offset[0] - r), abs(offset[1] - r)) <= ALIGNMENT_TOLERANCE_PX]
+  if not fits:
+    return "other"
+  return "any" if len(fits) > 1 else fits[0]
+
+
+def object_alignment_offset(nocs: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                            obj: release.ObjectAnnotation, intrinsics: np.ndarray,
+                            downscale: float, normalization: str) -> AlignmentOffset:
+  """Offset sums of one object's valid NOCS pixels `nocs (N, 3)` at map `(rows, cols)`.
+
+  Each pixel's NOCS + the object's box give a camera point; it projects (the
+  library's intrinsics, converted from the release's OpenCV ones) to where the
+  release sampled the pixel. The offset is that point minus the block centre
+  `(d (j + 0.5), d (i + 0.5))`.
+  """
+  points = geometry.camera_from_nocs(nocs, obj.rotation, obj.translation, obj.size,
+                                     normalization)
+  front = points[:, 2] > 1e-6
+  uv = geometry.project(points[front], intrinsics)
+  centres = np.stack([cols[front], rows[front]], -1).astype(np.float64)
+  residual = uv - (centres + geometry.PIXEL_CENTER_OFFSET) * float(downscale)
+  return AlignmentOffset(float(residual[:, 0].sum()), float(residual[:, 1].sum()),
+                         int(front.sum()))
 
 
 @dataclasses.dataclass
@@ -87,6 +145,8 @@ class ValidationReport:
   # The same votes per subset: the TFDS build records one convention per subset.
   subset_convention_votes: dict[str, collections.Counter] = dataclasses.field(
       default_factory=lambda: collections.defaultdict(collections.Counter))
+  # Map-alignment evidence per subset (`AlignmentTally`), as the build records it.
+  subset_alignment: dict[str, "AlignmentTally"] = dataclasses.field(default_factory=dict)
   # "<omninocs_name>#<object_id>" of objects with no pixel in their instance map (allowed).
   objects_without_pixels: list[str] = dataclasses.field(default_factory=list)
   num_images_checked: int = 0  # Frames whose source image was looked for (`images_root`).
@@ -130,6 +190,16 @@ class ValidationReport:
                          for k, v in sorted(subset_votes.items()))
       lines.append(f"  {subset}: {convention_from_votes(subset_votes)} ({shares} of the "
                    "objects with NOCS)")
+    if self.subset_alignment:
+      lines.append("map pixel alignment (mean offset of the NOCS points from the block "
+                   "centres; block 0, subsample -(d - 1) / 2):")
+    for subset, tally in sorted(self.subset_alignment.items()):
+      per_d = "; ".join(
+          f"d={d:g}: ({tally.mean_offset(d)[0]:+.4f}, {tally.mean_offset(d)[1]:+.4f}) px over "
+          f"{tally.offset_sums[d][2]} pixels, frames "
+          + ", ".join(f"{k} {v}" for k, v in sorted(tally.frame_votes[d].items()))
+          for d in sorted(tally.frame_votes))
+      lines.append(f"  {subset}: {tally.convention} ({per_d})")
     lines.append(f"bad entries: {len(self.problems)}")
     shown = self.problems if max_problems is None else self.problems[:max_problems]
     lines.extend(f"  BAD {p}" for p in shown)
@@ -145,6 +215,74 @@ def convention_from_votes(votes: collections.Counter) -> str:
     return "unknown"
   best, count = max(votes.items(), key=lambda kv: kv[1])
   return best if count >= _MAJORITY * total else "mixed"
+
+
+@dataclasses.dataclass
+class AlignmentTally:
+  """Map-alignment evidence of one subset: per downscale, offsets and frame votes."""
+  subset: str
+  # downscale -> [sum du, sum dv, pixels]; frame votes and example frames per downscale.
+  offset_sums: dict[float, list[float]] = dataclasses.field(default_factory=dict)
+  frame_votes: dict[float, collections.Counter] = dataclasses.field(default_factory=dict)
+  example_frames: dict[float, dict[str, list[str]]] = dataclasses.field(default_factory=dict)
+
+  def add_frame(self, frame_name: str, downscale: float,
+                offset: "AlignmentOffset | None") -> None:
+    """Adds one frame's `MapCheck.alignment` (None: no usable pixels)."""
+    if offset is None:
+      return
+    d = float(downscale)
+    sums = self.offset_sums.setdefault(d, [0.0, 0.0, 0])
+    sums[0] += offset.sum_du
+    sums[1] += offset.sum_dv
+    sums[2] += offset.pixels
+    kind = alignment_from_offset(offset.mean, d)
+    self.frame_votes.setdefault(d, collections.Counter())[kind] += 1
+    shown = self.example_frames.setdefault(d, collections.defaultdict(list))[kind]
+    if len(shown) < _SHOWN_ALIGNMENT_FRAMES:
+      shown.append(frame_name)
+
+  def mean_offset(self, downscale: float) -> tuple[float, float]:
+    du, dv, n = self.offset_sums[float(downscale)]
+    return du / n, dv / n
+
+  @property
+  def convention(self) -> str:
+    """`"block"`, `"subsample"`, `"mixed"`, `"other"` or `"unknown"` (no dense NOCS)."""
+    kinds = set()
+    for d, votes in self.frame_votes.items():
+      kinds |= {k for k in votes if not (k == "any" and d == 1.0)}
+    if "other" in kinds:
+      return "other"
+    if len(kinds) > 1:
+      return "mixed"
+    if kinds:
+      return kinds.pop()
+    return "block" if self.frame_votes else "unknown"  # Only d = 1: every rule is the same.
+
+  def disagreement(self) -> str | None:
+    """None unless `convention` is `"mixed"` or `"other"`; else a message with the numbers."""
+    if self.convention not in ("mixed", "other"):
+      return None
+    parts = []
+    for d in sorted(self.frame_votes):
+      du, dv = self.mean_offset(d)
+      votes = ", ".join(f"{kind}: {count} frame(s), e.g. {', '.join(self.example_frames[d][kind])}"
+                        for kind, count in sorted(self.frame_votes[d].items()))
+      parts.append(f"downscale {d:g}: mean offset ({du:+.3f}, {dv:+.3f}) px ({votes})")
+    return (f"subset {self.subset!r}: its maps fit no single pixel alignment "
+            f"({'; '.join(parts)}); expected 0 (block-centred maps) or -(d - 1) / 2 "
+            "(subsampled maps) with OpenCV-convention intrinsics")
+
+  def record(self) -> dict[str, Any]:
+    """JSON-able summary: the rule and, per downscale, the mean offset and frame votes."""
+    return {"convention": self.convention,
+            "downscales": {f"{d:g}": {"mean_offset_px": list(self.mean_offset(d)),
+                                      "pixels": int(self.offset_sums[d][2]),
+                                      "frame_votes": dict(sorted(self.frame_votes[d].items())),
+                                      "example_frames": {k: list(v) for k, v in sorted(
+                                          self.example_frames[d].items())}}
+                           for d in sorted(self.frame_votes)}}
 
 
 def _finite(x: Any) -> bool:
@@ -276,6 +414,8 @@ class MapCheck(NamedTuple):
   ids_without_pixels: list[int]
   # (h, w) of the instance map (else of the NOCS map); None if neither decodes.
   map_hw: tuple[int, int] | None
+  # Map-alignment evidence of the objects that voted on the convention (None: none did).
+  alignment: AlignmentOffset | None = None
 
 
 def check_frame_maps(root: Any, frame: release.Frame) -> MapCheck:
@@ -313,13 +453,20 @@ def check_frame_maps(root: Any, frame: release.Frame) -> MapCheck:
     if unknown:
       problems.append(f"instances map has object ids {unknown[:10]} not in the metadata")
     nocs, valid = release.nocs_from_raw(raw)
+    offsets = []
     for obj in frame.objects:
       pixels = inst == obj.object_id
       if not pixels.any():
         empty.append(obj.object_id)
-      vote = object_convention_vote(nocs[valid & pixels], obj.size)
+      rows, cols = np.nonzero(valid & pixels)
+      vote = object_convention_vote(nocs[rows, cols], obj.size)
       if vote is not None:
         votes.append(vote)
+        offsets.append(object_alignment_offset(
+            nocs[rows, cols], rows, cols, obj, frame.intrinsics, frame.nocs_image_downscale,
+            vote))
+    total = AlignmentOffset(*(sum(o[i] for o in offsets) for i in range(3)))
+    return MapCheck(problems, votes, empty, map_hw, total if total.pixels else None)
   return MapCheck(problems, votes, empty, map_hw)
 
 
@@ -407,6 +554,8 @@ def validate_release(root: Any, subset: str | None = None, split: str | None = N
         report.convention_votes.update(maps.convention_votes)
         if maps.convention_votes:
           report.subset_convention_votes[file_subset].update(maps.convention_votes)
+        report.subset_alignment.setdefault(file_subset, AlignmentTally(file_subset)).add_frame(
+            frame.omninocs_name, frame.nocs_image_downscale, maps.alignment)
         report.objects_without_pixels += [f"{frame.omninocs_name}#{i}"
                                           for i in maps.ids_without_pixels]
       if images_root is not None and not any(p.startswith("image_name:") for p in problems):

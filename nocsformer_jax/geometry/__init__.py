@@ -9,10 +9,16 @@ from nocsformer_jax.geometry.boxes import box_corners
 from nocsformer_jax.geometry.boxes import intersection_volume
 from nocsformer_jax.geometry.boxes import iou_3d
 from nocsformer_jax.geometry.boxes import iou_3d_matrix
+from nocsformer_jax.geometry.cameras import MAP_ALIGNMENTS
+from nocsformer_jax.geometry.cameras import OPENCV_PRINCIPAL_POINT_SHIFT
 from nocsformer_jax.geometry.cameras import PIXEL_CENTER_OFFSET
 from nocsformer_jax.geometry.cameras import intrinsics_from_fov
+from nocsformer_jax.geometry.cameras import intrinsics_from_opencv
 from nocsformer_jax.geometry.cameras import intrinsics_matrix
+from nocsformer_jax.geometry.cameras import intrinsics_to_opencv
 from nocsformer_jax.geometry.cameras import intrinsics_vector
+from nocsformer_jax.geometry.cameras import map_pixel_centres_1d
+from nocsformer_jax.geometry.cameras import map_pixel_shift
 from nocsformer_jax.geometry.cameras import pixel_centers
 from nocsformer_jax.geometry.cameras import paste_instances
 from nocsformer_jax.geometry.cameras import paste_roi_map

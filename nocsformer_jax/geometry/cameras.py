@@ -12,9 +12,30 @@ This is the convention of RoIAlign with `aligned=True` and of half-pixel
 image resizing (OpenCV `INTER_LINEAR`, `tf.image.resize`), so resizing an
 image by a factor `s` scales every continuous coordinate by `s`: the
 intrinsics scale as `fx, fy, cx, cy -> s * (fx, fy, cx, cy)` with no offset.
-Intrinsics read from a release are interpreted in this convention. A map at
-`1/d` of the image resolution (NOCS maps, `nocs_image_downscale = d`) has its
-pixel `(i, j)` centred at image coordinates `(d * (j + 0.5), d * (i + 0.5))`.
+
+Intrinsics at the library's boundary are in the OpenCV convention instead (the
+source datasets' calibrations, OpenCV's camera functions): there pixel
+`(i, j)` has its centre at `(j, i)`, so the principal point is half a pixel
+smaller. They are converted once, where they cross: release metadata
+(`data.release` reads and writes), `predict --intrinsics` and
+`Predictor.predict`, `prepare_nocs` manifests (`intrinsics_from_opencv`,
+`intrinsics_to_opencv`). Everything inside (release `Frame`s, TFDS examples,
+the model, the losses) holds intrinsics in the convention above.
+
+A map at `1/d` of the image resolution (NOCS maps, `nocs_image_downscale = d`)
+sits on the image grid by one of `MAP_ALIGNMENTS`, measured from each release
+(`data.conventions`):
+
+  * `"block"`: map pixel `(i, j)` stands for the `d x d` block of image
+    pixels it covers, centred at `(d * (j + 0.5), d * (i + 0.5))` (an
+    area-resized or block-splatted map);
+  * `"subsample"`: it is image pixel `(d * i, d * j)` (a `[::d, ::d]` slice),
+    centred at `(d * j + 0.5, d * i + 0.5)`: `(d - 1) / 2` image pixels up and
+    left of the block centre.
+
+Both agree at `d = 1`. `map_pixel_shift` gives the difference as an offset in
+map pixels, so every user of the map grid (RoI targets, pasting, the renderer,
+the validator) converts image to map coordinates the same way.
 
 Intrinsics are `(..., 4)` vectors `[fx, fy, cx, cy]` in pixels (a dict with
 those keys or a 3x3 matrix is accepted wherever intrinsics are taken).
@@ -30,6 +51,42 @@ from nocsformer_jax.geometry._array import array_namespace
 
 # Offset from a pixel's integer index to its centre in continuous coordinates.
 PIXEL_CENTER_OFFSET = 0.5
+# Principal point in this convention minus the same point in OpenCV's (centres at integers).
+OPENCV_PRINCIPAL_POINT_SHIFT = 0.5
+MAP_ALIGNMENTS = ("block", "subsample")
+
+
+def intrinsics_from_opencv(intrinsics: Any):
+  """OpenCV-convention `[fx, fy, cx, cy]` (dict / 3x3 accepted) -> this module's `(..., 4)`."""
+  k = intrinsics_vector(intrinsics)
+  xp = array_namespace(k)
+  shift = OPENCV_PRINCIPAL_POINT_SHIFT
+  return k + xp.asarray([0.0, 0.0, shift, shift], dtype=k.dtype)
+
+
+def intrinsics_to_opencv(intrinsics: Any):
+  """This module's `[fx, fy, cx, cy]` -> the OpenCV convention (the inverse of the above)."""
+  k = intrinsics_vector(intrinsics)
+  xp = array_namespace(k)
+  shift = OPENCV_PRINCIPAL_POINT_SHIFT
+  return k - xp.asarray([0.0, 0.0, shift, shift], dtype=k.dtype)
+
+
+def map_pixel_shift(downscale: float, alignment: str = "block") -> float:
+  """`m - u / d` for a map at downscale `d`: image coordinate `u` -> map coordinate `m`.
+
+  Map coordinates are continuous with map pixel `j` covering `[j, j + 1)`
+  (centre `j + 0.5`). `"block"`: 0; `"subsample"`: `0.5 - 0.5 / d` (pixel `j`'s
+  centre, image `d * j + 0.5`, maps to `j + 0.5`).
+
+  Raises:
+    ValueError: an alignment not in `MAP_ALIGNMENTS`.
+  """
+  if alignment == "block":
+    return 0.0
+  if alignment == "subsample":
+    return 0.5 - 0.5 / float(downscale)
+  raise ValueError(f"map alignment {alignment!r}; expected one of {MAP_ALIGNMENTS}")
 
 
 def intrinsics_vector(intrinsics: Any):
@@ -120,20 +177,30 @@ def unproject(pixels: Any, depth: Any, intrinsics: Any):
   return xp.stack([x, y, depth], axis=-1)
 
 
-def pixel_centers(height: int, width: int, downscale: float = 1.0) -> np.ndarray:
+def map_pixel_centres_1d(count: int, downscale: float = 1.0,
+                         alignment: str = "block") -> np.ndarray:
+  """`(count,)` image coordinates of map pixel centres along one axis (float64)."""
+  shift = map_pixel_shift(downscale, alignment)
+  return (np.arange(count, dtype=np.float64) + (PIXEL_CENTER_OFFSET - shift)) * downscale
+
+
+def pixel_centers(height: int, width: int, downscale: float = 1.0,
+                  alignment: str = "block") -> np.ndarray:
   """Continuous image coordinates of the pixel centres of an `(h, w)` map.
 
   Args:
     height: map height in pixels.
     width: map width in pixels.
-    downscale: image resolution / map resolution (the map's pixel `(i, j)`
-      covers image pixels `[d*j, d*(j+1)) x [d*i, d*(i+1))`).
+    downscale: image resolution / map resolution.
+    alignment: how the map sits on the image grid (`MAP_ALIGNMENTS`; with
+      `"block"` the map's pixel `(i, j)` covers image pixels
+      `[d*j, d*(j+1)) x [d*i, d*(i+1))`).
 
   Returns:
     `(height, width, 2)` float64 array of `(u, v)` in full-image pixels.
   """
-  u = (np.arange(width, dtype=np.float64) + PIXEL_CENTER_OFFSET) * downscale
-  v = (np.arange(height, dtype=np.float64) + PIXEL_CENTER_OFFSET) * downscale
+  u = map_pixel_centres_1d(width, downscale, alignment)
+  v = map_pixel_centres_1d(height, downscale, alignment)
   uu, vv = np.meshgrid(u, v)
   return np.stack([uu, vv], axis=-1)
 
@@ -178,7 +245,8 @@ def roi_grid_centers(boxes: Any, output_size: int):
 
 
 def paste_roi_window(roi_map: Any, box: Any, height: int, width: int,
-                     downscale: float = 1.0) -> tuple[slice, slice, np.ndarray]:
+                     downscale: float = 1.0, alignment: str = "block"
+                     ) -> tuple[slice, slice, np.ndarray]:
   """Resamples a map on an RoI grid onto the map pixels inside `box` only.
 
   The inverse of sampling on `roi_grid_centers`: every map pixel whose
@@ -193,6 +261,7 @@ def paste_roi_window(roi_map: Any, box: Any, height: int, width: int,
     height: output map height.
     width: output map width.
     downscale: image resolution / output map resolution.
+    alignment: how the output map sits on the image grid (`MAP_ALIGNMENTS`).
 
   Returns:
     `(rows, cols, values)`: the slices of the output map inside the box and
@@ -207,8 +276,8 @@ def paste_roi_window(roi_map: Any, box: Any, height: int, width: int,
   x1, y1, x2, y2 = (float(b) for b in box)
 
   def pixel_range(lo, hi, count):
-    # Indices n with lo <= (n + 0.5) * downscale < hi, and those centres.
-    centres = (np.arange(count) + PIXEL_CENTER_OFFSET) * downscale
+    # Indices n whose centre c_n (image pixels) has lo <= c_n < hi, and those centres.
+    centres = map_pixel_centres_1d(count, downscale, alignment)
     index = np.flatnonzero((centres >= lo) & (centres < hi))
     if hi <= lo or not index.size:
       return slice(0, 0), centres[:0]
@@ -236,7 +305,7 @@ def paste_roi_window(roi_map: Any, box: Any, height: int, width: int,
 
 
 def paste_roi_map(roi_map: Any, box: Any, height: int, width: int,
-                  downscale: float = 1.0):
+                  downscale: float = 1.0, alignment: str = "block"):
   """`paste_roi_window` written into a whole `(height, width)` map.
 
   Args: as `paste_roi_window`.
@@ -245,7 +314,7 @@ def paste_roi_map(roi_map: Any, box: Any, height: int, width: int,
     `(values, inside)`: `(height, width[, C])` float array (0 outside the
     box) and `(height, width)` bool, True for pixels whose centre is inside.
   """
-  rows, cols, window = paste_roi_window(roi_map, box, height, width, downscale)
+  rows, cols, window = paste_roi_window(roi_map, box, height, width, downscale, alignment)
   out = np.zeros((height, width) + window.shape[2:], np.float64)
   inside = np.zeros((height, width), bool)
   out[rows, cols] = window
@@ -254,7 +323,8 @@ def paste_roi_map(roi_map: Any, box: Any, height: int, width: int,
 
 
 def paste_instances(mask_probs: Any, nocs: Any, boxes: Any, object_ids: Any, height: int,
-                    width: int, downscale: float = 1.0, mask_threshold: float = 0.5):
+                    width: int, downscale: float = 1.0, mask_threshold: float = 0.5,
+                    alignment: str = "block"):
   """Per-box RoI predictions -> one image's NOCS and instance maps.
 
   Each box's mask probability and NOCS are pasted with `paste_roi_window`; a
@@ -271,6 +341,7 @@ def paste_instances(mask_probs: Any, nocs: Any, boxes: Any, object_ids: Any, hei
     width: output map width.
     downscale: image resolution / map resolution.
     mask_threshold: a pixel is foreground where its probability is strictly above this.
+    alignment: how the output map sits on the image grid (`MAP_ALIGNMENTS`).
 
   Returns:
     `(nocs (h, w, 3) float64, instances (h, w) uint16)`, 0 = background.
@@ -284,7 +355,7 @@ def paste_instances(mask_probs: Any, nocs: Any, boxes: Any, object_ids: Any, hei
     # Probability and NOCS share the box's window and weights: pasted as one 4-channel map.
     rows, cols, window = paste_roi_window(
         np.concatenate([np.asarray(prob_roi)[..., None], nocs_roi], -1), box, height, width,
-        downscale)
+        downscale, alignment)
     prob, values = window[..., 0], window[..., 1:]
     wins = prob > best[rows, cols]
     best[rows, cols][wins] = prob[wins]

@@ -3,7 +3,7 @@ r"""Writes a synthetic release-format dataset (plus its RGB images and depth).
   python -m nocsformer_jax.tools.make_synthetic --out=DIR [--seed=0] [--num_frames=100]
       [--image_size=256 | --image_size=192x256] [--nocs_downscale=1]
       [--num_train=N --num_val=N --num_test=N] [--min_objects=3 --max_objects=6]
-      [--normalization=diagonal|per_axis]
+      [--normalization=diagonal|per_axis] [--map_alignment=block|subsample]
 
 `--num_frames` is split 80/10/10 into train/val/test (each of val/test at
 least 1 when num_frames >= 3); `--num_train/--num_val/--num_test` override.
@@ -59,6 +59,9 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("--no_depth", action="store_true", help="do not write depth PNGs")
   parser.add_argument("--normalization", default="diagonal", choices=geometry.NORMALIZATIONS,
                       help="NOCS convention of the maps (SPEC §2)")
+  parser.add_argument("--map_alignment", default="block", choices=geometry.MAP_ALIGNMENTS,
+                      help="where map pixels sit at --nocs_downscale > 1: block-centred or a "
+                           "[::d] subsample (geometry.cameras)")
   args = parser.parse_args(argv)
   counts = split_counts(args.num_frames)
   for split in counts:
@@ -71,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
   root = synthetic.generate_release(
       args.out, counts, image_size=args.image_size, seed=args.seed,
       nocs_downscale=args.nocs_downscale, num_objects=(args.min_objects, args.max_objects),
-      write_depth=not args.no_depth, normalization=args.normalization)
+      write_depth=not args.no_depth, normalization=args.normalization,
+      map_alignment=args.map_alignment)
   total = sum(counts.values())
   elapsed = time.perf_counter() - start
   print(f"wrote {total} frames ({counts}) in {elapsed:.1f} s "

@@ -18,7 +18,8 @@ manifest's folder):
                                                # 0 background, 65535 unknown
       "name": "kitti/train/000001",            # optional omninocs_name
                                                # (default: image path without extension)
-      "intrinsics": {"fx":…, "fy":…, "cx":…, "cy":…},   # or [4] or 3x3, full res
+      "intrinsics": {"fx":…, "fy":…, "cx":…, "cy":…},   # or [4] or 3x3, full res,
+                                                         # OpenCV convention (SPEC §2)
       "image_size": [H, W],                    # optional (default: depth size)
       "downscale": 2,                          # optional, else --downscale
       "objects": [{"object_id": 1, "category": "car",

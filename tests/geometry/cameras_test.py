@@ -178,3 +178,46 @@ def test_paste_roi_window_is_the_inside_rectangle_of_the_whole_map():
   assert not values[~inside].any()
   rows, cols, window = geometry.paste_roi_window(roi_map, [5.6, 1, 5.9, 4], 12, 20)
   assert window.shape == (3, 0, 3)  # No column centre in [5.6, 5.9).
+
+
+def test_opencv_intrinsics_are_half_a_pixel_smaller_and_convert_back():
+  # OpenCV centres pixel (i, j) at (j, i); here at (j + 0.5, i + 0.5): same fx, fy, and
+  # the principal point half a pixel further on.
+  cv = np.asarray([500.0, 490.0, 319.5, 239.5])
+  inside = geometry.intrinsics_from_opencv(cv)
+  np.testing.assert_array_equal(inside, [500.0, 490.0, 320.0, 240.0])
+  np.testing.assert_array_equal(geometry.intrinsics_to_opencv(inside), cv)
+  # A point projecting to OpenCV's (u, v) = (12, 7), the centre of pixel (row 7, col 12)
+  # there, lands at that pixel's centre here, (12.5, 7.5).
+  point = np.asarray([[(12 - cv[2]) / cv[0] * 2.0, (7 - cv[3]) / cv[1] * 2.0, 2.0]])
+  np.testing.assert_allclose(geometry.project(point, inside), [[12.5, 7.5]], atol=1e-9)
+  # JAX arrays and K matrices convert too.
+  np.testing.assert_allclose(geometry.intrinsics_from_opencv(jnp.asarray(cv)), inside)
+  np.testing.assert_array_equal(geometry.intrinsics_from_opencv(geometry.intrinsics_matrix(cv)),
+                                inside)
+
+
+def test_map_pixel_centres_of_block_and_subsampled_maps():
+  # Block: map pixel j of a downscale-4 map covers image pixels 4j..4j+3, centre 4j + 2.
+  np.testing.assert_array_equal(geometry.map_pixel_centres_1d(3, 4.0, "block"), [2, 6, 10])
+  # Subsample ([::4]): map pixel j is image pixel 4j, centre 4j + 0.5.
+  np.testing.assert_array_equal(geometry.map_pixel_centres_1d(3, 4.0, "subsample"),
+                                [0.5, 4.5, 8.5])
+  assert geometry.map_pixel_shift(4.0, "block") == 0.0
+  assert geometry.map_pixel_shift(4.0, "subsample") == 0.375  # (4j + 0.5) / 4 = j + 0.125.
+  # At downscale 1 both rules are the same pixels.
+  np.testing.assert_array_equal(geometry.pixel_centers(2, 3, 1.0, "subsample"),
+                                geometry.pixel_centers(2, 3, 1.0, "block"))
+  with pytest.raises(ValueError, match="map alignment 'centre'"):
+    geometry.map_pixel_shift(2.0, "centre")
+
+
+def test_paste_roi_window_takes_the_pixels_whose_centre_is_inside_for_either_alignment():
+  roi = np.ones((4, 4))
+  box = [4.2, 0.0, 8.6, 16.0]  # u in [4.2, 8.6)
+  # Block, d = 4: centres 2, 6, 10, ... -> only column 1 (6.0).
+  _, cols, _ = geometry.paste_roi_window(roi, box, 4, 4, 4.0, "block")
+  assert (cols.start, cols.stop) == (1, 2)
+  # Subsample, d = 4: centres 0.5, 4.5, 8.5, 12.5 -> columns 1 and 2.
+  _, cols, _ = geometry.paste_roi_window(roi, box, 4, 4, 4.0, "subsample")
+  assert (cols.start, cols.stop) == (1, 3)

@@ -44,8 +44,10 @@ def test_manifest_to_release(tmp_path):
   np.testing.assert_allclose(obj.rotation, ROT, atol=1e-12)
   np.testing.assert_allclose(obj.size, [1, 2, 2])
   raw = release.read_nocs_raw(out, frames[0])
-  # Hand values (diagonal 3): pixel (0, 1) at x = y = -0.75 -> (2/3, 0.25, 0.75).
-  np.testing.assert_array_equal(raw[0, 1], np.round(np.array([2 / 3, .25, .75, 1]) * 65535))
+  # Hand values (diagonal 3): the manifest's principal point (3, 2) is OpenCV's, so pixel
+  # (1, 2) is centred at (u, v) = (2, 1): x = y = -1 / 9 * 4.5 = -0.5 m at depth 4.5, object
+  # point (0.5, -0.5, 0.5), NOCS (2/3, 1/3, 2/3): whole uint16 steps, no rounding edge.
+  np.testing.assert_array_equal(raw[1, 2], [43690, 21845, 43690, 65535])
   np.testing.assert_array_equal(release.read_instances(out, frames[1]), 0)
 
 
