@@ -182,6 +182,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.eval = ml_collections.ConfigDict()
   config.eval.split = "val"
   config.eval.batch_size = 16
+  # Boxes per eval image; 0: the largest frame of the split, so every GT box is predicted
+  # and scored (training samples config.input.max_instances of a crowded frame).
+  config.eval.max_instances = 0
   config.eval.write_predictions = False
   config.eval.num_visualizations = 4
   # A named paper protocol (evaluation/protocols.py); None: every category.

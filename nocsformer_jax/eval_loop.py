@@ -253,7 +253,10 @@ def fit_baselines(config: ml_collections.ConfigDict, workdir: Any) -> BaselineSt
       if "settings" in data.files and str(data["settings"]) == settings:
         return BaselineStats(**{k: data[k] for k in data.files if k != "settings"})
     logging.info("Refitting the baselines: %s was fitted with other settings", cache)
-  it = input_pipeline.create_eval_iterator(config, split=config.data.train_split)
+  # The training objects as training sees them (config.input.max_instances per frame);
+  # the statistics need no frame's every box.
+  it = input_pipeline.create_eval_iterator(config, split=config.data.train_split,
+                                           max_instances=config.input.max_instances)
   steps = min(it.num_steps, max(1, config.eval.baseline_frames // it.batch_size))
   sums = BaselineStats.sums((next(it) for _ in range(steps)), categories.NUM_CATEGORIES,
                             2 * config.model.roi_size)
@@ -345,6 +348,10 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
   if predictions_dir is not None:
     for subset, frames in written.items():
       release.write_metadata(predictions_dir, subset, split, frames)
+  if eval_iter.stats["truncated_objects"]:
+    logging.warning("eval %s: %d ground-truth boxes beyond config.eval.max_instances=%d were "
+                    "not predicted (scored as misses); 0 predicts every box",
+                    split, eval_iter.stats["truncated_objects"], config.eval.max_instances)
   results = {}
   for kind, acc in accs.items():
     merged = evaluator.merge_all(evaluator.MetricsAccumulator.from_state_dict(settings, s)

@@ -263,21 +263,22 @@ def solve_pose(solver: str, nocs: np.ndarray, mask: np.ndarray, box: np.ndarray,
 
 
 def compose_maps(predictions: Sequence[BoxPrediction], height: int, width: int,
-                 mask_threshold: float = 0.5, downscale: float = 1.0
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 mask_threshold: float = 0.5, downscale: float = 1.0,
+                 object_ids: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
   """Release-format maps of one image: `(nocs (h, w, 3) float, instances (h, w) uint16)`.
 
   Each box's RoI mask probability and NOCS are pasted (`geometry.paste_roi_map`);
   a pixel goes to the box with the highest probability above `mask_threshold`
-  (the eval loop's rule). Object ids are `1 + index` in `predictions`.
+  (the eval loop's rule). Object ids are `object_ids`, default `1 + index` in
+  `predictions`.
   """
   h, w = int(round(height / downscale)), int(round(width / downscale))
   if not predictions:
     return np.zeros((h, w, 3)), np.zeros((h, w), np.uint16)
+  ids = np.arange(1, len(predictions) + 1) if object_ids is None else np.asarray(object_ids)
   return geometry.paste_instances(
       [p.mask_prob for p in predictions], [p.nocs for p in predictions],
-      [p.box2d for p in predictions], np.arange(1, len(predictions) + 1), h, w, downscale,
-      mask_threshold)
+      [p.box2d for p in predictions], ids, h, w, downscale, mask_threshold)
 
 
 def render(image: np.ndarray, predictions: Sequence[BoxPrediction], intrinsics: Any,

@@ -23,8 +23,11 @@ Geometry of one example (all exact, SPEC §2 half-pixel convention):
     centre is behind the camera, are dropped (counted in `iterator.stats`);
   * a frame with more usable objects than `config.input.max_instances` trains
     on another subset of them every epoch (`selection_keys`: every object
-    within `ceil(N / max_instances)` epochs); the eval pipeline keeps the
-    first ones in file order (the rest counted as `truncated_objects`).
+    within `ceil(N / max_instances)` epochs). The eval pipeline holds
+    `eval_max_instances` boxes per example instead (by default every box of
+    the largest frame of the split, so every GT box is predicted and scored);
+    with a smaller explicit `config.eval.max_instances` it keeps the first
+    ones in file order (the rest counted as `truncated_objects`).
 
 Per-object targets on the `S x S` RoI grid (`S = 2 * config.model.roi_size`)
 at `geometry.roi_grid_centers(box, S)`: each cell centre is mapped back to
@@ -780,21 +783,56 @@ def create_train_iterator(config: ml_collections.ConfigDict, *, data_dir: str | 
   return InputIterator(lambda start: train_dataset(raw, count, params, batch, start), batch)
 
 
+def max_objects_per_frame(builder: tfds.core.DatasetBuilder, split: str) -> int:
+  """The most objects any frame of `split` has (all processes get the same number).
+
+  From the build's record (`conventions.MAX_OBJECTS_METADATA_KEY`) when there is
+  one, else counted over the split (the maps and images are not decoded).
+  """
+  metadata = builder.info.metadata
+  record = dict(metadata.items()).get(conventions.MAX_OBJECTS_METADATA_KEY) if metadata else None
+  if isinstance(record, Mapping) and split in record:
+    return int(record[split])
+  raw = builder.as_dataset(split=split, shuffle_files=False, decoders=_decoders(),
+                           read_config=read_config(0))
+  counts = raw.map(lambda ex: tf.shape(ex["objects"]["object_id"])[0],
+                   num_parallel_calls=_num_parallel())
+  return int(counts.reduce(tf.constant(0, tf.int32), tf.maximum))
+
+
+def eval_max_instances(config: ml_collections.ConfigDict, builder: tfds.core.DatasetBuilder,
+                       split: str) -> int:
+  """Boxes per eval example: `config.eval.max_instances`, or with 0 the largest frame of
+  `split` (at least `config.input.max_instances`, the shapes training compiled), so the
+  eval predicts every ground-truth box (as `predict` + `benchmark` do)."""
+  cap = int(config.eval.max_instances)
+  if cap > 0:
+    return cap
+  return max(int(config.input.max_instances), max_objects_per_frame(builder, split))
+
+
 def create_eval_iterator(config: ml_collections.ConfigDict, *, data_dir: str | None = None,
                          split: str | None = None, batch_size: int | None = None,
                          process_index: int | None = None,
-                         process_count: int | None = None) -> InputIterator:
+                         process_count: int | None = None,
+                         max_instances: int | None = None) -> InputIterator:
   """One deterministic pass over this process's share of the eval split.
 
   Every process yields exactly `iterator.num_steps` batches of
   `config.eval.batch_size / process_count`; padding examples have
-  `image_valid = False`. Iterating again after exhaustion needs `set_state({"examples": 0})`.
+  `image_valid = False`. Examples hold `eval_max_instances` boxes (with
+  `config.eval.max_instances = 0`, every box of the largest frame), not
+  `config.input.max_instances`: training samples a frame's objects, the eval
+  scores them all (`max_instances` overrides both). Iterating again after
+  exhaustion needs `set_state({"examples": 0})`.
   """
-  params = Params.from_config(config)
   pi = jax.process_index() if process_index is None else process_index
   pc = jax.process_count() if process_count is None else process_count
   builder = dataset_builder(config, data_dir)
   split = split or config.eval.split
+  if max_instances is None:
+    max_instances = eval_max_instances(config, builder, split)
+  params = dataclasses.replace(Params.from_config(config), max_instances=int(max_instances))
   split_name, count, max_count = process_split(builder, split, pi, pc)
   batch = _local_batch_size(batch_size or config.eval.batch_size, pc)
   raw = builder.as_dataset(split=split_name, shuffle_files=False, decoders=_decoders(),

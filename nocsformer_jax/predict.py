@@ -12,7 +12,10 @@ solvers and the fields of each prediction are described there).
 
 Box files (`--boxes`, JSON), any of:
 
-  * `[{"box2d": [x1, y1, x2, y2], "category": str?, "score": float?}, ...]`;
+  * `[{"box2d": [x1, y1, x2, y2], "category": str?, "score": float?,
+    "object_id": int?}, ...]` (`object_id`: the id the object is written with,
+    e.g. that of the ground-truth box it queries, so the benchmark pairs it
+    with that box; all of an image's boxes or none);
   * `[[x1, y1, x2, y2], ...]`;
   * COCO detections `[{"bbox": [x, y, w, h], "image_id": ..., "category_id"?,
     "category"?, "score"?}, ...]` or a COCO dataset dict with `annotations`,
@@ -43,7 +46,7 @@ Outputs in `--out`:
     release/<name>_nocs.png                  <name> = omninocs_name = --name_prefix + image
     release/<name>_instances.png             stem; maps at the image resolution (downscale
                                              1), objects with score, box2d;
-                                             object_id = 1 + box index; instance pixels go to
+                                             object_id = the box's, else 1 + box index; instance pixels go to
                                              the box with the highest mask probability
     overlays/<stem>.png                      NOCS colours in the masks, query boxes (grey),
                                              3D box wireframes and object axes
@@ -99,6 +102,7 @@ class BoxQuery:
   category: str | None = None
   score: float | None = None
   category_id: Any = None
+  object_id: int | None = None  # Written as the object's id (e.g. the GT box it queries).
   image_key: Any = None  # image_id or the key of a per-image dict; None = the only image.
   where: str = ""  # Names the entry in errors ("boxes.json entry 3").
 
@@ -129,8 +133,29 @@ def _parse_entry(entry: Any, where: str, coco_categories: Mapping[Any, str]) -> 
   category_id = entry.get("category_id")
   if category is None and category_id is not None:
     category = coco_categories.get(category_id)
+  object_id = entry.get("object_id")
+  if object_id is not None and (isinstance(object_id, bool) or not isinstance(object_id, int)
+                                or not 1 <= object_id <= (release.UNKNOWN_ID - 1)):
+    raise PredictError(f"{where}: object_id {object_id!r} is not an integer in "
+                       f"1..{(release.UNKNOWN_ID - 1)}")
   return BoxQuery(box2d=box, category=None if category is None else str(category), score=score,
-                  category_id=category_id, image_key=entry.get("image_id"), where=where)
+                  category_id=category_id, object_id=object_id, image_key=entry.get("image_id"),
+                  where=where)
+
+
+def object_ids(queries: Sequence[BoxQuery], image: str) -> list[int]:
+  """The ids one image's objects are written with: the box file's `object_id`s (all or
+  none of an image's boxes have one, each once), else `1 + box index`."""
+  given = [q.object_id for q in queries if q.object_id is not None]
+  if not given:
+    return list(range(1, len(queries) + 1))
+  if len(given) != len(queries):
+    raise PredictError(f"image {image}: {len(given)} of its {len(queries)} boxes have an "
+                       "object_id; give one to every box or to none")
+  if len(set(given)) != len(given):
+    raise PredictError(f"image {image}: object_id used by several boxes: "
+                       f"{sorted(i for i in set(given) if given.count(i) > 1)}")
+  return given
 
 
 def _four_numbers(value: Any, where: str) -> np.ndarray:
@@ -456,7 +481,7 @@ def run(args: argparse.Namespace) -> dict:
               f"{image.shape[0]} image {path.name}; clipped")
     depth = (read_depth(args.depth, path, single, image.shape[:2], args.depth_scale)
              if args.depth is not None else None)
-    loaded[path] = (image, boxes, depth)
+    loaded[path] = (image, boxes, depth, object_ids(per_image[path], path.name))
   checkpoint = args.checkpoint
   # Names a missing checkpoint before JAX starts.
   inference.resolve_checkpoint(checkpoint, args.step)
@@ -465,7 +490,7 @@ def run(args: argparse.Namespace) -> dict:
   release_root = out / "release"
   frames, summary_images = [], []
   for path in images:
-    image, boxes, depth = loaded[path]
+    image, boxes, depth, ids = loaded[path]
     height, width = image.shape[:2]
     if path in cameras:
       k, camera_source = cameras[path], "given"
@@ -483,10 +508,10 @@ def run(args: argparse.Namespace) -> dict:
     # A rerun into the same --out: clouds of objects the new run does not have must go.
     for stale in (out / "point_clouds" / stem).glob("object_*.ply"):
       stale.unlink()
-    nocs_map, instances = inference.compose_maps(preds, height, width, predictor.mask_threshold)
+    nocs_map, instances = inference.compose_maps(preds, height, width, predictor.mask_threshold,
+                                                 object_ids=ids)
     objects, summary_objects, all_points, all_colors = [], [], [], []
-    for index, (q, p) in enumerate(zip(queries_here, preds)):
-      object_id = index + 1
+    for q, p, object_id in zip(queries_here, preds, ids):
       category, from_file = _category(q, default_category)
       if q.category is not None and not from_file:
         _warn(f"{q.where}: category {q.category!r} is not in the vocabulary; using "

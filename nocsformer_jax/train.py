@@ -410,6 +410,9 @@ def check_config(config: ml_collections.ConfigDict) -> None:
        "must be a positive multiple of the 14-pixel patch")
   need(config.data.nocs_normalization in conventions.CHOICES, "data.nocs_normalization",
        config.data.nocs_normalization, f"must be one of {conventions.CHOICES}")
+  cap = config.eval.max_instances
+  need(isinstance(cap, int) and not isinstance(cap, bool) and cap >= 0, "eval.max_instances",
+       cap, "must be an integer >= 0 (0: every box of the largest eval frame)")
   need(config.data.map_alignment in conventions.ALIGNMENT_CHOICES, "data.map_alignment",
        config.data.map_alignment, f"must be one of {conventions.ALIGNMENT_CHOICES}")
   lr = config.optim.learning_rate

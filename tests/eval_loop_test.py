@@ -1,41 +1,87 @@
-"""The eval loop's prediction folder re-scores to the same numbers with `benchmark`."""
+"""The eval loop scores every ground-truth box, as `predict` + `benchmark` would."""
 
 import json
 import pathlib
 
 import numpy as np
+import tensorflow_datasets as tfds
 
 from nocsformer_jax import benchmark
 from nocsformer_jax import eval_loop
+from nocsformer_jax import input_pipeline
+from nocsformer_jax import predict
 from nocsformer_jax import train
+from nocsformer_jax.data import categories
+from nocsformer_jax.data import release
 from nocsformer_jax.data import validation
 
+_KEYS = ("mask_iou", "ap3d@25", "ap3d@50", "iou3d_mean", "mATE", "mASE", "mAOE",
+         "gravity_acc@5", "heading_acc@10", "nocs_mae")
 
-def test_written_predictions_rescore_to_the_eval_metrics(tiny_config, tiny_data_dir, tmp_path):
+
+def _assert_same_metrics(got, want, atol):
+  for key in _KEYS:
+    if want[key] is None:
+      assert got[key] is None, key
+    else:
+      np.testing.assert_allclose(got[key], want[key], rtol=atol, atol=atol, err_msg=key)
+
+
+def test_the_eval_predicts_every_box_and_equals_predict_plus_benchmark(
+    tiny_config, tiny_data_dir, tmp_path):
+  # Training samples 2 objects of a frame; the val frames hold 3 and 4: a dense split for
+  # this cap. The eval predicts all of them (config.eval.max_instances = 0).
+  tiny_config.input.max_instances = 2
   tiny_config.total_steps = 2
   tiny_config.eval.write_predictions = True
   tiny_config.eval.baselines = False
-  train.train(tiny_config, str(tmp_path))
-  metrics = eval_loop.evaluate_checkpoint(tiny_config, str(tmp_path), step=2)
-  assert json.loads((tmp_path / "eval_2.json").read_text())["num_frames"] == 4
+  workdir = tmp_path / "run"
+  train.train(tiny_config, str(workdir))
+  builder = input_pipeline.dataset_builder(tiny_config)
+  assert input_pipeline.max_objects_per_frame(builder, "val") == 4  # The build's record.
+  metrics = eval_loop.evaluate_checkpoint(tiny_config, str(workdir), step=2)
+  assert json.loads((workdir / "eval_2.json").read_text())["num_frames"] == 4
   assert "baselines" not in metrics
   # The figures name the CPU they were computed on (their last bits depend on it).
   assert metrics["machine"]["cpu_model"] and "jax" in metrics["machine"]
 
-  predictions = tmp_path / "predictions_2"
+  predictions = workdir / "predictions_2"
   report = validation.validate_release(predictions)
   assert report.ok, report.format()
   # The ground truth the tiny dataset was built from (the builder's source release).
-  (gt_root,) = pathlib.Path(tiny_data_dir, "downloads").glob("omninocs_synthetic_*/omninocs")
+  (source,) = pathlib.Path(tiny_data_dir, "downloads").glob("omninocs_synthetic_*")
+  gt_root = source / "omninocs"
+  gt_frames = {f.omninocs_name: f for f in release.read_frames(gt_root, "synthetic", "val")}
+  written = {f.omninocs_name: f for f in release.read_frames(predictions, "synthetic", "val")}
+  assert {n: len(f.objects) for n, f in written.items()} == {
+      n: len(f.objects) for n, f in gt_frames.items()}
+  assert max(len(f.objects) for f in gt_frames.values()) > tiny_config.input.max_instances
   rescored = benchmark.evaluate_folders(predictions, gt_root, split="val").finalize()
   assert rescored["num_frames"] == metrics["num_frames"] == 4
-  for key in ("mask_iou", "ap3d@25", "ap3d@50", "iou3d_mean", "mATE", "mASE", "mAOE",
-              "gravity_acc@5", "heading_acc@10"):
-    if metrics[key] is None:
-      assert rescored[key] is None, key
-    else:
-      # Only the uint16 quantisation of the written NOCS maps differs.
-      np.testing.assert_allclose(rescored[key], metrics[key], rtol=1e-4, atol=1e-4,
-                                 err_msg=key)
-  if metrics["nocs_mae"] is not None:
-    np.testing.assert_allclose(rescored["nocs_mae"], metrics["nocs_mae"], atol=1e-4)
+  _assert_same_metrics(rescored, metrics, 1e-4)  # Only the uint16 NOCS quantisation differs.
+
+  # The same checkpoint through `predict` on the val images with the frames' boxes and
+  # cameras, scored by the benchmark: the eval's numbers.
+  boxes, cameras = {}, {}
+  examples = tfds.as_numpy(builder.as_dataset(split="val"))
+  for ex in examples:
+    name = ex["frame_id"].decode()
+    stem = pathlib.PurePosixPath(name).name
+    # The GT ids: the benchmark pairs a query's prediction with its box, as in the eval.
+    boxes[stem] = [{"box2d": b.tolist(), "object_id": int(i),
+                    "category": categories.CATEGORIES[int(c)]}
+                   for b, i, c in zip(ex["objects"]["box2d"], ex["objects"]["object_id"],
+                                      ex["objects"]["category"])]
+    cameras[stem] = dict(zip(("fx", "fy", "cx", "cy"),
+                             release.frame_to_json(gt_frames[name])["intrinsics"].values()))
+  (tmp_path / "boxes.json").write_text(json.dumps(boxes))
+  (tmp_path / "cameras.json").write_text(json.dumps(cameras))
+  out = tmp_path / "predict"
+  assert predict.main([
+      f"--checkpoint={workdir}", "--step=2", f"--image={source / 'images' / 'synthetic' / 'val'}",
+      f"--boxes={tmp_path / 'boxes.json'}", f"--intrinsics={tmp_path / 'cameras.json'}",
+      f"--out={out}", "--subset=synthetic", "--split=val", "--name_prefix=synthetic/val/",
+      "--host_malloc=off"]) == 0
+  by_predict = benchmark.evaluate_folders(out / "release", gt_root, split="val").finalize()
+  assert by_predict["num_frames"] == 4
+  _assert_same_metrics(by_predict, metrics, 1e-3)

@@ -15,6 +15,7 @@ import tensorflow_datasets as tfds
 
 from nocsformer_jax import geometry
 from nocsformer_jax import input_pipeline as ip
+from nocsformer_jax.data import conventions
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 DUMMY = REPO / "datasets" / "omninocs" / "dummy_data"
@@ -478,3 +479,20 @@ def test_tf_and_numpy_targets_agree(data_dir, resample):
         np.testing.assert_array_equal(got[key].numpy(), value, err_msg=key)
       else:
         np.testing.assert_allclose(got[key].numpy(), value, atol=1e-5, err_msg=key)
+
+
+def test_eval_holds_every_box_of_the_largest_frame(data_dir):
+  builder = tfds.builder("omninocs/all", data_dir=data_dir)
+  largest = max(len(ex["objects"]["object_id"]) for ex in _decoded(data_dir).values())
+  assert ip.max_objects_per_frame(builder, "train") == largest  # The build's record.
+  # A dataset built before the record (or with Beam): counted over the split.
+  dict.pop(builder.info.metadata, conventions.MAX_OBJECTS_METADATA_KEY)
+  assert ip.max_objects_per_frame(builder, "train") == largest
+  config = _config(data_dir, max_instances=1)
+  assert ip.eval_max_instances(config, builder, "train") == largest > 1
+  config.input.max_instances = largest + 3  # Never fewer slots than training compiled.
+  assert ip.eval_max_instances(config, builder, "train") == largest + 3
+  config.eval.max_instances = 2  # Explicit: that many (the rest counted as truncated).
+  assert ip.eval_max_instances(config, builder, "train") == 2
+  batch = next(ip.create_eval_iterator(config, split="train"))
+  assert batch["boxes"].shape[1] == 2

@@ -430,6 +430,7 @@ class Builder(tfds.core.GeneratorBasedBuilder):
     tallies = self._convention_tallies  # Per subset, over every split written so far.
     alignments = self._alignment_tallies
     objects, unmasked = 0, []  # Unmasked: (frame, object_id), no pixels in the instance map.
+    max_objects = 0
     for index, (subset, _, entry) in enumerate(entries):
       try:
         key, example, maps = process_frame(entry, subset, split, release_root, images_root)
@@ -441,6 +442,7 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         alignments.setdefault(subset, conventions.AlignmentTally(subset)).add_frame(
             example["frame_id"], example["nocs_image_downscale"], maps.alignment)
         objects += len(example["objects"])
+        max_objects = max(max_objects, len(example["objects"]))
         unmasked += [(example["frame_id"], o["object_id"]) for o in example["objects"]
                      if not o["has_mask"]]
         yield key, example
@@ -455,6 +457,9 @@ class Builder(tfds.core.GeneratorBasedBuilder):
     else:
       _LOG.info("%s/%s: %d frames, none bad", config.name, split, len(entries))
     self._record_conventions(config.strict)
+    most = dict(self.info.metadata.get(conventions.MAX_OBJECTS_METADATA_KEY, {}))
+    most[split] = max_objects
+    self.info.metadata[conventions.MAX_OBJECTS_METADATA_KEY] = most
     if unmasked:  # Kept (has_mask=False, box2d from the projected 3D box): no NOCS/mask loss.
       shown = ", ".join(f"{f}#{i}" for f, i in unmasked[:10])
       _LOG.warning("%s/%s: %d of %d object(s) have no pixels in their instance map "

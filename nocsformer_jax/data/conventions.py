@@ -47,6 +47,9 @@ METADATA_KEY = "nocs_normalization"
 CHOICES = (AUTO,) + tuple(geometry.NORMALIZATIONS)
 ALIGNMENT_METADATA_KEY = "map_alignment"
 ALIGNMENT_CHOICES = (AUTO,) + tuple(geometry.MAP_ALIGNMENTS)
+# Not a convention but another fact of the data the build records: {split: the most objects
+# of a frame}, the eval's box count (`input_pipeline.eval_max_instances`).
+MAX_OBJECTS_METADATA_KEY = "max_objects_per_frame"
 _SHOWN_FRAMES = 5  # Example frames of each kind kept in the record and in messages.
 
 
