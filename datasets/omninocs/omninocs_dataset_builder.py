@@ -23,8 +23,9 @@ runs with `config.data.nocs_normalization = "auto"` and
 `config.data.map_alignment = "auto"` use. A subset whose frames disagree (or
 whose maps fit no alignment rule) is named in the log and recorded `"mixed"`
 (`"other"`); with `strict=True` it aborts the build. The Beam build records
-nothing (runs then need explicit conventions; `validate_release` measures
-them). Intrinsics in the metadata files are in the OpenCV convention and are
+the same (`data_records` over a side output of every frame's evidence). The
+build also records the most objects of a frame per split (`max_objects_per_frame`,
+the eval's box count). Intrinsics in the metadata files are in the OpenCV convention and are
 converted once, by `data.release` (SPEC §2).
 
 Large subsets: with `use_beam=True` in the config (a custom config needs a
@@ -42,7 +43,7 @@ import json
 import logging
 import os
 import pathlib
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator, NamedTuple
 
 from etils import epath
 import numpy as np
@@ -297,16 +298,89 @@ def _entry_name(entry: Any, fallback: str) -> str:
   return name if isinstance(name, str) else fallback
 
 
+_EVIDENCE = "evidence"  # Tag of the Beam side output that the dataset records are made of.
+_RECORD_KEYS = (conventions.METADATA_KEY, conventions.ALIGNMENT_METADATA_KEY,
+                conventions.MAX_OBJECTS_METADATA_KEY)
+
+
+class FrameEvidence(NamedTuple):
+  """What one written frame tells about the dataset (the records of `data_records`)."""
+  split: str
+  index: int  # Position in the split's entries: records list example frames in file order.
+  subset: str
+  frame_id: str
+  downscale: float
+  convention_votes: list[str]
+  alignment: tuple[float, float, int] | None  # validation.AlignmentOffset as a tuple.
+  num_objects: int
+
+
+def _evidence(split: str, index: int, subset: str, example: dict,
+              maps: validation.MapCheck) -> FrameEvidence:
+  return FrameEvidence(split, index, subset, example["frame_id"],
+                       float(example["nocs_image_downscale"]), list(maps.convention_votes),
+                       None if maps.alignment is None else tuple(maps.alignment),
+                       len(example["objects"]))
+
+
+def data_records(evidence: Iterable[FrameEvidence], name: str, strict: bool) -> dict[str, Any]:
+  """The dataset facts the build records in `info.metadata`, from its frames' evidence.
+
+  `conventions.METADATA_KEY` (NOCS normalisation), `ALIGNMENT_METADATA_KEY` (map
+  pixel alignment), both per subset, and `MAX_OBJECTS_METADATA_KEY` per split.
+  The same function serves the local build and the Beam build (there over the
+  gathered side output), so both record the same.
+
+  Raises:
+    BadFrame: with `strict`, a subset that mixes conventions or fits no alignment.
+  """
+  tallies, alignments, most = {}, {}, {}
+  for e in sorted(evidence, key=lambda e: (e.split, e.index)):
+    tallies.setdefault(e.subset, conventions.ConventionTally(e.subset)).add_frame(
+        e.frame_id, e.convention_votes)
+    alignments.setdefault(e.subset, conventions.AlignmentTally(e.subset)).add_frame(
+        e.frame_id, e.downscale,
+        None if e.alignment is None else validation.AlignmentOffset(*e.alignment))
+    most[e.split] = max(most.get(e.split, 0), e.num_objects)
+  records = {}
+  for key, by_subset in ((conventions.METADATA_KEY, tallies),
+                         (conventions.ALIGNMENT_METADATA_KEY, alignments)):
+    records[key] = conventions.dataset_record(by_subset)
+    for tally in by_subset.values():
+      problem = tally.disagreement()
+      if problem is None:
+        continue
+      if strict:
+        raise BadFrame(f"{name} (strict): {problem}")
+      _LOG.warning("%s: %s; recorded as %r (runs need an explicit config.data.%s)", name,
+                   problem, tally.convention, key)
+  records[conventions.MAX_OBJECTS_METADATA_KEY] = dict(sorted(most.items()))
+  summary = ", ".join(f"{subset}: {t.convention} {dict(t.object_votes)}"
+                      for subset, t in sorted(tallies.items()))
+  _LOG.info("%s: NOCS normalisation measured per subset: %s", name,
+            summary or "no objects with NOCS")
+  summary = ", ".join(
+      f"{subset}: {t.convention} (" + ", ".join(
+          f"d={d:g} offset ({t.mean_offset(d)[0]:+.4f}, {t.mean_offset(d)[1]:+.4f}) px"
+          for d in sorted(t.frame_votes)) + ")"
+      for subset, t in sorted(alignments.items()))
+  _LOG.info("%s: map pixel alignment measured per subset: %s", name,
+            summary or "no objects with NOCS")
+  return records
+
+
 def _beam_process(item, release_root: str, images_root: str, strict: bool):
-  """Beam FlatMap body: yields (key, example) or nothing for a bad frame."""
+  """Beam FlatMap body: yields (key, example) and its `FrameEvidence` (tagged), or
+  nothing for a bad frame."""
   beam = tfds.core.lazy_imports.apache_beam
-  subset, split, entry = item
+  index, (subset, split, entry) = item
   try:
-    key, example, _ = process_frame(entry, subset, split, release_root, images_root)
+    key, example, maps = process_frame(entry, subset, split, release_root, images_root)
     unmasked = sum(not o["has_mask"] for o in example["objects"])
     if unmasked:
       beam.metrics.Metrics.counter("omninocs", f"objects_without_mask_{split}").inc(unmasked)
     yield key, example
+    yield beam.pvalue.TaggedOutput(_EVIDENCE, _evidence(split, index, subset, example, maps))
   except (BadFrame, release.ReleaseError) as e:
     if strict:
       raise
@@ -350,7 +424,8 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         homepage="https://omninocs.github.io",
         disable_shuffling=False,
         # conventions.METADATA_KEY and ALIGNMENT_METADATA_KEY, set by the build.
-        metadata=tfds.core.MetadataDict(),
+        metadata=(tfds.core.BeamMetadataDict() if self.builder_config.use_beam
+                  else tfds.core.MetadataDict()),
     )
 
   # -- Sources ----------------------------------------------------------------
@@ -401,7 +476,8 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         continue
       by_split.setdefault(split, []).extend(read_entries(subset, split, path))
     # Filled by _generate_local while the splits are written; recorded after each.
-    self._convention_tallies, self._alignment_tallies = {}, {}
+    self._evidence, self._beam_evidence = [], []  # FrameEvidence; Beam: one PCollection/split.
+    self._num_splits = len(by_split)
     if not by_split:
       raise release.ReleaseError(
           f"OmniNOCS config {config.name!r}: no metadata files for subsets "
@@ -418,31 +494,52 @@ class Builder(tfds.core.GeneratorBasedBuilder):
       except ImportError as e:
         raise ImportError(f"OmniNOCS config {config.name!r} has use_beam=True but apache_beam "
                           f"is not installed (pip install apache-beam): {e}") from None
-      return (beam.Create(entries)
-              | beam.FlatMap(_beam_process, release_root=release_root,
-                             images_root=images_root, strict=config.strict))
+      return self._beam_split(entries, release_root, images_root)
     return self._generate_local(entries, release_root, images_root, split)
+
+  def _beam_split(self, entries, release_root: str, images_root: str):
+    """The Beam transform of one split: its examples; the records once every split is in.
+
+    TFDS applies the splits' transforms to one pipeline in turn, so the last one
+    flattens every split's evidence (a side output) into the records, which
+    `BeamMetadataDict` writes when the pipeline has run.
+    """
+    beam = tfds.core.lazy_imports.apache_beam
+    config, builder = self.builder_config, self
+
+    @beam.ptransform_fn
+    def generate(root):
+      out = (root
+             | "entries" >> beam.Create(list(enumerate(entries)))
+             | "process" >> beam.FlatMap(_beam_process, release_root=release_root,
+                                         images_root=images_root, strict=config.strict
+                                         ).with_outputs(_EVIDENCE, main="examples"))
+      builder._beam_evidence.append(out[_EVIDENCE])  # pylint: disable=protected-access
+      if len(builder._beam_evidence) == builder._num_splits:  # pylint: disable=protected-access
+        records = (tuple(builder._beam_evidence)  # pylint: disable=protected-access
+                   | "all_evidence" >> beam.Flatten()
+                   | "gather" >> beam.combiners.ToList()
+                   | "records" >> beam.Map(data_records, name=config.name, strict=config.strict))
+        for key in _RECORD_KEYS:
+          builder.info.metadata[key] = records | f"record_{key}" >> beam.Map(
+              lambda r, k=key: r[k])
+      return out.examples
+
+    return generate()  # pylint: disable=no-value-for-parameter
 
   def _generate_local(self, entries, release_root: str, images_root: str,
                       split: str) -> Iterator[tuple[str, dict]]:
     config = self.builder_config
     bad, seen = [], set()
-    tallies = self._convention_tallies  # Per subset, over every split written so far.
-    alignments = self._alignment_tallies
     objects, unmasked = 0, []  # Unmasked: (frame, object_id), no pixels in the instance map.
-    max_objects = 0
     for index, (subset, _, entry) in enumerate(entries):
       try:
         key, example, maps = process_frame(entry, subset, split, release_root, images_root)
         if key in seen:  # Its maps would be those of the first frame of that name.
           raise BadFrame(f"frame {example['frame_id']!r}: omninocs_name used by several frames")
         seen.add(key)
-        tallies.setdefault(subset, conventions.ConventionTally(subset)).add_frame(
-            example["frame_id"], maps.convention_votes)
-        alignments.setdefault(subset, conventions.AlignmentTally(subset)).add_frame(
-            example["frame_id"], example["nocs_image_downscale"], maps.alignment)
+        self._evidence.append(_evidence(split, index, subset, example, maps))
         objects += len(example["objects"])
-        max_objects = max(max_objects, len(example["objects"]))
         unmasked += [(example["frame_id"], o["object_id"]) for o in example["objects"]
                      if not o["has_mask"]]
         yield key, example
@@ -456,42 +553,13 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                    len(entries), ", ".join(name for name, _ in bad))
     else:
       _LOG.info("%s/%s: %d frames, none bad", config.name, split, len(entries))
-    self._record_conventions(config.strict)
-    most = dict(self.info.metadata.get(conventions.MAX_OBJECTS_METADATA_KEY, {}))
-    most[split] = max_objects
-    self.info.metadata[conventions.MAX_OBJECTS_METADATA_KEY] = most
+    # Over every split written so far (the last split's records are the dataset's).
+    self.info.metadata.update(data_records(self._evidence, config.name, config.strict))
     if unmasked:  # Kept (has_mask=False, box2d from the projected 3D box): no NOCS/mask loss.
       shown = ", ".join(f"{f}#{i}" for f, i in unmasked[:10])
       _LOG.warning("%s/%s: %d of %d object(s) have no pixels in their instance map "
                    "(has_mask=False; box2d is the projected 3D box): %s%s", config.name, split,
                    len(unmasked), objects, shown, ", ..." if len(unmasked) > 10 else "")
-
-
-  def _record_conventions(self, strict: bool) -> None:
-    """Writes the convention tallies into the dataset metadata; refuses a subset that has none."""
-    name = self.builder_config.name
-    for key, tallies in ((conventions.METADATA_KEY, self._convention_tallies),
-                         (conventions.ALIGNMENT_METADATA_KEY, self._alignment_tallies)):
-      self.info.metadata[key] = conventions.dataset_record(tallies)
-      for tally in tallies.values():
-        problem = tally.disagreement()
-        if problem is None:
-          continue
-        if strict:
-          raise BadFrame(f"{name} (strict): {problem}")
-        _LOG.warning("%s: %s; recorded as %r (runs need an explicit config.data.%s)", name,
-                     problem, tally.convention, key)
-    summary = ", ".join(f"{subset}: {t.convention} {dict(t.object_votes)}"
-                        for subset, t in sorted(self._convention_tallies.items()))
-    _LOG.info("%s: NOCS normalisation measured per subset: %s", name,
-              summary or "no objects with NOCS")
-    summary = ", ".join(
-        f"{subset}: {t.convention} (" + ", ".join(
-            f"d={d:g} offset ({t.mean_offset(d)[0]:+.4f}, {t.mean_offset(d)[1]:+.4f}) px"
-            for d in sorted(t.frame_votes)) + ")"
-        for subset, t in sorted(self._alignment_tallies.items()))
-    _LOG.info("%s: map pixel alignment measured per subset: %s", name,
-              summary or "no objects with NOCS")
 
 
 def synthetic_layout(out: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path]:

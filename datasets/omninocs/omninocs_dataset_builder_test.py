@@ -304,6 +304,16 @@ def test_beam_direct_runner_matches_local(tmp_path):
   def frames(b):
     return {ex["frame_id"]: ex["nocs"].tobytes() for ex in tfds.as_numpy(b.as_dataset("train"))}
   assert frames(builder) == frames(local)
+  # The same records as the local build (read back from disk, as runs read them).
+  def records(name, data_dir):
+    metadata = dict(tfds.builder(name, data_dir=str(data_dir)).info.metadata.items())
+    return {k: metadata[k] for k in (conventions.METADATA_KEY,
+                                     conventions.ALIGNMENT_METADATA_KEY,
+                                     conventions.MAX_OBJECTS_METADATA_KEY)}
+  beam_records = records("omninocs/kitti_beam", tmp_path / "beam")
+  assert beam_records == records("omninocs/kitti", tmp_path / "local")
+  assert beam_records[conventions.METADATA_KEY]["convention"] == "diagonal"
+  assert beam_records[conventions.ALIGNMENT_METADATA_KEY]["convention"] == "block"  # d = 2.
 
 
 @pytest.mark.parametrize("normalization", ["diagonal", "per_axis"])
