@@ -67,6 +67,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # Without pretrained weights (the offline synthetic run) a frozen random
   # backbone is useless, so `synthetic` trains a small one.
   config.model.backbone.frozen = True
+  # A frozen backbone without init_from is random DINOv2 features for the heads: refused
+  # (train.check_config) unless this names it as intended (test configs).
+  config.model.backbone.allow_random_frozen = False
   # Architecture overrides of the variant (None = the variant's; for tiny test models).
   config.model.backbone.embed_dim = ml_collections.config_dict.placeholder(int)
   config.model.backbone.depth = ml_collections.config_dict.placeholder(int)
@@ -168,6 +171,13 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.optim.final_learning_rate_fraction = 0.0
   config.optim.conv_weight_decay = 1e-6
   config.optim.dense_weight_decay = 1e-4
+  # "decoupled" (AdamW: lr * rate * p per step) | "l2" (rate * p on the gradient, before
+  # clipping and Adam). The paper says neither. Its rates read like L2 regularisers of TF
+  # code of its time (1e-6 for convs is tiny as a decoupled decay), but L2 through Adam at
+  # 1e-4 would drive every small-gradient weight towards 0 at up to lr per step: kept
+  # "decoupled", the milder and common choice for Adam on ViT features, until a run shows
+  # otherwise (optim.py).
+  config.optim.weight_decay_mode = "decoupled"
   config.optim.grad_clip_norm = 10.0
   # Regex over '/'-joined param paths: these params get no update and no Adam
   # state (the frozen DINOv2 backbone, SPEC §6).
@@ -333,6 +343,8 @@ def _tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   m.backbone.embed_dim, m.backbone.depth, m.backbone.num_heads, m.backbone.mlp_dim = 16, 4, 2, 32
   m.backbone.tap_blocks = (1, 2, 3, 4)
   m.backbone.frozen = True  # The paper's path (no backbone gradient or Adam state).
+  # Tests run that path on a random tiny backbone (no weights offline), on purpose.
+  m.backbone.allow_random_frozen = True
   m.dpt.width, m.dpt.reassemble_widths = 16, (8, 8, 16, 16)
   m.roi_size = 7  # NOCS grid 14 x 14.
   m.image_skip.width = 4

@@ -347,10 +347,12 @@ ADDED_CONFIG_KEYS = {
     "model.remat": False,
     "model.backbone.layer_scale_init": 1e-5,
     "model.backbone.pad_tokens_to": 0,
+    "model.backbone.allow_random_frozen": False,
     "model.image_skip.width": 0,
     "model.image_skip.num_convs": 2,
     "model.image_skip.mode": "image",
     "optim.decay": "none",
+    "optim.weight_decay_mode": "decoupled",
     "optim.final_learning_rate_fraction": 0.0,
     "loss.w_nocs_l1": 1.0,
     "loss.w_category": 0.0,
@@ -360,6 +362,17 @@ ADDED_CONFIG_KEYS = {
     "model.box_geometry": False,
     "data.map_alignment": "auto",  # Resolved from the dataset where a run reads one.
 }
+
+
+def backbone_origin(config) -> str:
+  """Where a run's backbone weights came from, for summaries: pretrained, trained, or never
+  initialised (frozen and random: its features mean nothing)."""
+  backbone = config.model.backbone
+  if backbone.get("init_from"):
+    return f"pretrained: {backbone.init_from}" + ("" if backbone.frozen else ", fine-tuned")
+  if not backbone.frozen:
+    return "trained from random initialisation"
+  return "random and frozen: never initialised from pretrained weights"
 
 
 def load_config(workdir: Any):

@@ -2,7 +2,10 @@
 
 Thin on purpose (flax examples style): parse flags, log where we run, hand
 the config to `train.run` (which dispatches on `--mode`). Everything else is in the
-config. Exit status 2 for config values no run can use (`train.check_config`).
+config. Exit status 2, with one line on stderr, for config values no run can use
+(`train.check_config`) and for a run that cannot start here (`train.SetupError`:
+a workdir that is a file, a dataset that is not prepared and cannot be built,
+conventions that contradict the dataset's).
 """
 
 import sys
@@ -39,9 +42,11 @@ def main(argv):
                host_memory.maybe_reuse_freed_memory(_HOST_MALLOC.value))
   # Imported here so `--help` answers without initialising JAX.
   from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.data import conventions  # pylint: disable=g-import-not-at-top
   try:
     train.run(_CONFIG.value, _WORKDIR.value, mode=_MODE.value, eval_step=_EVAL_STEP.value)
-  except train.ConfigError as e:
+  except (train.ConfigError, conventions.ConventionError) as e:
+    # Config values, workdir, dataset: one line that says what to do, not a traceback.
     print(f"error: {e}", file=sys.stderr)
     return 2
   return 0

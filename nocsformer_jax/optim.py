@@ -6,12 +6,22 @@ a warmup and 200k steps but no decay, so the paper config applies none
 (`config.optim.decay = "none"`). Short runs (the CPU `synthetic` config) can
 anneal after the warmup: `"cosine"` or `"linear"` down to
 `config.optim.final_learning_rate_fraction` of the base rate at
-`config.total_steps`. Decoupled weight decay (AdamW style, the
-decay is added to the Adam direction and scaled by the learning rate):
-`config.optim.conv_weight_decay` (1e-6) on convolution kernels and
-`config.optim.dense_weight_decay` (1e-4) on dense / MLP / attention kernels,
-none on biases, norm scales, embeddings, tokens. Global-norm clipping at
-`config.optim.grad_clip_norm` (10), computed over the trainable params only.
+`config.total_steps`. Weight decay `config.optim.conv_weight_decay` (1e-6) on
+convolution kernels and `config.optim.dense_weight_decay` (1e-4) on dense /
+MLP / attention kernels, none on biases, norm scales, embeddings, tokens, in
+one of two senses the paper does not choose between
+(`config.optim.weight_decay_mode`):
+
+  * `"decoupled"` (default; AdamW): `rate * p` is added to the Adam direction
+    and scaled by the learning rate: a shrink of `lr * rate` per step (1e-8
+    per step for dense kernels at the paper's 1e-4, ~0.2 % over 200k steps);
+  * `"l2"`: `rate * p` is added to the gradient before clipping and Adam, as
+    `rate / 2 * ||p||^2` in the loss would (a Keras `kernel_regularizer`
+    `l2(rate / 2)`). Adam normalises it: where the loss gradient is small the
+    decay moves a weight by up to `lr` per step, far stronger.
+
+Global-norm clipping at `config.optim.grad_clip_norm` (10), computed over the
+trainable params only.
 
 Frozen params (regex `config.optim.frozen_params` over the '/'-joined param
 path, the DINOv2 backbone by default) go through `optax.set_to_zero()` inside
@@ -139,8 +149,12 @@ def learning_rate_schedule(config) -> optax.Schedule:
   return schedule
 
 
+WEIGHT_DECAY_MODES = ("decoupled", "l2")
+
+
 def _decoupled_weight_decay(rates: dict[str, float]) -> optax.GradientTransformation:
-  """`u + rate(label(path)) * p`, with the rate chosen from the param's path.
+  """`u + rate(label(path)) * p`, with the rate chosen from the param's path (used on the
+  Adam direction for `"decoupled"`, on the gradient for `"l2"`).
 
   Works on the sub-trees `optax.multi_transform` hands its inner transforms
   (frozen leaves are `MaskedNode`s, which have no leaves and are skipped).
@@ -172,10 +186,16 @@ def make_optimizer(config) -> tuple[optax.GradientTransformation, optax.Schedule
   schedule = learning_rate_schedule(config)
   rates = {CONV: float(config.optim.conv_weight_decay),
            DENSE: float(config.optim.dense_weight_decay), NO_DECAY: 0.0}
+  mode = str(config.optim.weight_decay_mode)
+  if mode not in WEIGHT_DECAY_MODES:
+    raise ValueError(f"config.optim.weight_decay_mode={mode!r}; expected one of "
+                     f"{WEIGHT_DECAY_MODES}")
+  decay = _decoupled_weight_decay(rates)
   trainable = optax.chain(
+      *([decay] if mode == "l2" else []),
       optax.clip_by_global_norm(float(config.optim.grad_clip_norm)),
       optax.scale_by_adam(b1=float(config.optim.adam_b1), b2=float(config.optim.adam_b2)),
-      _decoupled_weight_decay(rates),
+      *([decay] if mode == "decoupled" else []),
       optax.scale_by_learning_rate(schedule),
   )
   # A trainable backbone (config.model.backbone.frozen = False) freezes nothing.

@@ -553,6 +553,7 @@ def run(args: argparse.Namespace) -> dict:
       "checkpoint": str(checkpoint), "step": predictor.step, "pose_solver": args.pose_solver,
       "model_image_size": predictor.image_size, "mask_threshold": predictor.mask_threshold,
       "nocs_normalization": predictor.normalization,
+      "backbone": inference.backbone_origin(predictor.config),
       "release": {"root": "release", "metadata": metadata.relative_to(out).as_posix(),
                   "subset": subset, "split": args.split},
       "trace_counts": dict(predictor.trace_counts), "images": summary_images}

@@ -235,6 +235,25 @@ def split_dataset_name(full_name: str) -> tuple[str, str, str]:
   return name, builder_config, version
 
 
+def _builds_without_manual_data(builder_config: str) -> bool:
+  """Whether the named builder config generates its data (synthetic) rather than reading
+  a manual download; custom JSON configs say so with `"synthetic": true`."""
+  if builder_config.lstrip().startswith("{"):
+    try:
+      return bool(json.loads(builder_config).get("synthetic"))
+    except (json.JSONDecodeError, AttributeError):
+      return False
+  return builder_config.startswith("synthetic")
+
+
+def _last_error_line(stderr: str) -> str:
+  """The exception line of a Python traceback in `stderr` (else its last line)."""
+  lines = [line.strip() for line in stderr.splitlines() if line.strip()]
+  errors = [line for line in lines if ": " in line and line.split(":", 1)[0].endswith(
+      ("Error", "Exception", "BadFrame"))]
+  return (errors or lines or ["(no output)"])[-1]
+
+
 def ensure_dataset(config: ml_collections.ConfigDict) -> None:
   """Builds the TFDS dataset with the `tfds build` CLI when it is absent.
 
@@ -251,10 +270,22 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> None:
       f"{version or '*'}/dataset_info.json"))
   if prepared():
     return
+  how = (f"`tfds build datasets/omninocs --config={builder_config} --data_dir={data_dir}"
+         + ("" if _builds_without_manual_data(builder_config) else " --manual_dir=MANUAL") + "`")
   if not config.data.build_if_missing:
-    raise FileNotFoundError(f"dataset {config.data.name} is not prepared in {data_dir}; run "
-                            f"`tfds build datasets/omninocs --config={builder_config} "
-                            f"--data_dir={data_dir}`")
+    raise SetupError(f"dataset {config.data.name} is not prepared in {data_dir}; run {how}")
+  if not _builds_without_manual_data(builder_config):
+    manual = config.data.manual_dir
+    if not manual:
+      raise SetupError(
+          f"dataset {config.data.name} is not prepared in {data_dir} and needs the OmniNOCS "
+          "release: pass --config.data.manual_dir=MANUAL (MANUAL/omninocs/ holds the "
+          "annotations, MANUAL/images/<subset>/ the source images; datasets/omninocs/README.md), "
+          f"or build it first with {how}; --config=configs/omninocs.py:synthetic needs no data")
+    if not epath.Path(manual, "omninocs").is_dir():
+      raise SetupError(f"--config.data.manual_dir={manual}: {manual}/omninocs/ does not exist "
+                       "(it must hold the release's *_metadata.json files and maps; "
+                       "datasets/omninocs/README.md)")
   builder_dir = config.data.builder_dir or str(default_builder_dir())
   command = [sys.executable, "-m", "tensorflow_datasets.scripts.cli.main", "build", builder_dir,
              f"--data_dir={data_dir}"]
@@ -264,10 +295,14 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> None:
     command.append(f"--manual_dir={config.data.manual_dir}")
   logging.info("Building %s: %s", config.data.name, " ".join(command))
   if jax.process_index() == 0:
-    subprocess.run(command, check=True)
+    result = subprocess.run(command, check=False, stderr=subprocess.PIPE, text=True)
+    if result.returncode != 0:
+      sys.stderr.write(result.stderr)  # The build's own log, then the one line that matters.
+      raise SetupError(f"building {config.data.name} failed (`{' '.join(command)}` exited "
+                       f"{result.returncode}): {_last_error_line(result.stderr)}")
     if not prepared():
-      raise FileNotFoundError(f"`{' '.join(command)}` did not prepare {config.data.name} in "
-                              f"{data_dir} (the builder in {builder_dir} makes another version?)")
+      raise SetupError(f"`{' '.join(command)}` did not prepare {config.data.name} in "
+                       f"{data_dir} (the builder in {builder_dir} makes another version?)")
   if jax.process_count() > 1:
     from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
     multihost_utils.sync_global_devices("dataset_built")
@@ -310,12 +345,15 @@ def _train_loop(config, state, state_shardings, model, tx, schedule, mesh, train
 def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   """Trains to `config.total_steps` (resuming from `workdir`); returns the last metrics."""
   workdir = workdir_path(workdir)
-  workdir.mkdir(parents=True, exist_ok=True)
   logging.info("Process %d/%d, local devices %s, global devices %d", jax.process_index(),
                jax.process_count(), jax.local_devices(), jax.device_count())
   ensure_dataset(config)
   # Before config.json is written: the run records the convention it trains with.
-  config = input_pipeline.with_data_conventions(config)
+  try:
+    config = input_pipeline.with_data_conventions(config)
+  except conventions.ConventionError as e:
+    raise SetupError(str(e)) from None
+  workdir.mkdir(parents=True, exist_ok=True)  # Only once the run can start: nothing is left.
   logging.info("NOCS normalisation: %s; map pixel alignment: %s",
                config.data.nocs_normalization, config.data.map_alignment)
   mesh = sharding.make_mesh(config.mesh)
@@ -384,6 +422,10 @@ class ConfigError(ValueError):
   """Config values no run can use; the message lists every one."""
 
 
+class SetupError(ConfigError):
+  """The run cannot start here (workdir, dataset); the message says what to do."""
+
+
 def check_config(config: ml_collections.ConfigDict) -> None:
   """Refuses values that would otherwise fail deep inside JAX / tf.data, or exit 0 having
   done nothing (`total_steps=-1`), before the workdir is touched.
@@ -418,6 +460,14 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   lr = config.optim.learning_rate
   need(isinstance(lr, (int, float)) and math.isfinite(lr) and lr >= 0, "optim.learning_rate",
        lr, "must be finite and >= 0")
+  backbone = config.model.backbone
+  if backbone.frozen and not backbone.init_from and not backbone.allow_random_frozen:
+    problems.append(
+        "config.model.backbone.frozen=True without init_from would train the heads on a "
+        "random DINOv2: convert the official weights with `python -m "
+        f"nocsformer_jax.tools.convert_dinov2 --input=dinov2_{backbone.variant}_pretrain.pth "
+        f"--output=DIR` and pass --config.model.backbone.init_from=DIR "
+        "(or --config.model.backbone.allow_random_frozen=True to mean it)")
   if problems:
     raise ConfigError("; ".join(problems))
 
@@ -426,6 +476,10 @@ def run(config: ml_collections.ConfigDict, workdir: str, mode: str = "train_and_
         eval_step: int | None = None) -> dict[str, Any]:
   """What `main.py` calls: config check, multi-host init, then train / eval / both."""
   check_config(config)
+  path = workdir_path(workdir)
+  if path.exists() and not path.is_dir():
+    raise SetupError(f"--workdir={workdir} exists and is not a directory; give a new or an "
+                     "existing run's folder")
   sharding.initialize_multihost(config)
   if mode == "train":
     return train(config, workdir)

@@ -208,3 +208,27 @@ def test_update_requires_params():
   params = {"Dense_0": {"kernel": jnp.ones((2, 2))}}
   with pytest.raises(ValueError, match="needs params"):
     tx.update(params, tx.init(params))
+
+
+def test_l2_weight_decay_goes_through_adam_and_decoupled_does_not():
+  # One step from zero loss gradient on a dense kernel p (rate 0.5, lr 0.1, no warmup).
+  # Decoupled: p - lr * rate * p. L2: the gradient is rate * p, Adam's first step
+  # normalises it to sign(p) (m = g, v = g^2 after bias correction): p - lr * sign(p).
+  config = _get_config()
+  config.optim.learning_rate, config.optim.warmup_steps = 0.1, 0
+  config.optim.dense_weight_decay = 0.5
+  p = jnp.asarray([[2.0, -0.5], [0.25, -4.0]])
+  params = {"Dense_0": {"kernel": p}}
+  zero = {"Dense_0": {"kernel": jnp.zeros_like(p)}}
+
+  def one_step(mode):
+    config.optim.weight_decay_mode = mode
+    tx, _ = optim.make_optimizer(config)
+    updates, _ = tx.update(zero, tx.init(params), params)
+    return np.asarray(p + updates["Dense_0"]["kernel"])
+
+  np.testing.assert_allclose(one_step("decoupled"), p - 0.1 * 0.5 * p, rtol=1e-6)
+  np.testing.assert_allclose(one_step("l2"), p - 0.1 * np.sign(p), rtol=1e-5)
+  config.optim.weight_decay_mode = "adamw"
+  with pytest.raises(ValueError, match="weight_decay_mode='adamw'"):
+    optim.make_optimizer(config)

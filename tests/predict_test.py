@@ -131,6 +131,8 @@ def test_cli_end_to_end_on_real_photographs(workdir, tmp_path):
 
   summary = json.loads((out / "summary.json").read_text())
   assert summary["step"] == STEP and summary["pose_solver"] == "umeyama"
+  # The test model's backbone is tiny, random and frozen: the summary says so.
+  assert summary["backbone"] == "random and frozen: never initialised from pretrained weights"
   # Two images of different sizes, both in the bucket of 4 boxes: one model compilation.
   assert summary["trace_counts"] == {"model": 1, "resize": 2}
   by_name = {im["omninocs_name"]: im for im in summary["images"]}

@@ -173,7 +173,7 @@ def test_a_pinned_dataset_version_must_be_the_prepared_one(tmp_path):
     config.data.name = present
     train.ensure_dataset(config)  # Prepared: returns without building.
   config.data.name = "omninocs/synthetic:1.1.0"
-  with pytest.raises(FileNotFoundError, match="synthetic:1.1.0 is not prepared"):
+  with pytest.raises(train.SetupError, match="synthetic:1.1.0 is not prepared"):
     train.ensure_dataset(config)
 
 
@@ -208,8 +208,41 @@ def test_ensure_dataset_looks_where_tfds_reads(tmp_path, monkeypatch):
       "builder_dir": None, "manual_dir": None}})
   train.ensure_dataset(config)  # Found through $TFDS_DATA_DIR, as tfds.builder finds it.
   monkeypatch.setenv("TFDS_DATA_DIR", str(tmp_path / "elsewhere"))
-  with pytest.raises(FileNotFoundError, match="elsewhere"):
+  with pytest.raises(train.SetupError, match="elsewhere"):
     train.ensure_dataset(config)
+
+
+def test_a_first_run_that_cannot_start_says_why_in_one_line(tiny_config, tmp_path):
+  # A workdir that is a file.
+  a_file = tmp_path / "a_file"
+  a_file.write_text("x")
+  with pytest.raises(train.SetupError, match="a_file exists and is not a directory"):
+    train.run(tiny_config, str(a_file), mode="train")
+  # A manual-data dataset that is not prepared, with no manual data given: before any build.
+  config = tiny_config.copy_and_resolve_references()
+  config.data.name, config.data.data_dir = "omninocs/kitti", str(tmp_path / "data")
+  config.data.build_if_missing = True
+  with pytest.raises(train.SetupError, match=r"needs the OmniNOCS release: pass "
+                     r"--config.data.manual_dir=MANUAL.*:synthetic needs no data"):
+    train.run(config, str(tmp_path / "wd"), mode="train")
+  config.data.manual_dir = str(tmp_path / "nothing_here")
+  with pytest.raises(train.SetupError, match=r"nothing_here/omninocs/ does not exist"):
+    train.run(config, str(tmp_path / "wd"), mode="train")
+  # A build that fails: its error line, not CalledProcessError.
+  (tmp_path / "manual" / "omninocs").mkdir(parents=True)
+  config.data.manual_dir = str(tmp_path / "manual")
+  with pytest.raises(train.SetupError, match=r"building omninocs/kitti failed .*exited 1\): "
+                     r".*no metadata files for subsets \['kitti'\]"):
+    train.run(config, str(tmp_path / "wd"), mode="train")
+  assert not (tmp_path / "wd").exists()  # Nothing written by any of them.
+  # The command line: one line, exit 2, no traceback.
+  result = subprocess.run(
+      [sys.executable, "-m", "nocsformer_jax.main", f"--config={REPO}/configs/omninocs.py:tiny",
+       "--config.data.name=omninocs/kitti", f"--config.data.data_dir={tmp_path / 'data'}",
+       f"--workdir={tmp_path / 'wd'}"], cwd=REPO, env=_env(), capture_output=True, text=True,
+      timeout=120)
+  assert result.returncode == 2 and "--config.data.manual_dir=MANUAL" in result.stderr
+  assert "Traceback" not in result.stderr and not (tmp_path / "wd").exists()
 
 
 def test_resuming_with_another_model_fails_before_touching_the_workdir(tiny_config, tmp_path):

@@ -235,11 +235,7 @@ def process_frame(entry: dict, subset: str, split: str, release_root: str,
   except release.ReleaseError as e:
     raise BadFrame(str(e)) from None
   name = frame.omninocs_name
-  problems = validation.check_frame_metadata(frame)
-  maps = None
-  if not any(p.startswith("omninocs_name:") for p in problems):  # Else no path to read.
-    maps = validation.check_frame_maps(release_root, frame)
-    problems = problems + maps.problems
+  problems, maps = validation.check_frame(release_root, frame)
   if problems:
     raise BadFrame(f"frame {name!r}: " + "; ".join(problems))
   try:

@@ -475,13 +475,24 @@ def _strip_frame(message: str, frame: release.Frame) -> str:
   return message[len(prefix):] if message.startswith(prefix) else message
 
 
+def check_frame(root: Any, frame: release.Frame,
+                check_maps: bool = True) -> tuple[list[str], MapCheck | None]:
+  """One frame's problems and, if its maps were read, what `check_frame_maps` found.
+
+  The one frame check of the validator and the TFDS build: the metadata, then
+  (with `check_maps`, and only when `omninocs_name` is a path that may be read)
+  the maps.
+  """
+  problems = check_frame_metadata(frame)
+  if not check_maps or any(p.startswith("omninocs_name:") for p in problems):
+    return problems, None
+  maps = check_frame_maps(root, frame)
+  return problems + maps.problems, maps
+
+
 def validate_frame(root: Any, frame: release.Frame, check_maps: bool = True) -> list[str]:
   """All problems of one frame (empty list = valid)."""
-  problems = check_frame_metadata(frame)
-  path_ok = not any(p.startswith("omninocs_name:") for p in problems)
-  if check_maps and path_ok:
-    problems += check_frame_maps(root, frame).problems
-  return problems
+  return check_frame(root, frame, check_maps)[0]
 
 
 def _iter_entries(path: pathlib.Path, subset: str, split: str,
@@ -545,11 +556,9 @@ def validate_release(root: Any, subset: str | None = None, split: str | None = N
       for obj in frame.objects:
         report.categories[categories.canonical_category(obj.category)
                           if categories.is_known(obj.category) else obj.category] += 1
-      problems = check_frame_metadata(frame)
+      problems, maps = check_frame(root, frame, check_maps)
       map_hw = None
-      if check_maps and not any(p.startswith("omninocs_name:") for p in problems):
-        maps = check_frame_maps(root, frame)
-        problems += maps.problems
+      if maps is not None:
         map_hw = maps.map_hw
         report.convention_votes.update(maps.convention_votes)
         if maps.convention_votes:

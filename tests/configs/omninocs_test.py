@@ -59,4 +59,22 @@ def test_unknown_variant():
 @pytest.mark.parametrize("arg", ["", "synthetic", "cubeformer", "tiny"])
 def test_every_variant_passes_the_config_check(arg):
   from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
-  train.check_config(load(arg))
+  config = load(arg)
+  if config.model.backbone.frozen and not config.model.backbone.allow_random_frozen:
+    config.model.backbone.init_from = "/weights/dinov2_vitb14"  # What a paper run passes.
+  train.check_config(config)
+
+
+@pytest.mark.parametrize("arg", ["", "cubeformer"])
+def test_the_paper_configs_refuse_a_frozen_random_backbone(arg):
+  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
+  with pytest.raises(train.ConfigError) as raised:
+    train.check_config(load(arg))
+  message = str(raised.value)
+  assert "frozen=True without init_from would train the heads on a random DINOv2" in message
+  assert ("convert_dinov2 --input=dinov2_vitb14_pretrain.pth --output=DIR` and pass "
+          "--config.model.backbone.init_from=DIR") in message
+  # Only by the named opt-in (the tiny test config's), never by accident.
+  config = load(arg)
+  config.model.backbone.allow_random_frozen = True
+  train.check_config(config)
