@@ -45,6 +45,11 @@ category marked Z-symmetric (`symmetry.SymmetryTable`), about the object +Z
 (OmniNOCS up) axis, for both IoUs, `symmetric_iou_steps` of them (0 = off).
 NOCS' `handle_visibility` does not exist in OmniNOCS.
 
+mATE = centre distance (metres): in 3D, or with `ground_plane=True` (the
+nuScenes protocol; nuscenes-devkit's `center_distance` is the xy distance in
+its gravity-aligned frames) on the ground plane: the component of the offset
+along the GT box's up axis (+Z, gravity for upright objects; frames carry no
+gravity vector) removed. `mATE_3d` is always the 3D distance.
 mASE = 1 - IoU of the two sizes after aligning centres and orientations
 = 1 - prod(min(s_a, s_b)) / (prod(s_a) + prod(s_b) - prod(min)).
 mAOE = yaw error: the angle, about the GT object's gravity (+Z) axis, between
@@ -65,7 +70,7 @@ from nocsformer_jax.evaluation.symmetry import SymmetryTable
 
 AP_THRESHOLDS: dict[str, float] = {"25": 0.25, "50": 0.5}
 MATCH_THRESHOLD = 0.25  # Detection-mode matches used by the error metrics.
-ERROR_METRICS = ("iou3d_mean", "mATE", "mASE", "mAOE")
+ERROR_METRICS = ("iou3d_mean", "mATE", "mATE_3d", "mASE", "mAOE")
 IOU_KINDS = ("ap3d", "ap3d_legacy")
 SYMMETRIC_IOU_STEPS = 20
 
@@ -118,6 +123,16 @@ def symmetric_iou(iou_fn: Callable[..., float], rot_pred, t_pred, size_pred, rot
     return iou_fn(rot_pred, t_pred, size_pred, rot_gt, t_gt, size_gt)
   return max(iou_fn(rot_pred @ _rz(2 * math.pi * k / steps), t_pred, size_pred, rot_gt, t_gt,
                     size_gt) for k in range(steps))
+
+
+def centre_distance(t_pred, t_gt, rot_gt, ground_plane: bool = False) -> float:
+  """Distance of the box centres (metres); `ground_plane`: without the component along
+  the GT box's up axis (`rot_gt[:, 2]`), as nuScenes measures ATE."""
+  offset = np.asarray(t_pred, np.float64) - np.asarray(t_gt, np.float64)
+  if ground_plane:
+    up = np.asarray(rot_gt, np.float64)[:, 2]
+    offset = offset - (offset @ up) * up
+  return float(np.linalg.norm(offset))
 
 
 def size_iou(size_a, size_b) -> float:
@@ -311,7 +326,7 @@ class BoxAccumulator:
       default_factory=dict)
 
   def add_frame(self, gt_objects: Sequence, pred_objects: Sequence, matches: FrameMatches,
-                symmetry: SymmetryTable) -> None:
+                symmetry: SymmetryTable, ate_ground_plane: bool = False) -> None:
     for category, n in matches.num_gt.items():
       self.sums.add("num_gt", category, 0.0, n)
     for key, recs in matches.ap_records.items():
@@ -322,8 +337,9 @@ class BoxAccumulator:
       g, p = gt_objects[gi], pred_objects[pi]
       c = g.category
       self.sums.add("iou3d_mean", c, value)
-      self.sums.add("mATE", c, float(np.linalg.norm(
-          np.asarray(p.translation, np.float64) - np.asarray(g.translation, np.float64))))
+      self.sums.add("mATE", c, centre_distance(p.translation, g.translation, g.rotation,
+                                               ground_plane=ate_ground_plane))
+      self.sums.add("mATE_3d", c, centre_distance(p.translation, g.translation, g.rotation))
       self.sums.add("mASE", c, 1.0 - size_iou(p.size, g.size))
       if not symmetry.is_z_symmetric(c):
         period = math.pi if symmetry.is_z180_symmetric(c) else 2 * math.pi

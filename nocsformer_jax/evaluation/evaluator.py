@@ -46,6 +46,8 @@ class EvalConfig:
   evaluate_nocs: compute the NOCS/mask metrics when maps are given.
   mask_iou_excluded: classes without GT mask annotations (their instance maps hold
     other pixels, e.g. projected LiDAR): no `mask_iou` for them, NOCS metrics still.
+  ate_ground_plane: `mATE` on the ground plane (the nuScenes protocol), else in
+    3D; `mATE_3d` is the 3D distance either way.
   """
   symmetry: SymmetryTable = dataclasses.field(default_factory=SymmetryTable.from_vocabulary)
   categories: tuple[str, ...] | None = None
@@ -54,6 +56,7 @@ class EvalConfig:
   yaw_only: bool = False
   evaluate_nocs: bool = True
   mask_iou_excluded: tuple[str, ...] = ()
+  ate_ground_plane: bool = False
 
   @property
   def thresholds(self) -> dict[str, float]:
@@ -206,7 +209,7 @@ class MetricsAccumulator:
               for p in pred]
     matches = box_metrics.match_frame(gt, pred, config.symmetry, config.thresholds,
                                       config.symmetric_iou_steps)
-    self.boxes.add_frame(gt, pred, matches, config.symmetry)
+    self.boxes.add_frame(gt, pred, matches, config.symmetry, config.ate_ground_plane)
     self.orientation.add_frame(gt, pred, matches.pairs, config.symmetry)
     if (gt_maps is None) != (pred_maps is None):
       raise ReleaseError(f"frame {frame_name!r}: maps given for only one of ground truth and "

@@ -43,7 +43,7 @@ _KITTI_VAL_SPLIT = "test"
 
 NOCS_KEYS = ("nocs_mae", "nocs_psnr", "mask_iou")
 AP_KEYS = ("ap3d@25", "ap3d@50", "ap3d_legacy@25", "ap3d_legacy@50")
-LOCALIZATION_KEYS = ("mATE", "mAOE", "mASE", "iou3d_mean")
+LOCALIZATION_KEYS = ("mATE", "mAOE", "mASE", "iou3d_mean", "mATE_3d")
 ORIENTATION_KEYS = ("gravity_acc@1", "gravity_acc@5", "gravity_acc@90",
                     "heading_acc@5", "heading_acc@10", "heading_acc@90")
 
@@ -58,10 +58,12 @@ class Protocol:
   metrics: tuple[str, ...]  # The keys the paper reports for it.
   yaw_only: bool = False
   mask_iou_excluded: tuple[str, ...] = ()  # Classes without GT masks in the split.
+  ate_ground_plane: bool = False  # mATE as nuScenes measures it (mATE_3d stays 3D).
 
   def eval_config(self, **overrides) -> evaluator.EvalConfig:
     kwargs = dict(categories=self.categories, yaw_only=self.yaw_only,
-                  mask_iou_excluded=self.mask_iou_excluded)
+                  mask_iou_excluded=self.mask_iou_excluded,
+                  ate_ground_plane=self.ate_ground_plane)
     kwargs.update(overrides)
     return evaluator.EvalConfig(**kwargs)
 
@@ -88,10 +90,12 @@ PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (
         metrics=ORIENTATION_KEYS),
     Protocol(
         name="nuscenes_localization",
-        description="nuScenes true-positive localization metrics (Table 4); IoU and "
-                    "orientation error use only the predicted yaw.",
+        description="nuScenes true-positive localization metrics (Table 4), as "
+                    "nuscenes-devkit defines them: mATE on the ground plane, mASE 1 - IoU "
+                    "of aligned boxes, mAOE the yaw difference; IoU and orientation error "
+                    "use only the predicted yaw.",
         subsets=("nuscenes",), split="test", categories=None,
-        metrics=LOCALIZATION_KEYS, yaw_only=True),
+        metrics=LOCALIZATION_KEYS, yaw_only=True, ate_ground_plane=True),
 )}
 
 

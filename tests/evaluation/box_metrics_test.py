@@ -364,3 +364,66 @@ def test_maoe_folds_180_symmetric_and_leaves_out_z_symmetric_classes():
   assert per["table"]["mAOE"] == pytest.approx(math.radians(10), abs=1e-12)
   assert "mAOE" not in per["bottle"]
   assert out["mAOE"] == pytest.approx(math.radians(20), abs=1e-12)
+
+
+# nuscenes-devkit 1.1.11 (nuscenes/eval/common/utils.py) does not install cleanly here
+# (matplotlib < 3.6, Shapely < 2, opencv-python), so its three true-positive errors are
+# spelled out from its definitions, in its gravity-aligned frame (z up, yaw about z):
+#   center_distance = ||t_pred[:2] - t_gt[:2]||;
+#   yaw_diff = |angle_diff(yaw_gt, yaw_pred, 2 pi)|, the wrapped difference in [0, pi];
+#   scale_iou = prod(min(wlh)) / (prod(wlh_gt) + prod(wlh_pred) - prod(min(wlh))).
+def _devkit_center_distance(t_gt, t_pred):
+  return float(np.hypot(*(np.asarray(t_pred[:2]) - np.asarray(t_gt[:2]))))
+
+
+def _devkit_yaw_diff(yaw_gt, yaw_pred):
+  diff = (yaw_gt - yaw_pred + math.pi) % (2 * math.pi) - math.pi
+  return abs(diff)
+
+
+def _devkit_scale_iou(size_gt, size_pred):
+  inter = np.prod(np.minimum(size_gt, size_pred))
+  return float(inter / (np.prod(size_gt) + np.prod(size_pred) - inter))
+
+
+def _yaw_rotation(yaw):
+  c, s = math.cos(yaw), math.sin(yaw)
+  return np.asarray([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_nuscenes_errors_match_the_devkit_definitions_in_any_camera_frame():
+  rng = np.random.default_rng(7)
+  # The camera frame is not gravity aligned: world (z up) -> camera by a random rotation.
+  to_camera = geometry.random_rotations(rng, 1)[0]
+  for _ in range(50):
+    t_gt, t_pred = rng.normal(0, 5, 3), rng.normal(0, 5, 3)
+    yaw_gt, yaw_pred = rng.uniform(-math.pi, math.pi, 2)
+    size_gt, size_pred = rng.uniform(0.3, 5, 3), rng.uniform(0.3, 5, 3)
+    rot_gt = to_camera @ _yaw_rotation(yaw_gt)
+    rot_pred = to_camera @ _yaw_rotation(yaw_pred)
+    ate = box_metrics.centre_distance(to_camera @ t_pred, to_camera @ t_gt, rot_gt,
+                                      ground_plane=True)
+    assert ate == pytest.approx(_devkit_center_distance(t_gt, t_pred), abs=1e-9)
+    assert box_metrics.centre_distance(to_camera @ t_pred, to_camera @ t_gt, rot_gt) == \
+        pytest.approx(float(np.linalg.norm(t_pred - t_gt)), abs=1e-9)
+    assert box_metrics.yaw_error(rot_pred, rot_gt) == pytest.approx(
+        _devkit_yaw_diff(yaw_gt, yaw_pred), abs=1e-9)
+    assert box_metrics.size_iou(size_pred, size_gt) == pytest.approx(
+        _devkit_scale_iou(size_gt, size_pred), abs=1e-12)
+
+
+def test_the_nuscenes_protocol_scores_mate_on_the_ground_plane():
+  from nocsformer_jax.evaluation import evaluator, protocols  # pylint: disable=g-import-not-at-top
+  gt = [_obj(1, "car", (0.0, 0.0, 10.0), size=(4, 2, 1.5))]
+  # 0.3 m off along the GT up axis (+Z, gravity), 0.4 m on the ground: 0.5 m in 3D.
+  pred = [_obj(1, "car", (0.4, 0.0, 10.3), size=(4, 2, 1.5), score=1.0)]
+  out = {}
+  for name, config in (("generic", evaluator.EvalConfig()),
+                       ("nuscenes", protocols.get_protocol("nuscenes_localization")
+                        .eval_config())):
+    acc = evaluator.MetricsAccumulator(config)
+    acc.add_frame(gt, pred)
+    out[name] = acc.finalize()
+  assert out["generic"]["mATE"] == pytest.approx(0.5) == out["generic"]["mATE_3d"]
+  assert out["nuscenes"]["mATE"] == pytest.approx(0.4)
+  assert out["nuscenes"]["mATE_3d"] == pytest.approx(0.5)

@@ -11,7 +11,7 @@ from nocsformer_jax.data.release import ObjectAnnotation, ReleaseError
 from nocsformer_jax.evaluation import evaluator
 
 TOP_KEYS = ("nocs_mae", "nocs_psnr", "mask_iou", "skipped", "ap3d@25", "ap3d@50",
-            "ap3d_legacy@25", "ap3d_legacy@50", "iou3d_mean", "mATE", "mASE", "mAOE",
+            "ap3d_legacy@25", "ap3d_legacy@50", "iou3d_mean", "mATE", "mATE_3d", "mASE", "mAOE",
             "gravity_acc@1", "gravity_acc@5", "gravity_acc@90", "heading_acc@5",
             "heading_acc@10", "heading_acc@90", "per_category")
 
