@@ -139,12 +139,15 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # NOCS normalisation used to scale NOCS by size; follows config.data (a reference).
   config.model.nocs_normalization = config.data.get_ref("nocs_normalization")
   config.model.dropout = 0.2
-  config.model.dtype = "float32"  # Compute dtype; "bfloat16" on accelerators.
+  # Compute dtype: "auto" = bfloat16 on GPU/TPU, float32 on CPU (models.compute_dtype).
+  config.model.dtype = "auto"
   # layers.dot_product_attention: None = einsum on CPU, jax's pick elsewhere;
   # "einsum" | "xla" | "cudnn" (flash attention on NVIDIA GPUs).
   config.model.attention_impl = ml_collections.config_dict.placeholder(str)
-  # Recompute transformer-block activations in the backward pass (less memory).
-  config.model.remat = False
+  # Recompute the heads' transformer-block activations in the backward pass: the paper's
+  # 8 images per device keep 96.9 GiB of residuals without, 14.4 GiB with (+8 % FLOPs;
+  # bench/RESULTS.md), so the default fits an 80 GB GPU and a 32 GiB TPU v4 chip.
+  config.model.remat = True
 
   # -- Losses (paper §4.3 total = weighted sum) ------------------------------
   config.loss = ml_collections.ConfigDict()
@@ -245,6 +248,7 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   m.backbone.embed_dim, m.backbone.depth, m.backbone.num_heads, m.backbone.mlp_dim = 192, 4, 3, 768
   m.backbone.tap_blocks = (1, 2, 3, 4)
   m.backbone.frozen = False
+  m.remat = False  # Small activations here; keeps the README's figures bit for bit.
   m.dpt.width = 32
   m.dpt.reassemble_widths = (32, 32, 64, 64)
   m.roi_size = 7  # NOCS grid 14 x 14 (median box 38 x 47 px at the 168 px input).

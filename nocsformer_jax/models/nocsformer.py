@@ -42,8 +42,19 @@ from nocsformer_jax.models import vit
 MODEL_KINDS = ("nocsformer", "cubeformer")
 
 
+ACCELERATOR_BACKENDS = ("gpu", "cuda", "rocm", "tpu")
+
+
 def compute_dtype(config) -> Any:
-  """`config.dtype` ("float32" | "bfloat16" | ...) as a jnp dtype."""
+  """`config.dtype` ("auto" | "float32" | "bfloat16" | ...) as a jnp dtype.
+
+  `"auto"`: bfloat16 where JAX runs on a GPU or TPU (half the activation memory,
+  the accelerators' fast matmul path), float32 on CPU (where bf16 is emulated and
+  the parity tests hold).
+  """
+  if config.dtype == "auto":
+    return jnp.dtype(jnp.bfloat16 if jax.default_backend() in ACCELERATOR_BACKENDS
+                     else jnp.float32)
   try:
     return jnp.dtype(config.dtype)
   except TypeError as e:

@@ -78,3 +78,16 @@ def test_the_paper_configs_refuse_a_frozen_random_backbone(arg):
   config = load(arg)
   config.model.backbone.allow_random_frozen = True
   train.check_config(config)
+
+
+def test_the_default_fits_accelerators_and_cpu_runs_stay_float32(monkeypatch):
+  import jax  # pylint: disable=g-import-not-at-top
+  import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import nocsformer  # pylint: disable=g-import-not-at-top
+  paper = load("")
+  assert paper.model.remat and paper.model.dtype == "auto"
+  assert not load("synthetic").model.remat and not load("tiny").model.remat
+  assert nocsformer.compute_dtype(paper.model) == jnp.float32  # This CPU.
+  for backend in ("gpu", "tpu"):
+    monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
+    assert nocsformer.compute_dtype(paper.model) == jnp.bfloat16
