@@ -1,7 +1,7 @@
 """Compiles (never runs) the paper's train step at pod scale on fake CPU devices.
 
   python bench/paper_compile.py [--devices=16] [--batch_size=128] [--dtype=bfloat16]
-                                [--set KEY=VALUE ...] [--json=FILE]
+                                [--set KEY=VALUE ...] [--json=FILE] [--quick]
 
 The paper trains batch 128 over 16 accelerators. This lowers and compiles
 `train.make_train_step` for the default config (`configs/omninocs.py`) on a
@@ -31,7 +31,13 @@ def parse_args(argv=None):
   p.add_argument("--image_size", type=int, default=None)
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
   p.add_argument("--json", default=None)
-  return p.parse_args(argv)
+  p.add_argument("--quick", action="store_true",
+                 help="the tiny config, batch 8 over 4 devices, float32 (tests)")
+  args = p.parse_args(argv)
+  if args.quick:
+    args.config, args.devices, args.batch_size, args.dtype = (
+        "configs/omninocs.py:tiny", 4, 8, "float32")
+  return args
 
 
 def main(argv=None):

@@ -19,6 +19,8 @@ SCRIPTS = {
     "gpu_step.py": ("step_s", "flops", "peak_flops", "mfu", "device_kind", "memory_analysis"),
     "data_pipeline.py": ("raw_png_decode", "pipeline_train", "pipeline_eval", "targets_numpy",
                          "ratio"),
+    "paper_compile.py": ("compile_s", "batch_per_device", "saved_residuals_per_device",
+                         "memory_analysis_per_device", "train_state_bytes"),
 }
 
 
@@ -47,6 +49,8 @@ def test_quick_run_writes_json(script, tmp_path):
   if script == "gpu_step.py":  # The state (params + Adam) alone is in the arguments.
     analysis = result["memory_analysis"]
     assert analysis["argument"] > 0 and analysis["total"] >= analysis["argument"], analysis
+  if script == "paper_compile.py":  # Sharded over the 4 fake devices: 2 examples each.
+    assert result["devices"] == 4 and result["batch_per_device"] == 2, result
   if script == "data_pipeline.py":  # Every row measured, even when a pass is short.
     for row in ("raw_png_decode", "pipeline_train", "pipeline_eval", "pipeline_eval_numpy",
                 "stage_full", "stage_no_targets", "stage_no_resize", "stage_no_antialias"):
