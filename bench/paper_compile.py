@@ -60,7 +60,8 @@ def main(argv=None):
   if args.image_size:
     config.input.image_size = args.image_size
   mesh = sharding.make_mesh(config.mesh)
-  per_device = sharding.check_batch_divisible(config.batch_size, mesh)
+  sharding.check_batch_divisible(config.batch_size, mesh)  # Per process; all in one here.
+  per_device = config.batch_size // mesh.devices.size
   model = nocsformer.build_model(config.model)
   tx, schedule = optim.make_optimizer(config)
   state, state_shardings = train.abstract_train_state(config, model, tx, mesh)
