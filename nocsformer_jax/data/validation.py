@@ -94,7 +94,9 @@ def alignment_from_offset(offset: tuple[float, float], downscale: float) -> str:
   `"block"` (0) or `"subsample"` (`-(d - 1) / 2` on both axes); `"any"` at
   `d = 1`, where both are the same; `"other"` if it fits neither.
   """
-  rules = {"block": 0.0, "subsample": -(float(downscale) - 1.0) / 2.0}
+  # Each rule's centre minus the block centre, image pixels (-shift in map pixels * d).
+  rules = {name: -geometry.map_pixel_shift(downscale, name) * float(downscale)
+           for name in geometry.MAP_ALIGNMENTS}
   fits = [name for name, r in rules.items()
           if max(abs(offset[0] - r), abs(offset[1] - r)) <= ALIGNMENT_TOLERANCE_PX]
   if not fits:
@@ -116,8 +118,8 @@ def object_alignment_offset(nocs: np.ndarray, rows: np.ndarray, cols: np.ndarray
                                      normalization)
   front = points[:, 2] > 1e-6
   uv = geometry.project(points[front], intrinsics)
-  centres = np.stack([cols[front], rows[front]], -1).astype(np.float64)
-  residual = uv - (centres + geometry.PIXEL_CENTER_OFFSET) * float(downscale)
+  centres = geometry.map_pixel_centre(np.stack([cols[front], rows[front]], -1), downscale)
+  residual = uv - centres
   return AlignmentOffset(float(residual[:, 0].sum()), float(residual[:, 1].sum()),
                          int(front.sum()))
 

@@ -17,6 +17,7 @@ from nocsformer_jax.geometry.cameras import intrinsics_from_opencv
 from nocsformer_jax.geometry.cameras import intrinsics_matrix
 from nocsformer_jax.geometry.cameras import intrinsics_to_opencv
 from nocsformer_jax.geometry.cameras import intrinsics_vector
+from nocsformer_jax.geometry.cameras import map_pixel_centre
 from nocsformer_jax.geometry.cameras import map_pixel_centres_1d
 from nocsformer_jax.geometry.cameras import map_pixel_shift
 from nocsformer_jax.geometry.cameras import pixel_centers

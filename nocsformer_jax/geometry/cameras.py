@@ -177,11 +177,17 @@ def unproject(pixels: Any, depth: Any, intrinsics: Any):
   return xp.stack([x, y, depth], axis=-1)
 
 
+def map_pixel_centre(index: Any, downscale: float = 1.0, alignment: str = "block") -> np.ndarray:
+  """Image coordinates (float64) of the centres of map pixels with integer `index` (any
+  shape; a column, a row, or `(..., 2)` `(col, row)` pairs: both axes follow one rule)."""
+  shift = map_pixel_shift(downscale, alignment)
+  return (np.asarray(index, np.float64) + (PIXEL_CENTER_OFFSET - shift)) * downscale
+
+
 def map_pixel_centres_1d(count: int, downscale: float = 1.0,
                          alignment: str = "block") -> np.ndarray:
   """`(count,)` image coordinates of map pixel centres along one axis (float64)."""
-  shift = map_pixel_shift(downscale, alignment)
-  return (np.arange(count, dtype=np.float64) + (PIXEL_CENTER_OFFSET - shift)) * downscale
+  return map_pixel_centre(np.arange(count), downscale, alignment)
 
 
 def pixel_centers(height: int, width: int, downscale: float = 1.0,
