@@ -6,6 +6,7 @@ devices, 200k steps, Adam 1e-4). Variants, selected as
 
   synthetic   CPU-sized end-to-end run on the embedded synthetic scenes
               (a small ViT trained from scratch, small heads, 1150 steps).
+  synthetic_sparse  `synthetic` trained on LiDAR-sparse NOCS, scored on dense val.
   cubeformer  the paper's Cubeformer baseline (direct box regression).
   tiny        `synthetic` shrunk to a 56 px input and 16-wide layers: the
               same code paths in about a second per step (tests).
@@ -155,7 +156,13 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.loss.w_nocs = 1.0
   config.loss.w_nocs_l1 = 1.0  # L_nocs = CE + w_nocs_l1 * L1 (paper: the plain sum).
   config.loss.w_category = 0.0  # CE of the auxiliary category classifier (if any).
-  config.loss.w_ss = 0.01
+  # Reprojection (appendix C.3) in model-input pixels where the predicted mask is 1
+  # (losses.reprojection_loss). The paper gives no weight. Its gradient grows with the
+  # input resolution (pixels per NOCS unit), so the weight goes as 1 / image_size: at
+  # 168 px 0.1 gives it ~1/4-1/3 of the NOCS term's gradient on the NOCS head
+  # (tools/loss_shares, README "Sparse NOCS"); here 0.1 * 168 / 896.
+  config.loss.w_ss = 0.02
+  config.loss.ss_robust_px = 0.0  # Pseudo-Huber scale (px); 0 = the paper's plain distance.
   config.loss.w_size = 1.0
   # The size head's L1 term: "relative" |s - s_gt| / s_gt (paper) or "log" |log s - log s_gt|.
   config.loss.size_l1 = "relative"
@@ -214,9 +221,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   if arg == "cubeformer":
     config.model.kind = "cubeformer"
     return config
+  if arg == "synthetic_sparse":
+    return _synthetic_sparse(_synthetic(config))
   if arg == "tiny":
     return _tiny(_synthetic(config))
-  raise ValueError(f"unknown config variant {arg!r}; expected synthetic, cubeformer or tiny")
+  raise ValueError(f"unknown config variant {arg!r}; expected synthetic, synthetic_sparse, "
+                   "cubeformer or tiny")
 
 
 def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
@@ -321,12 +331,26 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   # 1.2.0, image mode, lr 2e-3, 1000 steps: NOCS mAE 0.0835 at 3 vs 0.0849 at
   # 1, mask IoU 0.738 vs 0.743.
   config.loss.w_nocs_l1 = 3.0
+  # Reprojection at 168 px (tools/loss_shares, 4 train batches): the NOCS head's
+  # gradient norm from it is 0.57 against the NOCS term's 2.25 at init, 0.73 against
+  # 2.35 at the end of a main job (10 % / 1 % of the loss value).
+  config.loss.w_ss = 0.1
   config.eval.split = "val"
   config.eval.batch_size = 8
   # The baselines' statistics from the whole training split (2000 frames), not
   # the default 512: the bar is then as high as it gets (category mean: NOCS
   # mAE 0.0835 vs 0.0844 from 512 frames) for ~20 s more of the main job.
   config.eval.baseline_frames = 2000
+  return config
+
+
+def _synthetic_sparse(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """`synthetic` trained on LiDAR-sparse NOCS (the same scenes), scored on dense val.
+
+  The KITTI / nuScenes / Waymo case: NOCS ground truth on a few % of an object's
+  pixels, masks dense. What the reprojection loss is for (README "Sparse NOCS").
+  """
+  config.data.name = "omninocs/synthetic_sparse:1.3.0"
   return config
 
 

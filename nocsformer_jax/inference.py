@@ -357,6 +357,7 @@ ADDED_CONFIG_KEYS = {
     "loss.w_nocs_l1": 1.0,
     "loss.w_category": 0.0,
     "loss.size_l1": "relative",
+    "loss.ss_robust_px": 0.0,
     "model.nocs_head.num_categories": 0,
     "model.size_head.num_categories": 0,
     "model.box_geometry": False,

@@ -25,18 +25,21 @@ Choices the paper leaves open (documented here, one place):
     clipped to `[0, num_bins - 1]` (non-overlapping bins on [0, 1]). With
     `num_bins == 0` (continuous-regression ablation) only the L1 term exists.
     L_nocs = CE + w_nocs_l1 L1 (`config.loss.w_nocs_l1`, 1 in the paper recipe).
-  * Reprojection (C.3): predicted NOCS -> object points with the GT size
-    (`geometry.object_from_nocs`, the release's normalisation) -> camera
-    frame with the GT *egocentric* pose -> pixels with `K`. The residual to
-    the RoI grid cell centre (`geometry.roi_grid_centers`) is divided per axis
-    by the query box width / height before the L2 norm, i.e. it is measured in
-    box units (the same units as the centroid loss), so the term does not
-    grow with the object's image size or the input resolution. The per-cell
-    distance is averaged with weights `stop_gradient(sigmoid(mask_logits))`
-    (the predicted mask probability, so the mask gets no gradient from it);
-    the normaliser is `max(sum of weights, 1)` (one cell) so a near-empty
-    mask does not blow the term up. Cells whose point lands behind the
-    camera (z < `_MIN_DEPTH`) are dropped.
+  * Reprojection (C.3), in the paper's form: predicted NOCS -> object points
+    with the GT size (`geometry.object_from_nocs`, the release's
+    normalisation) -> camera frame with the GT *egocentric* pose -> pixels
+    with `K`; the residual is the distance in model-input pixels to the RoI
+    grid cell centre (`geometry.roi_grid_centers`) the NOCS was predicted at.
+    It counts where the *predicted* mask is 1 (`mask_logits > 0`, i.e.
+    probability > 0.5, the threshold of `evaluation`), a binary mask that
+    carries no gradient; per instance, the mean over those cells (an
+    instance whose predicted mask is empty contributes 0 and is not
+    counted). `loss.ss_robust_px = delta > 0` replaces the distance `d` by the
+    pseudo-Huber `sqrt(d^2 + delta^2) - delta` (smooth at 0, linear beyond
+    delta px); 0 keeps the paper's plain distance. Cells whose point lands
+    behind the camera (z < `_MIN_DEPTH`) are dropped. Pixels make the term
+    grow with the input resolution and the object's image size: its weight
+    is set per config (`configs/omninocs.py`), by measurement.
   * Size: CE over log-size bins (uniform over `model.size_head.log_size_range`
     in log metres, `model.size_head.num_bins` bins; see `size_bin_index`) +
     `|s - s_gt| / s_gt` (or `|log s - log s_gt|` with `loss.size_l1 = "log"`),
@@ -202,12 +205,12 @@ def nocs_loss(nocs_logits, nocs_pred, gt_nocs, nocs_valid, valid):
 
 
 def reprojection_loss(nocs_pred, mask_logits, boxes, intrinsics, rotation, translation,
-                      size, valid, normalization="diagonal"):
-  """Self-supervised NOCS reprojection error (appendix C.3), in box units.
+                      size, valid, normalization="diagonal", robust_px=0.0):
+  """Self-supervised NOCS reprojection error (appendix C.3), in model-input pixels.
 
   Args:
     nocs_pred: `(B, R, S, S, 3)` predicted NOCS.
-    mask_logits: `(B, R, S, S)`; used only as `stop_gradient` weights.
+    mask_logits: `(B, R, S, S)`; only `mask_logits > 0` is read (no gradient).
     boxes: `(B, R, 4)` query boxes (model-input pixels).
     intrinsics: `(B, 4)` `[fx, fy, cx, cy]` of the model input.
     rotation: `(B, R, 3, 3)` GT egocentric rotation (object -> camera).
@@ -215,9 +218,11 @@ def reprojection_loss(nocs_pred, mask_logits, boxes, intrinsics, rotation, trans
     size: `(B, R, 3)` GT extents (metres).
     valid: `(B, R)` bool.
     normalization: NOCS normalisation of the data (`geometry.NORMALIZATIONS`).
+    robust_px: pseudo-Huber scale in pixels; 0 = the plain distance (paper).
 
   Returns:
-    `(B, R)` per-instance loss, `(B, R)` bool supervised.
+    `(B, R)` per-instance mean residual (pixels), `(B, R)` bool supervised
+    (a valid instance with at least one predicted-mask cell in front of the camera).
   """
   b, r, s = nocs_pred.shape[0], nocs_pred.shape[1], nocs_pred.shape[2]
   f32 = jnp.float32
@@ -237,13 +242,17 @@ def reprojection_loss(nocs_pred, mask_logits, boxes, intrinsics, rotation, trans
   k = jnp.broadcast_to(intrinsics.astype(f32)[:, None, :], (b, r, 4))
   pixels = geometry.project(cam, k)  # (B, R, S*S, 2)
   target = geometry.roi_grid_centers(boxes, s).reshape(b, r, s * s, 2)
-  _, extent = _box_center_extent(boxes)
-  dist = _safe_norm((pixels - target) / extent[..., None, :]).reshape(b, r, s, s)
+  dist = _safe_norm(pixels - target).reshape(b, r, s, s)
+  if robust_px < 0:
+    raise ValueError(f"loss.ss_robust_px must be >= 0, got {robust_px}")
+  if robust_px > 0:
+    dist = jnp.sqrt(jnp.square(dist) + robust_px ** 2) - robust_px
 
-  weight = jax.lax.stop_gradient(jax.nn.sigmoid(mask_logits.astype(f32)))
-  weight = weight * (in_front.reshape(b, r, s, s) & valid[..., None, None])
-  per_instance, _ = _cell_mean(dist, weight, min_weight=1.0)
-  return per_instance, valid
+  # The predicted mask, binarised: a constant of the loss (no gradient to the mask).
+  on_mask = jax.lax.stop_gradient(mask_logits) > 0
+  weight = on_mask & in_front.reshape(b, r, s, s) & valid[..., None, None]
+  per_instance, supervised = _cell_mean(dist, weight)
+  return per_instance, supervised & valid
 
 
 def size_bin_index(size: jax.Array, num_bins: int, log_size_range) -> jax.Array:
@@ -319,6 +328,11 @@ def _require(mapping, keys, what):
     raise KeyError(f"losses: {what} is missing {missing}; has {sorted(mapping)}")
 
 
+# The weighted terms of the NOCSformer total: term name -> its `config.loss` weight.
+NOCSFORMER_WEIGHTS = {"size": "w_size", "mask": "w_mask", "nocs": "w_nocs", "ss": "w_ss",
+                      "pnp": "w_pnp"}
+
+
 def nocsformer_losses(outputs, batch, config):
   """NOCSformer total loss; see the module docstring. Returns (total, terms)."""
   _require(outputs, ("mask_logits", "nocs", "size", "rotation_allo", "centroid_offset"),
@@ -345,7 +359,7 @@ def nocsformer_losses(outputs, batch, config):
       outputs["nocs"], outputs["mask_logits"], jnp.asarray(batch["boxes"]),
       jnp.asarray(batch["intrinsics"]), jnp.asarray(batch["rotation"]),
       jnp.asarray(batch["translation"]), jnp.asarray(batch["size"]), valid,
-      normalization=config.data.nocs_normalization)
+      normalization=config.data.nocs_normalization, robust_px=lw.ss_robust_px)
   size_terms, v_size = size_loss(outputs.get("size_logits"), outputs["size"],
                                  jnp.asarray(batch["size"]), valid,
                                  tuple(config.model.size_head.log_size_range),
@@ -368,8 +382,7 @@ def nocsformer_losses(outputs, batch, config):
   terms["nocs"] = terms["nocs_ce"] + lw.w_nocs_l1 * terms["nocs_l1"]
   terms["size"] = terms["size_ce"] + terms["size_l1"]
   terms["pnp"] = terms["rot"] + terms["centroid"]
-  total = (lw.w_size * terms["size"] + lw.w_mask * terms["mask"] + lw.w_nocs * terms["nocs"]
-           + lw.w_ss * terms["ss"] + lw.w_pnp * terms["pnp"])
+  total = sum(lw[weight] * terms[term] for term, weight in NOCSFORMER_WEIGHTS.items())
   classifiers = [k for k in CATEGORY_LOGIT_KEYS if k in outputs]
   if classifiers:
     l_cat = sum(category_loss(outputs[k], jnp.asarray(batch["category"]), valid)

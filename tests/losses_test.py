@@ -130,29 +130,44 @@ def test_nocs_loss_hand_computed():
   np.testing.assert_array_equal(sup, [[True, True, False]])
 
 
+def _reprojection(nocs, mask_logits, batch, **kwargs):
+  return losses.reprojection_loss(
+      jnp.asarray(nocs), jnp.asarray(mask_logits), jnp.asarray(batch["boxes"]),
+      jnp.asarray(batch["intrinsics"]), jnp.asarray(batch["rotation"]),
+      jnp.asarray(batch["translation"]), jnp.asarray(batch["size"]),
+      losses.instance_valid(_jnp(batch)), **kwargs)
+
+
 def test_reprojection_loss_hand_computed():
   outputs, batch = _example()
   nocs = outputs["nocs"].copy()
   nocs[0, 0, 0, 0] = 0.5  # Projects to the principal point (50, 50).
-  per, sup = losses.reprojection_loss(
-      jnp.asarray(nocs), jnp.asarray(outputs["mask_logits"]), jnp.asarray(batch["boxes"]),
-      jnp.asarray(batch["intrinsics"]), jnp.asarray(batch["rotation"]),
-      jnp.asarray(batch["translation"]), jnp.asarray(batch["size"]),
-      losses.instance_valid(_jnp(batch)))
-  # Instance 0 residuals / box extent (20, 20): (.25, .25), (0, -.25), (.25, -.25), 0;
-  # distances .25*sqrt2, .25, .25*sqrt2, 0 with mask weights .5, .75, .25, .5 (sum 2):
-  # (.125 sqrt2 + .1875 + .0625 sqrt2) / 2 = .09375 (1 + sqrt2).
-  np.testing.assert_allclose(per[0, 0], 0.09375 * (1 + SQRT2), rtol=1e-5)
-  # Instance 1: all NOCS at the centre -> pixel (50, 50); cell centres (25|75, 25|75),
-  # box extent 100: every distance .25 sqrt2, equal weights.
-  np.testing.assert_allclose(per[0, 1], 0.25 * SQRT2, rtol=1e-5)
+  mask_logits = outputs["mask_logits"].copy()
+  mask_logits[0, 0] = [[1.0, 1.0], [1.0, -1.0]]  # Binary: cell (1, 1) is off.
+  mask_logits[0, 1] = 2.0
+  per, sup = _reprojection(nocs, mask_logits, batch)
+  # Instance 0, pixel residuals to the cell centres (45|55, 45|55): (5, 5), (0, -5),
+  # (5, -5), 0; on the predicted mask: 5 sqrt2, 5, 5 sqrt2 -> mean 5 (1 + 2 sqrt2) / 3.
+  np.testing.assert_allclose(per[0, 0], 5 * (1 + 2 * SQRT2) / 3, rtol=1e-5)
+  # Instance 1: all NOCS at the centre -> pixel (50, 50); cell centres (25|75, 25|75):
+  # every distance 25 sqrt2 px.
+  np.testing.assert_allclose(per[0, 1], 25 * SQRT2, rtol=1e-5)
   np.testing.assert_array_equal(sup, [[True, True, False]])
+  # The mask is binary: other positive logits give the same loss.
+  per2, _ = _reprojection(nocs, mask_logits * 7.0, batch)
+  np.testing.assert_allclose(per2, per, rtol=1e-6)
+  # Pseudo-Huber at delta = 5 px: sqrt(d^2 + 25) - 5 per cell.
+  huber, _ = _reprojection(nocs, mask_logits, batch, robust_px=5.0)
+  want = (2 * (math.sqrt(75) - 5) + (math.sqrt(50) - 5)) / 3
+  np.testing.assert_allclose(huber[0, 0], want, rtol=1e-5)
+  with pytest.raises(ValueError, match="ss_robust_px"):
+    _reprojection(nocs, mask_logits, batch, robust_px=-1.0)
 
 
 def test_reprojection_applies_rotation_and_normalization():
   # n = (1, .5, .5), size 2 per axis -> object (1, 0, 0); R = Rz(90) -> camera
   # (0, 1, 0) + t (0, 0, 2) = (0, 1, 2) -> pixel (50, 100). One cell (S=1) at the centre
-  # of box (50, 80, 70, 120) = (60, 100): residual (-10, 0) / (20, 40) -> 0.5.
+  # of box (50, 80, 70, 120) = (60, 100): residual (-10, 0) px.
   nocs = jnp.asarray([1.0, 0.5, 0.5]).reshape(1, 1, 1, 1, 3)
   args = dict(mask_logits=jnp.full((1, 1, 1, 1), 30.0),
               boxes=jnp.asarray([[[50.0, 80, 70, 120]]]),
@@ -160,27 +175,22 @@ def test_reprojection_applies_rotation_and_normalization():
               rotation=jnp.asarray(ROT_Z90)[None, None], translation=jnp.asarray([[[0.0, 0, 2]]]),
               size=jnp.full((1, 1, 3), 2.0), valid=jnp.ones((1, 1), bool))
   per, _ = losses.reprojection_loss(nocs, normalization="per_axis", **args)
-  np.testing.assert_allclose(per[0, 0], 0.5, rtol=1e-6)
+  np.testing.assert_allclose(per[0, 0], 10.0, rtol=1e-6)
   # Diagonal normalisation of a (2, 2, 2) box scales by 2 sqrt3 instead of 2:
   # object x = .5 * 2 sqrt3 = sqrt3 -> v = 50 + 100 sqrt3 / 2.
   per, _ = losses.reprojection_loss(nocs, normalization="diagonal", **args)
-  expected = math.hypot(-10 / 20, (50 + 50 * math.sqrt(3) - 100) / 40)
+  expected = math.hypot(-10, 50 + 50 * math.sqrt(3) - 100)
   np.testing.assert_allclose(per[0, 0], expected, rtol=1e-6)
 
 
-def test_reprojection_normaliser_is_at_least_one_cell():
-  """Weights summing to less than one cell are divided by 1, not by their sum."""
+def test_reprojection_of_an_empty_predicted_mask_counts_for_nothing():
+  """No predicted-mask cell: loss 0 and the instance is left out of the mean."""
   outputs, batch = _example()
   mask_logits = outputs["mask_logits"].copy()
-  mask_logits[0, 1] = -math.log(15.0)  # Probability 1/16 on each of the 4 cells: sum 1/4.
-  per, _ = losses.reprojection_loss(
-      jnp.asarray(outputs["nocs"]), jnp.asarray(mask_logits), jnp.asarray(batch["boxes"]),
-      jnp.asarray(batch["intrinsics"]), jnp.asarray(batch["rotation"]),
-      jnp.asarray(batch["translation"]), jnp.asarray(batch["size"]),
-      losses.instance_valid(_jnp(batch)))
-  # Instance 1: every distance .25 sqrt2 (test_reprojection_loss_hand_computed);
-  # sum(w d) / max(1/4, 1) = 1/4 * .25 sqrt2.
-  np.testing.assert_allclose(per[0, 1], 0.0625 * SQRT2, rtol=1e-5)
+  mask_logits[0, 1] = -1.0
+  per, sup = _reprojection(outputs["nocs"], mask_logits, batch)
+  assert float(per[0, 1]) == 0.0
+  np.testing.assert_array_equal(sup, [[True, False, False]])
 
 
 def test_reprojection_drops_points_behind_the_camera():
@@ -189,15 +199,13 @@ def test_reprojection_drops_points_behind_the_camera():
   nocs = outputs["nocs"].copy()
   # Instance 1 (t = (0, 0, 4), diagonal 3): n = (.6, .5, -1) -> object (.3, 0, -4.5)
   # -> camera (.3, 0, -.5), behind the camera. Kept (with z clamped to 1) it would
-  # project to (80, 50), distance |(55, 25)| / 100 from its cell centre (25, 25).
+  # project to (80, 50), distance |(55, 25)| px from its cell centre (25, 25).
   nocs[0, 1, 0, 0] = [0.6, 0.5, -1.0]
-  per, _ = losses.reprojection_loss(
-      jnp.asarray(nocs), jnp.asarray(outputs["mask_logits"]), jnp.asarray(batch["boxes"]),
-      jnp.asarray(batch["intrinsics"]), jnp.asarray(batch["rotation"]),
-      jnp.asarray(batch["translation"]), jnp.asarray(batch["size"]),
-      losses.instance_valid(_jnp(batch)))
-  # The other 3 cells (weights 1/2, distance .25 sqrt2 each) remain: mean .25 sqrt2.
-  np.testing.assert_allclose(per[0, 1], 0.25 * SQRT2, rtol=1e-5)
+  mask_logits = outputs["mask_logits"].copy()
+  mask_logits[0, 1] = 2.0
+  per, _ = _reprojection(nocs, mask_logits, batch)
+  # The other 3 cells (distance 25 sqrt2 each) remain: mean 25 sqrt2.
+  np.testing.assert_allclose(per[0, 1], 25 * SQRT2, rtol=1e-5)
 
 
 def test_size_loss_hand_computed():
@@ -239,16 +247,15 @@ def test_total_hand_computed():
   outputs, batch = _example()
   config = _config()
   total, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
-  # Instance 0's cell (0,0) NOCS (.25, .5, .9) -> cam (-.75, 0, 2+1.2) = (-.75, 0, 3.2)
-  # -> pixel (50 - 100 * .75 / 3.2, 50) = (26.5625, 50); centre (45, 45): residual
-  # (-18.4375, 5) / 20.
-  d00 = math.hypot(-18.4375 / 20, 5 / 20)
-  ss0 = (0.5 * d00 + 0.75 * 0.25 + 0.25 * 0.25 * SQRT2) / 2.0
+  config.loss.w_ss = 0.01
+  # Reprojection: instance 0's predicted mask (logits > 0) is cell (0, 1) alone, NOCS
+  # (.5 + 1/30, .5, .5) -> pixel (55, 50), centre (55, 45): 5 px. Instance 1's logits are
+  # 0 (probability .5, not above): no cell, so it is not in the mean.
   expected = {
       "mask": 0.125,  # Only instance 0 has a GT mask.
       "nocs_ce": (math.log(32 / 3) + 3 * math.log(2)) / 2,
       "nocs_l1": 0.25 / 2,
-      "ss": (ss0 + 0.25 * SQRT2) / 2,
+      "ss": 5.0,
       # Instance 0: GT (1, 2, 2) -> bins 2, 2, 2 uniform logits: 3 ln 4; L1 .5.
       # Instance 1: GT (1, 2, 2), logits ln2 on bin 2: 3 ln(5/2); L1 0 + .5 + .5 = 1.
       "size_ce": (3 * math.log(4) + 3 * math.log(2.5)) / 2,

@@ -127,7 +127,7 @@ def test_roi_targets_pasted_maps_and_reprojection_have_zero_offset(downscale, al
   offset = _offset_of_nocs(values[hull], np.stack([uu, vv], -1)[hull], frame)
   assert np.abs(offset).max() <= 1e-3, offset
 
-  # The reprojection residual of the targets themselves (the loss, in box units).
+  # The reprojection residual of the targets themselves (the loss, in pixels).
   per_instance, _ = losses.reprojection_loss(
       jnp.asarray(t["nocs"])[None], jnp.full((1, 2, S, S), 30.0), jnp.asarray(t["boxes"])[None],
       jnp.asarray(t["intrinsics"])[None], jnp.asarray(t["rotation"])[None],
@@ -135,9 +135,8 @@ def test_roi_targets_pasted_maps_and_reprojection_have_zero_offset(downscale, al
       jnp.asarray(t["box_valid"])[None])
   # A mean of norms: the maps' uint16 quantisation does not cancel in it. One step of NOCS
   # (diagonal / 65535 metres on the plane) is ~4.8e-3 px here; a misreading is >= 0.5 px.
-  extent = np.mean(BOX[2:] - BOX[:2])
   step_px = OPENCV_K["fx"] / PLANE_DEPTH * np.linalg.norm(frame.objects[0].size) / 65535
-  assert float(per_instance[0, 0]) * extent <= step_px
+  assert float(per_instance[0, 0]) <= step_px
 
 
 @pytest.mark.parametrize("downscale", [2.0, 4.0])

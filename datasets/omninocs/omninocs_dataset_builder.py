@@ -107,6 +107,9 @@ class OmniNocsConfig(tfds.core.BuilderConfig):
     synthetic_seed: seed of the synthetic generator.
     synthetic_normalization: NOCS convention of the synthetic maps,
       `"diagonal"` (paper eq. 1) or `"per_axis"`.
+    synthetic_lidar_splits: splits whose synthetic NOCS are sparse, on the
+      returns of a simulated LiDAR (`synthetic.LidarPattern`), with dense masks:
+      the LiDAR subsets' ground truth. The scenes are those of the dense build.
     strict: a bad frame aborts the build (default: skipped and logged).
     use_beam: generate with Apache Beam (large subsets).
   """
@@ -117,6 +120,7 @@ class OmniNocsConfig(tfds.core.BuilderConfig):
   synthetic_image_size: tuple[int, int] = SYNTHETIC_IMAGE_SIZE
   synthetic_seed: int = SYNTHETIC_SEED
   synthetic_normalization: str = "diagonal"
+  synthetic_lidar_splits: tuple[str, ...] = ()
   strict: bool = False
   use_beam: bool = False
 
@@ -125,6 +129,11 @@ class OmniNocsConfig(tfds.core.BuilderConfig):
     self.subsets = tuple(release.canonical_subset(s) for s in self.subsets)
     self.synthetic_image_size = tuple(int(v) for v in self.synthetic_image_size)
     self.synthetic_frames = {str(k): int(v) for k, v in dict(self.synthetic_frames).items()}
+    self.synthetic_lidar_splits = tuple(str(v) for v in self.synthetic_lidar_splits)
+    unknown = sorted(set(self.synthetic_lidar_splits) - set(release.SPLITS))
+    if unknown:
+      raise ValueError(f"OmniNOCS config {self.name!r}: synthetic_lidar_splits has unknown "
+                       f"splits {unknown}; expected some of {release.SPLITS}")
     if self.synthetic_normalization not in geometry.NORMALIZATIONS:
       raise ValueError(f"OmniNOCS config {self.name!r}: synthetic_normalization="
                        f"{self.synthetic_normalization!r}; expected one of "
@@ -141,6 +150,11 @@ def _configs() -> list[OmniNocsConfig]:
   out.append(OmniNocsConfig(
       name="synthetic", synthetic=True,
       description="Procedural ray-cast scenes generated in-process (no download)."))
+  out.append(OmniNocsConfig(
+      name="synthetic_sparse", synthetic=True, synthetic_lidar_splits=("train",),
+      description=("The synthetic scenes with LiDAR-sparse NOCS in train (a few % of each "
+                   "object's pixels, masks dense, as in KITTI / nuScenes / Waymo); val and "
+                   "test dense, for scoring.")))
   return out
 
 
@@ -434,6 +448,8 @@ class Builder(tfds.core.GeneratorBasedBuilder):
     frames = "_".join(f"{k}{v}" for k, v in sorted(config.synthetic_frames.items()))
     convention = ("" if config.synthetic_normalization == "diagonal"
                   else f"_{config.synthetic_normalization}")
+    if config.synthetic_lidar_splits:
+      convention += "_lidar-" + "-".join(sorted(config.synthetic_lidar_splits))
     out = pathlib.Path(dl_manager.download_dir) / (
         f"omninocs_synthetic_v{DATASET_VERSION}_s{config.synthetic_seed}_{h}x{w}_{frames}"
         f"{convention}")
@@ -442,7 +458,8 @@ class Builder(tfds.core.GeneratorBasedBuilder):
       _LOG.info("generating synthetic scenes into %s", out)
       synthetic.generate_release(out, config.synthetic_frames, (h, w), config.synthetic_seed,
                                  num_workers=min(os.cpu_count() or 1, 8),
-                                 normalization=config.synthetic_normalization)
+                                 normalization=config.synthetic_normalization,
+                                 lidar_splits=config.synthetic_lidar_splits)
       done.write_text("ok\n")
     return synthetic_layout(out)
 

@@ -70,9 +70,14 @@ def _prepare(config, data_dir, manual_dir=DUMMY):
 
 def test_configs_cover_every_subset():
   names = {c.name for c in ob.Builder.BUILDER_CONFIGS}
-  assert names == set(release.SUBSETS) | {"all"}
+  assert names == set(release.SUBSETS) | {"all", "synthetic_sparse"}
   synthetic = ob.Builder.builder_configs["synthetic"]
   assert synthetic.synthetic and not ob.Builder.builder_configs["kitti"].synthetic
+  sparse = ob.Builder.builder_configs["synthetic_sparse"]
+  assert sparse.synthetic and sparse.synthetic_lidar_splits == ("train",)
+  assert synthetic.synthetic_lidar_splits == ()
+  with pytest.raises(ValueError, match="synthetic_lidar_splits"):
+    ob.OmniNocsConfig(name="x", synthetic=True, synthetic_lidar_splits=("training",))
   assert ob.Builder.builder_configs["kitti"].subsets == ("kitti",)
 
 

@@ -37,6 +37,16 @@ rendered depth and the rendered instance ids, the same code that prepares real
 RGB-D data. Objects with fewer than `min_pixels` visible pixels are dropped
 from the annotation and their pixels become unknown (65535).
 
+Sparse ground truth (`LidarPattern`, the `lidar_splits` of `generate_release`):
+the LiDAR subsets of OmniNOCS (KITTI, nuScenes, Waymo) have NOCS only where a
+scan point landed and dense masks (human-labelled or from a segmentation
+model, paper Table 2). To imitate them, the depth handed to `nocs_prep` is kept
+only on the returns of a spinning LiDAR at the camera (beams at equal
+elevation steps, points at equal azimuth steps, random dropout), while the
+rendered instance ids stay the dense mask: NOCS valid on a few % of an
+object's pixels, masks whole. The image, the boxes and the mask of a frame are
+those of its dense version (the pattern is drawn after everything else).
+
 Output layout of `generate_release(out_dir, ...)` (that of the TFDS builder's
 `manual_dir`):
 
@@ -497,10 +507,51 @@ def _cast_rays(scene: dict, uv: np.ndarray, height: int) -> dict[str, np.ndarray
   return dict(depth=depth, owner=owner, normal=normal, colour=colour, local=local, d=d)
 
 
+@dataclasses.dataclass(frozen=True)
+class LidarPattern:
+  """Where a spinning LiDAR at the camera centre returns points, in image terms.
+
+  Beams at equal elevation steps (`line_spacing_px` apart at the principal
+  point: the curves `v = cy - fy tan(el) sqrt(1 + x^2)` with `x = (u - cx) / fx`),
+  points along each beam at equal azimuth steps (`point_spacing_px` apart at
+  the principal point), each return lost with probability `dropout`. A pixel
+  of a grid of pitch `step` gets a return where a beam point falls within half
+  a pitch of its centre in both directions. Defaults: 1 / (8 x 3) of the
+  pixels less 10 % dropout, ~3.8 %, KITTI's order (its projected HDL-64 scans
+  cover about 4-5 % of the image pixels they reach).
+  """
+  line_spacing_px: float = 8.0
+  point_spacing_px: float = 3.0
+  dropout: float = 0.1
+
+  def returns(self, phase: tuple[float, float], uv: np.ndarray, intrinsics: Any,
+              rng: np.random.Generator, step: float = 1.0) -> np.ndarray:
+    """`(N, 2)` pixel centres `(u, v)` of a grid of pitch `step` -> `(N,)` bool hit.
+
+    `phase`: the beam and azimuth grids' offsets as fractions of a step, in
+    [0, 1)^2 (a frame draws them once); `rng` draws the dropout (one per pixel).
+    """
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    d_el = np.arctan(self.line_spacing_px / fy)
+    d_az = np.arctan(self.point_spacing_px / fx)
+    el0, az0 = phase[0] * d_el, phase[1] * d_az
+    x = (uv[:, 0] - cx) / fx
+    y = -(uv[:, 1] - cy) / fy
+    stretch = np.sqrt(1.0 + x * x)
+    # The beam nearest in elevation, and where it crosses this pixel's column.
+    beam = el0 + d_el * np.round((np.arctan2(y, stretch) - el0) / d_el)
+    v_beam = cy - fy * np.tan(beam) * stretch
+    az = az0 + d_az * np.round((np.arctan(x) - az0) / d_az)
+    u_point = cx + fx * np.tan(az)
+    hit = (np.abs(uv[:, 1] - v_beam) < step / 2) & (np.abs(uv[:, 0] - u_point) < step / 2)
+    return hit & (rng.uniform(size=len(uv)) >= self.dropout)
+
+
 def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 256), *,
                  num_objects: tuple[int, int] = (3, 6), nocs_downscale: float = 1.0,
                  min_pixels: int | None = None, first_object_id: int | None = None,
-                 normalization: str = "diagonal", map_alignment: str = "block") -> dict:
+                 normalization: str = "diagonal", map_alignment: str = "block",
+                 lidar: LidarPattern | None = None) -> dict:
   """Renders one random scene and its release-format maps.
 
   Args:
@@ -516,10 +567,12 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
     map_alignment: where the maps' pixels sit at `nocs_downscale > 1`
       (`geometry.MAP_ALIGNMENTS`); the NOCS of a map pixel is the surface
       point seen through its centre.
+    lidar: NOCS (and the returned depth) only at this pattern's returns,
+      masks dense (the module doc); None = dense NOCS.
 
   Returns:
     dict with `image` uint8 `(H, W, 3)`, `depth` float32 `(H, W)` metres
-    (0 = no surface), `instance_ids` uint16 `(H, W)` rendered ids (0 sky/ground,
+    (0 = no surface or, with `lidar`, no return), `instance_ids` uint16 `(H, W)` rendered ids (0 sky/ground,
     65535 dropped objects), `intrinsics` `(4,)`, `objects`
     (list[release.ObjectAnnotation], canonical boxes), `nocs_raw` uint16
     `(h, w, 4)` and `instances` uint16 `(h, w)` (from `nocs_prep`),
@@ -561,6 +614,9 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
     objects.append(release.ObjectAnnotation(
         object_id=object_id, category=obj["category"], rotation=obj["rotation"],
         translation=obj["translation"], size=obj["size"]))
+  if lidar is not None:  # Drawn last: the dense version of the frame is the same frame.
+    phase = (float(rng.uniform()), float(rng.uniform()))
+    depth = np.where(lidar.returns(phase, uv, intr, rng).reshape(height, width), depth, 0.0)
   if nocs_downscale == 1:
     nocs_raw, instances = nocs_prep.compute_maps(
         depth, intr, objects, instance_ids, normalization=normalization)
@@ -574,6 +630,9 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
     cast = _cast_rays(scene, map_uv, height)
     map_depth = np.where(np.isfinite(cast["depth"]), cast["depth"], 0.0).reshape(h, w)
     map_ids = id_of_owner[cast["owner"]].reshape(h, w)
+    if lidar is not None:  # The same beams on the map grid (a return per map pixel pitch).
+      hits = lidar.returns(phase, map_uv, intr, rng, nocs_downscale).reshape(h, w)
+      map_depth = np.where(hits, map_depth, 0.0)
     shift = geometry.map_pixel_shift(nocs_downscale, map_alignment)
     map_k = np.asarray(intr, np.float64) / nocs_downscale + [0.0, 0.0, shift, shift]
     nocs_raw, instances = nocs_prep.compute_maps(
@@ -609,7 +668,8 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
                      nocs_downscale: float = 1.0, num_objects: tuple[int, int] = (3, 6),
                      write_depth: bool = True, num_workers: int = 1,
                      normalization: str = "diagonal",
-                     map_alignment: str = "block") -> pathlib.Path:
+                     map_alignment: str = "block", lidar_splits: tuple[str, ...] = (),
+                     lidar: LidarPattern = LidarPattern()) -> pathlib.Path:
   """Renders and writes a synthetic release (layout in the module doc).
 
   Args:
@@ -626,19 +686,23 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
       eq. 1) or `"per_axis"` (the unit cube); the scenes are the same.
     map_alignment: where the map pixels sit at `nocs_downscale > 1`
       (`geometry.MAP_ALIGNMENTS`: block-centred or a `[::d]` subsample).
+    lidar_splits: splits whose NOCS are sparse, on `lidar`'s returns (the
+      module doc); the others are dense. Frame i is the same scene either way.
+    lidar: the scan pattern of `lidar_splits`.
 
   Returns:
     The release root `out_dir/omninocs`.
   """
   out_dir = pathlib.Path(out_dir)
   root = out_dir / RELEASE_DIR
-  for split in num_frames_per_split:
+  for split in (*num_frames_per_split, *lidar_splits):
     if split not in release.SPLITS:
       raise ValueError(f"unknown split {split!r}; expected one of {release.SPLITS}")
   geometry.nocs_scale(np.ones(3), normalization)  # Refuses an unknown name before any work.
   geometry.map_pixel_shift(nocs_downscale, map_alignment)  # Likewise.
   jobs = [_FrameJob(out_dir, seed, split, index, tuple(image_size), tuple(num_objects),
-                    float(nocs_downscale), bool(write_depth), normalization, map_alignment)
+                    float(nocs_downscale), bool(write_depth), normalization, map_alignment,
+                    lidar if split in lidar_splits else None)
           for split, count in num_frames_per_split.items() for index in range(int(count))]
   if num_workers > 1 and len(jobs) > 1:
     # "spawn": the caller (e.g. the `tfds build` CLI) may hold TensorFlow / JAX
@@ -667,6 +731,7 @@ class _FrameJob:
   write_depth: bool
   normalization: str = "diagonal"
   map_alignment: str = "block"
+  lidar: LidarPattern | None = None
 
 
 def _render_and_write(job: _FrameJob) -> release.Frame:
@@ -674,7 +739,8 @@ def _render_and_write(job: _FrameJob) -> release.Frame:
   cv2.setNumThreads(1)  # One frame per process; the pool provides the parallelism.
   out = render_frame(frame_rng(job.seed, job.split, job.index), job.image_size,
                      num_objects=job.num_objects, nocs_downscale=job.nocs_downscale,
-                     normalization=job.normalization, map_alignment=job.map_alignment)
+                     normalization=job.normalization, map_alignment=job.map_alignment,
+                     lidar=job.lidar)
   image_name, omninocs_name = frame_names(job.split, job.index)
   frame = release.Frame(image_name=image_name, omninocs_name=omninocs_name,
                         nocs_image_downscale=job.nocs_downscale,

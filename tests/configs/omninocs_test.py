@@ -47,6 +47,13 @@ def test_synthetic_variant_is_small_and_on_synthetic_data():
   assert config.total_steps <= 1200  # The main job must fit 15 min on 2 cores.
 
 
+def test_synthetic_sparse_differs_from_synthetic_only_in_its_data():
+  sparse, dense = load("synthetic_sparse").to_dict(), load("synthetic").to_dict()
+  assert sparse["data"].pop("name") == "omninocs/synthetic_sparse:1.3.0"
+  dense["data"].pop("name")
+  assert sparse == dense
+
+
 def test_cubeformer_variant():
   assert load("cubeformer").model.kind == "cubeformer"
 
@@ -56,7 +63,7 @@ def test_unknown_variant():
     load("nope")
 
 
-@pytest.mark.parametrize("arg", ["", "synthetic", "cubeformer", "tiny"])
+@pytest.mark.parametrize("arg", ["", "synthetic", "synthetic_sparse", "cubeformer", "tiny"])
 def test_every_variant_passes_the_config_check(arg):
   from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
   config = load(arg)

@@ -185,3 +185,61 @@ def test_parallel_rendering_writes_the_same_release(tmp_path):
   for rel in files(tmp_path / "serial"):
     assert (tmp_path / "serial" / rel).read_bytes() == (tmp_path / "pooled" / rel).read_bytes(), rel
   assert serial.name == pooled.name == synthetic.RELEASE_DIR
+
+
+def test_lidar_pattern_hand_computed():
+  """Beam el = 0 is the row through the principal point; azimuth steps atan(3 / f)."""
+  pattern = synthetic.LidarPattern(line_spacing_px=10.0, point_spacing_px=3.0, dropout=0.0)
+  k = (100.0, 100.0, 50.0, 50.0)
+  uv = np.stack(np.meshgrid(np.arange(45, 62) + 0.0, np.arange(45, 56) + 0.0), -1).reshape(-1, 2)
+  hit = pattern.returns((0.0, 0.0), uv, k, np.random.default_rng(0))
+  # Points at u = 50 + 100 tan(m atan(.03)): 50, 53, 56.005, 59.016 (and 47, 43.995 ...).
+  want = {(u, 50.0) for u in (47.0, 50.0, 53.0, 56.0, 59.0)}
+  assert {tuple(p) for p in uv[hit]} == want
+  # Half a step of phase moves the beams to el = +-atan(10 / 100) / 2: v = 50 -+ 4.99.
+  hit = pattern.returns((0.5, 0.0), uv, k, np.random.default_rng(0))
+  half = 100 * np.tan(np.arctan(0.1) / 2)
+  assert set(uv[hit][:, 1]) == {np.round(50 - half), np.round(50 + half)} == {45.0, 55.0}
+  # Dropout loses that share of the returns.
+  dense = synthetic.LidarPattern(line_spacing_px=1.0, point_spacing_px=1.0, dropout=0.25)
+  grid = np.stack(np.meshgrid(np.arange(200.0), np.arange(200.0)), -1).reshape(-1, 2)
+  kept = dense.returns((0.3, 0.6), grid, (1000.0, 1000.0, 100.0, 100.0), np.random.default_rng(1))
+  assert abs(kept.mean() - 0.75) < 0.02
+
+
+def test_lidar_frames_are_the_dense_frames_with_sparse_nocs():
+  """Same image, boxes and dense mask; NOCS a few % of the dense NOCS, equal where kept."""
+  for downscale in (1.0, 2.0):
+    dense = synthetic.render_frame(synthetic.frame_rng(0, "train", 3), (96, 96),
+                                   nocs_downscale=downscale)
+    sparse = synthetic.render_frame(synthetic.frame_rng(0, "train", 3), (96, 96),
+                                    nocs_downscale=downscale, lidar=synthetic.LidarPattern())
+    np.testing.assert_array_equal(sparse["image"], dense["image"])
+    np.testing.assert_array_equal(sparse["instances"], dense["instances"])
+    assert [o.object_id for o in sparse["objects"]] == [o.object_id for o in dense["objects"]]
+    kept, full = sparse["nocs_raw"][..., 3] > 0, dense["nocs_raw"][..., 3] > 0
+    assert not np.any(kept & ~full)
+    np.testing.assert_array_equal(sparse["nocs_raw"][kept], dense["nocs_raw"][kept])
+    # Returns every 8 x 3 px less 10 %: 3.75 % of full-resolution pixels; a map pixel of
+    # pitch d collects d x d of them.
+    share = kept.sum() / full.sum()
+    expected = 0.9 * downscale ** 2 / 24
+    assert 0.5 * expected < share < 1.5 * expected, share
+    # The depth written next to it is the scan's.
+    assert 0 < np.count_nonzero(sparse["depth"]) < 0.1 * np.count_nonzero(dense["depth"])
+
+
+def test_generate_release_makes_only_the_named_splits_sparse(tmp_path):
+  root = synthetic.generate_release(tmp_path, {"train": 1, "val": 1}, image_size=(64, 64),
+                                    seed=1, lidar_splits=("train",))
+  report = validation.validate_release(root)
+  assert report.ok, report.format()
+  share = {}
+  for split in ("train", "val"):
+    frame, = release.read_frames(root, subset="synthetic", split=split)
+    raw, inst = release.read_nocs_raw(root, frame), release.read_instances(root, frame)
+    on = (inst != 0) & (inst != release.UNKNOWN_ID)
+    share[split] = (raw[..., 3] > 0)[on].mean()
+  assert share["train"] < 0.1 and share["val"] > 0.99, share
+  with pytest.raises(ValueError, match="unknown split"):
+    synthetic.generate_release(tmp_path / "x", {"train": 1}, lidar_splits=("training",))

@@ -1,0 +1,102 @@
+r"""How much each weighted loss term pulls on the model: values and gradient shares.
+
+  python -m nocsformer_jax.tools.loss_shares --config=configs/omninocs.py:synthetic \
+      [--workdir=W [--step=N]] [--batches=4] [--config.loss.w_ss=0.1 ...]
+
+Over `--batches` training batches (augmented, as the trainer sees them), prints for
+every weighted term of the NOCSformer total (`losses.NOCSFORMER_WEIGHTS`) its
+weighted value and the norm of its weighted gradient, on all trainable
+parameters and on the NOCS head's: a loss weight chosen by this table gives
+the term the share it is meant to have, instead of one read off a paper that
+does not state it. With `--workdir`, the parameters of that run's checkpoint
+(the latest, or `--step`) under that run's config; without, a fresh init.
+"""
+
+import sys
+
+from absl import app
+from absl import flags
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config.",
+                                          lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Run whose checkpoint to read (optional).")
+_STEP = flags.DEFINE_integer("step", None, "Checkpoint step (default: the latest).")
+_BATCHES = flags.DEFINE_integer("batches", 4, "Training batches to average over.")
+_SEED = flags.DEFINE_integer("seed", 0, "Init seed without --workdir.")
+
+
+def term_gradient_norms(model, params, batch, config, nocs_head_key="nocs_head"):
+  """Per weighted term: (weighted value, |grad| all params, |grad| NOCS-head params).
+
+  Args:
+    model: the NOCSformer module.
+    params: its parameters.
+    batch: one global batch (`input_pipeline`'s keys).
+    config: the run config (its `loss` weights).
+    nocs_head_key: top-level parameter collection of the NOCS head.
+
+  Returns:
+    dict term -> (value, grad_norm, nocs_head_grad_norm), floats.
+  """
+  import jax  # pylint: disable=g-import-not-at-top
+  import optax  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import losses  # pylint: disable=g-import-not-at-top
+
+  def terms_of(p):
+    outputs = model.apply({"params": p}, batch["image"], batch["boxes"], batch["box_valid"],
+                          batch["intrinsics"], train=False)
+    return losses.compute_losses(outputs, batch, config)[1]
+
+  out = {}
+  for term, weight_key in losses.NOCSFORMER_WEIGHTS.items():
+    weight = float(config.loss[weight_key])
+    value, grads = jax.jit(jax.value_and_grad(lambda p, t=term: weight * terms_of(p)[t]))(params)
+    head = grads.get(nocs_head_key, {})
+    out[term] = (float(value), float(optax.global_norm(grads)),
+                 float(optax.global_norm(head)) if head else 0.0)
+  return out
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
+  import jax  # pylint: disable=g-import-not-at-top
+  import numpy as np  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import inference  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import input_pipeline  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import losses  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import nocsformer  # pylint: disable=g-import-not-at-top
+
+  config = input_pipeline.with_data_conventions(_CONFIG.value)
+  if _WORKDIR.value:
+    # The run's model, with the loss weights of --config (the ones being chosen).
+    run_config = inference.load_config(_WORKDIR.value)
+    model, params, step = inference.restore_params(run_config, _WORKDIR.value, _STEP.value)
+    where = f"{_WORKDIR.value} step {step}"
+  else:
+    model = nocsformer.build_model(config.model)
+    params = train.init_params(config, model, jax.random.PRNGKey(_SEED.value))
+    where = f"init (seed {_SEED.value})"
+  iterator = input_pipeline.create_train_iterator(config)
+  rows = []
+  for _ in range(_BATCHES.value):
+    batch = {k: jax.numpy.asarray(v) for k, v in next(iterator).items()
+             if np.asarray(v).dtype.kind in "biuf"}
+    rows.append(term_gradient_norms(model, params, batch, config))
+  mean = {t: np.mean([r[t] for r in rows], axis=0) for t in rows[0]}
+  total_value = sum(v[0] for v in mean.values())
+  print(f"loss shares at {where}, {_BATCHES.value} batches of {config.batch_size}")
+  print(f"{'term':6s} {'weight':>8s} {'value':>9s} {'share':>6s} {'|grad|':>9s} "
+        f"{'|grad| nocs head':>17s}")
+  for term, (value, grad, head) in mean.items():
+    weight = config.loss[losses.NOCSFORMER_WEIGHTS[term]]
+    print(f"{term:6s} {weight:8.3g} {value:9.4g} {value / total_value:6.1%} {grad:9.4g} "
+          f"{head:17.4g}")
+  return 0
+
+
+if __name__ == "__main__":
+  flags.mark_flags_as_required(["config"])
+  sys.exit(app.run(main))
