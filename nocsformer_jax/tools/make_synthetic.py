@@ -4,6 +4,8 @@ r"""Writes a synthetic release-format dataset (plus its RGB images and depth).
       [--image_size=256 | --image_size=192x256] [--nocs_downscale=1]
       [--num_train=N --num_val=N --num_test=N] [--min_objects=3 --max_objects=6]
       [--normalization=diagonal|per_axis] [--map_alignment=block|subsample]
+      [--lidar_splits=train [--lidar_line_spacing=8 --lidar_point_spacing=3
+       --lidar_dropout=0.1]]
 
 `--num_frames` is split 80/10/10 into train/val/test (each of val/test at
 least 1 when num_frames >= 3); `--num_train/--num_val/--num_test` override.
@@ -62,7 +64,21 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("--map_alignment", default="block", choices=geometry.MAP_ALIGNMENTS,
                       help="where map pixels sit at --nocs_downscale > 1: block-centred or a "
                            "[::d] subsample (geometry.cameras)")
+  parser.add_argument("--lidar_splits", default="",
+                      help="comma-separated splits whose NOCS are LiDAR-sparse (masks dense), "
+                           "e.g. train (synthetic.LidarPattern)")
+  default = synthetic.LidarPattern()
+  parser.add_argument("--lidar_line_spacing", type=float, default=default.line_spacing_px,
+                      help="px between scan lines at the principal point")
+  parser.add_argument("--lidar_point_spacing", type=float, default=default.point_spacing_px,
+                      help="px between points along a line at the principal point")
+  parser.add_argument("--lidar_dropout", type=float, default=default.dropout,
+                      help="share of the returns lost")
   args = parser.parse_args(argv)
+  lidar_splits = tuple(s for s in args.lidar_splits.split(",") if s)
+  if args.lidar_line_spacing <= 0 or args.lidar_point_spacing <= 0 or not (
+      0 <= args.lidar_dropout < 1):
+    parser.error("LiDAR spacings must be > 0 and --lidar_dropout in [0, 1)")
   counts = split_counts(args.num_frames)
   for split in counts:
     override = getattr(args, f"num_{split}")
@@ -75,7 +91,9 @@ def main(argv: list[str] | None = None) -> int:
       args.out, counts, image_size=args.image_size, seed=args.seed,
       nocs_downscale=args.nocs_downscale, num_objects=(args.min_objects, args.max_objects),
       write_depth=not args.no_depth, normalization=args.normalization,
-      map_alignment=args.map_alignment)
+      map_alignment=args.map_alignment, lidar_splits=lidar_splits,
+      lidar=synthetic.LidarPattern(args.lidar_line_spacing, args.lidar_point_spacing,
+                                   args.lidar_dropout))
   total = sum(counts.values())
   elapsed = time.perf_counter() - start
   print(f"wrote {total} frames ({counts}) in {elapsed:.1f} s "

@@ -30,3 +30,16 @@ def test_writes_valid_release_with_images_and_depth(tmp_path):
   np.testing.assert_array_equal(image[..., ::-1], expected["image"])
   mm = np.round(expected["depth"] / synthetic.DEPTH_UNITS)
   np.testing.assert_array_equal(depth, np.where(mm < 65535, mm, 0))  # Beyond 65.5 m: no depth.
+
+
+def test_lidar_splits_write_the_renderers_sparse_frames(tmp_path):
+  args = ["--out", str(tmp_path), "--num_train", "1", "--num_val", "1", "--num_test", "0",
+          "--image_size", "48", "--seed", "2", "--lidar_splits", "train",
+          "--lidar_line_spacing", "6", "--lidar_point_spacing", "2", "--lidar_dropout", "0"]
+  assert make_synthetic.main(args) == 0
+  root = tmp_path / synthetic.RELEASE_DIR
+  pattern = synthetic.LidarPattern(6.0, 2.0, 0.0)
+  for split, lidar in (("train", pattern), ("val", None)):
+    frame = next(release.read_frames(root, split=split))
+    expected = synthetic.render_frame(synthetic.frame_rng(2, split, 0), (48, 48), lidar=lidar)
+    np.testing.assert_array_equal(release.read_nocs_raw(root, frame), expected["nocs_raw"])
