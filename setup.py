@@ -24,6 +24,8 @@ INSTALL_REQUIRES = [
     # large-subset builds (`--beam_pipeline_options`).
     "apache-beam>=2.60,<3",
     "mlcroissant>=1.0,<2",
+    # tools/plot_run's learning curves.
+    "matplotlib>=3.8,<4",
 ]
 
 EXTRAS_REQUIRE = {

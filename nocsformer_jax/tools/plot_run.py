@@ -1,0 +1,207 @@
+r"""Learning curves of a run as PNGs: train losses and every eval metric vs step.
+
+  python -m nocsformer_jax.tools.plot_run WORKDIR [--out=DIR] [--smooth=10]
+
+Reads `WORKDIR/metrics.jsonl` (the trainer's rows: `train/<term>` per logged
+step) and every `WORKDIR/eval_<step>.json` (the eval loop's, or the main job's
+final eval), and writes into `WORKDIR/plots/` (or `--out`):
+
+  train_losses.png   one panel per loss term (`train/*`, raw and a running
+                     mean over `--smooth` rows), the total first
+  eval_metrics.png   one panel per scalar eval metric, the model's value at
+                     each evaluated step; the non-learned baselines of the same
+                     file (`baselines`) as dashed lines
+
+With a single eval file the metric panels are single points (and the dashed
+baselines): still the comparison a reader wants. Prints the files written.
+"""
+
+import argparse
+import json
+import math
+import pathlib
+import re
+import sys
+from typing import Any
+
+import numpy as np
+
+_EVAL_FILE = re.compile(r"^eval_(\d+)\.json$")
+# Bookkeeping entries of an eval file that are not metrics.
+_NOT_METRICS = {"step", "eval_seconds", "skipped", "num_frames", "num_gt", "num_pred",
+                "num_pairs"}
+# The paper's headline metrics first, in this order; the rest alphabetically.
+_FIRST = ("nocs_mae", "nocs_psnr", "mask_iou", "ap3d@25", "ap3d@50", "iou3d_mean", "mATE",
+          "mASE", "mAOE")
+_LOWER_IS_BETTER = re.compile(r"(mae|^mA[TSO]E)")
+# Loss-term rows that are counts or schedules, not losses.
+_NOT_LOSSES = {"train/num_instances", "train/grad_norm"}
+
+
+class PlotError(ValueError):
+  """A run folder with nothing to plot, or a file that cannot be read; names it."""
+
+
+def read_train_rows(workdir: pathlib.Path) -> list[dict[str, Any]]:
+  """Rows of `metrics.jsonl` (a torn last line, from a killed run, is skipped)."""
+  path = workdir / "metrics.jsonl"
+  if not path.exists():
+    return []
+  rows = []
+  lines = path.read_text().splitlines()
+  for number, line in enumerate(lines, 1):
+    if not line.strip():
+      continue
+    try:
+      rows.append(json.loads(line))
+    except json.JSONDecodeError as e:
+      if number == len(lines):  # The line a killed writer left half-written.
+        continue
+      raise PlotError(f"{path}:{number}: not JSON ({e})") from None
+  return rows
+
+
+def read_evals(workdir: pathlib.Path) -> list[tuple[int, dict[str, Any]]]:
+  """`(step, eval dict)` of every `eval_<step>.json`, by step."""
+  out = []
+  for path in workdir.iterdir():
+    match = _EVAL_FILE.match(path.name)
+    if match:
+      try:
+        out.append((int(match.group(1)), json.loads(path.read_text())))
+      except json.JSONDecodeError as e:
+        raise PlotError(f"{path}: not JSON ({e})") from None
+  return sorted(out, key=lambda item: item[0])
+
+
+def scalar_metrics(result: dict[str, Any]) -> dict[str, float]:
+  """The finite scalar metrics of one eval dict (per-category tables and counts left out)."""
+  return {k: float(v) for k, v in result.items()
+          if k not in _NOT_METRICS and isinstance(v, (int, float)) and not isinstance(v, bool)
+          and math.isfinite(float(v))}
+
+
+def running_mean(values: np.ndarray, window: int) -> np.ndarray:
+  """Mean of the last `window` values at each index (fewer at the start)."""
+  values = np.asarray(values, np.float64)
+  if window <= 1 or len(values) == 0:
+    return values
+  cumsum = np.concatenate([[0.0], np.cumsum(values)])
+  idx = np.arange(1, len(values) + 1)
+  start = np.maximum(idx - window, 0)
+  return (cumsum[idx] - cumsum[start]) / (idx - start)
+
+
+def _grid(n: int) -> tuple[int, int]:
+  cols = min(4, max(1, n))
+  return math.ceil(n / cols), cols
+
+
+def plot_train(rows: list[dict[str, Any]], path: pathlib.Path, smooth: int) -> bool:
+  """Writes the loss-term panels; False when there is no loss to plot."""
+  import matplotlib  # pylint: disable=g-import-not-at-top
+  matplotlib.use("Agg")
+  from matplotlib import pyplot as plt  # pylint: disable=g-import-not-at-top
+  terms = sorted({k for r in rows for k in r if k.startswith("train/")} - _NOT_LOSSES,
+                 key=lambda k: (k != "train/loss", k))
+  if not terms:
+    return False
+  nrows, ncols = _grid(len(terms))
+  fig, axes = plt.subplots(nrows, ncols, figsize=(4 * ncols, 3 * nrows), squeeze=False)
+  for ax, term in zip(axes.flat, terms):
+    pts = [(r["step"], r[term]) for r in rows if term in r and "step" in r]
+    steps, values = (np.asarray(v, np.float64) for v in zip(*pts))
+    ax.plot(steps, values, color="0.75", linewidth=0.8, label="logged")
+    ax.plot(steps, running_mean(values, smooth), color="C0", label=f"mean of {smooth}")
+    ax.set_title(term.removeprefix("train/"))
+    ax.set_xlabel("step")
+    if np.all(values > 0) and values.max() / max(values.min(), 1e-12) > 20:
+      ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+  for ax in list(axes.flat)[len(terms):]:
+    ax.axis("off")
+  axes.flat[0].legend(fontsize=8)
+  fig.suptitle("training losses (metrics.jsonl)")
+  fig.tight_layout(rect=(0, 0, 1, 0.97))
+  fig.savefig(path, dpi=80)
+  plt.close(fig)
+  return True
+
+
+def plot_evals(evals: list[tuple[int, dict[str, Any]]], path: pathlib.Path) -> bool:
+  """Writes the eval-metric panels with dashed baselines; False without eval files."""
+  import matplotlib  # pylint: disable=g-import-not-at-top
+  matplotlib.use("Agg")
+  from matplotlib import pyplot as plt  # pylint: disable=g-import-not-at-top
+  series = [(step, scalar_metrics(result)) for step, result in evals]
+  names = sorted({k for _, m in series for k in m},
+                 key=lambda k: (_FIRST.index(k) if k in _FIRST else len(_FIRST), k))
+  if not names:
+    return False
+  baselines = evals[-1][1].get("baselines") or {}
+  nrows, ncols = _grid(len(names))
+  fig, axes = plt.subplots(nrows, ncols, figsize=(4 * ncols, 3 * nrows), squeeze=False)
+  for ax, name in zip(axes.flat, names):
+    pts = [(step, m[name]) for step, m in series if name in m]
+    steps, values = zip(*pts)
+    ax.plot(steps, values, "o-", color="C0", label="model")
+    for k, (baseline, result) in enumerate(sorted(baselines.items())):
+      value = scalar_metrics(result).get(name) if isinstance(result, dict) else None
+      if value is not None:
+        ax.axhline(value, linestyle="--", color=f"C{k + 1}", label=baseline)
+    ax.set_title(f"{name} ({'lower' if _LOWER_IS_BETTER.search(name) else 'higher'} is better)",
+                 fontsize=10)
+    ax.set_xlabel("step")
+    ax.set_xlim(0, 1.05 * max(step for step, _ in series))
+    ax.grid(alpha=0.3)
+  for ax in list(axes.flat)[len(names):]:
+    ax.axis("off")
+  axes.flat[0].legend(fontsize=8)
+  fig.suptitle(f"eval metrics ({evals[-1][1].get('split', 'eval')} split; dashed: baselines)")
+  fig.tight_layout(rect=(0, 0, 1, 0.97))
+  fig.savefig(path, dpi=80)
+  plt.close(fig)
+  return True
+
+
+def plot_run(workdir: Any, out: Any = None, smooth: int = 10) -> list[pathlib.Path]:
+  """Writes the run's PNGs; returns their paths.
+
+  Raises:
+    PlotError: no such folder, nothing to plot in it, or an unreadable file.
+  """
+  workdir = pathlib.Path(workdir)
+  if not workdir.is_dir():
+    raise PlotError(f"{workdir}: not a run folder")
+  out = pathlib.Path(out) if out else workdir / "plots"
+  rows, evals = read_train_rows(workdir), read_evals(workdir)
+  if rows or evals:
+    out.mkdir(parents=True, exist_ok=True)
+  written = []
+  if rows and plot_train(rows, out / "train_losses.png", smooth):
+    written.append(out / "train_losses.png")
+  if evals and plot_evals(evals, out / "eval_metrics.png"):
+    written.append(out / "eval_metrics.png")
+  if not written:
+    raise PlotError(f"{workdir}: no metrics.jsonl rows and no eval_<step>.json to plot")
+  return written
+
+
+def main(argv: list[str] | None = None) -> int:
+  parser = argparse.ArgumentParser(prog="python -m nocsformer_jax.tools.plot_run",
+                                   description=__doc__.split("\n\n")[0])
+  parser.add_argument("workdir", help="the run's --workdir")
+  parser.add_argument("--out", default=None, help="output folder (default WORKDIR/plots)")
+  parser.add_argument("--smooth", type=int, default=10, help="running-mean window (rows)")
+  args = parser.parse_args(argv)
+  try:
+    for path in plot_run(args.workdir, args.out, max(1, args.smooth)):
+      print(path)
+  except PlotError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
