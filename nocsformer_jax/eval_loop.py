@@ -47,6 +47,7 @@ from nocsformer_jax import sharding
 from nocsformer_jax import visualization
 from nocsformer_jax.data import categories
 from nocsformer_jax.data import release
+from nocsformer_jax.evaluation import box_metrics
 from nocsformer_jax.evaluation import evaluator
 from nocsformer_jax.evaluation import protocols
 from nocsformer_jax.models import localization
@@ -374,20 +375,27 @@ def _write_prediction(root: pathlib.Path, example, frame_id: str, objects, nocs,
 
 
 def _write_visualization(path: pathlib.Path, outputs, batch, example, index, gt_objects):
-  """Side by side: predictions (NOCS in masks, boxes, axes) | ground truth."""
+  """Input | prediction | ground truth (`visualization.comparison_figure`): each predicted
+  object labelled with its category and its 3D IoU with the ground-truth box it was
+  queried with."""
   image = example["image"]
   intrinsics = np.asarray(example["intrinsics"], np.float64)
   objects, nocs, instances = frame_predictions(outputs, batch, example, index, map_downscale=1.0)
-  pred = visualization.render_predictions(
-      image, intrinsics, [dataclasses.asdict(o) for o in objects], nocs, instances > 0)
   gt_nocs, gt_valid = release.nocs_from_raw(example["nocs"])
   scale = image.shape[0] // gt_nocs.shape[0]
   gt_nocs = np.repeat(np.repeat(gt_nocs, scale, 0), scale, 1)[:image.shape[0], :image.shape[1]]
   gt_valid = np.repeat(np.repeat(gt_valid, scale, 0), scale, 1)[:image.shape[0], :image.shape[1]]
-  gt = visualization.render_predictions(image, intrinsics,
-                                        [dataclasses.asdict(o) for o in gt_objects],
-                                        gt_nocs, gt_valid)
-  visualization.write_png(path, np.concatenate([pred, gt], axis=1))
+  gt_by_id = {o.object_id: o for o in gt_objects}
+  labels = {}
+  for o in objects:
+    gt = gt_by_id.get(o.object_id)
+    iou = (box_metrics.exact_iou_3d(o.rotation, o.translation, o.size, gt.rotation,
+                                    gt.translation, gt.size) if gt is not None else None)
+    labels[o.object_id] = o.category if iou is None else f"{o.category} {iou:.2f}"
+  figure = visualization.comparison_figure(
+      image, intrinsics, ([dataclasses.asdict(o) for o in objects], nocs, instances > 0),
+      ([dataclasses.asdict(o) for o in gt_objects], gt_nocs, gt_valid), labels)
+  visualization.write_png(path, figure)
 
 
 @contextlib.contextmanager
@@ -443,6 +451,9 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
     metrics = evaluate(
         config, lambda batch: predict(state.params, batch), mesh, split=split,
         baselines=baselines, predictions_dir=predictions_dir, visualization_dir=vis_dir)
+    # Next to the scalars in TensorBoard (read back while the folder is still local).
+    figures = {f"eval/vis_{p.stem}": visualization.read_png(p)[None]
+               for p in sorted(vis_dir.glob("*.png"))} if vis_dir is not None else {}
   # The CPU goes with the figures: their last digits are reproducible only on it.
   metrics = {"step": step, "split": split, "eval_seconds": time.time() - start, **metrics,
              "machine": machine.machine_info()}
@@ -452,6 +463,8 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
     writer = metric_writers.create_default_writer(str(workdir / "eval"), asynchronous=False)
     writer.write_scalars(step, {f"eval/{k}": v for k, v in metrics.items()
                                 if isinstance(v, (int, float)) and v is not None})
+    if figures:
+      writer.write_images(step, figures)
     writer.flush()
   ckpt.close()
   logging.info("Eval at step %d: %s", step, {k: v for k, v in metrics.items()

@@ -146,12 +146,112 @@ def render_predictions(image: np.ndarray, intrinsics: Any, objects: Sequence[dic
   return out
 
 
+# The eval loop's comparison figure: panels at least this tall (nearest-neighbour upscaled).
+PANEL_MIN_HEIGHT = 512
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+_BOX_COLOR, _FRONT_COLOR = (255, 255, 0), (255, 0, 255)  # draw_box's defaults.
+
+
+def put_label(image: np.ndarray, text: str, origin: tuple[int, int], scale: float = 0.5,
+              color=(255, 255, 255), outline: bool = True) -> np.ndarray:
+  """Text at integer pixel `origin` (its baseline's left end), kept inside the image,
+  with a dark outline (readable on any background) unless `outline=False`; modifies and
+  returns `image`."""
+  (w, h), base = cv2.getTextSize(text, _FONT, scale, 1)
+  x = int(np.clip(origin[0], 0, max(image.shape[1] - w - 1, 0)))
+  y = int(np.clip(origin[1], h + 1, max(image.shape[0] - base - 1, h + 1)))
+  if outline:
+    cv2.putText(image, text, (x, y), _FONT, scale, (0, 0, 0), 3, cv2.LINE_AA)
+  cv2.putText(image, text, (x, y), _FONT, scale, color, 1, cv2.LINE_AA)
+  return image
+
+
+def _upscale(array: np.ndarray, factor: int) -> np.ndarray:
+  return np.repeat(np.repeat(np.asarray(array), factor, 0), factor, 1)
+
+
+def _label_objects(panel: np.ndarray, objects: Sequence[dict], intrinsics: np.ndarray,
+                   labels: dict) -> np.ndarray:
+  """Each object's label (`labels[object_id]`, else its category) at its projected centre."""
+  for obj in objects:
+    if not obj.get("valid", True) or float(obj["translation"][2]) <= 1e-6:
+      continue
+    text = labels.get(obj.get("object_id"), obj.get("category", ""))
+    u, v = geometry.project(np.asarray(obj["translation"], np.float64)[None], intrinsics)[0]
+    put_label(panel, text, (int(u) - 4 * len(text), int(v)))
+  return panel
+
+
+def _header(width: int, text: str, height: int = 30) -> np.ndarray:
+  bar = np.full((height, width, 3), 32, np.uint8)
+  return put_label(bar, text, (8, height - 10), 0.6, outline=False)
+
+
+def _legend(width: int) -> np.ndarray:
+  """The colour key of the comparison figure: one line per item."""
+  items = [(_BOX_COLOR, "3D box edges"), (_FRONT_COLOR, "front face (+X)"),
+           (AXIS_COLORS[0], "axis X (front)"), (AXIS_COLORS[1], "axis Y (left)"),
+           (AXIS_COLORS[2], "axis Z (up)")]
+  bar = np.full((52, width, 3), 32, np.uint8)
+  x = 8
+  for color, text in items:
+    cv2.line(bar, (x, 14), (x + 22, 14), color, 3)
+    put_label(bar, text, (x + 28, 19), outline=False)
+    x += 40 + cv2.getTextSize(text, _FONT, 0.5, 1)[0][0]
+  put_label(bar, "NOCS (x, y, z) drawn as (R, G, B) in the mask; label: category and the "
+            "prediction's 3D IoU with its ground truth", (8, 44), outline=False)
+  return bar
+
+
+def comparison_figure(image: np.ndarray, intrinsics: Any, predicted: tuple, ground_truth: tuple,
+                      labels: dict | None = None,
+                      min_height: int = PANEL_MIN_HEIGHT) -> np.ndarray:
+  """Input | prediction | ground truth, labelled, upscaled, with a colour legend.
+
+  Args:
+    image: `(H, W, 3)` uint8 RGB.
+    intrinsics: `[fx, fy, cx, cy]` of `image`.
+    predicted: `(objects, nocs (H, W, 3), mask (H, W) bool)`; objects as in
+      `render_predictions`, with `object_id` and `category` for the labels.
+    ground_truth: the same for the ground truth.
+    labels: `object_id -> text` of the predicted objects (e.g. "car 0.42");
+      default their categories. Ground-truth objects are labelled by category.
+    min_height: panels are upscaled by the smallest integer factor reaching it
+      (nearest neighbour; boxes and text drawn at the upscaled size).
+
+  Returns:
+    `(30 + H * f + 52, 3 * W * f, 3)` uint8 RGB, `f = ceil(min_height / H)`.
+  """
+  height, width = image.shape[:2]
+  factor = max(1, -(-int(min_height) // height))
+  # Continuous pixel coordinates scale exactly with the image (pixel-centre convention).
+  k = np.asarray(intrinsics, np.float64) * factor
+  big = _upscale(image, factor)
+  panels = [big.copy()]
+  for (objects, nocs, mask), names in ((predicted, labels or {}), (ground_truth, {})):
+    panel = render_predictions(big, k, objects, _upscale(nocs, factor), _upscale(mask, factor))
+    panel = np.ascontiguousarray(panel)
+    panels.append(_label_objects(panel, objects, k, names))
+  titles = ("input", "prediction: NOCS + 3D boxes", "ground truth: NOCS + 3D boxes")
+  columns = [np.concatenate([_header(big.shape[1], t), p], 0) for t, p in zip(titles, panels)]
+  body = np.concatenate(columns, 1)
+  return np.concatenate([body, _legend(body.shape[1])], 0)
+
+
 def write_png(path: str | pathlib.Path, image_rgb: np.ndarray) -> None:
   """Writes an RGB uint8 image as PNG (OpenCV wants BGR)."""
   path = pathlib.Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
   if not cv2.imwrite(str(path), cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)):
     raise OSError(f"could not write {path}")
+
+
+def read_png(path: str | pathlib.Path) -> np.ndarray:
+  """An RGB uint8 PNG written by `write_png`, as `(H, W, 3)` RGB."""
+  image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+  if image is None:
+    raise OSError(f"could not read {path}")
+  return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 def write_ply(path: str | pathlib.Path, points: np.ndarray, colors: np.ndarray) -> None:

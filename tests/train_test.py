@@ -17,10 +17,12 @@ import time
 
 import numpy as np
 import pytest
+import tensorflow as tf
 
 from nocsformer_jax import checkpointing
 from nocsformer_jax import input_pipeline
 from nocsformer_jax import train
+from nocsformer_jax import visualization
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -95,7 +97,14 @@ def test_train_with_a_separate_eval_loop(tiny_config, tmp_path, monkeypatch):
     baselines = metrics["baselines"]
     assert baselines["box_filling"]["skipped"] == 0
     assert 0 <= baselines["category_mean"]["skipped"] <= metrics["num_gt"] // 4
-  assert (tmp_path / "eval_4_vis" / "000.png").is_file()
+  figure = visualization.read_png(tmp_path / "eval_4_vis" / "000.png")
+  assert figure.shape[0] >= visualization.PANEL_MIN_HEIGHT and figure.shape[1] > figure.shape[0]
+  # The same figures in TensorBoard, next to the eval scalars.
+  tags = set()
+  for event_file in (tmp_path / "eval").glob("events.out.tfevents.*"):
+    for record in tf.compat.v1.train.summary_iterator(str(event_file)):
+      tags.update(v.tag for v in record.summary.value)
+  assert "eval/vis_000" in tags and "eval/nocs_mae" in tags, sorted(tags)
 
 
 def _wait_for_step(workdir, step, proc, timeout=300):
@@ -276,6 +285,7 @@ def test_config_values_no_run_can_use_are_refused_before_the_workdir(tiny_config
   bad = tiny_config.copy_and_resolve_references()
   bad.batch_size, bad.total_steps, bad.input.image_size = 0, -1, 50
   bad.data.nocs_normalization = "unit_cube"
+  bad.loss.ss_robust_px = -1.0
   with pytest.raises(train.ConfigError) as raised:
     train.run(bad, str(tmp_path / "wd"), mode="train")
   message = str(raised.value)
@@ -283,6 +293,7 @@ def test_config_values_no_run_can_use_are_refused_before_the_workdir(tiny_config
   assert "config.total_steps=-1 must be an integer >= 0" in message
   assert "config.input.image_size=50 must be a positive multiple of the 14-pixel patch" in message
   assert "config.data.nocs_normalization='unit_cube' must be one of ('auto'" in message
+  assert "config.loss.ss_robust_px=-1.0 must be finite and >= 0" in message
   assert not (tmp_path / "wd").exists()
   result = subprocess.run(_main_command(tiny_config, tmp_path / "wd2", "--config.batch_size=-2"),
                           cwd=REPO, env=_env(), capture_output=True, text=True, timeout=120)

@@ -87,3 +87,34 @@ def test_draw_box2d_outlines_the_pixels_containing_the_edges():
   # Degenerate and non-finite boxes draw nothing.
   assert not visualization.draw_box2d(blank, [5, 5, 5, 9]).any()
   assert not visualization.draw_box2d(blank, [np.nan, 5, 9, 9]).any()
+
+
+def test_comparison_figure_is_labelled_upscaled_and_draws_where_project_says(tmp_path):
+  image = np.full((120, 160, 3), 90, np.uint8)
+  rotation = geometry.axis_angle_to_matrix([0.2, 1.0, 0.1], 0.6)
+  obj = {"rotation": rotation, "translation": np.array([0.1, -0.05, 3.0]),
+         "size": np.array([0.8, 0.5, 0.6]), "object_id": 7, "category": "car"}
+  nocs = np.zeros((120, 160, 3))
+  mask = np.zeros((120, 160), bool)
+  figure = visualization.comparison_figure(image, K, ([obj], nocs, mask), ([obj], nocs, mask),
+                                           {7: "car 0.42"})
+  factor = 5  # ceil(512 / 120).
+  assert figure.shape == (30 + 120 * factor + 52, 3 * 160 * factor, 3)
+  panel_w = 160 * factor
+  body = figure[30:30 + 120 * factor]
+  # The input panel is the image, upscaled, untouched.
+  assert np.all(body[:, :panel_w] == 90)
+  # The boxes are drawn at the upscaled intrinsics: each corner's pixel (x5) is painted
+  # in the prediction and in the ground-truth panel.
+  uv = geometry.project(geometry.box_corners(obj["rotation"], obj["translation"], obj["size"]),
+                        K * factor)
+  for panel in (1, 2):
+    for row, col in geometry.pixel_index(uv):
+      assert np.any(body[row, panel * panel_w + col] != 90), (panel, row, col)
+  # Headers and the legend are drawn (text pixels on the dark bars).
+  assert (figure[:30] > 200).any() and (figure[-52:] > 200).any()
+  # Each panel's header differs (three titles).
+  headers = [figure[:30, k * panel_w:(k + 1) * panel_w] for k in range(3)]
+  assert not np.array_equal(headers[1], headers[2])
+  visualization.write_png(tmp_path / "f.png", figure)
+  np.testing.assert_array_equal(visualization.read_png(tmp_path / "f.png"), figure)
