@@ -47,6 +47,7 @@ from nocsformer_jax import sharding
 from nocsformer_jax import visualization
 from nocsformer_jax.data import categories
 from nocsformer_jax.data import release
+from nocsformer_jax.evaluation import attribution
 from nocsformer_jax.evaluation import box_metrics
 from nocsformer_jax.evaluation import evaluator
 from nocsformer_jax.evaluation import protocols
@@ -54,7 +55,8 @@ from nocsformer_jax.models import localization
 from nocsformer_jax.models import nocsformer as nocsformer_lib
 
 # Model outputs the evaluation reads (everything else stays on device).
-_OUTPUT_KEYS = ("mask_logits", "nocs", "size", "rotation", "translation", "pose_valid")
+_OUTPUT_KEYS = ("mask_logits", "nocs", "size", "rotation", "translation", "pose_valid",
+                "rotation_allo", "centroid_2d")  # The last two: the oracles recompose from them.
 _MASK_THRESHOLD = 0.5
 
 
@@ -309,7 +311,9 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
   `baselines` (same keys) when `baselines` is given.
   """
   settings = eval_config(config)
-  names = ("model",) + (BASELINES if baselines is not None else ())
+  oracles = attribution.ORACLES if config.eval.attribution else ()
+  names = (("model",) + (BASELINES if baselines is not None else ())
+           + tuple(f"oracle_{o}" for o in oracles))
   accs = {name: evaluator.MetricsAccumulator(settings) for name in names}
   eval_iter = input_pipeline.create_eval_iterator(config, split=split)
   raw = raw_eval_examples(config, split)
@@ -324,9 +328,14 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
     outputs = {k: _local_numpy(v) for k, v in predict_fn(global_batch).items()
                if k in _OUTPUT_KEYS}
     per_kind = {"model": outputs}
-    for kind in names[1:]:
+    for kind in (BASELINES if baselines is not None else ()):
       per_kind[kind] = baseline_outputs(baselines, batch, kind,
                                         config.model.nocs_normalization)
+    for oracle in oracles:
+      per_kind[f"oracle_{oracle}"] = attribution.oracle_outputs(
+          outputs, batch, oracle, normalization=config.model.nocs_normalization,
+          mask_threshold=config.model.localization.mask_threshold,
+          min_points=config.model.localization.min_points)
     for i in np.nonzero(batch["image_valid"])[0]:
       example = next(raw)
       frame_id = example["frame_id"].decode()
@@ -361,6 +370,9 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
   metrics = results["model"]
   if baselines is not None:
     metrics["baselines"] = {k: results[k] for k in BASELINES}
+  if oracles:
+    metrics["attribution"] = attribution.table(
+        metrics, {o: results[f"oracle_{o}"] for o in oracles})
   return metrics
 
 
@@ -463,12 +475,18 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
     writer = metric_writers.create_default_writer(str(workdir / "eval"), asynchronous=False)
     writer.write_scalars(step, {f"eval/{k}": v for k, v in metrics.items()
                                 if isinstance(v, (int, float)) and v is not None})
+    for oracle, row in metrics.get("attribution", {}).items():
+      writer.write_scalars(step, {f"eval_attribution/{oracle}/{k}": v for k, v in row.items()
+                                  if isinstance(v, (int, float))})
     if figures:
       writer.write_images(step, figures)
     writer.flush()
   ckpt.close()
   logging.info("Eval at step %d: %s", step, {k: v for k, v in metrics.items()
                                              if not isinstance(v, dict)})
+  if "attribution" in metrics:
+    logging.info("Attribution at step %d (each row: that quantity from the ground truth):\n%s",
+                 step, attribution.format_table(metrics["attribution"]))
   return metrics
 
 

@@ -358,6 +358,7 @@ ADDED_CONFIG_KEYS = {
     "loss.w_category": 0.0,
     "loss.size_l1": "relative",
     "loss.ss_robust_px": 0.0,
+    "eval.attribution": False,
     "model.nocs_head.num_categories": 0,
     "model.size_head.num_categories": 0,
     "model.box_geometry": False,

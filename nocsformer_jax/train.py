@@ -457,6 +457,9 @@ def check_config(config: ml_collections.ConfigDict) -> None:
        cap, "must be an integer >= 0 (0: every box of the largest eval frame)")
   need(config.data.map_alignment in conventions.ALIGNMENT_CHOICES, "data.map_alignment",
        config.data.map_alignment, f"must be one of {conventions.ALIGNMENT_CHOICES}")
+  need(not (config.eval.attribution and config.model.kind != "nocsformer"),
+       "eval.attribution", config.eval.attribution,
+       "needs model.kind='nocsformer' (the oracles recompose its NOCS-based boxes)")
   robust = config.loss.ss_robust_px
   need(isinstance(robust, (int, float)) and math.isfinite(robust) and robust >= 0,
        "loss.ss_robust_px", robust, "must be finite and >= 0 (0: the plain distance)")

@@ -1,0 +1,142 @@
+"""Oracle attribution: where the 3D error comes from.
+
+The box of a NOCSformer prediction is composed from six predicted quantities:
+the NOCS map, the mask (which cells the depth solve uses), the metric size,
+the allocentric rotation, the centroid ray (the projected box centre) and
+the depth along that ray (`models.localization.solve_depth`). Replacing one
+of them at a time by its ground truth, re-composing the box exactly as the
+model does, and scoring again says how much of each metric that quantity
+costs; replacing all of them must give the ground-truth box (3D IoU 1,
+mATE 0), the check that the composition itself is exact.
+
+`oracle_outputs(outputs, batch, oracle, ...)` builds model-shaped outputs of
+one oracle from the model's outputs and the batch's RoI-grid targets (the
+same targets the losses read): NOCS and mask are replaced only on the cells
+where the ground truth is known (`nocs_valid`, `mask_valid`), the rest stay
+predicted. The ground truth is read at training time's RoI grid, so the NOCS
+and mask metrics of the `nocs` / `mask` oracles are bounded by that grid's
+resolution, not 0 / 1.
+"""
+
+from typing import Any, Mapping, Sequence
+
+import jax.numpy as jnp
+import numpy as np
+
+from nocsformer_jax import geometry
+from nocsformer_jax.models import localization
+
+# One oracle per composed quantity, then every one at once. "none" is the model.
+QUANTITIES = ("nocs", "mask", "size", "rotation", "centroid", "depth")
+ORACLES = QUANTITIES + ("all",)
+# The table's columns (evaluator keys).
+COLUMNS = ("ap3d@25", "ap3d@50", "iou3d_mean", "mATE", "mASE", "mAOE", "nocs_mae", "mask_iou")
+_LOWER_IS_BETTER = {"mATE", "mASE", "mAOE", "nocs_mae"}
+# |logit| standing for a certain GT mask cell (sigmoid 1 - 2e-9).
+_CERTAIN_LOGIT = 20.0
+
+
+def replaced(oracle: str) -> frozenset[str]:
+  """The quantities an oracle takes from the ground truth."""
+  if oracle == "all":
+    return frozenset(QUANTITIES)
+  if oracle not in QUANTITIES:
+    raise ValueError(f"unknown oracle {oracle!r}; expected one of {ORACLES}")
+  return frozenset((oracle,))
+
+
+def oracle_outputs(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.ndarray],
+                   oracle: str, *, normalization: str, mask_threshold: float = 0.5,
+                   min_points: int = 4) -> dict[str, np.ndarray]:
+  """Model-shaped outputs with the `oracle`'s quantities replaced by the ground truth.
+
+  Args:
+    outputs: NumPy model outputs of a batch: `nocs (B, R, S, S, 3)`, `mask_logits
+      (B, R, S, S)`, `size (B, R, 3)`, `rotation_allo (B, R, 3, 3)`, `centroid_2d (B, R, 2)`.
+    batch: the input-pipeline batch (RoI-grid targets `nocs`, `nocs_valid`, `mask`,
+      `mask_valid`, `size`, `rotation_allo`, `centroid_2d`, `translation`, and `boxes`,
+      `intrinsics` of the model input).
+    oracle: one of `ORACLES`.
+    normalization, mask_threshold, min_points: the model's localization settings
+      (`config.model.nocs_normalization`, `config.model.localization`).
+
+  Returns:
+    A copy of `outputs` with `nocs`, `mask_logits`, `size`, `rotation_allo`,
+    `centroid_2d`, `rotation`, `translation`, `depth`, `pose_valid` re-composed.
+  """
+  take = replaced(oracle)
+  out = {k: np.asarray(v) for k, v in outputs.items()}
+  f64 = np.float64
+  nocs = np.asarray(out["nocs"], f64)
+  logits = np.asarray(out["mask_logits"], f64)
+  if "nocs" in take:
+    known = np.asarray(batch["nocs_valid"], bool)[..., None]
+    nocs = np.where(known, np.asarray(batch["nocs"], f64), nocs)
+  if "mask" in take:
+    gt_logits = np.where(np.asarray(batch["mask"]) > 0.5, _CERTAIN_LOGIT, -_CERTAIN_LOGIT)
+    logits = np.where(np.asarray(batch["mask_valid"], bool), gt_logits, logits)
+  size = np.asarray(batch["size"] if "size" in take else out["size"], f64)
+  rotation_allo = np.asarray(batch["rotation_allo"] if "rotation" in take
+                             else out["rotation_allo"], f64)
+  centroid_2d = np.asarray(batch["centroid_2d"] if "centroid" in take else out["centroid_2d"],
+                           f64)
+  boxes = np.asarray(batch["boxes"], f64)
+  b, r, s = nocs.shape[:3]
+  k = np.broadcast_to(np.asarray(batch["intrinsics"], f64)[:, None], (b, r, 4))
+  ray = np.asarray(localization.centroid_ray(jnp.asarray(centroid_2d), jnp.asarray(k)), f64)
+  rotation = np.asarray(geometry.allocentric_to_egocentric(rotation_allo, ray), f64)
+  # The model's own composition (models.nocsformer: binarised mask, cell centres).
+  weights = (1.0 / (1.0 + np.exp(-logits)) > mask_threshold).astype(f64)
+  loc = localization.solve_depth(
+      jnp.asarray(nocs.reshape(b, r, s * s, 3)), jnp.asarray(weights.reshape(b, r, s * s)),
+      jnp.asarray(geometry.roi_grid_centers(boxes, s).reshape(b, r, s * s, 2)),
+      jnp.asarray(size), jnp.asarray(rotation), jnp.asarray(centroid_2d), jnp.asarray(k),
+      jnp.asarray(boxes), normalization=normalization, min_points=min_points)
+  depth = np.asarray(loc["depth"], f64)
+  pose_valid = np.asarray(loc["pose_valid"], bool)
+  if "depth" in take:
+    # Camera Z of the GT box centre; the ray has z = 1, so translation = depth * ray.
+    depth = np.asarray(batch["translation"], f64)[..., 2]
+    pose_valid = np.ones_like(pose_valid)
+  box_valid = np.asarray(batch["box_valid"], bool)
+  out.update(nocs=nocs, mask_logits=logits, size=size, rotation_allo=rotation_allo,
+             centroid_2d=centroid_2d, rotation=rotation, translation=depth[..., None] * ray,
+             depth=depth, pose_valid=pose_valid & box_valid)
+  return out
+
+
+def table(model: Mapping[str, Any], oracles: Mapping[str, Mapping[str, Any]]) -> dict:
+  """`{"none": model columns, <oracle>: columns}`: the `COLUMNS` of each result."""
+  rows = {"none": model, **oracles}
+  return {name: {c: result.get(c) for c in COLUMNS} for name, result in rows.items()}
+
+
+def largest_gain(rows: Mapping[str, Mapping[str, Any]], metric: str = "iou3d_mean"
+                 ) -> tuple[str, float] | None:
+  """The single-quantity oracle that improves `metric` most over the model, and by how much."""
+  base = rows["none"].get(metric)
+  if base is None:
+    return None
+  sign = -1.0 if metric in _LOWER_IS_BETTER else 1.0
+  gains = {name: sign * (row[metric] - base) for name, row in rows.items()
+           if name in QUANTITIES and row.get(metric) is not None}
+  if not gains:
+    return None
+  name = max(gains, key=gains.get)
+  return name, gains[name]
+
+
+def format_table(rows: Mapping[str, Mapping[str, Any]],
+                 metrics: Sequence[str] = COLUMNS) -> str:
+  """The attribution table as fixed-width text, and the line naming the largest gain."""
+  head = f"{'oracle':9s}" + "".join(f"{m:>11s}" for m in metrics)
+  lines = [head]
+  for name, row in rows.items():
+    cells = "".join(f"{'-':>11s}" if row.get(m) is None else f"{row[m]:11.4f}" for m in metrics)
+    lines.append(f"{name:9s}{cells}")
+  for metric in ("iou3d_mean", "ap3d@25"):
+    best = largest_gain(rows, metric)
+    if best is not None:
+      lines.append(f"largest gain in {metric}: the {best[0]} oracle (+{best[1]:.4f} over the "
+                   "model)")
+  return "\n".join(lines)

@@ -1,0 +1,117 @@
+"""Oracle attribution: each oracle replaces only its quantity; all of them give the GT box."""
+
+import json
+
+import numpy as np
+import pytest
+
+from nocsformer_jax import eval_loop
+from nocsformer_jax import geometry
+from nocsformer_jax import input_pipeline
+from nocsformer_jax import train
+from nocsformer_jax.evaluation import attribution
+
+
+@pytest.fixture
+def gt_batch(tiny_config):
+  batch = next(input_pipeline.create_eval_iterator(tiny_config, split="val"))
+  return {k: np.asarray(v) for k, v in batch.items()}
+
+
+def _predicted(batch):
+  """Model-shaped outputs that differ from the GT in every quantity."""
+  rng = np.random.default_rng(0)
+  turn = geometry.axis_angle_to_matrix([0.0, 0.0, 1.0], 0.3)
+  return {
+      "nocs": np.clip(batch["nocs"] + rng.normal(0, 0.1, batch["nocs"].shape), 0, 1),
+      "mask_logits": rng.normal(0, 2, batch["mask"].shape),
+      "size": batch["size"] * 1.3,
+      "rotation_allo": batch["rotation_allo"] @ turn,
+      "centroid_2d": batch["centroid_2d"] + 3.0,
+  }
+
+
+def _recomposed(batch, oracle):
+  return attribution.oracle_outputs(_predicted(batch), batch, oracle, normalization="diagonal",
+                                    min_points=1)
+
+
+def test_every_oracle_replaces_only_its_quantity(gt_batch):
+  valid = gt_batch["box_valid"] & gt_batch["image_valid"][:, None]
+  pred = _predicted(gt_batch)
+  none_like = {}
+  for oracle in attribution.QUANTITIES:
+    out = _recomposed(gt_batch, oracle)
+    for key, gt_key in (("size", "size"), ("rotation_allo", "rotation_allo"),
+                        ("centroid_2d", "centroid_2d")):
+      quantity = {"size": "size", "rotation_allo": "rotation", "centroid_2d": "centroid"}[key]
+      want = gt_batch[gt_key] if quantity == oracle else pred[key]
+      np.testing.assert_allclose(out[key], want, err_msg=f"{oracle}: {key}")
+    known = gt_batch["nocs_valid"]
+    if oracle == "nocs":
+      np.testing.assert_allclose(out["nocs"][known], gt_batch["nocs"][known])
+    np.testing.assert_allclose(out["nocs"][~known], pred["nocs"][~known])
+    seen = gt_batch["mask_valid"]
+    if oracle == "mask":
+      assert np.all((out["mask_logits"][seen] > 0) == (gt_batch["mask"][seen] > 0.5))
+      assert known.any() and seen.any()
+    else:
+      np.testing.assert_allclose(out["mask_logits"][seen], pred["mask_logits"][seen])
+    np.testing.assert_allclose(out["mask_logits"][~seen], pred["mask_logits"][~seen])
+    none_like[oracle] = out
+  # The depth oracle keeps the predicted ray and takes the GT camera Z.
+  depth = none_like["depth"]
+  np.testing.assert_allclose(depth["translation"][..., 2][valid],
+                             gt_batch["translation"][..., 2][valid], rtol=1e-6)
+  # The rotation oracle's egocentric rotation is the GT allocentric one on the predicted ray.
+  ray = np.concatenate([(pred["centroid_2d"] - gt_batch["intrinsics"][:, None, 2:])
+                        / gt_batch["intrinsics"][:, None, :2],
+                        np.ones(pred["centroid_2d"].shape[:-1] + (1,))], -1)
+  want = geometry.allocentric_to_egocentric(gt_batch["rotation_allo"], ray)
+  np.testing.assert_allclose(none_like["rotation"]["rotation"][valid], want[valid], atol=1e-6)
+  with pytest.raises(ValueError, match="unknown oracle"):
+    attribution.replaced("nocs_map")
+
+
+def test_all_ground_truth_gives_the_ground_truth_box(gt_batch):
+  valid = gt_batch["box_valid"] & gt_batch["image_valid"][:, None]
+  out = _recomposed(gt_batch, "all")
+  np.testing.assert_allclose(out["rotation"][valid], gt_batch["rotation"][valid], atol=1e-5)
+  np.testing.assert_allclose(out["translation"][valid], gt_batch["translation"][valid],
+                             rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(out["size"][valid], gt_batch["size"][valid])
+  assert out["pose_valid"][valid].all() and not out["pose_valid"][~valid].any()
+
+
+def test_table_and_largest_gain_hand_made():
+  rows = attribution.table(
+      {"iou3d_mean": 0.1, "mATE": 1.0, "ap3d@25": 0.05},
+      {"size": {"iou3d_mean": 0.3, "mATE": 0.9}, "depth": {"iou3d_mean": 0.2, "mATE": 0.2},
+       "all": {"iou3d_mean": 1.0, "mATE": 0.0}})
+  assert list(rows) == ["none", "size", "depth", "all"]
+  assert rows["none"]["mATE"] == 1.0 and rows["size"]["mask_iou"] is None
+  name, gain = attribution.largest_gain(rows)  # "all" is not a single quantity.
+  assert name == "size" and gain == pytest.approx(0.2)
+  name, gain = attribution.largest_gain(rows, "mATE")  # Lower is better.
+  assert name == "depth" and gain == pytest.approx(0.8)
+  text = attribution.format_table(rows)
+  assert "largest gain in iou3d_mean: the size oracle (+0.2000" in text
+
+
+def test_the_eval_loop_reports_attribution(tiny_config, tmp_path):
+  tiny_config.total_steps = 1
+  tiny_config.eval.baselines = False
+  tiny_config.eval.attribution = True
+  tiny_config.model.localization.min_points = 1
+  workdir = tmp_path / "run"
+  train.train(tiny_config, str(workdir))
+  metrics = eval_loop.evaluate_checkpoint(tiny_config, str(workdir), step=1)
+  rows = json.loads((workdir / "eval_1.json").read_text())["attribution"]
+  assert list(rows) == ["none", *attribution.ORACLES]
+  for key in attribution.COLUMNS:
+    assert rows["none"][key] == metrics[key]
+  # Every quantity from the ground truth: the ground-truth boxes, exactly.
+  assert rows["all"]["iou3d_mean"] == pytest.approx(1.0, abs=1e-4)
+  assert rows["all"]["mATE"] == pytest.approx(0.0, abs=1e-4)
+  assert rows["all"]["ap3d@50"] == pytest.approx(1.0)
+  assert rows["all"]["mASE"] == pytest.approx(0.0, abs=1e-5)
