@@ -337,7 +337,7 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.loss.w_nocs_l1 = 3.0
   # Reprojection at 168 px (tools/loss_shares, 4 train batches): the NOCS head's
   # gradient norm from it is 0.57 against the NOCS term's 2.25 at init, 0.73 against
-  # 2.35 at the end of a main job (10 % / 1 % of the loss value).
+  # 2.35 at the end of a main job. 0 / 0.1 / 0.5 on synthetic_sparse: README "Sparse NOCS".
   config.loss.w_ss = 0.1
   config.eval.split = "val"
   config.eval.batch_size = 8

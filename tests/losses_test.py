@@ -246,8 +246,8 @@ def test_size_loss_hand_computed():
 def test_total_hand_computed():
   outputs, batch = _example()
   config = _config()
-  total, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
   config.loss.w_ss = 0.01
+  total, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
   # Reprojection: instance 0's predicted mask (logits > 0) is cell (0, 1) alone, NOCS
   # (.5 + 1/30, .5, .5) -> pixel (55, 50), centre (55, 45): 5 px. Instance 1's logits are
   # 0 (probability .5, not above): no cell, so it is not in the mean.

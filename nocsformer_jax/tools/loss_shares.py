@@ -29,6 +29,9 @@ _SEED = flags.DEFINE_integer("seed", 0, "Init seed without --workdir.")
 def term_gradient_norms(model, params, batch, config, nocs_head_key="nocs_head"):
   """Per weighted term: (weighted value, |grad| all params, |grad| NOCS-head params).
 
+  One compiled function: the forward once, the backward of every term by a
+  vmapped VJP.
+
   Args:
     model: the NOCSformer module.
     params: its parameters.
@@ -40,22 +43,32 @@ def term_gradient_norms(model, params, batch, config, nocs_head_key="nocs_head")
     dict term -> (value, grad_norm, nocs_head_grad_norm), floats.
   """
   import jax  # pylint: disable=g-import-not-at-top
-  import optax  # pylint: disable=g-import-not-at-top
+  import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import losses  # pylint: disable=g-import-not-at-top
 
-  def terms_of(p):
+  names = list(losses.NOCSFORMER_WEIGHTS)
+  weights = jnp.asarray([float(config.loss[losses.NOCSFORMER_WEIGHTS[t]]) for t in names])
+
+  def weighted_terms(p):
     outputs = model.apply({"params": p}, batch["image"], batch["boxes"], batch["box_valid"],
                           batch["intrinsics"], train=False)
-    return losses.compute_losses(outputs, batch, config)[1]
+    terms = losses.compute_losses(outputs, batch, config)[1]
+    return weights * jnp.stack([terms[t] for t in names])
 
-  out = {}
-  for term, weight_key in losses.NOCSFORMER_WEIGHTS.items():
-    weight = float(config.loss[weight_key])
-    value, grads = jax.jit(jax.value_and_grad(lambda p, t=term: weight * terms_of(p)[t]))(params)
-    head = grads.get(nocs_head_key, {})
-    out[term] = (float(value), float(optax.global_norm(grads)),
-                 float(optax.global_norm(head)) if head else 0.0)
-  return out
+  def norms(grads):  # Leaves with a leading term axis -> (terms,) global norms.
+    leaves = jax.tree.leaves(grads)
+    if not leaves:
+      return jnp.zeros(len(names))
+    return jnp.sqrt(sum(jnp.sum(jnp.square(g).reshape(len(names), -1), -1) for g in leaves))
+
+  @jax.jit
+  def measure(p):
+    values, vjp = jax.vjp(weighted_terms, p)
+    (grads,) = jax.vmap(vjp)(jnp.eye(len(names), dtype=values.dtype))
+    return values, norms(grads), norms(grads.get(nocs_head_key, {}))
+
+  values, total, head = (jax.device_get(x) for x in measure(params))
+  return {t: (float(values[i]), float(total[i]), float(head[i])) for i, t in enumerate(names)}
 
 
 def main(argv):

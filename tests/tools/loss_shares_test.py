@@ -29,13 +29,13 @@ def test_term_values_and_gradients_match_the_total(tiny_config):
                           batch["intrinsics"], train=False)
     return losses.compute_losses(outputs, batch, config)
 
-  total, terms = total_and_terms(params)
+  total, terms = jax.jit(total_and_terms)(params)
   # The weighted values add up to the total (no category classifier in `tiny`).
   np.testing.assert_allclose(sum(v[0] for v in shares.values()), total, rtol=1e-5)
   np.testing.assert_allclose(shares["ss"][0], 0.5 * terms["ss"], rtol=1e-5)
   # A zero weight pulls on nothing; the size head is not the NOCS head.
   assert shares["size"][1] == 0.0
-  ss_grad = jax.grad(lambda p: 0.5 * total_and_terms(p)[1]["ss"])(params)
+  ss_grad = jax.jit(jax.grad(lambda p: 0.5 * total_and_terms(p)[1]["ss"]))(params)
   np.testing.assert_allclose(shares["ss"][1], optax.global_norm(ss_grad), rtol=1e-4)
   np.testing.assert_allclose(shares["ss"][2], optax.global_norm(ss_grad["nocs_head"]), rtol=1e-4)
   assert shares["ss"][2] > 0 and shares["nocs"][2] > 0
