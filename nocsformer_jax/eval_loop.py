@@ -395,8 +395,8 @@ def _write_visualization(path: pathlib.Path, outputs, batch, example, index, gt_
   objects, nocs, instances = frame_predictions(outputs, batch, example, index, map_downscale=1.0)
   gt_nocs, gt_valid = release.nocs_from_raw(example["nocs"])
   scale = image.shape[0] // gt_nocs.shape[0]
-  gt_nocs = np.repeat(np.repeat(gt_nocs, scale, 0), scale, 1)[:image.shape[0], :image.shape[1]]
-  gt_valid = np.repeat(np.repeat(gt_valid, scale, 0), scale, 1)[:image.shape[0], :image.shape[1]]
+  gt_nocs = visualization.upscale(gt_nocs, scale)[:image.shape[0], :image.shape[1]]
+  gt_valid = visualization.upscale(gt_valid, scale)[:image.shape[0], :image.shape[1]]
   gt_by_id = {o.object_id: o for o in gt_objects}
   labels = {}
   for o in objects:

@@ -89,12 +89,12 @@ def _instance_mean(per_instance: jax.Array, valid: jax.Array) -> jax.Array:
   return jnp.sum(per_instance * valid) / jnp.maximum(jnp.sum(valid), 1.0)
 
 
-def _cell_mean(per_cell: jax.Array, weight: jax.Array, min_weight: float = 0.0):
+def _cell_mean(per_cell: jax.Array, weight: jax.Array):
   """`(B, R, S, S)` values & weights -> `(B, R)` weighted means, `(B, R)` has-any."""
   weight = weight.astype(per_cell.dtype)
   per_cell = jnp.where(weight > 0, per_cell, 0.0)
   total = jnp.sum(weight, axis=(-2, -1))
-  mean = jnp.sum(per_cell * weight, axis=(-2, -1)) / jnp.maximum(total, max(min_weight, 1e-12))
+  mean = jnp.sum(per_cell * weight, axis=(-2, -1)) / jnp.maximum(total, 1e-12)
   return mean, total > 0
 
 

@@ -21,6 +21,7 @@ _SHIFT = 4
 AXIS_COLORS = ((255, 0, 0), (0, 255, 0), (0, 0, 255))
 # Front-face edges (corners 4..7, object +X) are drawn in a second colour.
 _FRONT = {4, 5, 6, 7}
+BOX_COLOR, FRONT_COLOR = (255, 255, 0), (255, 0, 255)  # RGB: box edges, front face.
 
 
 def nocs_to_rgb(nocs: np.ndarray) -> np.ndarray:
@@ -62,7 +63,7 @@ def overlay_nocs(image: np.ndarray, nocs: np.ndarray, mask: np.ndarray,
 
 
 def draw_box(image: np.ndarray, rotation: Any, translation: Any, size: Any,
-             intrinsics: Any, color=(255, 255, 0), front_color=(255, 0, 255),
+             intrinsics: Any, color=BOX_COLOR, front_color=FRONT_COLOR,
              thickness: int = 1, corner_radius: int = 0) -> np.ndarray:
   """Draws a 3D box's wireframe (front face in `front_color`); returns a copy.
 
@@ -149,7 +150,6 @@ def render_predictions(image: np.ndarray, intrinsics: Any, objects: Sequence[dic
 # The eval loop's comparison figure: panels at least this tall (nearest-neighbour upscaled).
 PANEL_MIN_HEIGHT = 512
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
-_BOX_COLOR, _FRONT_COLOR = (255, 255, 0), (255, 0, 255)  # draw_box's defaults.
 
 
 def put_label(image: np.ndarray, text: str, origin: tuple[int, int], scale: float = 0.5,
@@ -166,7 +166,8 @@ def put_label(image: np.ndarray, text: str, origin: tuple[int, int], scale: floa
   return image
 
 
-def _upscale(array: np.ndarray, factor: int) -> np.ndarray:
+def upscale(array: np.ndarray, factor: int) -> np.ndarray:
+  """`(H, W, ...)` -> `(H * factor, W * factor, ...)`, nearest neighbour."""
   return np.repeat(np.repeat(np.asarray(array), factor, 0), factor, 1)
 
 
@@ -189,7 +190,7 @@ def _header(width: int, text: str, height: int = 30) -> np.ndarray:
 
 def _legend(width: int) -> np.ndarray:
   """The colour key of the comparison figure: one line per item."""
-  items = [(_BOX_COLOR, "3D box edges"), (_FRONT_COLOR, "front face (+X)"),
+  items = [(BOX_COLOR, "3D box edges"), (FRONT_COLOR, "front face (+X)"),
            (AXIS_COLORS[0], "axis X (front)"), (AXIS_COLORS[1], "axis Y (left)"),
            (AXIS_COLORS[2], "axis Z (up)")]
   bar = np.full((52, width, 3), 32, np.uint8)
@@ -226,10 +227,10 @@ def comparison_figure(image: np.ndarray, intrinsics: Any, predicted: tuple, grou
   factor = max(1, -(-int(min_height) // height))
   # Continuous pixel coordinates scale exactly with the image (pixel-centre convention).
   k = np.asarray(intrinsics, np.float64) * factor
-  big = _upscale(image, factor)
+  big = upscale(image, factor)
   panels = [big.copy()]
   for (objects, nocs, mask), names in ((predicted, labels or {}), (ground_truth, {})):
-    panel = render_predictions(big, k, objects, _upscale(nocs, factor), _upscale(mask, factor))
+    panel = render_predictions(big, k, objects, upscale(nocs, factor), upscale(mask, factor))
     panel = np.ascontiguousarray(panel)
     panels.append(_label_objects(panel, objects, k, names))
   titles = ("input", "prediction: NOCS + 3D boxes", "ground truth: NOCS + 3D boxes")

@@ -572,8 +572,8 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
 
   Returns:
     dict with `image` uint8 `(H, W, 3)`, `depth` float32 `(H, W)` metres
-    (0 = no surface or, with `lidar`, no return), `instance_ids` uint16 `(H, W)` rendered ids (0 sky/ground,
-    65535 dropped objects), `intrinsics` `(4,)`, `objects`
+    (0 = no surface or, with `lidar`, no return), `instance_ids` uint16
+    `(H, W)` rendered ids (0 sky/ground, 65535 dropped objects), `intrinsics` `(4,)`, `objects`
     (list[release.ObjectAnnotation], canonical boxes), `nocs_raw` uint16
     `(h, w, 4)` and `instances` uint16 `(h, w)` (from `nocs_prep`),
     `object_coords` float32 `(H, W, 3)` the renderer's hit points in the

@@ -31,11 +31,10 @@ def ray_error_components(nocs_pred, nocs_gt, known, boxes, intrinsics, rotation)
   Returns:
     Three `(N,)` arrays over the known cells.
   """
-  s = nocs_pred.shape[2]
-  uv = geometry.roi_grid_centers(np.asarray(boxes, np.float64), s)  # (B, R, S, S, 2)
-  k = np.asarray(intrinsics, np.float64)[:, None, None, None, :]
-  ray = np.stack([(uv[..., 0] - k[..., 2]) / k[..., 0], (uv[..., 1] - k[..., 3]) / k[..., 1],
-                  np.ones(uv.shape[:-1])], -1)
+  b, r, s = nocs_pred.shape[:3]
+  uv = geometry.roi_grid_centers(np.asarray(boxes, np.float64), s).reshape(b, r, s * s, 2)
+  k = np.asarray(intrinsics, np.float64)[:, None, :]  # (B, 1, 4) for the (B, R, S*S) cells.
+  ray = geometry.unproject(uv, np.ones((b, r, s * s)), k).reshape(b, r, s, s, 3)  # z = 1
   ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
   ray_obj = np.einsum("brji,brxyj->brxyi", np.asarray(rotation, np.float64), ray)  # R^T d
   error = np.asarray(nocs_pred, np.float64) - np.asarray(nocs_gt, np.float64)
