@@ -7,6 +7,9 @@ devices, 200k steps, Adam 1e-4). Variants, selected as
   synthetic   CPU-sized end-to-end run on the embedded synthetic scenes
               (a small ViT trained from scratch, small heads, 1150 steps).
   synthetic_sparse  `synthetic` trained on LiDAR-sparse NOCS, scored on dense val.
+  synthetic_long  `synthetic` trained 7000 steps (2-3 h on 2 cores), a checkpoint every
+              500 with the oracle attribution: what the method reaches with compute
+              (README "Reference run"; score it with --mode=eval alongside).
   cubeformer  the paper's Cubeformer baseline (direct box regression).
   tiny        `synthetic` shrunk to a 56 px input and 16-wide layers: the
               same code paths in about a second per step (tests).
@@ -227,10 +230,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     return config
   if arg == "synthetic_sparse":
     return _synthetic_sparse(_synthetic(config))
+  if arg == "synthetic_long":
+    return _synthetic_long(_synthetic(config))
   if arg == "tiny":
     return _tiny(_synthetic(config))
   raise ValueError(f"unknown config variant {arg!r}; expected synthetic, synthetic_sparse, "
-                   "cubeformer or tiny")
+                   "synthetic_long, cubeformer or tiny")
 
 
 def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
@@ -355,6 +360,22 @@ def _synthetic_sparse(config: ml_collections.ConfigDict) -> ml_collections.Confi
   pixels, masks dense. What the reprojection loss is for (README "Sparse NOCS").
   """
   config.data.name = "omninocs/synthetic_sparse:1.3.0"
+  return config
+
+
+def _synthetic_long(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """`synthetic`'s model and recipe with ~6x the steps: the curve of what compute buys.
+
+  The same model, so the difference to the main job is the budget alone. The cosine
+  schedule spans the whole run; every checkpoint is kept and scored (with the oracle
+  attribution) by a separate `--mode=eval` process.
+  """
+  config.total_steps = 7000  # 2.1-2.6 h at the slow days' 0.75-0.94 steps/s.
+  config.ckpt_steps = 500
+  config.keep_checkpoints = 15  # All of them: the eval process may fall behind.
+  config.log_train_steps = 50
+  config.eval.attribution = True
+  config.eval.timeout_secs = 7200.0  # The eval process may start before training compiles.
   return config
 
 

@@ -63,7 +63,19 @@ def test_unknown_variant():
     load("nope")
 
 
-@pytest.mark.parametrize("arg", ["", "synthetic", "synthetic_sparse", "cubeformer", "tiny"])
+def test_synthetic_long_is_synthetic_with_a_longer_budget():
+  long, short = load("synthetic_long").to_dict(), load("synthetic").to_dict()
+  assert long["total_steps"] > 5 * short["total_steps"]
+  assert long["keep_checkpoints"] * long["ckpt_steps"] >= long["total_steps"]  # All scored.
+  assert long["eval"].pop("attribution") and not short["eval"].pop("attribution")
+  for key in ("total_steps", "ckpt_steps", "keep_checkpoints", "log_train_steps"):
+    long.pop(key), short.pop(key)
+  long["eval"].pop("timeout_secs"), short["eval"].pop("timeout_secs")
+  assert long == short  # The same model, data and recipe: the difference is the budget.
+
+
+@pytest.mark.parametrize("arg", ["", "synthetic", "synthetic_sparse", "synthetic_long",
+                                 "cubeformer", "tiny"])
 def test_every_variant_passes_the_config_check(arg):
   from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
   config = load(arg)
