@@ -57,20 +57,32 @@ def _align_corners_indices(in_size: int, out_size: int):
   return lo, hi, src - lo
 
 
+def _align_corners_matrix(in_size: int, out_size: int) -> np.ndarray:
+  """`(out, in)` float64 matrix of the 1D `align_corners=True` linear resize."""
+  lo, hi, w = _align_corners_indices(in_size, out_size)
+  matrix = np.zeros((out_size, in_size), np.float64)
+  rows = np.arange(out_size)
+  np.add.at(matrix, (rows, lo), 1.0 - w)
+  np.add.at(matrix, (rows, hi), w)
+  return matrix
+
+
 def resize_bilinear_align_corners(x: jax.Array, size: tuple[int, int]) -> jax.Array:
   """Bilinear resize of `(B, H, W, C)` to `(B, *size, C)` with `align_corners=True`.
 
   Exactly `torch.nn.functional.interpolate(x, size, mode="bilinear",
   align_corners=True)` (separable: rows, then columns), which neither
   `jax.image.resize` (half-pixel) nor `scale_and_translate` reproduces.
-  Static indices, so it is two pairs of slices-by-index and a blend.
+  Each axis is a product with a static `(out, in)` interpolation matrix (two
+  non-zeros per row): on CPU its forward + backward take less than half the time
+  of the equivalent gathers and their scatter-add gradient (bench/RESULTS.md,
+  "DPT resize"). HIGHEST precision keeps float32 exact on TPU / GPU, whose default
+  would round the operands to bfloat16 / TF32.
   """
   for axis, out in ((1, size[0]), (2, size[1])):
-    lo, hi, w = _align_corners_indices(x.shape[axis], out)
-    shape = [1] * x.ndim
-    shape[axis] = out
-    w = jnp.asarray(w.reshape(shape), dtype=x.dtype)
-    x = jnp.take(x, lo, axis=axis) * (1 - w) + jnp.take(x, hi, axis=axis) * w
+    matrix = jnp.asarray(_align_corners_matrix(x.shape[axis], out), dtype=x.dtype)
+    spec = "oh,bhwc->bowc" if axis == 1 else "ow,bhwc->bhoc"
+    x = jnp.einsum(spec, matrix, x, precision=jax.lax.Precision.HIGHEST)
   return x
 
 
