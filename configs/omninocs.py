@@ -166,6 +166,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # (tools/loss_shares, README "Sparse NOCS"); here 0.1 * 168 / 896.
   config.loss.w_ss = 0.02
   config.loss.ss_robust_px = 0.0  # Pseudo-Huber scale (px); 0 = the paper's plain distance.
+  # Symmetric objects (paper §6's open problem): the NOCS term takes, per instance, the
+  # lowest loss over the turns about +Z that map the GT category onto itself, and the
+  # rotation / reprojection terms use that turn (losses.symmetric_nocs_loss).
+  config.loss.symmetry = False
+  config.loss.symmetry_turns = 12  # Even; candidates of a "z" class (k * 30 degrees).
   config.loss.w_size = 1.0
   # The size head's L1 term: "relative" |s - s_gt| / s_gt (paper) or "log" |log s - log s_gt|.
   config.loss.size_l1 = "relative"

@@ -54,7 +54,7 @@ def define_flags() -> None:
       "allow_extra_predictions", False, "Ignore prediction frames that have no GT frame.")
 
 
-TABLE_COLUMNS = ("num_gt", "nocs_mae", "nocs_psnr", "mask_iou", "ap3d@25", "ap3d@50",
+TABLE_COLUMNS = ("num_gt", "nocs_mae", "nocs_psnr", "nocs_mae_sym", "mask_iou", "ap3d@25", "ap3d@50",
                  "ap3d_legacy@50", "iou3d_mean", "mATE", "mASE", "mAOE", "gravity_acc@5",
                  "heading_acc@10")
 

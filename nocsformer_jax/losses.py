@@ -255,6 +255,64 @@ def reprojection_loss(nocs_pred, mask_logits, boxes, intrinsics, rotation, trans
   return per_instance, supervised & valid
 
 
+def symmetric_nocs_loss(nocs_logits, nocs_pred, gt_nocs, nocs_valid, valid, category,
+                        num_turns, w_nocs_l1):
+  """The NOCS loss minimised over the turns about +Z that map each GT object onto itself.
+
+  A symmetric object's label is one of several equivalent ones (a bottle's heading is
+  arbitrary): for each instance the GT NOCS is turned by every symmetry of its category
+  (`data.categories.symmetry_turn_mask`, `geometry.turn_nocs`) and the turn with the
+  lowest `CE + w_nocs_l1 * L1` is the target. The caller turns the GT rotations by the
+  same turn, so NOCS, rotation and reprojection agree on one label. The candidates only
+  change the targets: one forward pass, K NOCS losses (`jax.vmap`; the log-softmax of
+  the logits is shared).
+
+  Turn 0 (the label itself) is `nocs_loss` exactly: an instance whose category has no
+  symmetry gets today's values bit for bit, and ties go to the label.
+
+  Args:
+    nocs_logits, nocs_pred, gt_nocs, nocs_valid, valid: as `nocs_loss`.
+    category: `(B, R)` int ids (`data.categories.CATEGORIES` indices).
+    num_turns: even `K`; the candidates of a `"z"` class are `2 pi k / K`.
+    w_nocs_l1: weight of the L1 in the selection score (`config.loss.w_nocs_l1`).
+
+  Returns:
+    dict `ce`, `l1` of `(B, R)` values at the chosen turn, `(B, R)` bool supervised,
+    `(B, R)` int32 chosen turn index, `(B, R, 3, 3)` its rotation.
+  """
+  turns = geometry.z_turns(num_turns)
+  allowed_table = jnp.asarray(categories.symmetry_turn_mask(num_turns))
+  ids = jnp.clip(jnp.asarray(category, jnp.int32), 0, categories.NUM_CATEGORIES - 1)
+  allowed = jnp.take(allowed_table, ids, axis=0)  # (B, R, K)
+  plain, supervised = nocs_loss(nocs_logits, nocs_pred, gt_nocs, nocs_valid, valid)
+  gt = gt_nocs.astype(jnp.float32)
+
+  def turned_loss(turn):
+    return nocs_loss(nocs_logits, nocs_pred, geometry.turn_nocs(gt, turn), nocs_valid,
+                     valid)[0]
+
+  others = jax.vmap(turned_loss)(jnp.asarray(turns[1:], jnp.float32))  # (K - 1, B, R) each
+  per_turn = {k: jnp.concatenate([plain[k][..., None], jnp.moveaxis(others[k], 0, -1)], -1)
+              for k in ("ce", "l1")}  # (B, R, K)
+  score = jax.lax.stop_gradient(per_turn["ce"] + w_nocs_l1 * per_turn["l1"])
+  best = jnp.argmin(jnp.where(allowed, score, jnp.inf), axis=-1).astype(jnp.int32)
+  chosen = {k: jnp.where(best == 0, plain[k],
+                         jnp.take_along_axis(per_turn[k], best[..., None], -1)[..., 0])
+            for k in ("ce", "l1")}
+  return chosen, supervised, best, jnp.take(jnp.asarray(turns, jnp.float32), best, axis=0)
+
+
+def turn_rotation(rotation, best, turn):
+  """`rotation @ turn^T` where `best > 0`, `rotation` itself (exactly) where 0.
+
+  `(B, R, 3, 3)`, `(B, R)`, `(B, R, 3, 3)` -> `(B, R, 3, 3)`: the pose half of
+  `geometry.turn_nocs`, for the GT rotations of `symmetric_nocs_loss`'s choice.
+  """
+  rotation = rotation.astype(jnp.float32)
+  return jnp.where((best > 0)[..., None, None], rotation @ jnp.swapaxes(turn, -1, -2),
+                   rotation)
+
+
 def size_bin_index(size: jax.Array, num_bins: int, log_size_range) -> jax.Array:
   """Metric size -> log-size bin in [0, num_bins): uniform bins over the range.
 
@@ -353,19 +411,27 @@ def nocsformer_losses(outputs, batch, config):
 
   l_mask, v_mask = mask_loss(outputs["mask_logits"], jnp.asarray(batch["mask"]),
                              batch["mask_valid"], valid)
-  nocs_terms, v_nocs = nocs_loss(nocs_logits, outputs["nocs"], jnp.asarray(batch["nocs"]),
-                                 batch["nocs_valid"], valid)
+  rotation, rotation_allo = jnp.asarray(batch["rotation"]), jnp.asarray(batch["rotation_allo"])
+  if lw.symmetry:
+    # One label per instance for every term: the turn its NOCS term picks.
+    nocs_terms, v_nocs, best, turn = symmetric_nocs_loss(
+        nocs_logits, outputs["nocs"], jnp.asarray(batch["nocs"]), batch["nocs_valid"], valid,
+        batch["category"], lw.symmetry_turns, lw.w_nocs_l1)
+    rotation = turn_rotation(rotation, best, turn)
+    rotation_allo = turn_rotation(rotation_allo, best, turn)
+  else:
+    nocs_terms, v_nocs = nocs_loss(nocs_logits, outputs["nocs"], jnp.asarray(batch["nocs"]),
+                                   batch["nocs_valid"], valid)
   l_ss, v_ss = reprojection_loss(
       outputs["nocs"], outputs["mask_logits"], jnp.asarray(batch["boxes"]),
-      jnp.asarray(batch["intrinsics"]), jnp.asarray(batch["rotation"]),
+      jnp.asarray(batch["intrinsics"]), rotation,
       jnp.asarray(batch["translation"]), jnp.asarray(batch["size"]), valid,
       normalization=config.data.nocs_normalization, robust_px=lw.ss_robust_px)
   size_terms, v_size = size_loss(outputs.get("size_logits"), outputs["size"],
                                  jnp.asarray(batch["size"]), valid,
                                  tuple(config.model.size_head.log_size_range),
                                  lw.size_l1)
-  l_rot, v_rot = rotation_loss(outputs["rotation_allo"], jnp.asarray(batch["rotation_allo"]),
-                               valid)
+  l_rot, v_rot = rotation_loss(outputs["rotation_allo"], rotation_allo, valid)
   l_cen, v_cen = centroid_loss(outputs["centroid_offset"],
                                centroid_offset_target(batch, valid), valid)
 

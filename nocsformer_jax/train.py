@@ -463,6 +463,11 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   robust = config.loss.ss_robust_px
   need(isinstance(robust, (int, float)) and math.isfinite(robust) and robust >= 0,
        "loss.ss_robust_px", robust, "must be finite and >= 0 (0: the plain distance)")
+  turns = config.loss.symmetry_turns
+  need(isinstance(turns, int) and not isinstance(turns, bool) and turns >= 2 and turns % 2 == 0,
+       "loss.symmetry_turns", turns, "must be an even integer >= 2 (it includes the half turn)")
+  need(not (config.loss.symmetry and config.model.kind != "nocsformer"), "loss.symmetry",
+       config.loss.symmetry, "needs model.kind='nocsformer' (it picks the turn by the NOCS loss)")
   lr = config.optim.learning_rate
   need(isinstance(lr, (int, float)) and math.isfinite(lr) and lr >= 0, "optim.learning_rate",
        lr, "must be finite and >= 0")

@@ -416,3 +416,117 @@ def test_auxiliary_category_loss_hand_computed():
   with pytest.raises(ValueError, match="num_categories"):
     losses.category_loss(jnp.zeros((1, 3, 12)), jnp.zeros((1, 3), jnp.int32),
                          jnp.ones((1, 3), bool))
+
+
+# ----------------------------------------------------------------------------
+# Symmetric objects (loss.symmetry).
+# ----------------------------------------------------------------------------
+
+_SYM_CATEGORIES = ("table", "bottle", "chair")  # "z180", "z", none.
+
+
+def _symmetric_example(turn_index, num_bins=4, turns=12):
+  """B=1, R=3 (a table, a bottle, a chair), S=4, on-GT outputs turned per instance.
+
+  `turn_index[i]` turns instance i's predicted NOCS and rotation (0: the exact GT).
+  """
+  from nocsformer_jax import geometry  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.data import categories  # pylint: disable=g-import-not-at-top
+  rng = np.random.default_rng(3)
+  b, r, s = 1, 3, 4
+  rot = geometry.random_rotations(rng, r).astype(np.float32)
+  batch = {
+      "image_valid": np.ones((b,), bool),
+      "box_valid": np.ones((b, r), bool),
+      "boxes": np.asarray([[[10, 10, 40, 50], [50, 20, 70, 60], [5, 60, 45, 95]]], np.float32),
+      "intrinsics": np.asarray([[100.0, 100.0, 50.0, 50.0]], np.float32),
+      "mask": np.ones((b, r, s, s), np.float32),
+      "mask_valid": np.ones((b, r, s, s), bool),
+      "nocs": rng.uniform(0.05, 0.95, size=(b, r, s, s, 3)).astype(np.float32),
+      "nocs_valid": rng.uniform(size=(b, r, s, s)) < 0.7,
+      "size": np.asarray([[[1.2, 0.8, 0.7], [0.1, 0.1, 0.3], [0.5, 0.5, 0.9]]], np.float32),
+      "rotation": rot[None],
+      "rotation_allo": rot[None][:, ::-1].copy(),
+      "translation": np.asarray([[[-0.5, 0, 3], [0.3, 0, 2], [0, 0.4, 4]]], np.float32),
+      "centroid_2d": np.asarray([[[25, 30], [60, 40], [25, 77]]], np.float32),
+      "category": np.asarray([[categories.category_index(n) for n in _SYM_CATEGORIES]],
+                             np.int32),
+  }
+  z = geometry.z_turns(turns).astype(np.float32)
+  g = z[np.asarray(turn_index)][None]  # (1, R, 3, 3)
+  nocs = np.asarray(geometry.turn_nocs(batch["nocs"], g[:, :, None, None]), np.float32)
+  bins = np.clip(np.floor(nocs * num_bins), 0, num_bins - 1).astype(int)
+  outputs = {
+      "mask_logits": np.full((b, r, s, s), 2.0, np.float32),
+      "nocs_logits": 8.0 * np.eye(num_bins, dtype=np.float32)[bins],
+      "nocs": nocs,
+      "size_logits": np.zeros((b, r, 3, 4), np.float32),
+      "size": batch["size"].copy(),
+      "rotation_allo": batch["rotation_allo"] @ np.swapaxes(g, -1, -2),
+      "centroid_offset": np.zeros((b, r, 2), np.float32),
+  }
+  return outputs, batch
+
+
+def _symmetry_config(on, turns=12):
+  config = _config(num_bins=4)
+  config.loss.symmetry, config.loss.symmetry_turns = on, turns
+  config.loss.w_ss = 0.1
+  return config
+
+
+@pytest.mark.parametrize("turn_index", [(6, 0, 0), (0, 3, 0), (6, 7, 0), (6, 11, 0)])
+def test_a_turned_copy_of_the_gt_costs_what_the_gt_costs(turn_index):
+  exact = losses.compute_losses(*_jnp(_symmetric_example((0, 0, 0))), _symmetry_config(True))
+  turned = losses.compute_losses(*_jnp(_symmetric_example(turn_index)), _symmetry_config(True))
+  for key in ("nocs_ce", "nocs_l1", "rot", "ss"):
+    np.testing.assert_allclose(turned[1][key], exact[1][key], atol=2e-5, err_msg=key)
+  np.testing.assert_allclose(turned[0], exact[0], atol=5e-5)
+  # Without the symmetry the same prediction is penalised (the test can fail).
+  plain = losses.compute_losses(*_jnp(_symmetric_example(turn_index)), _symmetry_config(False))
+  assert plain[1]["nocs_l1"] > exact[1]["nocs_l1"] + 0.05
+  assert plain[1]["rot"] > exact[1]["rot"] + 0.3
+
+
+def test_an_asymmetric_class_gets_no_turn():
+  # A chair whose prediction is its half-turned GT stays penalised, as without symmetry.
+  on = losses.compute_losses(*_jnp(_symmetric_example((0, 0, 6))), _symmetry_config(True))
+  off = losses.compute_losses(*_jnp(_symmetric_example((0, 0, 6))), _symmetry_config(False))
+  for key in ("nocs_ce", "nocs_l1", "rot", "ss"):
+    np.testing.assert_allclose(on[1][key], off[1][key], rtol=1e-6, err_msg=key)
+
+
+def test_asymmetric_losses_are_unchanged_bit_for_bit():
+  outputs, batch = _example()  # Category 0 ("car", asymmetric) for every instance.
+  batch["category"] = np.zeros((1, 3), np.int32)
+  batch = _jnp(batch)
+  outputs = _jnp(outputs)
+  for run in (lambda f: f, jax.jit):
+    off = run(lambda o, b: losses.compute_losses(o, b, _symmetry_config(False)))(outputs, batch)
+    on = run(lambda o, b: losses.compute_losses(o, b, _symmetry_config(True)))(outputs, batch)
+    assert np.asarray(on[0]).tobytes() == np.asarray(off[0]).tobytes()
+    for key in off[1]:
+      assert np.asarray(on[1][key]).tobytes() == np.asarray(off[1][key]).tobytes(), key
+
+
+def test_the_rotation_and_reprojection_use_the_turn_the_nocs_picked():
+  # The table's NOCS is predicted half-turned but its rotation is the GT's: the NOCS term
+  # picks the half turn, so the rotation term now sees |R g^T - R| (not 0).
+  outputs, batch = _symmetric_example((6, 0, 0))
+  outputs["rotation_allo"] = batch["rotation_allo"].copy()
+  _, terms = losses.compute_losses(*_jnp((outputs, batch)), _symmetry_config(True))
+  half = np.diag([-1.0, -1.0, 1.0]).astype(np.float32)
+  r = batch["rotation_allo"][0, 0]
+  np.testing.assert_allclose(terms["rot"], np.abs(r @ half - r).sum() / 3, rtol=1e-5)
+  np.testing.assert_allclose(terms["nocs_l1"], 0.0, atol=1e-6)
+
+
+def test_symmetric_losses_have_finite_gradients_with_padding():
+  outputs, batch = _symmetric_example((6, 5, 0))
+  batch["box_valid"][0, 2] = False
+  batch["category"][0, 2] = 10_000  # Padding may hold any id.
+  config = _symmetry_config(True)
+  grads = jax.grad(lambda o: losses.compute_losses(o, _jnp(batch), config)[0])(_jnp(outputs))
+  for leaf in jax.tree.leaves(grads):
+    assert np.all(np.isfinite(np.asarray(leaf)))
+  np.testing.assert_array_equal(np.asarray(grads["nocs"])[0, 2], 0.0)

@@ -148,3 +148,23 @@ def is_z_symmetric(name: str) -> bool:
 def is_z180_symmetric(name: str) -> bool:
   """Unchanged by a 180 degree rotation about the object's +Z axis."""
   return lookup(name).symmetry == "z180"
+
+
+def symmetry_turn_mask(num_turns: int):
+  """`(NUM_CATEGORIES, K)` bool: which of `geometry.z_turns(K)` map each class onto itself.
+
+  Row `i` is category `CATEGORIES[i]`: `"none"` only turn 0 (the identity), `"z180"`
+  turns 0 and `K / 2` (the half turn), `"z"` all `K` (a discretised continuum). `K`
+  must be even, so the half turn is one of them.
+  """
+  import numpy as np  # pylint: disable=g-import-not-at-top
+  if num_turns < 2 or num_turns % 2:
+    raise ValueError(f"symmetry turns must be even and >= 2, got {num_turns}")
+  mask = np.zeros((NUM_CATEGORIES, num_turns), bool)
+  mask[:, 0] = True
+  for c in CATEGORY_TABLE:
+    if c.symmetry == "z180":
+      mask[c.index, num_turns // 2] = True
+    elif c.symmetry == "z":
+      mask[c.index, :] = True
+  return mask

@@ -41,6 +41,8 @@ class EvalConfig:
   ap_thresholds: AP key suffix -> IoU threshold (strictly above).
   symmetric_iou_steps: rotations about +Z tried for Z-symmetric categories
     when computing 3D IoU (NOCS-Real275 protocol); 0 or 1 disables.
+  symmetric_nocs_steps: turns about +Z of a Z-symmetric category tried by
+    `nocs_mae_sym` / `nocs_psnr_sym` (nocs_metrics); 0 or 1 scores them as labelled.
   yaw_only: score query-mode predictions with the GT rotation turned by the
     predicted yaw (IoU and errors see only the yaw component).
   evaluate_nocs: compute the NOCS/mask metrics when maps are given.
@@ -53,6 +55,7 @@ class EvalConfig:
   categories: tuple[str, ...] | None = None
   ap_thresholds: tuple[tuple[str, float], ...] = tuple(box_metrics.AP_THRESHOLDS.items())
   symmetric_iou_steps: int = box_metrics.SYMMETRIC_IOU_STEPS
+  symmetric_nocs_steps: int = nocs_metrics.SYMMETRIC_NOCS_STEPS
   yaw_only: bool = False
   evaluate_nocs: bool = True
   mask_iou_excluded: tuple[str, ...] = ()
@@ -222,7 +225,8 @@ class MetricsAccumulator:
       self.nocs.add_frame(
           gt_maps.nocs, gt_maps.valid, gt_maps.instances, pred_maps.nocs, pred_maps.instances,
           [(g.object_id, paired.get(gi), g.category) for gi, g in enumerate(gt)],
-          has_gt_mask=gt_maps.has_masks, no_mask_categories=config.mask_iou_excluded_set())
+          has_gt_mask=gt_maps.has_masks, no_mask_categories=config.mask_iou_excluded_set(),
+          symmetry=config.symmetry, symmetric_steps=config.symmetric_nocs_steps)
     self.num_frames += 1
     return matches
 

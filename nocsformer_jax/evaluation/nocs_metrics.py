@@ -7,7 +7,13 @@ unknown pixels (instance id 65535):
   * `nocs_psnr` = 10 log10(1 / MSE) over the same pixels and channels (peak
     1.0, MSE floored at 1e-10, so a perfect prediction scores 100 dB);
   * `mask_iou`  = |P & G| / |P | G| of the predicted and GT masks with unknown
-    pixels excluded, only for objects that have a GT mask.
+    pixels excluded, only for objects that have a GT mask;
+  * `nocs_mae_sym`, `nocs_psnr_sym`: the same errors, each minimised over the turns
+    about +Z that map the object's category onto itself (`SymmetryTable.turns`:
+    the half turn for "z180", `EvalConfig.symmetric_nocs_steps` steps for "z"),
+    the GT turned (`geometry.turn_nocs`). A symmetric object's label is one of
+    several equivalent ones; these score the prediction against the closest. For
+    an asymmetric category they equal `nocs_mae` / `nocs_psnr`.
 
 An instance with empty M is counted in `skipped` and left out of mae/psnr
 (its mask IoU still counts: mask IoU is what penalises missing or
@@ -20,12 +26,16 @@ from typing import Iterable
 
 import numpy as np
 
+from nocsformer_jax import geometry
 from nocsformer_jax.data.release import UNKNOWN_ID
 from nocsformer_jax.evaluation.sums import CategorySums
+from nocsformer_jax.evaluation.symmetry import SymmetryTable
 
 MSE_FLOOR = 1e-10
 PSNR_PEAK = 1.0
-METRICS = ("nocs_mae", "nocs_psnr", "mask_iou")
+# Turns of a "z" class the `_sym` errors try: 10 degree steps (at most 5 degrees off).
+SYMMETRIC_NOCS_STEPS = 36
+METRICS = ("nocs_mae", "nocs_psnr", "mask_iou", "nocs_mae_sym", "nocs_psnr_sym")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +46,8 @@ class InstanceNocsResult:
   mse: float | None
   psnr: float | None
   mask_iou: float | None
+  mae_sym: float | None = None  # Minimum over the category's symmetry turns.
+  psnr_sym: float | None = None
 
 
 def psnr_from_mse(mse: float) -> float:
@@ -46,7 +58,8 @@ def psnr_from_mse(mse: float) -> float:
 def instance_nocs_metrics(gt_nocs: np.ndarray, gt_valid: np.ndarray, gt_mask: np.ndarray,
                           pred_nocs: np.ndarray | None, pred_mask: np.ndarray,
                           known: np.ndarray | None = None,
-                          has_gt_mask: bool = True) -> InstanceNocsResult:
+                          has_gt_mask: bool = True,
+                          turns: np.ndarray | None = None) -> InstanceNocsResult:
   """Metrics of one instance.
 
   Args:
@@ -58,6 +71,8 @@ def instance_nocs_metrics(gt_nocs: np.ndarray, gt_valid: np.ndarray, gt_mask: np
     known: `(h, w)` bool, False on unknown pixels (default: all known).
     has_gt_mask: False when the frame/object has no GT mask annotation: no
       mask IoU (the NOCS metrics still use `gt_mask`, e.g. LiDAR points).
+    turns: `(K, 3, 3)` symmetry turns of the category, the identity first (None:
+      the identity alone); the `_sym` errors are the minima over them.
 
   Returns:
     `InstanceNocsResult`; `mae`/`mse`/`psnr` are None when M is empty.
@@ -81,6 +96,14 @@ def instance_nocs_metrics(gt_nocs: np.ndarray, gt_valid: np.ndarray, gt_mask: np
       mae = float(np.abs(diff).mean())
       mse = float(np.square(diff).mean())
       psnr = psnr_from_mse(mse)
+      mae_sym, mse_sym = mae, mse
+      if turns is not None and len(turns) > 1:  # Turn 0 is the label: `diff` itself.
+        gt_turned = geometry.turn_nocs(np.asarray(gt_nocs, np.float64)[m][None],
+                                       np.asarray(turns[1:], np.float64)[:, None])
+        other = np.asarray(pred_nocs, np.float64)[m][None] - gt_turned  # (K - 1, n, 3)
+        mae_sym = min(mae, float(np.abs(other).mean(axis=(1, 2)).min()))
+        mse_sym = min(mse, float(np.square(other).mean(axis=(1, 2)).min()))
+      return InstanceNocsResult(n, mae, mse, psnr, iou, mae_sym, psnr_from_mse(mse_sym))
   return InstanceNocsResult(n, mae, mse, psnr, iou)
 
 
@@ -96,13 +119,20 @@ class NocsAccumulator:
       else:
         self.sums.add("nocs_mae", category, result.mae)
         self.sums.add("nocs_psnr", category, result.psnr)
+        # A result without the symmetric minima was computed without turns: the label's.
+        self.sums.add("nocs_mae_sym", category,
+                      result.mae if result.mae_sym is None else result.mae_sym)
+        self.sums.add("nocs_psnr_sym", category,
+                      result.psnr if result.psnr_sym is None else result.psnr_sym)
     if result.mask_iou is not None:
       self.sums.add("mask_iou", category, result.mask_iou)
 
   def add_frame(self, gt_nocs: np.ndarray, gt_valid: np.ndarray, gt_instances: np.ndarray,
                 pred_nocs: np.ndarray | None, pred_instances: np.ndarray,
                 pairs: Iterable[tuple[int, int | None, str]], has_gt_mask: bool = True,
-                no_mask_categories: frozenset[str] = frozenset()) -> None:
+                no_mask_categories: frozenset[str] = frozenset(),
+                symmetry: SymmetryTable | None = None,
+                symmetric_steps: int = SYMMETRIC_NOCS_STEPS) -> None:
     """All instances of one frame.
 
     Args:
@@ -113,7 +143,10 @@ class NocsAccumulator:
       has_gt_mask: whether this frame's GT masks are annotations (mask IoU).
       no_mask_categories: categories whose GT masks are never annotations (no mask IoU
         in any frame, e.g. `protocols.CLASSES_WITHOUT_TEST_MASKS`).
+      symmetry: the symmetric-category table of the `_sym` errors (default: the
+        vocabulary's marks); `symmetric_steps` turns of a "z" class.
     """
+    symmetry = symmetry or SymmetryTable.from_vocabulary()
     gt_instances = np.asarray(gt_instances)
     pred_instances = np.asarray(pred_instances)
     known = gt_instances != UNKNOWN_ID
@@ -121,7 +154,8 @@ class NocsAccumulator:
       pred_mask = (pred_instances == pred_id) if pred_id is not None else np.zeros_like(known)
       result = instance_nocs_metrics(gt_nocs, gt_valid, gt_instances == gt_id, pred_nocs,
                                      pred_mask, known,
-                                     has_gt_mask and category not in no_mask_categories)
+                                     has_gt_mask and category not in no_mask_categories,
+                                     symmetry.turns(category, symmetric_steps))
       self.add(category, result, evaluate_nocs=pred_nocs is not None)
 
   def merge(self, other: "NocsAccumulator") -> "NocsAccumulator":

@@ -18,6 +18,9 @@ or `with_overrides`).
 import dataclasses
 from typing import Iterable, Mapping
 
+import numpy as np
+
+from nocsformer_jax import geometry
 from nocsformer_jax.data import categories as categories_lib
 
 _KINDS = categories_lib.SYMMETRIES  # ("none", "z", "z180")
@@ -64,6 +67,19 @@ class SymmetryTable:
 
   def is_z180_symmetric(self, category: str) -> bool:
     return self.kind(category) == "z180"
+
+  def turns(self, category: str, z_steps: int) -> np.ndarray:
+    """`(K, 3, 3)` the turns about +Z that map `category` onto itself, the identity first.
+
+    `"none"`: the identity; `"z180"`: it and the half turn; `"z"`: `z_steps`
+    equal steps of a full turn (`geometry.z_turns`).
+    """
+    kind = self.kind(category)
+    if kind == "z" and z_steps > 1:
+      return geometry.z_turns(z_steps)
+    if kind == "z180":
+      return geometry.z_turns(2)
+    return np.eye(3)[None]
 
 
 def _canonical(name: str) -> str:

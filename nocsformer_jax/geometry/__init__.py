@@ -34,6 +34,8 @@ from nocsformer_jax.geometry.nocs import camera_from_nocs
 from nocsformer_jax.geometry.nocs import nocs_from_camera
 from nocsformer_jax.geometry.nocs import nocs_scale
 from nocsformer_jax.geometry.nocs import object_from_nocs
+from nocsformer_jax.geometry.nocs import turn_nocs
+from nocsformer_jax.geometry.nocs import z_turns
 from nocsformer_jax.geometry.rotations import allocentric_to_egocentric
 from nocsformer_jax.geometry.rotations import angle_between_axes
 from nocsformer_jax.geometry.rotations import axis_angle_to_matrix

@@ -72,3 +72,46 @@ def object_from_nocs(nocs: Any, size: Any, normalization: str = "diagonal"):
   """NOCS -> metric points in the object frame (centred at the box centre)."""
   xp = array_namespace(nocs, size)
   return (xp.asarray(nocs) - 0.5) * nocs_scale(size, normalization)[..., None, :]
+
+
+def z_turns(num_turns: int):
+  """`(K, 3, 3)` float64 rotations about the object +Z (up) axis by `2 pi k / K`.
+
+  `k = 0` is exactly the identity and, for even `K`, `k = K / 2` exactly the half
+  turn, so a symmetry group's hypotheses (`data.categories.symmetry_turn_mask`)
+  include the label itself bit for bit.
+  """
+  import numpy as np  # pylint: disable=g-import-not-at-top
+  if num_turns < 1:
+    raise ValueError(f"z_turns needs num_turns >= 1, got {num_turns}")
+  angles = 2 * np.pi * np.arange(num_turns) / num_turns
+  c, s = np.cos(angles), np.sin(angles)
+  c[0], s[0] = 1.0, 0.0
+  if num_turns % 2 == 0:
+    c[num_turns // 2], s[num_turns // 2] = -1.0, 0.0
+  turns = np.zeros((num_turns, 3, 3))
+  turns[:, 0, 0], turns[:, 0, 1], turns[:, 1, 0], turns[:, 1, 1] = c, -s, s, c
+  turns[:, 2, 2] = 1.0
+  return turns
+
+
+def turn_nocs(nocs: Any, turn: Any):
+  """The NOCS of the same surface points labelled in an object frame turned by `turn`.
+
+  For a symmetry `g` of the object (a rotation about +Z that maps the shape onto
+  itself), the label `(R, n)` and the label `(R g^T, 0.5 + g (n - 0.5))` describe
+  the same object: camera points `R (n - 0.5) s + t` are unchanged. This is the NOCS
+  half, exact under the diagonal normalisation and under per-axis for any half turn
+  or equal X / Y extents (which a Z-symmetric shape has); the pose half is
+  `rotation @ turn^T`.
+
+  Args:
+    nocs: `(..., 3)` NOCS.
+    turn: `(..., 3, 3)` rotation(s), broadcast against `nocs`'s leading axes.
+
+  Returns:
+    `(..., 3)` turned NOCS.
+  """
+  xp = array_namespace(nocs, turn)
+  nocs, turn = xp.asarray(nocs), xp.asarray(turn)
+  return xp.einsum("...ij,...j->...i", turn.astype(nocs.dtype), nocs - 0.5) + 0.5

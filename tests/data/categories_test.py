@@ -39,3 +39,18 @@ def test_symmetry_flags():
 def test_synthetic_categories_in_vocabulary():
   assert len(categories.SYNTHETIC_CATEGORIES) >= 8
   assert all(categories.is_known(c) for c in categories.SYNTHETIC_CATEGORIES)
+
+
+def test_symmetry_turn_mask():
+  mask = categories.symmetry_turn_mask(12)
+  assert mask.shape == (categories.NUM_CATEGORIES, 12)
+  assert mask[categories.category_index("bottle")].all()  # "z": every turn.
+  table = mask[categories.category_index("table")]  # "z180": the label and the half turn.
+  assert table[0] and table[6] and table.sum() == 2
+  chair = mask[categories.category_index("chair")]  # Asymmetric: the label only.
+  assert chair[0] and chair.sum() == 1
+  kinds = [categories.symmetry(n) for n in categories.CATEGORIES]
+  assert mask.sum(axis=1).tolist() == [{"none": 1, "z180": 2, "z": 12}[k] for k in kinds]
+  for bad in (0, 3, 1):
+    with pytest.raises(ValueError, match="even"):
+      categories.symmetry_turn_mask(bad)

@@ -108,3 +108,44 @@ def test_unknown_pixels_are_ignored_in_frame():
   acc = nocs_metrics.NocsAccumulator()
   acc.add_frame(nocs, np.ones((6, 6), bool), instances, nocs, pred, [(2, 2, "car")])
   assert acc.finalize()["mask_iou"] == 1.0
+
+
+@pytest.mark.parametrize("category,turn,want_sym_zero", [
+    ("bottle", 9, True),    # "z": a quarter turn (of 36 steps) is a symmetry.
+    ("bottle", 4, True),    # 40 degrees.
+    ("table", 18, True),    # "z180": the half turn.
+    ("table", 9, False),    # ... but not a quarter turn.
+    ("chair", 18, False),   # Asymmetric: no turn.
+])
+def test_symmetric_nocs_errors_take_the_closest_equivalent_label(category, turn, want_sym_zero):
+  from nocsformer_jax import geometry  # pylint: disable=g-import-not-at-top
+  rng = np.random.default_rng(0)
+  h = w = 8
+  instances = np.zeros((h, w), np.uint16)
+  instances[2:7, 1:7] = 3
+  gt = rng.uniform(0.2, 0.8, size=(h, w, 3))
+  pred = geometry.turn_nocs(gt, geometry.z_turns(36)[turn])
+  acc = nocs_metrics.NocsAccumulator()
+  acc.add_frame(gt, np.ones((h, w), bool), instances, pred, instances, [(3, 3, category)])
+  row = acc.finalize()["per_category"][category]
+  assert row["nocs_mae"] > 0.02  # The label itself is far from the prediction.
+  if want_sym_zero:
+    assert row["nocs_mae_sym"] < 1e-9
+    assert row["nocs_psnr_sym"] > 90
+  elif category == "chair":
+    assert row["nocs_mae_sym"] == row["nocs_mae"]
+    assert row["nocs_psnr_sym"] == row["nocs_psnr"]
+  else:  # The half-turned label is as far off as the label.
+    assert 0.02 < row["nocs_mae_sym"] <= row["nocs_mae"]
+
+
+def test_symmetric_errors_never_exceed_the_plain_ones():
+  rng = np.random.default_rng(1)
+  gt, pred = rng.uniform(size=(2, 6, 6, 3))
+  instances = np.ones((6, 6), np.uint16)
+  for category in ("bottle", "table", "chair"):
+    acc = nocs_metrics.NocsAccumulator()
+    acc.add_frame(gt, np.ones((6, 6), bool), instances, pred, instances, [(1, 1, category)])
+    row = acc.finalize()["per_category"][category]
+    assert row["nocs_mae_sym"] <= row["nocs_mae"]
+    assert row["nocs_psnr_sym"] >= row["nocs_psnr"]

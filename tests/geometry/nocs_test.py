@@ -44,3 +44,48 @@ def test_object_from_nocs():
   np.testing.assert_allclose(
       geometry.object_from_nocs(np.array([[1.0, 0.5, 0.0]]), np.array([3.0, 4.0, 0.0])),
       [[2.5, 0.0, -2.5]])
+
+
+def test_z_turns_are_exact_at_identity_and_half_turn():
+  turns = geometry.z_turns(12)
+  assert turns.shape == (12, 3, 3)
+  np.testing.assert_array_equal(turns[0], np.eye(3))
+  np.testing.assert_array_equal(turns[6], np.diag([-1.0, -1.0, 1.0]))
+  np.testing.assert_allclose(turns[3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-15)
+  for t in turns:
+    np.testing.assert_allclose(t @ t.T, np.eye(3), atol=1e-15)
+  with pytest.raises(ValueError):
+    geometry.z_turns(0)
+
+
+def test_turn_nocs_hand_values():
+  half = geometry.z_turns(2)[1]
+  np.testing.assert_allclose(geometry.turn_nocs(np.asarray([0.2, 0.3, 0.7]), half),
+                             [0.8, 0.7, 0.7], atol=1e-15)
+  quarter = geometry.z_turns(4)[1]  # +90 deg about Z: (x, y) -> (-y, x) about the centre.
+  np.testing.assert_allclose(geometry.turn_nocs(np.asarray([0.9, 0.5, 0.1]), quarter),
+                             [0.5, 0.9, 0.1], atol=1e-15)
+
+
+@pytest.mark.parametrize("normalization,size", [("diagonal", (0.3, 0.5, 0.9)),
+                                                ("per_axis", (0.4, 0.4, 0.9))])
+def test_a_turned_label_describes_the_same_camera_points(normalization, size):
+  # (R, n) and (R g^T, turn_nocs(n, g)) are the same object (turn_nocs's docstring).
+  rng = np.random.default_rng(0)
+  rotation = geometry.random_rotations(rng, 1)[0]
+  translation, size = np.asarray([0.2, -0.1, 3.0]), np.asarray(size)
+  nocs = rng.uniform(0.1, 0.9, size=(50, 3))
+  want = geometry.camera_from_nocs(nocs, rotation, translation, size, normalization)
+  for turn in geometry.z_turns(12):
+    got = geometry.camera_from_nocs(geometry.turn_nocs(nocs, turn), rotation @ turn.T,
+                                    translation, size, normalization)
+    np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+def test_turn_nocs_takes_jax_arrays_and_broadcasts():
+  import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+  nocs = np.random.default_rng(1).uniform(size=(2, 5, 3))
+  turns = geometry.z_turns(4)
+  got = geometry.turn_nocs(jnp.asarray(nocs, jnp.float32)[:, None], jnp.asarray(turns)[None, :, None])
+  assert got.shape == (2, 4, 5, 3)
+  np.testing.assert_allclose(got[1, 2], geometry.turn_nocs(nocs[1], turns[2]), atol=1e-6)
