@@ -259,10 +259,11 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.total_steps = 1150  # Build + train + eval in ~14 min on 2 cores (issue #5 note).
   config.ckpt_steps = 200
   config.log_train_steps = 10
-  # The version pins the 1.3.0 build (the 1.2.0 scenes, OpenCV-convention
-  # metadata intrinsics, recorded map alignment); an older build in the same
-  # data_dir is not read: train.ensure_dataset builds 1.3.0 next to it.
-  config.data.name = "omninocs/synthetic:1.3.0"
+  # The version pins the 1.4.0 build (the 1.2.0 scenes, OpenCV-convention
+  # metadata intrinsics, recorded map alignment, symmetric objects' labels turned
+  # by a random symmetry); an older build in the same data_dir is not read:
+  # train.ensure_dataset builds 1.4.0 next to it.
+  config.data.name = "omninocs/synthetic:1.4.0"
   config.data.train_split = "train"
   config.input.image_size = 168  # 12 x 12 patches; DPT features 96 x 96.
   config.input.max_instances = 6
@@ -364,7 +365,7 @@ def _synthetic_sparse(config: ml_collections.ConfigDict) -> ml_collections.Confi
   The KITTI / nuScenes / Waymo case: NOCS ground truth on a few % of an object's
   pixels, masks dense. What the reprojection loss is for (README "Sparse NOCS").
   """
-  config.data.name = "omninocs/synthetic_sparse:1.3.0"
+  config.data.name = "omninocs/synthetic_sparse:1.4.0"
   return config
 
 

@@ -58,7 +58,7 @@ from nocsformer_jax.data import validation
 
 _LOG = logging.getLogger("omninocs")
 
-DATASET_VERSION = "1.3.0"
+DATASET_VERSION = "1.4.0"
 
 # The `synthetic` config (see README): frames per split and (H, W). Rendering
 # runs in parallel over cores, validation + encoding serially: 86 s for the 2192
@@ -414,6 +414,10 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                 "convention); the build records the measured map pixel alignment "
                 "(metadata 'map_alignment') next to the NOCS normalisation. Synthetic "
                 "examples are unchanged."),
+      "1.4.0": ("synthetic: symmetric objects labelled like real annotations: the label "
+                "frame of a bottle, bowl or can is turned about +Z by a uniform angle, that "
+                "of a table, box or books by 0 or 180 degrees, so the label's heading is "
+                "arbitrary; images, depth and every other label are those of 1.3.0."),
   }
   BUILDER_CONFIGS = _configs()
   builder_config_cls = OmniNocsConfig

@@ -23,6 +23,14 @@ tight box):
   bowl     foot + body cylinders (Z symmetric)
   can      body + rim cylinders (Z symmetric)
 
+Symmetric categories are labelled the way real annotations are: the label frame of
+a bottle, bowl or can (`"z"` in `data.categories`) is the rendered frame turned
+about +Z by a uniform angle, that of a table, box or books (`"z180"`) by 0 or 180
+degrees with equal odds, so the label's heading is arbitrary while the image is
+the same (the shape maps onto itself; the texture stays with the rendered frame).
+The turn comes from its own stream (`rng.spawn`): every image, and every other
+label, is that of dataset 1.3.0. `symmetric_labels="as_rendered"` turns it off.
+
 Objects get random size, yaw (mostly front towards the camera), position on
 the ground (no interpenetration, occlusion between them), some are tilted
 (resting on a box corner), colours (the main one usually of a category-typical
@@ -71,6 +79,7 @@ import cv2
 import numpy as np
 
 from nocsformer_jax import geometry
+from nocsformer_jax.data import categories
 from nocsformer_jax.data import nocs_prep
 from nocsformer_jax.data import release
 
@@ -547,11 +556,25 @@ class LidarPattern:
     return hit & (rng.uniform(size=len(uv)) >= self.dropout)
 
 
+SYMMETRIC_LABELS = ("arbitrary", "as_rendered")
+
+
+def _label_turn(rng: np.random.Generator, category: str) -> np.ndarray | None:
+  """The turn about +Z from the rendered frame to the label frame (None: the same)."""
+  kind = categories.symmetry(category)
+  if kind == "z":
+    return _rot_z(rng.uniform(0, 2 * np.pi))
+  if kind == "z180":
+    return geometry.z_turns(2)[int(rng.random() < 0.5)]
+  return None
+
+
 def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 256), *,
                  num_objects: tuple[int, int] = (3, 6), nocs_downscale: float = 1.0,
                  min_pixels: int | None = None, first_object_id: int | None = None,
                  normalization: str = "diagonal", map_alignment: str = "block",
-                 lidar: LidarPattern | None = None) -> dict:
+                 lidar: LidarPattern | None = None,
+                 symmetric_labels: str = "arbitrary") -> dict:
   """Renders one random scene and its release-format maps.
 
   Args:
@@ -569,6 +592,9 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
       point seen through its centre.
     lidar: NOCS (and the returned depth) only at this pattern's returns,
       masks dense (the module doc); None = dense NOCS.
+    symmetric_labels: `"arbitrary"` (a symmetric object's label frame is its
+      rendered frame turned by a random symmetry, the module doc) or
+      `"as_rendered"`.
 
   Returns:
     dict with `image` uint8 `(H, W, 3)`, `depth` float32 `(H, W)` metres
@@ -579,6 +605,10 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
     `object_coords` float32 `(H, W, 3)` the renderer's hit points in the
     object frame (for tests; NaN off objects), `regime` str.
   """
+  if symmetric_labels not in SYMMETRIC_LABELS:
+    raise ValueError(f"symmetric_labels must be one of {SYMMETRIC_LABELS}, got "
+                     f"{symmetric_labels!r}")
+  label_rng = rng.spawn(1)[0]  # Its own stream: the scene's draws are unchanged.
   height, width = image_size
   scene = _sample_scene(rng, image_size, num_objects)
   intr = scene["intrinsics"]
@@ -611,8 +641,12 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
     object_id = first + len(objects)
     instance_ids[pixels] = object_id
     id_of_owner[k] = object_id
+    rotation = obj["rotation"]
+    turn = _label_turn(label_rng, obj["category"]) if symmetric_labels == "arbitrary" else None
+    if turn is not None:  # Label frame = rendered frame turned: (R g^T, turn_nocs(n, g)).
+      rotation = rotation @ turn.T
     objects.append(release.ObjectAnnotation(
-        object_id=object_id, category=obj["category"], rotation=obj["rotation"],
+        object_id=object_id, category=obj["category"], rotation=rotation,
         translation=obj["translation"], size=obj["size"]))
   if lidar is not None:  # Drawn last: the dense version of the frame is the same frame.
     phase = (float(rng.uniform()), float(rng.uniform()))

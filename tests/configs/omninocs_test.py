@@ -41,7 +41,7 @@ def test_paper_recipe():
 
 def test_synthetic_variant_is_small_and_on_synthetic_data():
   config = load("synthetic")
-  assert config.data.name == "omninocs/synthetic:1.3.0"
+  assert config.data.name == "omninocs/synthetic:1.4.0"
   assert config.input.image_size % 14 == 0
   assert config.batch_size <= 16
   assert config.total_steps <= 1200  # The main job must fit 15 min on 2 cores.
@@ -49,7 +49,7 @@ def test_synthetic_variant_is_small_and_on_synthetic_data():
 
 def test_synthetic_sparse_differs_from_synthetic_only_in_its_data():
   sparse, dense = load("synthetic_sparse").to_dict(), load("synthetic").to_dict()
-  assert sparse["data"].pop("name") == "omninocs/synthetic_sparse:1.3.0"
+  assert sparse["data"].pop("name") == "omninocs/synthetic_sparse:1.4.0"
   dense["data"].pop("name")
   assert sparse == dense
 

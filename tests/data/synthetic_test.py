@@ -243,3 +243,51 @@ def test_generate_release_makes_only_the_named_splits_sparse(tmp_path):
   assert share["train"] < 0.1 and share["val"] > 0.99, share
   with pytest.raises(ValueError, match="unknown split"):
     synthetic.generate_release(tmp_path / "x", {"train": 1}, lidar_splits=("training",))
+
+
+def test_symmetric_labels_are_the_rendered_frame_turned_by_a_symmetry():
+  turned = {"z": 0, "z180": 0}
+  facing = {"z": [], "none": []}
+  for seed in range(24):
+    arbitrary = synthetic.render_frame(np.random.default_rng(seed), (64, 64))
+    rendered = synthetic.render_frame(np.random.default_rng(seed), (64, 64),
+                                      symmetric_labels="as_rendered")
+    # The same image, ids and depth: only labels change.
+    np.testing.assert_array_equal(arbitrary["image"], rendered["image"])
+    np.testing.assert_array_equal(arbitrary["instance_ids"], rendered["instance_ids"])
+    np.testing.assert_array_equal(arbitrary["depth"], rendered["depth"])
+    for a, r in zip(arbitrary["objects"], rendered["objects"], strict=True):
+      kind = categories.symmetry(a.category)
+      np.testing.assert_array_equal(a.translation, r.translation)
+      np.testing.assert_array_equal(a.size, r.size)
+      turn = r.rotation.T @ a.rotation  # = g^T: a turn about the object's +Z.
+      np.testing.assert_allclose(turn[2], [0, 0, 1], atol=1e-12)
+      np.testing.assert_allclose(turn[:, 2], [0, 0, 1], atol=1e-12)
+      if kind == "none":
+        np.testing.assert_array_equal(a.rotation, r.rotation)
+      elif kind == "z180":
+        assert np.allclose(turn, np.eye(3)) or np.allclose(turn, np.diag([-1.0, -1.0, 1.0]))
+      if kind != "none":
+        turned[kind] += not np.allclose(turn, np.eye(3))
+      if kind in facing:  # Front (+X) towards the camera, in the image plane's terms.
+        front, to_camera = a.rotation[:, 0], -a.translation
+        facing[kind].append(front[[0, 2]] @ to_camera[[0, 2]] /
+                            np.linalg.norm(front[[0, 2]]) / np.linalg.norm(to_camera[[0, 2]]))
+    # The maps follow the labels: NOCS of the arbitrary labels are the turned ones.
+    for a, r in zip(arbitrary["objects"], rendered["objects"]):
+      sel = arbitrary["instances"] == a.object_id
+      if categories.symmetry(a.category) == "none" or not sel.any():
+        continue
+      nocs_a = arbitrary["nocs_raw"][sel][:, :3] / 65535.0
+      nocs_r = rendered["nocs_raw"][sel][:, :3] / 65535.0
+      g = (r.rotation.T @ a.rotation).T
+      np.testing.assert_allclose(nocs_a, geometry.turn_nocs(nocs_r, g), atol=3e-4)
+  assert turned["z"] > 10 and turned["z180"] > 3
+  # Asymmetric fronts mostly face the camera (FACING_PROB); "z" labels point anywhere.
+  within = {k: np.mean(np.asarray(v) > np.cos(np.deg2rad(60))) for k, v in facing.items()}
+  assert within["none"] > 0.6 and within["z"] < 0.55, within
+
+
+def test_symmetric_labels_must_be_named():
+  with pytest.raises(ValueError, match="symmetric_labels"):
+    synthetic.render_frame(np.random.default_rng(0), (32, 32), symmetric_labels="random")
