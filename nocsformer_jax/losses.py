@@ -50,6 +50,12 @@ Choices the paper leaves open (documented here, one place):
   * Centroid: Euclidean (not squared) distance between the predicted
     `centroid_offset` and the GT offset `(centroid_2d - box_centre) / (w, h)`
     — box units from the box centre, the PnP head's output space.
+  * Symmetric objects (`loss.symmetry`, off by default): per instance the NOCS
+    term is the minimum over the GT turned by each symmetry of its category
+    (`symmetric_nocs_loss`: the half turn of a `"z180"` class, `symmetry_turns`
+    steps of a full turn for a `"z"` class), and the rotation and reprojection
+    terms use the GT rotation turned by the same turn (`turn_rotation`), so all
+    terms agree on one label. Asymmetric classes are untouched, bit for bit.
   * total = w_size L_size + w_mask L_mask + w_nocs L_nocs + w_ss L_ss
     + w_pnp (L_rot + L_centroid) [+ w_category L_category, the softmax CE of
     the optional auxiliary classifiers `category_logits` (NOCS head) and

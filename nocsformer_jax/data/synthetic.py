@@ -603,7 +603,7 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
     (list[release.ObjectAnnotation], canonical boxes), `nocs_raw` uint16
     `(h, w, 4)` and `instances` uint16 `(h, w)` (from `nocs_prep`),
     `object_coords` float32 `(H, W, 3)` the renderer's hit points in the
-    object frame (for tests; NaN off objects), `regime` str.
+    object's (label) frame (for tests; NaN off objects), `regime` str.
   """
   if symmetric_labels not in SYMMETRIC_LABELS:
     raise ValueError(f"symmetric_labels must be one of {SYMMETRIC_LABELS}, got "
@@ -645,6 +645,8 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
     turn = _label_turn(label_rng, obj["category"]) if symmetric_labels == "arbitrary" else None
     if turn is not None:  # Label frame = rendered frame turned: (R g^T, turn_nocs(n, g)).
       rotation = rotation @ turn.T
+      on_object = owner.reshape(-1) == k
+      local[on_object] = local[on_object] @ turn.T  # Hit points in the label frame.
     objects.append(release.ObjectAnnotation(
         object_id=object_id, category=obj["category"], rotation=rotation,
         translation=obj["translation"], size=obj["size"]))
@@ -703,7 +705,8 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
                      write_depth: bool = True, num_workers: int = 1,
                      normalization: str = "diagonal",
                      map_alignment: str = "block", lidar_splits: tuple[str, ...] = (),
-                     lidar: LidarPattern = LidarPattern()) -> pathlib.Path:
+                     lidar: LidarPattern = LidarPattern(),
+                     symmetric_labels: str = "arbitrary") -> pathlib.Path:
   """Renders and writes a synthetic release (layout in the module doc).
 
   Args:
@@ -723,6 +726,8 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
     lidar_splits: splits whose NOCS are sparse, on `lidar`'s returns (the
       module doc); the others are dense. Frame i is the same scene either way.
     lidar: the scan pattern of `lidar_splits`.
+    symmetric_labels: `render_frame`'s: `"arbitrary"` (symmetric objects' label
+      frames turned by a random symmetry) or `"as_rendered"`.
 
   Returns:
     The release root `out_dir/omninocs`.
@@ -734,9 +739,12 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
       raise ValueError(f"unknown split {split!r}; expected one of {release.SPLITS}")
   geometry.nocs_scale(np.ones(3), normalization)  # Refuses an unknown name before any work.
   geometry.map_pixel_shift(nocs_downscale, map_alignment)  # Likewise.
+  if symmetric_labels not in SYMMETRIC_LABELS:
+    raise ValueError(f"symmetric_labels must be one of {SYMMETRIC_LABELS}, got "
+                     f"{symmetric_labels!r}")
   jobs = [_FrameJob(out_dir, seed, split, index, tuple(image_size), tuple(num_objects),
                     float(nocs_downscale), bool(write_depth), normalization, map_alignment,
-                    lidar if split in lidar_splits else None)
+                    lidar if split in lidar_splits else None, symmetric_labels)
           for split, count in num_frames_per_split.items() for index in range(int(count))]
   if num_workers > 1 and len(jobs) > 1:
     # "spawn": the caller (e.g. the `tfds build` CLI) may hold TensorFlow / JAX
@@ -766,6 +774,7 @@ class _FrameJob:
   normalization: str = "diagonal"
   map_alignment: str = "block"
   lidar: LidarPattern | None = None
+  symmetric_labels: str = "arbitrary"
 
 
 def _render_and_write(job: _FrameJob) -> release.Frame:
@@ -774,7 +783,7 @@ def _render_and_write(job: _FrameJob) -> release.Frame:
   out = render_frame(frame_rng(job.seed, job.split, job.index), job.image_size,
                      num_objects=job.num_objects, nocs_downscale=job.nocs_downscale,
                      normalization=job.normalization, map_alignment=job.map_alignment,
-                     lidar=job.lidar)
+                     lidar=job.lidar, symmetric_labels=job.symmetric_labels)
   image_name, omninocs_name = frame_names(job.split, job.index)
   frame = release.Frame(image_name=image_name, omninocs_name=omninocs_name,
                         nocs_image_downscale=job.nocs_downscale,

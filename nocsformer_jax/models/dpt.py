@@ -76,7 +76,7 @@ def resize_bilinear_align_corners(x: jax.Array, size: tuple[int, int]) -> jax.Ar
   Each axis is a product with a static `(out, in)` interpolation matrix (two
   non-zeros per row): on CPU its forward + backward take less than half the time
   of the equivalent gathers and their scatter-add gradient (bench/RESULTS.md,
-  "DPT resize"). HIGHEST precision keeps float32 exact on TPU / GPU, whose default
+  section 7). HIGHEST precision keeps float32 exact on TPU / GPU, whose default
   would round the operands to bfloat16 / TF32.
   """
   for axis, out in ((1, size[0]), (2, size[1])):

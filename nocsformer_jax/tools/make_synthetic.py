@@ -5,7 +5,7 @@ r"""Writes a synthetic release-format dataset (plus its RGB images and depth).
       [--num_train=N --num_val=N --num_test=N] [--min_objects=3 --max_objects=6]
       [--normalization=diagonal|per_axis] [--map_alignment=block|subsample]
       [--lidar_splits=train [--lidar_line_spacing=8 --lidar_point_spacing=3
-       --lidar_dropout=0.1]]
+       --lidar_dropout=0.1]] [--symmetric_labels=arbitrary|as_rendered]
 
 `--num_frames` is split 80/10/10 into train/val/test (each of val/test at
 least 1 when num_frames >= 3); `--num_train/--num_val/--num_test` override.
@@ -74,6 +74,10 @@ def main(argv: list[str] | None = None) -> int:
                       help="px between points along a line at the principal point")
   parser.add_argument("--lidar_dropout", type=float, default=default.dropout,
                       help="share of the returns lost")
+  parser.add_argument("--symmetric_labels", default="arbitrary",
+                      choices=synthetic.SYMMETRIC_LABELS,
+                      help="arbitrary: a symmetric object's label frame is its rendered frame "
+                           "turned by a random symmetry (like real annotations); as_rendered")
   args = parser.parse_args(argv)
   lidar_splits = tuple(s for s in args.lidar_splits.split(",") if s)
   if args.lidar_line_spacing <= 0 or args.lidar_point_spacing <= 0 or not (
@@ -93,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
       write_depth=not args.no_depth, normalization=args.normalization,
       map_alignment=args.map_alignment, lidar_splits=lidar_splits,
       lidar=synthetic.LidarPattern(args.lidar_line_spacing, args.lidar_point_spacing,
-                                   args.lidar_dropout))
+                                   args.lidar_dropout),
+      symmetric_labels=args.symmetric_labels)
   total = sum(counts.values())
   elapsed = time.perf_counter() - start
   print(f"wrote {total} frames ({counts}) in {elapsed:.1f} s "

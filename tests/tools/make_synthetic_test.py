@@ -43,3 +43,18 @@ def test_lidar_splits_write_the_renderers_sparse_frames(tmp_path):
     frame = next(release.read_frames(root, split=split))
     expected = synthetic.render_frame(synthetic.frame_rng(2, split, 0), (48, 48), lidar=lidar)
     np.testing.assert_array_equal(release.read_nocs_raw(root, frame), expected["nocs_raw"])
+
+
+def test_symmetric_labels_flag_reaches_the_renderer(tmp_path):
+  for labels in ("arbitrary", "as_rendered"):
+    out = tmp_path / labels
+    assert make_synthetic.main(["--out", str(out), "--num_train", "4", "--num_val", "0",
+                                "--num_test", "0", "--image_size", "48", "--seed", "3",
+                                "--symmetric_labels", labels]) == 0
+    root = out / synthetic.RELEASE_DIR
+    for index, frame in enumerate(release.read_frames(root, split="train")):
+      expected = synthetic.render_frame(synthetic.frame_rng(3, "train", index), (48, 48),
+                                        symmetric_labels=labels)
+      np.testing.assert_allclose([o.rotation for o in frame.objects],
+                                 [o.rotation for o in expected["objects"]], atol=1e-6)
+      np.testing.assert_array_equal(release.read_nocs_raw(root, frame), expected["nocs_raw"])
