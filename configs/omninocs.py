@@ -169,7 +169,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # Symmetric objects (paper §6's open problem): the NOCS term takes, per instance, the
   # lowest loss over the turns about +Z that map the GT category onto itself, and the
   # rotation / reprojection terms use that turn (losses.symmetric_nocs_loss).
-  config.loss.symmetry = False
+  config.loss.symmetry = False  # The paper's recipe has none; `synthetic` turns it on.
   config.loss.symmetry_turns = 12  # Even; candidates of a "z" class (k * 30 degrees).
   config.loss.w_size = 1.0
   # The size head's L1 term: "relative" |s - s_gt| / s_gt (paper) or "log" |log s - log s_gt|.
@@ -350,6 +350,10 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   # gradient norm from it is 0.57 against the NOCS term's 2.25 at init, 0.73 against
   # 2.35 at the end of a main job. 0 / 0.1 / 0.5 on synthetic_sparse: README "Sparse NOCS".
   config.loss.w_ss = 0.1
+  # Dataset 1.4.0 labels symmetric objects like real annotations (arbitrary heading).
+  # Main job, one run each, off / on: NOCS mAE_sym 0.0905 / 0.0688, 3D IoU 0.082 /
+  # 0.179, AP@25 0.063 / 0.160 (README "Symmetric objects").
+  config.loss.symmetry = True
   config.eval.split = "val"
   config.eval.batch_size = 8
   # The baselines' statistics from the whole training split (2000 frames), not
