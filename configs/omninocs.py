@@ -256,7 +256,10 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   spread in README "Reproducibility", not bit for bit.
   """
   config.batch_size = 8
-  config.total_steps = 1150  # Build + train + eval in ~14 min on 2 cores (issue #5 note).
+  # Install + build + train + eval: 16.6 min at 1.3-1.7 steps/s (2026-12-18, EPYC), over
+  # 25 min at the slow days' 0.75-0.94. Half the compute (batch 4) costs NOCS mAE 0.0812
+  # -> 0.0865 (bench/RESULTS.md section 7), so the budget stays.
+  config.total_steps = 1150
   config.ckpt_steps = 200
   config.log_train_steps = 10
   # The version pins the 1.4.0 build (the 1.2.0 scenes, OpenCV-convention
