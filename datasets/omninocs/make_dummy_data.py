@@ -46,8 +46,11 @@ def _kitti_frames(out: pathlib.Path) -> None:
   images = out / "images" / "kitti"
   frames = []
   for index in range(3):
+    # "as_rendered": the committed fixture predates dataset 1.4.0's turned symmetric
+    # labels, and the builder's tests need release-format frames, not those labels.
     rendered = synthetic.render_frame(np.random.default_rng([7, index]), IMAGE_SIZE,
-                                      num_objects=(2, 3), nocs_downscale=KITTI_DOWNSCALE)
+                                      num_objects=(2, 3), nocs_downscale=KITTI_DOWNSCALE,
+                                      symmetric_labels="as_rendered")
     name = f"kitti/train/{index:06d}"
     image_name = f"training/image_2/{index:06d}.png"
     objects = rendered["objects"]
@@ -85,7 +88,8 @@ def write_dummy_data(out: pathlib.Path) -> pathlib.Path:
   if out.exists():
     shutil.rmtree(out)
   with tempfile.TemporaryDirectory() as tmp:
-    synthetic.generate_release(tmp, SYNTHETIC_FRAMES, IMAGE_SIZE, seed=0, write_depth=False)
+    synthetic.generate_release(tmp, SYNTHETIC_FRAMES, IMAGE_SIZE, seed=0, write_depth=False,
+                               symmetric_labels="as_rendered")
     shutil.copytree(pathlib.Path(tmp) / "omninocs", out / "omninocs")
     shutil.copytree(pathlib.Path(tmp) / "images", out / "images")
   _kitti_frames(out)
