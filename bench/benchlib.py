@@ -270,12 +270,12 @@ def sum_of_floats(tree):
 def build_train_step(config, batch: dict, devices=None):
   """(step_fn, state, global_batch, model, tx) exactly as `train.train` builds them
   (on `devices`, default all)."""
-  from nocsformer_jax import optim, sharding, train  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax.models import nocsformer  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import optim, sharding, train, train_state  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
   mesh = sharding.make_mesh(config.mesh, devices=devices)
-  model = nocsformer.build_model(config.model)
+  model = registry.build_model(config.model)
   tx, schedule = optim.make_optimizer(config)
-  state, state_shardings = train.create_train_state(config, model, tx, mesh)
+  state, state_shardings = train_state.create_train_state(config, model, tx, mesh)
   global_batch = sharding.make_global_batch(batch, mesh)
   step = train.make_train_step(config, model, tx, schedule, state_shardings,
                                train.batch_shardings_for(global_batch, mesh))

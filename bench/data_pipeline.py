@@ -85,7 +85,7 @@ def _rate(iterator, batch_size: int, num_batches: int) -> tuple[float, float]:
 
 def _raw_decode_rate(config, batch_size: int, num_batches: int) -> float:
   builder = tfds.builder(config.data.name, data_dir=config.data.data_dir)
-  ds = builder.as_dataset(split=config.data.train_split, decoders=ip._decoders())  # pylint: disable=protected-access
+  ds = builder.as_dataset(split=config.data.train_split, decoders=ip.encoded_decoders())
 
   def decode(ex):
     return (tf.image.decode_image(ex["image"], channels=3, expand_animations=False),
@@ -128,7 +128,7 @@ def _stage_replaced(variant: str):
 
   def zero_targets(**kw):
     out = {k: tf.zeros(shape, dt) for k, (dt, shape) in
-           ip._target_signature(kw["params"]).items()}  # pylint: disable=protected-access
+           ip.target_signature(kw["params"]).items()}
     # Consume the decoded maps, or tf.data prunes their decoding too.
     # (min(., 0) is 0 for the unsigned maps but, unlike * 0, not folded away.)
     out["num_dropped"] = tf.minimum(tf.cast(kw["nocs_raw"][0, 0, 0], tf.int32) +

@@ -83,12 +83,12 @@ def saved_residual_bytes(model, params, config) -> int | None:
   """
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax.models import nocsformer as nf  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
   try:
     from jax._src.ad_checkpoint import saved_residuals  # pylint: disable=g-import-not-at-top
   except ImportError:  # Private API: report nothing rather than fail the benchmark.
     return None
-  spec = nf.model_inputs_spec(config.batch_size, config.input.image_size,
+  spec = registry.model_inputs_spec(config.batch_size, config.input.image_size,
                               config.input.max_instances)
 
   def loss(p):

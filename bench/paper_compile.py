@@ -6,7 +6,7 @@
 The paper trains batch 128 over 16 accelerators. This lowers and compiles
 `train.make_train_step` for the default config (`configs/omninocs.py`) on a
 `--devices` fake-CPU-device mesh (`jax_num_cpu_devices`), with the train state
-and the batch as abstract, sharded shapes (`train.abstract_train_state`,
+and the batch as abstract, sharded shapes (`train_state.abstract_train_state`,
 `jax.eval_shape`): nothing is allocated or run. A sharding rule that does not
 divide, a batch that does not split over the mesh, or an op the partitioner
 cannot place fails here, on a laptop, before anyone rents a pod. It prints the
@@ -49,8 +49,8 @@ def main(argv=None):
   benchlib.add_repo_to_path()
   import jax  # pylint: disable=g-import-not-at-top
   import numpy as np  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax import input_pipeline, optim, sharding, train  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax.models import nocsformer  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import input_pipeline, optim, sharding, train, train_state  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
   import gpu_step  # pylint: disable=g-import-not-at-top
 
   config = benchlib.apply_overrides(benchlib.load_config(args.config), args.set)
@@ -62,9 +62,9 @@ def main(argv=None):
   mesh = sharding.make_mesh(config.mesh)
   sharding.check_batch_divisible(config.batch_size, mesh)  # Per process; all in one here.
   per_device = config.batch_size // mesh.devices.size
-  model = nocsformer.build_model(config.model)
+  model = registry.build_model(config.model)
   tx, schedule = optim.make_optimizer(config)
-  state, state_shardings = train.abstract_train_state(config, model, tx, mesh)
+  state, state_shardings = train_state.abstract_train_state(config, model, tx, mesh)
   # One example's arrays give the shapes; the batch of 128 is never made.
   example = {k: np.asarray(v) for k, v in benchlib.synthetic_batch(config, batch_size=1).items()
              if k not in input_pipeline.HOST_KEYS}

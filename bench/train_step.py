@@ -4,7 +4,7 @@
                              [--threads=N] [--no_parts] [--json=FILE] [--quick]
 
 The step is `train.make_train_step` (the jitted, sharded, donated step `train.train` runs) on
-`train.create_train_state`, fed a synthetic batch with exactly the keys/shapes/dtypes the input
+`train_state.create_train_state`, fed a synthetic batch with exactly the keys/shapes/dtypes the input
 pipeline produces for the config (`benchlib.synthetic_batch`; no dataset needed). Timing: 2
 warm-up steps, then the median of `--repeats` steps, each blocked on the new state.
 
@@ -65,14 +65,14 @@ def parse_args(argv=None):
 
 
 def _roi_features_module(model_config, dtype):
-  """A module running `nocsformer.roi_features` alone (flax is imported lazily here)."""
+  """A module running `trunk.roi_features` alone (flax is imported lazily here)."""
   import flax.linen as nn  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax.models import nocsformer as nf  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import trunk  # pylint: disable=g-import-not-at-top
 
   class RoiFeatures(nn.Module):
     @nn.compact
     def __call__(self, images, boxes, intrinsics):
-      return nf.roi_features(model_config, images, boxes, intrinsics, dtype)
+      return trunk.roi_features(model_config, images, boxes, intrinsics, dtype)
   return RoiFeatures()
 
 
@@ -83,9 +83,10 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
   from nocsformer_jax.models import heads, layers, vit  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.models import nocsformer as nf  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.models import roi_align as ra  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import trunk  # pylint: disable=g-import-not-at-top
 
   m = config.model
-  dtype = nf.compute_dtype(m)
+  dtype = trunk.compute_dtype(m)
   key = jax.random.PRNGKey(0)
   images = vit.normalize_images(jnp.asarray(batch["image"]))
   b, size = images.shape[0], images.shape[1]
@@ -95,9 +96,9 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
   # The model's own factories, so every config key (remat, attention, image
   # branch, ...) reaches the parts exactly as in training; dropout stays off
   # because every part runs with train=False.
-  backbone = nf.backbone_module(m, dtype)
-  dpt = nf.dpt_module(m, dtype)
-  skip_branch = nf.image_skip_module(m, dtype)
+  backbone = trunk.backbone_module(m, dtype)
+  dpt = trunk.dpt_module(m, dtype)
+  skip_branch = trunk.image_skip_module(m, dtype)
   head = nf.head_modules(m, dtype)
   nocs_head, size_head, pnp_head = head["nocs_head"], head["size_head"], head["pnp_head"]
   nh = m.nocs_head
@@ -117,7 +118,7 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
     dpt_params = jax.jit(dpt.init)(key, feats["taps"], feats["tap_cls_tokens"])
     fused = jax.jit(dpt.apply)(dpt_params, feats["taps"], feats["tap_cls_tokens"])
     boxes = jnp.asarray(batch["boxes"])
-    # The heads' input as the model makes it (`nocsformer.roi_features`; shape only).
+    # The heads' input as the model makes it (`trunk.roi_features`; shape only).
     rois_shape = jax.eval_shape(
         lambda: _roi_features_module(m, dtype).init_with_output(
             key, batch["image"], boxes, jnp.asarray(batch["intrinsics"]))[0]).shape

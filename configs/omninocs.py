@@ -72,7 +72,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # backbone is useless, so `synthetic` trains a small one.
   config.model.backbone.frozen = True
   # A frozen backbone without init_from is random DINOv2 features for the heads: refused
-  # (train.check_config) unless this names it as intended (test configs).
+  # (config_checks.check_config) unless this names it as intended (test configs).
   config.model.backbone.allow_random_frozen = False
   # Architecture overrides of the variant (None = the variant's; for tiny test models).
   config.model.backbone.embed_dim = ml_collections.config_dict.placeholder(int)
@@ -102,7 +102,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.image_skip.mode = "image"  # image (convs, then RoIAlign) | roi (RoIAlign, then convs).
   config.model.roi_sampling_ratio = 2
   # Append the box's aspect ratio, angular size and cell rays to the RoI
-  # features (nocsformer.box_geometry_channels; not in the paper: False).
+  # features (trunk.box_geometry_channels; not in the paper: False).
   config.model.box_geometry = False
   config.model.nocs_head = ml_collections.ConfigDict()
   config.model.nocs_head.kind = "transformer"  # transformer | maskrcnn | hourglass.
@@ -228,19 +228,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
   if arg in (None, ""):
     return config
-  if arg == "synthetic":
-    return _synthetic(config)
-  if arg == "cubeformer":
-    config.model.kind = "cubeformer"
-    return config
-  if arg == "synthetic_sparse":
-    return _synthetic_sparse(_synthetic(config))
-  if arg == "synthetic_long":
-    return _synthetic_long(_synthetic(config))
-  if arg == "tiny":
-    return _tiny(_synthetic(config))
-  raise ValueError(f"unknown config variant {arg!r}; expected synthetic, synthetic_sparse, "
-                   "synthetic_long, cubeformer or tiny")
+  if arg not in VARIANTS:
+    names = list(VARIANTS)
+    raise ValueError(f"unknown config variant {arg!r}; expected {', '.join(names[:-1])} or "
+                     f"{names[-1]}")
+  return VARIANTS[arg](config)
 
 
 def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
@@ -265,7 +257,7 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   # The version pins the 1.4.0 build (the 1.2.0 scenes, OpenCV-convention
   # metadata intrinsics, recorded map alignment, symmetric objects' labels turned
   # by a random symmetry); an older build in the same data_dir is not read:
-  # train.ensure_dataset builds 1.4.0 next to it.
+  # input_pipeline.ensure_dataset builds 1.4.0 next to it.
   config.data.name = "omninocs/synthetic:1.4.0"
   config.data.train_split = "train"
   config.input.image_size = 168  # 12 x 12 patches; DPT features 96 x 96.
@@ -426,3 +418,19 @@ def _tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.eval.poll_secs = 0.5
   config.eval.timeout_secs = 300.0
   return config
+
+
+def _cubeformer(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """The paper's Cubeformer baseline (direct box regression), otherwise the paper recipe."""
+  config.model.kind = "cubeformer"
+  return config
+
+
+# `--config=configs/omninocs.py:NAME`: each variant is a function of the paper config.
+VARIANTS = {
+    "synthetic": _synthetic,
+    "synthetic_sparse": lambda config: _synthetic_sparse(_synthetic(config)),
+    "synthetic_long": lambda config: _synthetic_long(_synthetic(config)),
+    "cubeformer": _cubeformer,
+    "tiny": lambda config: _tiny(_synthetic(config)),
+}

@@ -18,18 +18,27 @@ and `input` a small JSON dict (the input iterator position, e.g.
   written on one mesh restores onto any other mesh / device count. A latest
   step that cannot be read (corrupt files) is logged and set aside as
   `<step>.unreadable`, and the previous one is restored; errors name the step.
-* `load_backbone_params` is the `init_from` hook: it replaces the backbone
-  sub-tree of fresh params by converted DINOv2 weights.
+* `restore_state(config, workdir, step, mesh)` is how the eval loop and the
+  predictor read a run: the model and abstract state rebuilt from the config,
+  restored read-only. `check_resume_config` guards a resumed run against a
+  config of another model.
 """
 
+import json
 import logging
 import os
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
 
+import flax
 import jax
+import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 from etils import epath
+
+from nocsformer_jax import optim
+from nocsformer_jax import train_state as train_state_lib
+from nocsformer_jax.models import registry
 
 STATE = "state"
 INPUT = "input"
@@ -44,9 +53,14 @@ class CheckpointError(RuntimeError):
   """A saved step cannot be restored (corrupt files, or another model's state); names it."""
 
 
-def absolute_path(path: str | os.PathLike) -> epath.Path:
+class MissingCheckpointError(CheckpointError, FileNotFoundError):
+  """The workdir holds no checkpoint (or not the step asked for)."""
+
+
+def workdir_path(path: str | os.PathLike) -> epath.Path:
   """`path` as an absolute `epath.Path`: a relative local path is taken from the current
-  folder (Orbax refuses relative paths); object-store URLs (`gs://...`) are already absolute."""
+  folder (Orbax refuses relative paths); object-store URLs (`gs://...`) are already absolute
+  (`pathlib` would collapse `gs://` to `gs:/`)."""
   path = epath.Path(path)
   return path if path.is_absolute() else path.absolute()
 
@@ -78,7 +92,7 @@ class Checkpointer:
                async_save: bool = True, subdir: str = "checkpoints", read_only: bool = False):
     """`read_only=True` (eval loop, predictor): never writes or cleans up, so a
     training job saving into the same workdir is not disturbed."""
-    self.directory = absolute_path(workdir) / subdir
+    self.directory = workdir_path(workdir) / subdir
     self.save_every = int(save_every)
     self._read_only = read_only
     if not read_only:
@@ -227,59 +241,60 @@ def _jsonable(value):
   return value
 
 
-def load_backbone_params(params: Mapping[str, Any], path: str, *, backbone_key: str = "backbone",
-                         loader: Callable[[str], Any] | None = None) -> dict[str, Any]:
-  """`init_from`: returns `params` with `params[backbone_key]` loaded from `path`.
+def restore_state(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
+                  step: int | None, mesh) -> tuple[Any, Any, Any]:
+  """`(model, state, state_shardings)`: checkpoint `step` of `workdir` on `mesh`, read-only.
 
-  The loaded tree must have exactly the structure and shapes of the fresh
-  backbone params (a different ViT variant or a bad conversion fails here,
-  naming the first mismatching parameter). Dtypes follow the fresh params.
-  Loaded values are placed with the fresh leaves' shardings.
+  The model and the abstract `TrainState` (with the optimizer of
+  `optim.make_optimizer`) are rebuilt from `config`, so any checkpoint the training
+  loop wrote restores, onto any mesh. `step` None = the latest readable step.
 
-  Args:
-    params: the model's params (a dict with a `backbone_key` sub-tree).
-    path: converted DINOv2 weights (as read by `loader`).
-    backbone_key: name of the backbone sub-tree in `params`.
-    loader: `path -> params tree`; default
-      `nocsformer_jax.models.vit.load_dinov2_params`.
+  Raises:
+    MissingCheckpointError: no checkpoint in `workdir` (or no `step`).
+    CheckpointError: the step cannot be restored (corrupt, or another model's state).
   """
-  if backbone_key not in params:
-    raise KeyError(f"init_from {path}: params have no {backbone_key!r} sub-tree; top-level "
-                   f"keys are {sorted(params)}")
-  if loader is None:
-    from nocsformer_jax.models import vit  # pylint: disable=g-import-not-at-top
-    loader = vit.load_dinov2_params
-  loaded = loader(path)
-  if isinstance(loaded, Mapping) and "params" in loaded and backbone_key not in loaded \
-      and len(loaded) == 1:
-    loaded = loaded["params"]
-  fresh = params[backbone_key]
-  fresh_flat = {_keystr(p): v for p, v in jax.tree_util.tree_flatten_with_path(fresh)[0]}
-  loaded_flat = {_keystr(p): v for p, v in jax.tree_util.tree_flatten_with_path(loaded)[0]}
-  missing = sorted(set(fresh_flat) - set(loaded_flat))
-  extra = sorted(set(loaded_flat) - set(fresh_flat))
-  if missing or extra:
-    raise ValueError(f"init_from {path}: backbone params do not match the model: missing "
-                     f"{missing[:5]}{'...' if len(missing) > 5 else ''}, unexpected "
-                     f"{extra[:5]}{'...' if len(extra) > 5 else ''}")
-  for name, value in fresh_flat.items():
-    if tuple(np.shape(loaded_flat[name])) != tuple(np.shape(value)):
-      raise ValueError(f"init_from {path}: backbone param {name} has shape "
-                       f"{tuple(np.shape(loaded_flat[name]))}, the model expects "
-                       f"{tuple(np.shape(value))}")
-
-  def place(path, value):
-    name = _keystr(path)
-    new = np.asarray(loaded_flat[name]).astype(value.dtype)
-    sharding = getattr(value, "sharding", None)
-    return jax.device_put(new, sharding) if sharding is not None else jax.numpy.asarray(new)
-
-  new_backbone = jax.tree_util.tree_map_with_path(place, fresh)
-  out = dict(params)
-  out[backbone_key] = new_backbone
-  return out
+  model = registry.build_model(config.model)
+  tx, _ = optim.make_optimizer(config)
+  abstract, shardings = train_state_lib.abstract_train_state(config, model, tx, mesh)
+  ckpt = Checkpointer(workdir, save_every=0, keep=None, read_only=True)
+  try:
+    if step is not None and int(step) not in ckpt.all_steps():
+      raise MissingCheckpointError(f"no checkpoint for step {step} in {ckpt.directory}")
+    restored = ckpt.restore(abstract, step)
+  finally:
+    ckpt.close()
+  if restored is None:
+    raise MissingCheckpointError(f"no checkpoint in {ckpt.directory}")
+  return model, restored[0], shardings
 
 
-def _keystr(path) -> str:
-  from nocsformer_jax.optim import path_to_str  # pylint: disable=g-import-not-at-top
-  return path_to_str(path)
+# Config subtrees that fix the checkpoint's contents: a workdir's checkpoints can only be
+# resumed by a config that agrees on them.
+_STATE_DEFINING = ("model.",)
+_ABSENT = "<absent>"
+
+
+def check_resume_config(config: ml_collections.ConfigDict, saved_json: str, where: str) -> list[str]:
+  """Keys (`a.b: old -> new`) where `config` differs from the run's saved config.
+
+  Raises:
+    ValueError: naming the keys, when one that defines the checkpoint (`model.*`)
+      differs: resuming would fail on the shapes (or, worse, restore into a different
+      model). Use a fresh workdir for a different model.
+  """
+  old = flax.traverse_util.flatten_dict(json.loads(saved_json), sep=".")
+  new = flax.traverse_util.flatten_dict(json.loads(config.to_json_best_effort()), sep=".")
+  changed, fatal = [], []
+  for key in sorted(set(old) | set(new)):
+    if old.get(key, _ABSENT) == new.get(key, _ABSENT):
+      continue
+    change = f"{key}: {old.get(key, _ABSENT)!r} -> {new.get(key, _ABSENT)!r}"
+    changed.append(change)
+    # A key only one side has was added or removed by a code change since the run was
+    # saved (new keys default to the old behaviour, inference.ADDED_CONFIG_KEYS): logged only.
+    if key.startswith(_STATE_DEFINING) and key in old and key in new:
+      fatal.append(change)
+  if fatal:
+    raise ValueError(f"{where} holds checkpoints of another model; the config differs in "
+                     f"{'; '.join(fatal)}. Resume with the saved config or use a new workdir.")
+  return changed

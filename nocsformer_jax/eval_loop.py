@@ -42,7 +42,6 @@ from nocsformer_jax import checkpointing
 from nocsformer_jax import geometry
 from nocsformer_jax import input_pipeline
 from nocsformer_jax import machine
-from nocsformer_jax import optim
 from nocsformer_jax import sharding
 from nocsformer_jax import visualization
 from nocsformer_jax.data import categories
@@ -52,7 +51,6 @@ from nocsformer_jax.evaluation import box_metrics
 from nocsformer_jax.evaluation import evaluator
 from nocsformer_jax.evaluation import protocols
 from nocsformer_jax.models import localization
-from nocsformer_jax.models import nocsformer as nocsformer_lib
 
 # Model outputs the evaluation reads (everything else stays on device).
 _OUTPUT_KEYS = ("mask_logits", "nocs", "size", "rotation", "translation", "pose_valid",
@@ -439,19 +437,10 @@ def make_predict_fn(model, state_shardings, mesh) -> Callable[[Any, dict], dict]
 def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
                         step: int | None = None) -> dict[str, Any]:
   """Evaluates checkpoint `step` (default latest) of `workdir`; writes `eval_<step>.json`."""
-  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
-  workdir = train.workdir_path(workdir)
+  workdir = checkpointing.workdir_path(workdir)
   config = input_pipeline.with_data_conventions(config)
   mesh = sharding.make_mesh(config.mesh)
-  model = nocsformer_lib.build_model(config.model)
-  tx, _ = optim.make_optimizer(config)
-  abstract, state_shardings = train.abstract_train_state(config, model, tx, mesh)
-  ckpt = checkpointing.Checkpointer(workdir, save_every=0, keep=None, read_only=True)
-  restored = ckpt.restore(abstract, step)
-  if restored is None:
-    raise FileNotFoundError(f"no checkpoint in {workdir / 'checkpoints'}"
-                            + ("" if step is None else f" for step {step}"))
-  state, _ = restored
+  model, state, state_shardings = checkpointing.restore_state(config, workdir, step, mesh)
   step = int(jax.device_get(state.step))
   predict = make_predict_fn(model, state_shardings, mesh)
   baselines = fit_baselines(config, workdir) if config.eval.baselines else None
@@ -481,7 +470,6 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
     if figures:
       writer.write_images(step, figures)
     writer.flush()
-  ckpt.close()
   logging.info("Eval at step %d: %s", step, {k: v for k, v in metrics.items()
                                              if not isinstance(v, dict)})
   if "attribution" in metrics:
@@ -495,8 +483,7 @@ def continuous_eval(config: ml_collections.ConfigDict, workdir: str) -> dict[str
 
   A pending step that training has meanwhile deleted (`keep_checkpoints`) is
   skipped with a warning."""
-  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
-  workdir = train.workdir_path(workdir)
+  workdir = checkpointing.workdir_path(workdir)
   ckpt = checkpointing.Checkpointer(workdir, save_every=0, keep=None, read_only=True)
   last: dict[str, Any] = {}
   deadline = time.time() + config.eval.timeout_secs

@@ -398,37 +398,25 @@ def load_config(workdir: Any):
 def restore_params(config, workdir: Any, step: int | None = None):
   """`(model, params, step)`: params restored read-only from `workdir/checkpoints/<step>`.
 
-  `step` None = the latest; the params are placed on the first device.
-
-  The abstract train state comes from the training code
-  (`train.abstract_train_state`, the optimizer of `optim.make_optimizer`), so
-  any checkpoint written by the training loop restores.
+  `step` None = the latest readable step; the params are placed on the first device.
+  `checkpointing.restore_state` rebuilds the model and the train state from the config,
+  as the eval loop does, so any checkpoint written by the training loop restores.
   """
   import jax  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import checkpointing  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax import optim  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import sharding  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax.models import nocsformer  # pylint: disable=g-import-not-at-top
 
-  model = nocsformer.build_model(config.model)
-  tx, _ = optim.make_optimizer(config)
   # One device, every mesh axis of the run of size 1: partition rules stay valid.
   axes = [(str(entry[0]), 1) for entry in config.mesh] or [("data", 1)]
   mesh = sharding.make_mesh(axes, devices=jax.devices()[:1])
-  abstract, _ = train.abstract_train_state(config, model, tx, mesh)
-  ckpt = checkpointing.Checkpointer(workdir, save_every=0, keep=None, read_only=True)
   try:
-    step = ckpt.latest_step() if step is None else int(step)
-    if step is None:
-      raise PredictError(f"no checkpoint in {str(pathlib.Path(workdir) / 'checkpoints')!r}")
-    state, _ = ckpt.restore(abstract, step)
+    model, state, _ = checkpointing.restore_state(config, workdir, step, mesh)
+  except checkpointing.MissingCheckpointError as e:
+    raise PredictError(str(e)) from None
   except checkpointing.CheckpointError as e:  # Corrupt files, or a config.json of another run.
     raise PredictError(f"{e} (with the model of {str(pathlib.Path(workdir) / CONFIG_FILE)!r})"
                        ) from None
-  finally:
-    ckpt.close()
-  return model, state.params, step
+  return model, state.params, int(jax.device_get(state.step))
 
 
 # -- The predictor -------------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """Training losses of NOCSformer (paper §4.3, appendix C.3) and Cubeformer (C.2).
 
-Entry point: `compute_losses(outputs, batch, config) -> (total, terms)`, where
-`outputs` is the model output dict (`models.nocsformer.NOCSformer.__call__`),
+Entry points: `nocsformer_losses` / `cubeformer_losses(outputs, batch, config) ->
+(total, terms)` (`models.registry.compute_losses` picks the one of `config.model.kind`),
+where `outputs` is the model output dict (`models.nocsformer.NOCSformer.__call__`),
 `batch` the batch dict (`input_pipeline`'s module docstring), and `terms` maps
 term names to scalars (the weighted parts and their unweighted pieces, plus
 `num_instances`).
@@ -516,14 +517,3 @@ def cubeformer_losses(outputs, batch, config):
   total = lw.w_pnp * terms["pnp"] + lw.w_depth * terms["depth"] + lw.w_size * terms["size"]
   terms["num_instances"] = jnp.sum(valid.astype(f32))
   return total, terms
-
-
-def compute_losses(outputs: Mapping[str, jax.Array], batch: Mapping[str, Any],
-                   config) -> tuple[jax.Array, dict[str, jax.Array]]:
-  """The training loss of `config.model.kind`: `(total scalar, {term: scalar})`."""
-  kind = config.model.kind
-  if kind == "nocsformer":
-    return nocsformer_losses(outputs, batch, config)
-  if kind == "cubeformer":
-    return cubeformer_losses(outputs, batch, config)
-  raise ValueError(f"losses: unknown config.model.kind {kind!r}; expected nocsformer|cubeformer")

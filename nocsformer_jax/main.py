@@ -1,14 +1,23 @@
 """Entry point: `python -m nocsformer_jax.main --config=configs/omninocs.py[:ARG] --workdir=DIR`.
 
-Thin on purpose (flax examples style): parse flags, log where we run, hand
-the config to `train.run` (which dispatches on `--mode`). Everything else is in the
-config. Exit status 2, with one line on stderr, for config values no run can use
-(`train.check_config`) and for a run that cannot start here (`train.SetupError`:
-a workdir that is a file, a dataset that is not prepared and cannot be built,
-conventions that contradict the dataset's).
+Thin on purpose (flax examples style): parse flags, hand the config to `run`, which
+checks it and dispatches on `--mode` to `train.train`, the eval loop, or
+`train_and_evaluate` (both in turn). Everything else is in the config. Exit status 2,
+with one line on stderr, for config values no run can use (`config_checks.check_config`)
+and for a run that cannot start here (`config_checks.SetupError`: a workdir that is a
+file, a dataset that is not prepared and cannot be built, conventions that contradict
+the dataset's).
+
+The library is imported inside the functions, not at the top: `--help` then answers
+without loading JAX and TensorFlow (~6 s), and the host malloc settings are made before
+anything else allocates (host_memory.py). This module is the top of the import graph,
+so the late imports hide no cycle.
 """
 
+import functools
 import sys
+import types
+from typing import Any
 
 from absl import app
 from absl import flags
@@ -17,35 +26,77 @@ from ml_collections import config_flags
 
 from nocsformer_jax import host_memory  # Standard library only: --help stays fast.
 
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", None, "Experiment config file, e.g. configs/omninocs.py:synthetic.",
-    lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints, metrics and outputs.")
-_MODE = flags.DEFINE_enum("mode", "train_and_eval", ["train", "eval", "train_and_eval"],
-                          "train: train only; eval: evaluate checkpoints as they appear; "
-                          "train_and_eval: train, then evaluate the final model.")
-_EVAL_STEP = flags.DEFINE_integer("eval_step", None,
-                                  "With --mode=eval: evaluate only this checkpoint step.")
-_HOST_MALLOC = flags.DEFINE_enum(
-    "host_malloc", "off", list(host_memory.MODES),
-    "glibc malloc settings that let XLA:CPU reuse its large buffers (host_memory.py): 1.5x on "
-    "the ViT-B forward at 896 px on CPU, no measurable change on the synthetic train step. "
-    "auto = on unless an accelerator backend is installed.")
-flags.mark_flags_as_required(["config", "workdir"])
+def train_and_evaluate(config, workdir: str) -> dict[str, Any]:
+  """Trains, then evaluates the final checkpoint; returns `{"train": ..., "eval": ...}`."""
+  from nocsformer_jax import eval_loop  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
+  train_metrics = train.train(config, workdir)
+  eval_metrics = eval_loop.evaluate_checkpoint(config, workdir, step=config.total_steps)
+  return {"train": train_metrics, "eval": eval_metrics}
 
 
-def main(argv):
+def run(config, workdir: str, mode: str = "train_and_eval",
+        eval_step: int | None = None) -> dict[str, Any]:
+  """Config check, multi-host init, then train / eval / both (`--mode`)."""
+  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import checkpointing
+  from nocsformer_jax import config_checks
+  from nocsformer_jax import eval_loop
+  from nocsformer_jax import sharding
+  from nocsformer_jax import train
+  # pylint: enable=g-import-not-at-top
+  config_checks.check_config(config)
+  path = checkpointing.workdir_path(workdir)
+  if path.exists() and not path.is_dir():
+    raise config_checks.SetupError(f"--workdir={workdir} exists and is not a directory; give "
+                                   "a new or an existing run's folder")
+  sharding.initialize_multihost(config)
+  if mode == "train":
+    return train.train(config, workdir)
+  if mode == "eval":
+    if eval_step is not None:
+      return eval_loop.evaluate_checkpoint(config, workdir, step=eval_step)
+    return eval_loop.continuous_eval(config, workdir)
+  if mode == "train_and_eval":
+    return train_and_evaluate(config, workdir)
+  raise ValueError(f"unknown mode {mode!r}; expected train, eval or train_and_eval")
+
+
+def define_flags() -> types.SimpleNamespace:
+  """The command line's flags (defined when the module runs as a program, so that importing
+  `run` from here, as the tests do, defines none that could clash with a tool's)."""
+  defined = types.SimpleNamespace(
+      config=config_flags.DEFINE_config_file(
+          "config", None, "Experiment config file, e.g. configs/omninocs.py:synthetic.",
+          lock_config=True),
+      workdir=flags.DEFINE_string("workdir", None,
+                                  "Directory for checkpoints, metrics and outputs."),
+      mode=flags.DEFINE_enum("mode", "train_and_eval", ["train", "eval", "train_and_eval"],
+                             "train: train only; eval: evaluate checkpoints as they appear; "
+                             "train_and_eval: train, then evaluate the final model."),
+      eval_step=flags.DEFINE_integer("eval_step", None,
+                                     "With --mode=eval: evaluate only this checkpoint step."),
+      host_malloc=flags.DEFINE_enum(
+          "host_malloc", "off", list(host_memory.MODES),
+          "glibc malloc settings that let XLA:CPU reuse its large buffers (host_memory.py): "
+          "1.5x on the ViT-B forward at 896 px on CPU, no measurable change on the synthetic "
+          "train step. auto = on unless an accelerator backend is installed."))
+  flags.mark_flags_as_required(["config", "workdir"])
+  return defined
+
+
+def main(argv, defined: types.SimpleNamespace):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
   # Before anything starts JAX (host_memory.py says why).
   logging.info("host malloc settings: %s",
-               host_memory.maybe_reuse_freed_memory(_HOST_MALLOC.value))
-  # Imported here so `--help` answers without initialising JAX.
-  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
+               host_memory.maybe_reuse_freed_memory(defined.host_malloc.value))
+  from nocsformer_jax import config_checks  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.data import conventions  # pylint: disable=g-import-not-at-top
   try:
-    train.run(_CONFIG.value, _WORKDIR.value, mode=_MODE.value, eval_step=_EVAL_STEP.value)
-  except (train.ConfigError, conventions.ConventionError) as e:
+    run(defined.config.value, defined.workdir.value, mode=defined.mode.value,
+        eval_step=defined.eval_step.value)
+  except (config_checks.ConfigError, conventions.ConventionError) as e:
     # Config values, workdir, dataset: one line that says what to do, not a traceback.
     print(f"error: {e}", file=sys.stderr)
     return 2
@@ -54,4 +105,4 @@ def main(argv):
 
 if __name__ == "__main__":
   logging.set_verbosity(logging.INFO)
-  app.run(main)
+  app.run(functools.partial(main, defined=define_flags()))

@@ -1,6 +1,6 @@
-"""The training state shared by `train`, `sharding` and `checkpointing`.
+"""The training state and how it is made: fresh and sharded, or abstract (for restores).
 
-A plain pytree (flax.struct dataclass) holding only arrays, so it can be
+`TrainState` is a plain pytree (flax.struct dataclass) holding only arrays, so it can be
 created under `jax.jit(..., out_shardings=...)`, donated to the train step and
 checkpointed by Orbax as is. The optax transformation is *not* stored in it
 (it is rebuilt from the config); pass it explicitly.
@@ -8,14 +8,25 @@ checkpointed by Orbax as is. The optax transformation is *not* stored in it
 The whole model's params live in `params`, the frozen backbone included: the
 optimizer (see `optim.make_optimizer`) gives the frozen sub-tree no state and
 no update, so it is stored once, next to the trainable params.
+
+The state is created already sharded: shapes from `jax.eval_shape`, shardings
+from `config.partition_rules`, `jax.jit(init, out_shardings=...)`
+(`create_train_state`); `abstract_train_state` gives the same structure and
+shardings with nothing materialised, which is what a restore needs.
 """
 
 from typing import Any
 
+from absl import logging
 import flax
 import jax
 import jax.numpy as jnp
+import ml_collections
 import optax
+
+from nocsformer_jax import sharding
+from nocsformer_jax.models import registry
+from nocsformer_jax.models import vit
 
 
 @flax.struct.dataclass
@@ -27,8 +38,7 @@ class TrainState:
   rng: jax.Array
 
 
-def create_train_state(params: Any, tx: optax.GradientTransformation,
-                       rng: jax.Array) -> TrainState:
+def initial_state(params: Any, tx: optax.GradientTransformation, rng: jax.Array) -> TrainState:
   """A step-0 state; `rng` is a raw `(2,)` uint32 key (`jax.random.PRNGKey`)."""
   rng = jnp.asarray(rng)
   if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
@@ -44,3 +54,38 @@ def apply_gradients(state: TrainState, grads: Any, tx: optax.GradientTransformat
   params = optax.apply_updates(state.params, updates)
   return state.replace(step=state.step + 1, params=params, opt_state=opt_state,
                        rng=state.rng if rng is None else rng)
+
+
+def init_params(config: ml_collections.ConfigDict, model, rng: jax.Array) -> Any:
+  """Random-init params (`init_from` is applied afterwards, outside jit)."""
+  variables = registry.init_variables(model, rng, 1, config.input.image_size,
+                                            config.input.max_instances)
+  return flax.core.unfreeze(variables["params"])
+
+
+def _state_init_fn(config: ml_collections.ConfigDict, model, tx):
+  def init(rng):
+    params_rng, state_rng = jax.random.split(rng)
+    params = init_params(config, model, params_rng)
+    return initial_state(params, tx, state_rng)
+  return init
+
+
+def abstract_train_state(config: ml_collections.ConfigDict, model, tx, mesh):
+  """`(abstract state with shardings, shardings)`, nothing materialised (for restores)."""
+  abstract = jax.eval_shape(_state_init_fn(config, model, tx), jax.random.PRNGKey(config.seed))
+  shardings = sharding.tree_shardings(abstract, mesh, config.partition_rules)
+  return sharding.abstract_with_shardings(abstract, shardings), shardings
+
+
+def create_train_state(config: ml_collections.ConfigDict, model, tx, mesh):
+  """Creates the sharded step-0 `TrainState`; returns `(state, state_shardings)`."""
+  state, shardings = sharding.create_sharded(_state_init_fn(config, model, tx),
+                                             jax.random.PRNGKey(config.seed), mesh=mesh,
+                                             rules=config.partition_rules)
+  if config.model.backbone.init_from:
+    params = vit.load_backbone_params(state.params, config.model.backbone.init_from)
+    # The backbone is frozen (no optimizer state), so only the params change.
+    state = state.replace(params=jax.device_put(params, shardings.params))
+    logging.info("Backbone initialised from %s", config.model.backbone.init_from)
+  return state, shardings

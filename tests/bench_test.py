@@ -24,6 +24,7 @@ SCRIPTS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", sorted(SCRIPTS))
 def test_quick_run_writes_json(script, tmp_path):
   out = tmp_path / "result.json"

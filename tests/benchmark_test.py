@@ -53,6 +53,7 @@ def _run_cli(*args):
                         capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_cli_oracle(folders, tmp_path):
   gt, pred = folders
   out = tmp_path / "out" / "metrics.json"
@@ -71,6 +72,7 @@ def test_cli_oracle(folders, tmp_path):
   assert set(m["per_category"]) == set(_CATS)
 
 
+@pytest.mark.slow
 def test_cli_missing_prediction_frame(folders, tmp_path):
   gt, pred = folders
   frames = release.read_metadata(pred / "synthetic_test_metadata.json")
@@ -81,6 +83,7 @@ def test_cli_missing_prediction_frame(folders, tmp_path):
   assert "frame 'synthetic/001': missing from the predictions" in proc.stderr
 
 
+@pytest.mark.slow
 def test_cli_bad_rotation(folders, tmp_path):
   gt, pred = folders
   frames = release.read_metadata(pred / "synthetic_test_metadata.json")

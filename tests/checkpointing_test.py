@@ -9,23 +9,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.sharding import NamedSharding, PartitionSpec as P
 
 from nocsformer_jax import checkpointing
 from nocsformer_jax import optim
 from nocsformer_jax import sharding
 from nocsformer_jax import train_state
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-import sharding_test  # pylint: disable=g-import-not-at-top,wrong-import-position
-import tiny_sharded_worker  # pylint: disable=g-import-not-at-top,wrong-import-position
+import subprocesses  # tests/helpers (conftest.py puts it on the path)
+import tiny_sharded_worker
+
+ROOT = subprocesses.ROOT
 
 
 def _state():
   tx, _ = optim.make_optimizer(tiny_sharded_worker.config())
   params = tiny_sharded_worker.TinyModel().init(jax.random.PRNGKey(0), jnp.zeros((1, 6)))
-  return train_state.create_train_state(params["params"], tx, jax.random.PRNGKey(3)), tx
+  return train_state.initial_state(params["params"], tx, jax.random.PRNGKey(3)), tx
 
 
 def _assert_trees_equal(a, b):
@@ -87,7 +86,7 @@ def test_write_text_atomic_keeps_the_old_text_when_the_write_dies(tmp_path, monk
   checkpointing.write_text_atomic(path, "step 1\n")
   checkpointing.write_text_atomic(path, "step 1\nstep 2\n")
   assert path.read_text() == "step 1\nstep 2\n"
-  path_type = type(checkpointing.absolute_path(path))
+  path_type = type(checkpointing.workdir_path(path))
   write_text = path_type.write_text
 
   class Killed(Exception):
@@ -104,9 +103,10 @@ def test_write_text_atomic_keeps_the_old_text_when_the_write_dies(tmp_path, monk
   assert path.read_text() == "step 1\nstep 2\n"  # The history is intact.
 
 
+@pytest.mark.slow
 def test_killed_save_leaves_only_finalized_steps(tmp_path):
-  proc = subprocess.run([sys.executable, str(sharding_test.WORKER), "save_and_die",
-                         str(tmp_path)], env=sharding_test.worker_env(1), cwd=ROOT,
+  proc = subprocess.run([sys.executable, str(subprocesses.WORKER), "save_and_die",
+                         str(tmp_path)], env=subprocesses.worker_env(1), cwd=ROOT,
                         capture_output=True, text=True, timeout=180)
   assert proc.returncode == -9, proc.stderr[-3000:]  # SIGKILL.
   ckpt_dir = tmp_path / "checkpoints"
@@ -133,18 +133,21 @@ def test_killed_save_leaves_only_finalized_steps(tmp_path):
 # A failed TensorStore read leaves un-awaited coroutines that are collected later, as
 # "Exception ignored" warnings in whichever test runs next: these run in a fresh process.
 def _in_fresh_process(body: str, *args) -> None:
-  code = (f"import pathlib, sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); "
-          f"import checkpointing_test as t; t.{body}(*{args!r})")
-  proc = subprocess.run([sys.executable, "-c", code], env=sharding_test.worker_env(1),
+  code = (f"import sys; sys.path[:0] = [{str(ROOT / 'tests')!r}, "
+          f"{str(ROOT / 'tests' / 'helpers')!r}]; import checkpointing_test as t; "
+          f"t.{body}(*{args!r})")
+  proc = subprocess.run([sys.executable, "-c", code], env=subprocesses.worker_env(1),
                         cwd=ROOT, capture_output=True, text=True, timeout=180)
   assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", ["truncate_arrays", "drop_metadata", "truncate_input"])
 def test_unreadable_latest_step_falls_back_and_is_set_aside(tmp_path, damage):
   _in_fresh_process("_unreadable_latest_step_body", str(tmp_path), damage)
 
 
+@pytest.mark.slow
 def test_restore_of_another_models_state_names_the_step(tmp_path):
   _in_fresh_process("_another_models_state_body", str(tmp_path))
 
@@ -210,9 +213,10 @@ def _another_models_state_body(tmp_path):
   reader.close()
 
 
+@pytest.mark.slow
 def test_restore_on_one_device_a_checkpoint_saved_on_16(tmp_path):
   values = tmp_path / "saved.npz"
-  sharding_test.run_worker(["save", str(tmp_path), str(values),
+  subprocesses.run_worker(["save", str(tmp_path), str(values),
                             '[["data", 4], ["model", 4]]',
                             '[["Dense_0/kernel$", [null, "model"]]]'])
   saved = dict(np.load(values))
@@ -228,23 +232,3 @@ def test_restore_on_one_device_a_checkpoint_saved_on_16(tmp_path):
     assert x.sharding.device_set == {jax.devices()[0]}, name
     np.testing.assert_array_equal(np.asarray(x), saved[name], err_msg=name)
   assert int(restored.step) == 2
-
-
-def test_load_backbone_params_replaces_only_the_backbone():
-  mesh = sharding.make_mesh([("data", 1)], devices=jax.devices()[:1])
-  params = {"backbone": {"blocks_0": {"kernel": jnp.zeros((2, 3)), "bias": jnp.zeros((3,))}},
-            "head": {"kernel": jnp.ones((3, 1))}}
-  params = jax.device_put(params, NamedSharding(mesh, P()))
-  loaded = {"blocks_0": {"kernel": np.full((2, 3), 2.0, np.float64), "bias": np.ones(3)}}
-  out = checkpointing.load_backbone_params(params, "dinov2.npz", loader=lambda p: loaded)
-  np.testing.assert_array_equal(out["backbone"]["blocks_0"]["kernel"], np.full((2, 3), 2.0))
-  assert out["backbone"]["blocks_0"]["kernel"].dtype == jnp.float32
-  np.testing.assert_array_equal(out["head"]["kernel"], params["head"]["kernel"])
-  bad = {"blocks_0": {"kernel": np.zeros((3, 3)), "bias": np.ones(3)}}
-  with pytest.raises(ValueError, match="blocks_0/kernel has shape"):
-    checkpointing.load_backbone_params(params, "x.npz", loader=lambda p: bad)
-  with pytest.raises(ValueError, match="missing.*blocks_0/bias"):
-    checkpointing.load_backbone_params(params, "x.npz",
-                                       loader=lambda p: {"blocks_0": {"kernel": np.zeros((2, 3))}})
-  with pytest.raises(KeyError, match="no 'backbone'"):
-    checkpointing.load_backbone_params({"head": {}}, "x.npz", loader=lambda p: loaded)

@@ -1,22 +1,17 @@
 """Shared fixtures: a tiny synthetic TFDS dataset and the `tiny` config."""
 
-import importlib.util
 import pathlib
 import sys
 
 import pytest
 
+from configs import omninocs
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
+# Test helpers that are not tests (the sharded worker, subprocess plumbing).
+sys.path.insert(0, str(REPO / "tests" / "helpers"))
 # Name of the prepared tiny dataset (`omninocs/<TINY_CONFIG>` in its data_dir).
 TINY_CONFIG = "synthetic_tiny"
-
-
-def load_config(arg=None):
-  """`configs/omninocs.py:get_config(arg)` (configs/ is not a package)."""
-  spec = importlib.util.spec_from_file_location("omninocs_config", REPO / "configs" / "omninocs.py")
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config(arg)
 
 
 @pytest.fixture(scope="session")
@@ -40,7 +35,7 @@ def tiny_data_dir(tmp_path_factory) -> str:
 @pytest.fixture
 def tiny_config(tiny_data_dir):
   """The `tiny` config reading the tiny dataset."""
-  config = load_config("tiny")
+  config = omninocs.get_config("tiny")
   config.data.name = f"omninocs/{TINY_CONFIG}"
   config.data.data_dir = tiny_data_dir
   config.data.build_if_missing = False

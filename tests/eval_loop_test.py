@@ -4,6 +4,7 @@ import json
 import pathlib
 
 import numpy as np
+import pytest
 import tensorflow_datasets as tfds
 
 from nocsformer_jax import benchmark
@@ -27,6 +28,7 @@ def _assert_same_metrics(got, want, atol):
       np.testing.assert_allclose(got[key], want[key], rtol=atol, atol=atol, err_msg=key)
 
 
+@pytest.mark.slow
 def test_the_eval_predicts_every_box_and_equals_predict_plus_benchmark(
     tiny_config, tiny_data_dir, tmp_path):
   # Training samples 2 objects of a frame; the val frames hold 3 and 4: a dense split for

@@ -39,6 +39,7 @@ def _probe(mode):
   return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(sys.platform != "linux", reason="glibc malloc settings are Linux-only")
 def test_reused_buffers_do_not_fault_pages_in_again():
   default, tuned = _probe("off"), _probe("auto")

@@ -1,11 +1,10 @@
 """nocsformer_jax.inference: restoring a checkpoint, the predictor, the pose solvers.
 
 The checkpoint is a tiny random-weight NOCSformer created and saved exactly as a
-training run does (`train.create_train_state` + `checkpointing.Checkpointer`,
+training run does (`train_state.create_train_state` + `checkpointing.Checkpointer`,
 `config.json` from `config.to_json_best_effort`); `predict_test` reuses it.
 """
 
-import importlib.util
 import json
 import pathlib
 
@@ -13,6 +12,7 @@ import numpy as np
 import pytest
 import skimage.data
 
+from configs import omninocs
 from nocsformer_jax import geometry
 from nocsformer_jax import inference
 from nocsformer_jax import visualization
@@ -23,10 +23,7 @@ STEP = 7
 
 def tiny_config():
   """configs/omninocs.py:tiny (56 px input, 16-wide layers)."""
-  spec = importlib.util.spec_from_file_location("omninocs_config", ROOT / "configs" / "omninocs.py")
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config("tiny")
+  return omninocs.get_config("tiny")
 
 
 @pytest.fixture(scope="module")
@@ -35,13 +32,13 @@ def workdir(tmp_path_factory):
   from nocsformer_jax import checkpointing  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import optim  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import sharding  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax.models import nocsformer  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import train_state  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
   config = tiny_config()
   path = tmp_path_factory.mktemp("workdir")
-  model = nocsformer.build_model(config.model)
+  model = registry.build_model(config.model)
   tx, _ = optim.make_optimizer(config)
-  state, _ = train.create_train_state(config, model, tx, sharding.make_mesh(config.mesh))
+  state, _ = train_state.create_train_state(config, model, tx, sharding.make_mesh(config.mesh))
   (path / checkpointing.CONFIG_FILE).write_text(config.to_json_best_effort(indent=2))
   ckpt = checkpointing.Checkpointer(path, save_every=1)
   assert ckpt.save(STEP, state, {"examples_seen": 0}, force=True)

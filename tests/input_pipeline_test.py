@@ -1,7 +1,6 @@
 """Tests of nocsformer_jax.input_pipeline on the builder's dummy data (tiny, CPU)."""
 
 import collections
-import importlib.util
 import math
 import pathlib
 import sys
@@ -13,6 +12,7 @@ import pytest
 import tensorflow as tf
 import tensorflow_datasets as tfds
 
+from configs import omninocs
 from nocsformer_jax import geometry
 from nocsformer_jax import input_pipeline as ip
 from nocsformer_jax.data import conventions
@@ -22,9 +22,6 @@ DUMMY = REPO / "datasets" / "omninocs" / "dummy_data"
 sys.path.insert(0, str(REPO / "datasets"))
 from omninocs import omninocs_dataset_builder  # pylint: disable=g-import-not-at-top,wrong-import-position
 
-_spec = importlib.util.spec_from_file_location("omninocs_config", REPO / "configs" / "omninocs.py")
-omninocs_config = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(omninocs_config)
 
 S_ROI = 4  # config.model.roi_size -> S = 8.
 
@@ -40,7 +37,7 @@ def data_dir(tmp_path_factory) -> str:
 
 
 def _config(data_dir: str, **input_overrides) -> ml_collections.ConfigDict:
-  config = omninocs_config.get_config("synthetic")
+  config = omninocs.get_config("synthetic")
   config.data.name = "omninocs/all"
   config.data.data_dir = data_dir
   config.batch_size = 2
@@ -71,7 +68,7 @@ def _decoded(data_dir: str, split: str = "train") -> dict[bytes, dict]:
 
 def _raw(data_dir: str, split: str = "train") -> list[dict]:
   builder = tfds.builder("omninocs/all", data_dir=data_dir)
-  return list(builder.as_dataset(split=split, decoders=ip._decoders()))  # pylint: disable=protected-access
+  return list(builder.as_dataset(split=split, decoders=ip.encoded_decoders()))
 
 
 # -- Targets against a direct per-cell computation ------------------------------

@@ -1,6 +1,5 @@
 """Tests of nocsformer_jax.losses against hand computations (tiny arrays)."""
 
-import importlib.util
 import math
 import pathlib
 
@@ -9,7 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from configs import omninocs
 from nocsformer_jax import losses
+from nocsformer_jax.models import registry
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -19,10 +20,7 @@ ROT_Z90 = np.asarray([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], np.fl
 
 
 def _get_config():
-  spec = importlib.util.spec_from_file_location("omninocs_config", _ROOT / "configs/omninocs.py")
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
+  return omninocs.get_config()
 
 
 def _config(num_bins=2, kind="nocsformer"):
@@ -247,7 +245,7 @@ def test_total_hand_computed():
   outputs, batch = _example()
   config = _config()
   config.loss.w_ss = 0.01
-  total, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  total, terms = registry.compute_losses(_jnp(outputs), _jnp(batch), config)
   # Reprojection: instance 0's predicted mask (logits > 0) is cell (0, 1) alone, NOCS
   # (.5 + 1/30, .5, .5) -> pixel (55, 50), centre (55, 45): 5 px. Instance 1's logits are
   # 0 (probability .5, not above): no cell, so it is not in the mean.
@@ -276,11 +274,11 @@ def test_total_hand_computed():
   # Weights are read from the config.
   config.loss.w_ss = 2.0
   config.loss.w_mask = 0.0
-  total2, _ = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  total2, _ = registry.compute_losses(_jnp(outputs), _jnp(batch), config)
   np.testing.assert_allclose(total2, want_total - expected["mask"] + 1.99 * expected["ss"],
                              rtol=1e-5)
   config.loss.w_nocs_l1 = 10.0  # Scales only the L1 part of L_nocs.
-  total3, terms3 = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  total3, terms3 = registry.compute_losses(_jnp(outputs), _jnp(batch), config)
   np.testing.assert_allclose(terms3["nocs"], expected["nocs_ce"] + 10 * expected["nocs_l1"],
                              rtol=1e-5)
   np.testing.assert_allclose(total3, total2 + 9 * expected["nocs_l1"], rtol=1e-5)
@@ -289,7 +287,7 @@ def test_total_hand_computed():
 def test_image_valid_masks_instances():
   outputs, batch = _example()
   batch["image_valid"] = np.zeros((1,), bool)
-  total, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), _config())
+  total, terms = registry.compute_losses(_jnp(outputs), _jnp(batch), _config())
   assert float(total) == 0.0
   assert float(terms["num_instances"]) == 0.0
 
@@ -297,11 +295,11 @@ def test_image_valid_masks_instances():
 def test_continuous_regression_variant():
   outputs, batch = _example()
   del outputs["nocs_logits"]
-  _, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), _config(num_bins=0))
+  _, terms = registry.compute_losses(_jnp(outputs), _jnp(batch), _config(num_bins=0))
   assert float(terms["nocs_ce"]) == 0.0
   np.testing.assert_allclose(terms["nocs"], 0.125, rtol=1e-6)
   with pytest.raises(KeyError, match="nocs_logits"):
-    losses.compute_losses(_jnp(outputs), _jnp(batch), _config(num_bins=2))
+    registry.compute_losses(_jnp(outputs), _jnp(batch), _config(num_bins=2))
 
 
 def test_no_valid_instance_is_zero_with_finite_gradients():
@@ -311,7 +309,7 @@ def test_no_valid_instance_is_zero_with_finite_gradients():
   outputs = _jnp(outputs)
 
   def f(out):
-    return losses.compute_losses(out, _jnp(batch), config)
+    return registry.compute_losses(out, _jnp(batch), config)
 
   (total, terms), grads = jax.value_and_grad(f, has_aux=True)(outputs)
   assert float(total) == 0.0
@@ -324,7 +322,7 @@ def test_no_valid_instance_is_zero_with_finite_gradients():
 def test_padding_instances_get_no_gradient_and_stay_finite():
   outputs, batch = _example()
   config = _config()
-  grads = jax.grad(lambda o: losses.compute_losses(o, _jnp(batch), config)[0])(_jnp(outputs))
+  grads = jax.grad(lambda o: registry.compute_losses(o, _jnp(batch), config)[0])(_jnp(outputs))
   for name, g in grads.items():
     assert bool(jnp.all(jnp.isfinite(g))), name
     assert bool(jnp.all(g[:, 2] == 0.0)), name  # Instance 2 is padding.
@@ -367,7 +365,7 @@ def test_cubeformer_losses_hand_computed():
       "depth": np.asarray([[2 * math.e, 4.0, 0.0]], np.float32),  # |log| error 1, 0.
       "size": np.asarray([[[1, 2, 2], [math.e, 2, 2 / math.e], [0, 0, 0]]], np.float32),
   }
-  total, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  total, terms = registry.compute_losses(_jnp(outputs), _jnp(batch), config)
   np.testing.assert_allclose(terms["rot"], 2.0, rtol=1e-6)
   np.testing.assert_allclose(terms["centroid"], 0.5, rtol=1e-6)  # (.5 + .5) / 2.
   np.testing.assert_allclose(terms["depth"], 0.5, rtol=1e-6)  # (1 + 0) / 2.
@@ -386,7 +384,7 @@ def test_cubeformer_depth_target_is_camera_z():
       "depth": np.asarray([[2.0, 5.0, 1.0]], np.float32),
       "size": np.ones((1, 3, 3), np.float32),
   }
-  _, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  _, terms = registry.compute_losses(_jnp(outputs), _jnp(batch), config)
   # Instance 0: |log 2 - log 2| = 0; instance 1: |log 5 - log 4| = log 1.25.
   np.testing.assert_allclose(terms["depth"], math.log(1.25) / 2, rtol=1e-6)
 
@@ -399,10 +397,10 @@ def test_auxiliary_category_loss_hand_computed():
   logits = np.zeros((1, 3, c), np.float32)
   logits[0, 1, 5] = math.log(c - 1.0)  # p(5) = (c - 1) / (2c - 2) = 1/2.
   outputs["category_logits"] = logits
-  total0, _ = losses.compute_losses(_jnp({k: v for k, v in outputs.items()
+  total0, _ = registry.compute_losses(_jnp({k: v for k, v in outputs.items()
                                           if k != "category_logits"}), _jnp(batch), config)
   config.loss.w_category = 0.5
-  total, terms = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  total, terms = registry.compute_losses(_jnp(outputs), _jnp(batch), config)
   # Instance 0: uniform, ln c. Instance 1: ln 2. Mean over the 2 valid instances.
   want = (math.log(c) + math.log(2.0)) / 2
   np.testing.assert_allclose(terms["category"], want, rtol=1e-5)
@@ -410,7 +408,7 @@ def test_auxiliary_category_loss_hand_computed():
   # The size head's classifier adds its own CE to the same term: uniform logits,
   # ln c for each valid instance.
   outputs["size_category_logits"] = np.zeros((1, 3, c), np.float32)
-  total2, terms2 = losses.compute_losses(_jnp(outputs), _jnp(batch), config)
+  total2, terms2 = registry.compute_losses(_jnp(outputs), _jnp(batch), config)
   np.testing.assert_allclose(terms2["category"], want + math.log(c), rtol=1e-5)
   np.testing.assert_allclose(total2, total0 + 0.5 * (want + math.log(c)), rtol=1e-5)
   with pytest.raises(ValueError, match="num_categories"):
@@ -477,21 +475,21 @@ def _symmetry_config(on, turns=12):
 
 @pytest.mark.parametrize("turn_index", [(6, 0, 0), (0, 3, 0), (6, 7, 0), (6, 11, 0)])
 def test_a_turned_copy_of_the_gt_costs_what_the_gt_costs(turn_index):
-  exact = losses.compute_losses(*_jnp(_symmetric_example((0, 0, 0))), _symmetry_config(True))
-  turned = losses.compute_losses(*_jnp(_symmetric_example(turn_index)), _symmetry_config(True))
+  exact = registry.compute_losses(*_jnp(_symmetric_example((0, 0, 0))), _symmetry_config(True))
+  turned = registry.compute_losses(*_jnp(_symmetric_example(turn_index)), _symmetry_config(True))
   for key in ("nocs_ce", "nocs_l1", "rot", "ss"):
     np.testing.assert_allclose(turned[1][key], exact[1][key], atol=2e-5, err_msg=key)
   np.testing.assert_allclose(turned[0], exact[0], atol=5e-5)
   # Without the symmetry the same prediction is penalised (the test can fail).
-  plain = losses.compute_losses(*_jnp(_symmetric_example(turn_index)), _symmetry_config(False))
+  plain = registry.compute_losses(*_jnp(_symmetric_example(turn_index)), _symmetry_config(False))
   assert plain[1]["nocs_l1"] > exact[1]["nocs_l1"] + 0.05
   assert plain[1]["rot"] > exact[1]["rot"] + 0.3
 
 
 def test_an_asymmetric_class_gets_no_turn():
   # A chair whose prediction is its half-turned GT stays penalised, as without symmetry.
-  on = losses.compute_losses(*_jnp(_symmetric_example((0, 0, 6))), _symmetry_config(True))
-  off = losses.compute_losses(*_jnp(_symmetric_example((0, 0, 6))), _symmetry_config(False))
+  on = registry.compute_losses(*_jnp(_symmetric_example((0, 0, 6))), _symmetry_config(True))
+  off = registry.compute_losses(*_jnp(_symmetric_example((0, 0, 6))), _symmetry_config(False))
   for key in ("nocs_ce", "nocs_l1", "rot", "ss"):
     np.testing.assert_allclose(on[1][key], off[1][key], rtol=1e-6, err_msg=key)
 
@@ -502,8 +500,8 @@ def test_asymmetric_losses_are_unchanged_bit_for_bit():
   batch = _jnp(batch)
   outputs = _jnp(outputs)
   for run in (lambda f: f, jax.jit):
-    off = run(lambda o, b: losses.compute_losses(o, b, _symmetry_config(False)))(outputs, batch)
-    on = run(lambda o, b: losses.compute_losses(o, b, _symmetry_config(True)))(outputs, batch)
+    off = run(lambda o, b: registry.compute_losses(o, b, _symmetry_config(False)))(outputs, batch)
+    on = run(lambda o, b: registry.compute_losses(o, b, _symmetry_config(True)))(outputs, batch)
     assert np.asarray(on[0]).tobytes() == np.asarray(off[0]).tobytes()
     for key in off[1]:
       assert np.asarray(on[1][key]).tobytes() == np.asarray(off[1][key]).tobytes(), key
@@ -514,7 +512,7 @@ def test_the_rotation_and_reprojection_use_the_turn_the_nocs_picked():
   # picks the half turn, so the rotation term now sees |R g^T - R| (not 0).
   outputs, batch = _symmetric_example((6, 0, 0))
   outputs["rotation_allo"] = batch["rotation_allo"].copy()
-  _, terms = losses.compute_losses(*_jnp((outputs, batch)), _symmetry_config(True))
+  _, terms = registry.compute_losses(*_jnp((outputs, batch)), _symmetry_config(True))
   half = np.diag([-1.0, -1.0, 1.0]).astype(np.float32)
   r = batch["rotation_allo"][0, 0]
   np.testing.assert_allclose(terms["rot"], np.abs(r @ half - r).sum() / 3, rtol=1e-5)
@@ -526,7 +524,7 @@ def test_symmetric_losses_have_finite_gradients_with_padding():
   batch["box_valid"][0, 2] = False
   batch["category"][0, 2] = 10_000  # Padding may hold any id.
   config = _symmetry_config(True)
-  grads = jax.grad(lambda o: losses.compute_losses(o, _jnp(batch), config)[0])(_jnp(outputs))
+  grads = jax.grad(lambda o: registry.compute_losses(o, _jnp(batch), config)[0])(_jnp(outputs))
   for leaf in jax.tree.leaves(grads):
     assert np.all(np.isfinite(np.asarray(leaf)))
   np.testing.assert_array_equal(np.asarray(grads["nocs"])[0, 2], 0.0)

@@ -1,7 +1,6 @@
 """Tests of nocsformer_jax.optim: path rule, schedule, frozen params, update math."""
 
 import functools
-import importlib.util
 import pathlib
 
 import flax.linen as nn
@@ -10,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from configs import omninocs
 from nocsformer_jax import optim
 from nocsformer_jax import train_state
 
@@ -17,10 +17,7 @@ _ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def _get_config():
-  spec = importlib.util.spec_from_file_location("omninocs_config", _ROOT / "configs/omninocs.py")
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
+  return omninocs.get_config()
 
 
 class _Backbone(nn.Module):
@@ -132,7 +129,7 @@ def test_unknown_decay_is_an_error():
 def test_frozen_backbone_has_no_state_and_no_update():
   params = _tiny_params()
   tx, _ = optim.make_optimizer(_get_config())
-  state = train_state.create_train_state(params, tx, jax.random.PRNGKey(0))
+  state = train_state.initial_state(params, tx, jax.random.PRNGKey(0))
   n_backbone = optim.count_params(params, lambda p: p.startswith("backbone/"))
   n_trainable = optim.count_params(params) - n_backbone
   assert n_backbone > 0
@@ -192,7 +189,7 @@ def test_update_matches_reference_adamw_with_clipping():
     return out
 
   tx, lr = optim.make_optimizer(config)
-  state = train_state.create_train_state(tree(flat), tx, jax.random.PRNGKey(0))
+  state = train_state.initial_state(tree(flat), tx, jax.random.PRNGKey(0))
   state = train_state.apply_gradients(state, tree(g1), tx)
   state = train_state.apply_gradients(state, tree(g2), tx)
   want = _reference_two_steps(flat, g1, g2, lambda s: float(lr(s)), 1.0, 0.3, 0.7)

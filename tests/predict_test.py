@@ -108,6 +108,7 @@ def _run(*args, timeout=240):
                         cwd=ROOT, timeout=timeout, check=False)
 
 
+@pytest.mark.slow
 def test_cli_end_to_end_on_real_photographs(workdir, tmp_path):
   folder, cat, astronaut = _photos(tmp_path)
   # COCO detections; image_id 1 matches the numeric stem 000001, "astronaut" the stem.
@@ -223,6 +224,7 @@ def _other_model_workdir(workdir, out):
   return out
 
 
+@pytest.mark.slow
 def test_cli_bad_inputs_exit_nonzero_naming_the_problem(workdir, tmp_path, capsys):
   folder, _, _ = _photos(tmp_path)
   image = folder / "000001.png"  # 451 x 300.

@@ -2,13 +2,11 @@
 
 The multi-device checks run in fresh subprocesses with 16 fake CPU devices
 (the pytest process may already have initialised JAX with one device), via
-tests/tiny_sharded_worker.py; the 2-process run goes through
+tests/helpers/tiny_sharded_worker.py; the 2-process run goes through
 launch/local_multiprocess.py and jax.distributed on 127.0.0.1.
 """
 
 import json
-import os
-import pathlib
 import subprocess
 import sys
 
@@ -19,31 +17,11 @@ from jax.sharding import PartitionSpec as P
 
 from nocsformer_jax import sharding
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-WORKER = ROOT / "tests" / "tiny_sharded_worker.py"
+from subprocesses import ROOT, WORKER, run_worker, worker_env  # tests/helpers (conftest.py)
+
 MESH_2D = [["data", 4], ["model", 4]]
 RULES = [["Dense_0/kernel$", [None, "model"]], ["Dense_0/bias$", ["model"]],
          ["Dense_1/kernel$", ["model", None]]]
-
-
-def worker_env(num_devices):
-  env = dict(os.environ)
-  flags = [f for f in env.get("XLA_FLAGS", "").split()
-           if not f.startswith("--xla_force_host_platform_device_count")]
-  env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={num_devices}"])
-  env["JAX_NUM_CPU_DEVICES"] = str(num_devices)
-  env["JAX_PLATFORMS"] = "cpu"
-  env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
-  for k in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
-    env.pop(k, None)
-  return env
-
-
-def run_worker(args, num_devices=16, timeout=240):
-  proc = subprocess.run([sys.executable, str(WORKER), *args], env=worker_env(num_devices),
-                        cwd=ROOT, capture_output=True, text=True, timeout=timeout)
-  assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-  return proc
 
 
 def test_mesh_shape_resolves_rest_and_rejects_bad_meshes():
@@ -81,6 +59,7 @@ def test_make_global_batch_single_process():
   assert batch["image"].shape == (2, 3) and batch["image"].sharding.spec == P("data")
 
 
+@pytest.mark.slow
 def test_sharded_step_equals_single_device_and_params_follow_rules(tmp_path):
   out = tmp_path / "step.json"
   run_worker(["step", str(out), json.dumps(MESH_2D), json.dumps(RULES)])
@@ -107,6 +86,7 @@ def test_sharded_step_equals_single_device_and_params_follow_rules(tmp_path):
   assert state["step"]["value"] == 2
 
 
+@pytest.mark.slow
 def test_check_batch_divisible_on_16_devices(tmp_path):
   code = (
       "from nocsformer_jax import sharding\n"
@@ -136,6 +116,7 @@ def test_check_batch_divisible_on_16_devices(tmp_path):
   assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-3000:]
 
 
+@pytest.mark.slow
 def test_two_processes_match_one_process(tmp_path):
   single, multi = tmp_path / "single.json", tmp_path / "multi.json"
   run_worker(["step", str(single), json.dumps([["data", -1]]), "[]"])

@@ -20,7 +20,9 @@ import pytest
 import tensorflow as tf
 
 from nocsformer_jax import checkpointing
+from nocsformer_jax import config_checks
 from nocsformer_jax import input_pipeline
+from nocsformer_jax import main
 from nocsformer_jax import train
 from nocsformer_jax import visualization
 
@@ -49,6 +51,7 @@ def _records(workdir):
   return [json.loads(line) for line in lines]
 
 
+@pytest.mark.slow
 def test_train_with_a_separate_eval_loop(tiny_config, tmp_path, monkeypatch):
   # The eval loop starts first, on an empty workdir, and must pick up the
   # checkpoints the training run writes afterwards. Both get the workdir
@@ -118,6 +121,7 @@ def _wait_for_step(workdir, step, proc, timeout=300):
   raise AssertionError(f"no checkpoint {step} within {timeout}s")
 
 
+@pytest.mark.slow
 def test_sigkill_and_restart_ends_like_an_uninterrupted_run(tiny_config, tmp_path):
   flags = ("--mode=train", "--config.total_steps=6")
   straight, killed = tmp_path / "straight", tmp_path / "killed"
@@ -153,6 +157,7 @@ def test_sigkill_and_restart_ends_like_an_uninterrupted_run(tiny_config, tmp_pat
   assert not [p for p in (killed / "checkpoints").iterdir() if "tmp" in p.name]
 
 
+@pytest.mark.slow
 def test_non_finite_loss_stops_naming_the_step_and_keeps_good_checkpoints(tiny_config,
                                                                         tmp_path):
   # An absurd learning rate blows the parameters up after the first update.
@@ -169,9 +174,9 @@ def test_non_finite_loss_stops_naming_the_step_and_keeps_good_checkpoints(tiny_c
 
 def test_a_pinned_dataset_version_must_be_the_prepared_one(tmp_path):
   import ml_collections  # pylint: disable=g-import-not-at-top
-  assert train.split_dataset_name("omninocs/synthetic:1.1.0") == ("omninocs", "synthetic", "1.1.0")
-  assert train.split_dataset_name("omninocs/all") == ("omninocs", "all", "")
-  assert train.split_dataset_name("mnist:3.0.1") == ("mnist", "", "3.0.1")
+  assert input_pipeline.split_dataset_name("omninocs/synthetic:1.1.0") == ("omninocs", "synthetic", "1.1.0")
+  assert input_pipeline.split_dataset_name("omninocs/all") == ("omninocs", "all", "")
+  assert input_pipeline.split_dataset_name("mnist:3.0.1") == ("mnist", "", "3.0.1")
   info = tmp_path / "omninocs" / "synthetic" / "1.0.0" / "dataset_info.json"
   info.parent.mkdir(parents=True)
   info.write_text("{}")
@@ -180,10 +185,10 @@ def test_a_pinned_dataset_version_must_be_the_prepared_one(tmp_path):
       "manual_dir": None}})
   for present in ("omninocs/synthetic", "omninocs/synthetic:1.0.0"):
     config.data.name = present
-    train.ensure_dataset(config)  # Prepared: returns without building.
+    input_pipeline.ensure_dataset(config)  # Prepared: returns without building.
   config.data.name = "omninocs/synthetic:1.1.0"
-  with pytest.raises(train.SetupError, match="synthetic:1.1.0 is not prepared"):
-    train.ensure_dataset(config)
+  with pytest.raises(config_checks.SetupError, match="synthetic:1.1.0 is not prepared"):
+    input_pipeline.ensure_dataset(config)
 
 
 def test_jsonl_writer_keeps_each_step_once_across_a_resume(tmp_path):
@@ -200,10 +205,10 @@ def test_jsonl_writer_keeps_each_step_once_across_a_resume(tmp_path):
 
 def test_workdir_keeps_object_store_urls_and_makes_local_paths_absolute(tmp_path, monkeypatch):
   # pathlib would turn gs://bucket into gs:/bucket (a local folder named "gs:").
-  assert str(train.workdir_path("gs://bucket/runs/a") / "config.json") == \
+  assert str(checkpointing.workdir_path("gs://bucket/runs/a") / "config.json") == \
       "gs://bucket/runs/a/config.json"
   monkeypatch.chdir(tmp_path)
-  assert str(train.workdir_path("runs/a")) == str(tmp_path / "runs" / "a")
+  assert str(checkpointing.workdir_path("runs/a")) == str(tmp_path / "runs" / "a")
 
 
 def test_ensure_dataset_looks_where_tfds_reads(tmp_path, monkeypatch):
@@ -215,34 +220,35 @@ def test_ensure_dataset_looks_where_tfds_reads(tmp_path, monkeypatch):
   config = ml_collections.ConfigDict({"data": {
       "name": "omninocs/synthetic", "data_dir": None, "build_if_missing": False,
       "builder_dir": None, "manual_dir": None}})
-  train.ensure_dataset(config)  # Found through $TFDS_DATA_DIR, as tfds.builder finds it.
+  input_pipeline.ensure_dataset(config)  # Found through $TFDS_DATA_DIR, as tfds.builder finds it.
   monkeypatch.setenv("TFDS_DATA_DIR", str(tmp_path / "elsewhere"))
-  with pytest.raises(train.SetupError, match="elsewhere"):
-    train.ensure_dataset(config)
+  with pytest.raises(config_checks.SetupError, match="elsewhere"):
+    input_pipeline.ensure_dataset(config)
 
 
+@pytest.mark.slow
 def test_a_first_run_that_cannot_start_says_why_in_one_line(tiny_config, tmp_path):
   # A workdir that is a file.
   a_file = tmp_path / "a_file"
   a_file.write_text("x")
-  with pytest.raises(train.SetupError, match="a_file exists and is not a directory"):
-    train.run(tiny_config, str(a_file), mode="train")
+  with pytest.raises(config_checks.SetupError, match="a_file exists and is not a directory"):
+    main.run(tiny_config, str(a_file), mode="train")
   # A manual-data dataset that is not prepared, with no manual data given: before any build.
   config = tiny_config.copy_and_resolve_references()
   config.data.name, config.data.data_dir = "omninocs/kitti", str(tmp_path / "data")
   config.data.build_if_missing = True
-  with pytest.raises(train.SetupError, match=r"needs the OmniNOCS release: pass "
+  with pytest.raises(config_checks.SetupError, match=r"needs the OmniNOCS release: pass "
                      r"--config.data.manual_dir=MANUAL.*:synthetic needs no data"):
-    train.run(config, str(tmp_path / "wd"), mode="train")
+    main.run(config, str(tmp_path / "wd"), mode="train")
   config.data.manual_dir = str(tmp_path / "nothing_here")
-  with pytest.raises(train.SetupError, match=r"nothing_here/omninocs/ does not exist"):
-    train.run(config, str(tmp_path / "wd"), mode="train")
+  with pytest.raises(config_checks.SetupError, match=r"nothing_here/omninocs/ does not exist"):
+    main.run(config, str(tmp_path / "wd"), mode="train")
   # A build that fails: its error line, not CalledProcessError.
   (tmp_path / "manual" / "omninocs").mkdir(parents=True)
   config.data.manual_dir = str(tmp_path / "manual")
-  with pytest.raises(train.SetupError, match=r"building omninocs/kitti failed .*exited 1\): "
+  with pytest.raises(config_checks.SetupError, match=r"building omninocs/kitti failed .*exited 1\): "
                      r".*no metadata files for subsets \['kitti'\]"):
-    train.run(config, str(tmp_path / "wd"), mode="train")
+    main.run(config, str(tmp_path / "wd"), mode="train")
   assert not (tmp_path / "wd").exists()  # Nothing written by any of them.
   # The command line: one line, exit 2, no traceback.
   result = subprocess.run(
@@ -254,6 +260,7 @@ def test_a_first_run_that_cannot_start_says_why_in_one_line(tiny_config, tmp_pat
   assert "Traceback" not in result.stderr and not (tmp_path / "wd").exists()
 
 
+@pytest.mark.slow
 def test_resuming_with_another_model_fails_before_touching_the_workdir(tiny_config, tmp_path):
   # A workdir as a run leaves it: its config and a finalized checkpoint.
   saved = tiny_config.to_json_best_effort(indent=2)
@@ -267,27 +274,28 @@ def test_resuming_with_another_model_fails_before_touching_the_workdir(tiny_conf
   with pytest.raises(ValueError, match=r"another model.*model\.nocs_head\.width: 16 -> 32"):
     train.train(other, str(tmp_path))
   assert (tmp_path / checkpointing.CONFIG_FILE).read_text() == saved  # Still the run's own.
-  changes = train.check_resume_config(tiny_config, saved, "w")
+  changes = checkpointing.check_resume_config(tiny_config, saved, "w")
   assert changes == []
   longer = tiny_config.copy_and_resolve_references()
   longer.total_steps += 10
-  assert train.check_resume_config(longer, saved, "w") == [
+  assert checkpointing.check_resume_config(longer, saved, "w") == [
       f"total_steps: {tiny_config.total_steps} -> {tiny_config.total_steps + 10}"]
   # A model key the saved config predates (added to the code since): logged, not fatal.
   older = json.loads(saved)
   del older["model"]["box_geometry"]
-  assert train.check_resume_config(tiny_config, json.dumps(older), "w") == [
+  assert checkpointing.check_resume_config(tiny_config, json.dumps(older), "w") == [
       f"model.box_geometry: '<absent>' -> {tiny_config.model.box_geometry!r}"]
 
 
+@pytest.mark.slow
 def test_config_values_no_run_can_use_are_refused_before_the_workdir(tiny_config, tmp_path):
-  train.check_config(tiny_config)  # The shipped variants pass.
+  config_checks.check_config(tiny_config)  # The shipped variants pass.
   bad = tiny_config.copy_and_resolve_references()
   bad.batch_size, bad.total_steps, bad.input.image_size = 0, -1, 50
   bad.data.nocs_normalization = "unit_cube"
   bad.loss.ss_robust_px = -1.0
-  with pytest.raises(train.ConfigError) as raised:
-    train.run(bad, str(tmp_path / "wd"), mode="train")
+  with pytest.raises(config_checks.ConfigError) as raised:
+    main.run(bad, str(tmp_path / "wd"), mode="train")
   message = str(raised.value)
   assert "config.batch_size=0 must be a positive integer" in message
   assert "config.total_steps=-1 must be an integer >= 0" in message
@@ -315,6 +323,7 @@ def per_axis_data_dir(tmp_path_factory) -> str:
   return str(out)
 
 
+@pytest.mark.slow
 def test_auto_normalization_trains_with_the_datasets_own_convention(
     tiny_config, per_axis_data_dir, tmp_path):
   # The tiny dataset is diagonal: "auto" resolves to it (no training needed to show that).
@@ -335,6 +344,7 @@ def test_auto_normalization_trains_with_the_datasets_own_convention(
   assert tiny_config.data.nocs_normalization == "auto"  # The caller's config is not changed.
 
 
+@pytest.mark.slow
 def test_an_explicit_normalization_that_contradicts_the_data_stops_before_training(
     tiny_config, per_axis_data_dir, tmp_path):
   tiny_config.data.name = "omninocs/synthetic_tiny_per_axis"

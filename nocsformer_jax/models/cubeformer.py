@@ -1,6 +1,6 @@
 """Cubeformer baseline (paper appendix C): direct 3D box regression from RoI features.
 
-Same backbone, DPT neck and RoIAlign as NOCSformer (`nocsformer.roi_features`),
+Same backbone, DPT neck and RoIAlign as NOCSformer (`trunk.roi_features`),
 then a self-attention cube head (`config.cube_head`: blocks over a pooled token
 + the RoI tokens, as the size head) whose pooled token regresses 12 numbers:
 
@@ -28,7 +28,7 @@ import jax.numpy as jnp
 
 from nocsformer_jax.models import heads
 from nocsformer_jax.models import localization
-from nocsformer_jax.models import nocsformer as nocsformer_lib
+from nocsformer_jax.models import trunk
 
 
 class CubeHead(nn.Module):
@@ -55,7 +55,7 @@ class CubeHead(nn.Module):
 
 
 class Cubeformer(nn.Module):
-  """Cubeformer. `config` = `config.model` (FrozenConfigDict; see `nocsformer.build_model`)."""
+  """Cubeformer. `config` = `config.model` (FrozenConfigDict; see `registry.build_model`)."""
   config: Any
 
   @nn.compact
@@ -68,12 +68,12 @@ class Cubeformer(nn.Module):
     translation (B, R, 3); log_size, size (B, R, 3); pose_valid (B, R).
     """
     cfg = self.config
-    dtype = nocsformer_lib.compute_dtype(cfg)
+    dtype = trunk.compute_dtype(cfg)
     batch, height, width, _ = images.shape
     num_boxes = boxes.shape[1]
-    boxes = nocsformer_lib.sanitize_boxes(boxes.astype(jnp.float32), box_valid, height, width)
+    boxes = trunk.sanitize_boxes(boxes.astype(jnp.float32), box_valid, height, width)
     intrinsics = intrinsics.astype(jnp.float32)
-    rois = nocsformer_lib.roi_features(cfg, images, boxes, intrinsics, dtype)
+    rois = trunk.roi_features(cfg, images, boxes, intrinsics, dtype)
     s = cfg.roi_size
     rois = rois.reshape(batch * num_boxes, s, s, rois.shape[-1])
     ch = cfg.cube_head
@@ -82,14 +82,14 @@ class Cubeformer(nn.Module):
                    attention_impl=cfg.attention_impl, remat=cfg.remat,
                    name="cube_head")(rois, train).reshape(batch, num_boxes, 12)
     identity_6d = jnp.asarray([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], jnp.float32)
-    _, extent = nocsformer_lib.box_center_and_extent(boxes)
+    _, extent = trunk.box_center_and_extent(boxes)
     diag = jnp.maximum(jnp.hypot(extent[..., 0], extent[..., 1]), 1.0)
     focal = jnp.sqrt(jnp.abs(intrinsics[:, 0] * intrinsics[:, 1]))[:, None]
     out = {"rotation_6d_allo": raw[..., :6] + identity_6d, "centroid_offset": raw[..., 6:8],
            "log_depth": raw[..., 8] + jnp.log(focal / diag), "log_size": raw[..., 9:12]}
     # Clip the exponents: keeps an untrained / diverging model finite.
     out["size"] = jnp.exp(jnp.clip(out["log_size"], -20.0, 20.0))
-    out.update(nocsformer_lib.decode_pose(out["rotation_6d_allo"], out["centroid_offset"], boxes,
+    out.update(trunk.decode_pose(out["rotation_6d_allo"], out["centroid_offset"], boxes,
                                           intrinsics))
     out["depth"] = jnp.exp(jnp.clip(out["log_depth"], -20.0, 20.0))
     ray = localization.centroid_ray(out["centroid_2d"], intrinsics[:, None, :])

@@ -25,12 +25,15 @@ formula above would not be the identity there). `jax.image.resize` and the Huggi
 The 1-D interpolation matrices are built in NumPy (float64) and applied as constants.
 
 Images are NHWC; patch tokens are row-major over (row, col) like torch's `flatten(2)`.
+
+Weights: `load_dinov2` reads a converted checkpoint (`tools/convert_dinov2`);
+`load_backbone_params` is the `init_from` hook that puts one into a model's fresh params.
 """
 
 import json
 import math
 import pathlib
-from typing import Any, Optional, Sequence
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 import flax
 import flax.linen as nn
@@ -478,3 +481,56 @@ def load_dinov2(path, **module_overrides) -> tuple[DinoV2, dict]:
   module = DinoV2(**module_kwargs_from_config(config), **module_overrides)
   params = load_dinov2_params(path)
   return module, {"params": jax.tree_util.tree_map(jnp.asarray, params)}
+
+
+def load_backbone_params(params: Mapping[str, Any], path: str, *, backbone_key: str = "backbone",
+                         loader: Callable[[str], Any] | None = None) -> dict[str, Any]:
+  """`init_from`: returns `params` with `params[backbone_key]` loaded from `path`.
+
+  The loaded tree must have exactly the structure and shapes of the fresh
+  backbone params (a different ViT variant or a bad conversion fails here,
+  naming the first mismatching parameter). Dtypes follow the fresh params.
+  Loaded values are placed with the fresh leaves' shardings.
+
+  Args:
+    params: the model's params (a dict with a `backbone_key` sub-tree).
+    path: converted DINOv2 weights (as read by `loader`).
+    backbone_key: name of the backbone sub-tree in `params`.
+    loader: `path -> params tree`; default `load_dinov2_params`.
+  """
+  if backbone_key not in params:
+    raise KeyError(f"init_from {path}: params have no {backbone_key!r} sub-tree; top-level "
+                   f"keys are {sorted(params)}")
+  loaded = (loader or load_dinov2_params)(path)
+  if isinstance(loaded, Mapping) and "params" in loaded and backbone_key not in loaded \
+      and len(loaded) == 1:
+    loaded = loaded["params"]
+  fresh = params[backbone_key]
+  fresh_flat = {_path_name(p): v for p, v in jax.tree_util.tree_flatten_with_path(fresh)[0]}
+  loaded_flat = {_path_name(p): v for p, v in jax.tree_util.tree_flatten_with_path(loaded)[0]}
+  missing = sorted(set(fresh_flat) - set(loaded_flat))
+  extra = sorted(set(loaded_flat) - set(fresh_flat))
+  if missing or extra:
+    raise ValueError(f"init_from {path}: backbone params do not match the model: missing "
+                     f"{missing[:5]}{'...' if len(missing) > 5 else ''}, unexpected "
+                     f"{extra[:5]}{'...' if len(extra) > 5 else ''}")
+  for name, value in fresh_flat.items():
+    if tuple(np.shape(loaded_flat[name])) != tuple(np.shape(value)):
+      raise ValueError(f"init_from {path}: backbone param {name} has shape "
+                       f"{tuple(np.shape(loaded_flat[name]))}, the model expects "
+                       f"{tuple(np.shape(value))}")
+
+  def place(path, value):
+    name = _path_name(path)
+    new = np.asarray(loaded_flat[name]).astype(value.dtype)
+    sharding = getattr(value, "sharding", None)
+    return jax.device_put(new, sharding) if sharding is not None else jax.numpy.asarray(new)
+
+  new_backbone = jax.tree_util.tree_map_with_path(place, fresh)
+  out = dict(params)
+  out[backbone_key] = new_backbone
+  return out
+
+
+def _path_name(path) -> str:
+  return jax.tree_util.keystr(path, simple=True, separator="/")

@@ -45,6 +45,7 @@ def term_gradient_norms(model, params, batch, config, nocs_head_key="nocs_head")
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import losses  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
 
   names = list(losses.NOCSFORMER_WEIGHTS)
   weights = jnp.asarray([float(config.loss[losses.NOCSFORMER_WEIGHTS[t]]) for t in names])
@@ -52,7 +53,7 @@ def term_gradient_norms(model, params, batch, config, nocs_head_key="nocs_head")
   def weighted_terms(p):
     outputs = model.apply({"params": p}, batch["image"], batch["boxes"], batch["box_valid"],
                           batch["intrinsics"], train=False)
-    terms = losses.compute_losses(outputs, batch, config)[1]
+    terms = registry.compute_losses(outputs, batch, config)[1]
     return weights * jnp.stack([terms[t] for t in names])
 
   def norms(grads):  # Leaves with a leading term axis -> (terms,) global norms.
@@ -79,8 +80,8 @@ def main(argv):
   from nocsformer_jax import inference  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import input_pipeline  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import losses  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax.models import nocsformer  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import train_state  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
 
   config = input_pipeline.with_data_conventions(_CONFIG.value)
   if _WORKDIR.value:
@@ -89,8 +90,8 @@ def main(argv):
     model, params, step = inference.restore_params(run_config, _WORKDIR.value, _STEP.value)
     where = f"{_WORKDIR.value} step {step}"
   else:
-    model = nocsformer.build_model(config.model)
-    params = train.init_params(config, model, jax.random.PRNGKey(_SEED.value))
+    model = registry.build_model(config.model)
+    params = train_state.init_params(config, model, jax.random.PRNGKey(_SEED.value))
     where = f"init (seed {_SEED.value})"
   iterator = input_pipeline.create_train_iterator(config)
   rows = []

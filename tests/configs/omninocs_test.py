@@ -2,18 +2,14 @@
 
 import pathlib
 
-from ml_collections import config_flags  # noqa: F401  (the loader the CLI uses)
 import pytest
+
+from configs import omninocs
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
-def load(arg=None):
-  import importlib.util  # pylint: disable=g-import-not-at-top
-  spec = importlib.util.spec_from_file_location("omninocs_config", ROOT / "configs/omninocs.py")
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config(arg)
+load = omninocs.get_config
 
 
 def test_paper_recipe():
@@ -77,18 +73,18 @@ def test_synthetic_long_is_synthetic_with_a_longer_budget():
 @pytest.mark.parametrize("arg", ["", "synthetic", "synthetic_sparse", "synthetic_long",
                                  "cubeformer", "tiny"])
 def test_every_variant_passes_the_config_check(arg):
-  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import config_checks  # pylint: disable=g-import-not-at-top
   config = load(arg)
   if config.model.backbone.frozen and not config.model.backbone.allow_random_frozen:
     config.model.backbone.init_from = "/weights/dinov2_vitb14"  # What a paper run passes.
-  train.check_config(config)
+  config_checks.check_config(config)
 
 
 @pytest.mark.parametrize("arg", ["", "cubeformer"])
 def test_the_paper_configs_refuse_a_frozen_random_backbone(arg):
-  from nocsformer_jax import train  # pylint: disable=g-import-not-at-top
-  with pytest.raises(train.ConfigError) as raised:
-    train.check_config(load(arg))
+  from nocsformer_jax import config_checks  # pylint: disable=g-import-not-at-top
+  with pytest.raises(config_checks.ConfigError) as raised:
+    config_checks.check_config(load(arg))
   message = str(raised.value)
   assert "frozen=True without init_from would train the heads on a random DINOv2" in message
   assert ("convert_dinov2 --input=dinov2_vitb14_pretrain.pth --output=DIR` and pass "
@@ -96,17 +92,17 @@ def test_the_paper_configs_refuse_a_frozen_random_backbone(arg):
   # Only by the named opt-in (the tiny test config's), never by accident.
   config = load(arg)
   config.model.backbone.allow_random_frozen = True
-  train.check_config(config)
+  config_checks.check_config(config)
 
 
 def test_the_default_fits_accelerators_and_cpu_runs_stay_float32(monkeypatch):
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax.models import nocsformer  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import trunk  # pylint: disable=g-import-not-at-top
   paper = load("")
   assert paper.model.remat and paper.model.dtype == "auto"
   assert not load("synthetic").model.remat and not load("tiny").model.remat
-  assert nocsformer.compute_dtype(paper.model) == jnp.float32  # This CPU.
+  assert trunk.compute_dtype(paper.model) == jnp.float32  # This CPU.
   for backend in ("gpu", "tpu"):
     monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
-    assert nocsformer.compute_dtype(paper.model) == jnp.bfloat16
+    assert trunk.compute_dtype(paper.model) == jnp.bfloat16

@@ -98,6 +98,7 @@ def test_table_and_largest_gain_hand_made():
   assert "largest gain in iou3d_mean: the size oracle (+0.2000" in text
 
 
+@pytest.mark.slow
 def test_the_eval_loop_reports_attribution(tiny_config, tmp_path):
   tiny_config.total_steps = 1
   tiny_config.eval.baselines = False

@@ -1,12 +1,12 @@
 """Shared builders of the model tests: the project config, a tiny model config, tiny inputs."""
 
-import importlib.util
-import pathlib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
+from configs import omninocs
 
 # XLA CPU backend optimisation dominates the cost of these tiny models (tens of
 # seconds of compile for milliseconds of compute); level 0 computes the same
@@ -18,14 +18,7 @@ def run_fast(fn, *args):
   """`jax.jit(fn)(*args)`, compiled with the cheap CPU options above."""
   return jax.jit(fn).lower(*args).compile(compiler_options=_FAST_COMPILE)(*args)
 
-_CONFIG = pathlib.Path(__file__).resolve().parents[2] / "configs" / "omninocs.py"
-
-
-def get_config(arg=None):
-  spec = importlib.util.spec_from_file_location("omninocs_config", _CONFIG)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config(arg)
+get_config = omninocs.get_config
 
 
 def _tiny_model_config(kind="nocsformer"):

@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 
 from nocsformer_jax.models import cubeformer
-from nocsformer_jax.models import nocsformer
+from nocsformer_jax.models import registry
 
 
 def test_cubeformer_dispatch_and_outputs(tiny_model_config, tiny_inputs, run_fast):
-  model = nocsformer.build_model(tiny_model_config("cubeformer"))
+  model = registry.build_model(tiny_model_config("cubeformer"))
   inputs = tiny_inputs
 
   def run(rng, x):
-    variables = nocsformer.init_variables(model, rng, 1, 28, 1)
+    variables = registry.init_variables(model, rng, 1, 28, 1)
     return variables, model.apply(variables, **x)
 
   variables, out = run_fast(run, jax.random.key(0), inputs)
@@ -34,4 +34,4 @@ def test_cubeformer_dispatch_and_outputs(tiny_model_config, tiny_inputs, run_fas
   with pytest.raises(ValueError, match="kind"):
     cfg = tiny_model_config()
     cfg.kind = "detr"
-    nocsformer.build_model(cfg)
+    registry.build_model(cfg)

@@ -7,7 +7,7 @@ import pytest
 
 from nocsformer_jax import geometry
 from nocsformer_jax.models import image_skip
-from nocsformer_jax.models import nocsformer
+from nocsformer_jax.models import registry
 
 
 def _bilinear(image, u, v):
@@ -66,19 +66,19 @@ def test_model_concatenates_the_branch_only_when_enabled(tiny_model_config, tiny
   config = tiny_model_config()
   config.box_geometry = False  # Its channels are counted in nocsformer_test.
   config.image_skip.width = 0
-  params = nocsformer.build_model(config).init(jax.random.key(0), **tiny_inputs,
+  params = registry.build_model(config).init(jax.random.key(0), **tiny_inputs,
                                                train=False)["params"]
   assert "image_skip" not in params and "image_skip_norm" not in params
   head_in = params["nocs_head"]["encoder"]["input_proj"]["kernel"].shape[0]
   assert head_in == config.dpt.width
   config.image_skip.width, config.image_skip.num_convs = 4, 2
-  params = nocsformer.build_model(config).init(jax.random.key(0), **tiny_inputs,
+  params = registry.build_model(config).init(jax.random.key(0), **tiny_inputs,
                                                train=False)["params"]
   assert set(params["image_skip"]) == {"conv_0", "conv_1"}
   assert params["image_skip_norm"]["scale"].shape == (16,)
   assert params["nocs_head"]["encoder"]["input_proj"]["kernel"].shape[0] == config.dpt.width + 16
   config.image_skip.mode, config.image_skip.num_convs = "roi", 3
-  params = nocsformer.build_model(config).init(jax.random.key(0), **tiny_inputs,
+  params = registry.build_model(config).init(jax.random.key(0), **tiny_inputs,
                                                train=False)["params"]
   assert {k: v["kernel"].shape for k, v in params["image_skip"].items()} == {
       "conv_0": (3, 3, 3, 4), "conv_1": (3, 3, 4, 4), "conv_2": (3, 3, 4, 4)}

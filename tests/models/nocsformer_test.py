@@ -8,6 +8,8 @@ import pytest
 from nocsformer_jax import geometry
 from nocsformer_jax.models import localization
 from nocsformer_jax.models import nocsformer
+from nocsformer_jax.models import registry
+from nocsformer_jax.models import trunk
 
 
 def _loss(out):
@@ -18,8 +20,8 @@ def _loss(out):
 @pytest.fixture(name="tiny", scope="module")
 def tiny_fixture(tiny_model_config, tiny_inputs, run_fast):
   """One compiled forward + backward (train=True) serves every test below (CPU time)."""
-  model = nocsformer.build_model(tiny_model_config())
-  variables = run_fast(lambda rng: nocsformer.init_variables(model, rng, 1, 28, 1),
+  model = registry.build_model(tiny_model_config())
+  variables = run_fast(lambda rng: registry.init_variables(model, rng, 1, 28, 1),
                        jax.random.key(0))
   inputs = tiny_inputs
 
@@ -107,10 +109,10 @@ def test_paper_config_parameter_counts(get_config):
   """eval_shape of the paper model (B/14 at 896, DPT 512, 10 NOCS blocks): counts per part."""
   config = get_config()
   config.data.nocs_normalization = "diagonal"  # "auto" needs a dataset; the counts do not.
-  model = nocsformer.build_model(config.model)
-  spec = nocsformer.model_inputs_spec(1, config.input.image_size, 1)
+  model = registry.build_model(config.model)
+  spec = registry.model_inputs_spec(1, config.input.image_size, 1)
   shapes = jax.eval_shape(lambda x: model.init(jax.random.key(0), **x, train=False), spec)
-  counts = nocsformer.param_counts(shapes["params"])
+  counts = registry.param_counts(shapes["params"])
   print("\nNOCSformer paper-config parameters:")
   for part, n in counts.items():
     print(f"  {part:10s} {n:>12,d}  ({n / 1e6:.2f} M)")
@@ -127,8 +129,8 @@ def test_paper_config_parameter_counts(get_config):
 def test_bf16_compute_keeps_fp32_params_and_outputs(tiny_model_config):
   cfg = tiny_model_config()
   cfg.dtype = "bfloat16"
-  model = nocsformer.build_model(cfg)
-  spec = nocsformer.model_inputs_spec(2, 28, 3)
+  model = registry.build_model(cfg)
+  spec = registry.model_inputs_spec(2, 28, 3)
   variables = jax.eval_shape(lambda x: model.init(jax.random.key(0), **x), spec)
   assert {p.dtype for p in jax.tree.leaves(variables)} == {jnp.dtype(jnp.float32)}
   out = jax.eval_shape(lambda v, x: model.apply(v, **x), variables, spec)
@@ -146,13 +148,13 @@ def test_backbone_reads_its_config_keys(tiny_model_config, tiny_inputs):
   config.backbone.layer_scale_init = 0.5
   config.backbone.pad_tokens_to = 8  # 1 + 2 x 2 tokens -> 8.
   config.remat = True
-  model = nocsformer.build_model(config)
+  model = registry.build_model(config)
   params = model.init(jax.random.key(0), **tiny_inputs, train=False)["params"]
   gammas = [params["backbone"][f"blocks_{i}"][ls]["gamma"] for i in range(2) for ls in ("ls1", "ls2")]
   assert all(np.all(np.asarray(g) == 0.5) for g in gammas)
   config.attention_impl = "flash"  # Not an implementation.
   with pytest.raises(ValueError, match="attention implementation"):
-    nocsformer.build_model(config).init(jax.random.key(0), **tiny_inputs, train=False)
+    registry.build_model(config).init(jax.random.key(0), **tiny_inputs, train=False)
 
 
 def test_box_geometry_channels_by_hand():
@@ -161,14 +163,14 @@ def test_box_geometry_channels_by_hand():
   0.175; then log(w / h) = log 2, log(w / fx) = log 0.4, log(h / fy) = log 0.1."""
   boxes = jnp.asarray([[[10.0, 20.0, 50.0, 40.0]]])
   k = jnp.asarray([[100.0, 200.0, 0.0, 0.0]])
-  out = np.asarray(nocsformer.box_geometry_channels(boxes, k, 2))
-  assert out.shape == (1, 1, 2, 2, nocsformer.BOX_GEOMETRY_CHANNELS)
+  out = np.asarray(trunk.box_geometry_channels(boxes, k, 2))
+  assert out.shape == (1, 1, 2, 2, trunk.BOX_GEOMETRY_CHANNELS)
   np.testing.assert_allclose(out[0, 0, :, :, 0], [[0.2, 0.4], [0.2, 0.4]], rtol=1e-6)
   np.testing.assert_allclose(out[0, 0, :, :, 1], [[0.125, 0.125], [0.175, 0.175]], rtol=1e-6)
   for channel, want in zip((2, 3, 4), (np.log(2.0), np.log(0.4), np.log(0.1))):
     np.testing.assert_allclose(out[0, 0, :, :, channel], want, rtol=1e-6)
   # A zero-extent box stays finite (sanitize_boxes only replaces invalid ones).
-  flat = nocsformer.box_geometry_channels(jnp.asarray([[[5.0, 5.0, 5.0, 9.0]]]), k, 2)
+  flat = trunk.box_geometry_channels(jnp.asarray([[[5.0, 5.0, 5.0, 9.0]]]), k, 2)
   assert bool(jnp.all(jnp.isfinite(flat)))
 
 
@@ -179,9 +181,9 @@ def test_model_appends_box_geometry_only_when_enabled(tiny_model_config, tiny_in
   config = tiny_model_config()
   width = config.dpt.width + 4 * config.image_skip.width
   other_focal = dict(tiny_inputs, intrinsics=tiny_inputs["intrinsics"] * jnp.asarray([2.0, 2.0, 1, 1]))
-  for enabled, channels in ((False, width), (True, width + nocsformer.BOX_GEOMETRY_CHANNELS)):
+  for enabled, channels in ((False, width), (True, width + trunk.BOX_GEOMETRY_CHANNELS)):
     config.box_geometry = enabled
-    model = nocsformer.build_model(config)
+    model = registry.build_model(config)
     params = model.init(jax.random.key(0), **tiny_inputs, train=False)["params"]
     assert params["nocs_head"]["encoder"]["input_proj"]["kernel"].shape[0] == channels
     apply = lambda p, x: model.apply({"params": p}, **x, train=False)  # pylint: disable=cell-var-from-loop

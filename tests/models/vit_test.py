@@ -311,3 +311,24 @@ def test_layer_scale_init_and_remat():
   for g, w in zip(jax.tree.leaves(got_grad), jax.tree.leaves(want_grad)):
     np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
   assert any(float(jnp.abs(g).max()) > 0 for g in jax.tree.leaves(want_grad))
+
+
+def test_load_backbone_params_replaces_only_the_backbone():
+  params = {"backbone": {"blocks_0": {"kernel": jnp.zeros((2, 3)), "bias": jnp.zeros((3,))}},
+            "head": {"kernel": jnp.ones((3, 1))}}
+  placement = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  params = jax.device_put(params, placement)
+  loaded = {"blocks_0": {"kernel": np.full((2, 3), 2.0, np.float64), "bias": np.ones(3)}}
+  out = vit.load_backbone_params(params, "dinov2.npz", loader=lambda p: loaded)
+  np.testing.assert_array_equal(out["backbone"]["blocks_0"]["kernel"], np.full((2, 3), 2.0))
+  assert out["backbone"]["blocks_0"]["kernel"].dtype == jnp.float32
+  assert out["backbone"]["blocks_0"]["kernel"].sharding == placement
+  np.testing.assert_array_equal(out["head"]["kernel"], params["head"]["kernel"])
+  bad = {"blocks_0": {"kernel": np.zeros((3, 3)), "bias": np.ones(3)}}
+  with pytest.raises(ValueError, match="blocks_0/kernel has shape"):
+    vit.load_backbone_params(params, "x.npz", loader=lambda p: bad)
+  with pytest.raises(ValueError, match="missing.*blocks_0/bias"):
+    vit.load_backbone_params(params, "x.npz",
+                             loader=lambda p: {"blocks_0": {"kernel": np.zeros((2, 3))}})
+  with pytest.raises(KeyError, match="no 'backbone'"):
+    vit.load_backbone_params({"head": {}}, "x.npz", loader=lambda p: loaded)

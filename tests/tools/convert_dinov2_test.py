@@ -148,6 +148,7 @@ def test_infers_official_variants_from_shapes(variant):
   assert name == variant and got == dict(arch, native_grid=37)
 
 
+@pytest.mark.slow
 def test_cli(tmp_path):
   model = _hf_model(swiglu=False, seed=2)
   torch.save(_official(model), tmp_path / "w.pth")

@@ -7,8 +7,8 @@ import optax
 
 from nocsformer_jax import input_pipeline
 from nocsformer_jax import losses
-from nocsformer_jax import train
-from nocsformer_jax.models import nocsformer
+from nocsformer_jax import train_state
+from nocsformer_jax.models import registry
 from nocsformer_jax.tools import loss_shares
 
 
@@ -17,8 +17,8 @@ def test_term_values_and_gradients_match_the_total(tiny_config):
   with config.unlocked():
     config.loss.w_ss = 0.5
     config.loss.w_size = 0.0
-  model = nocsformer.build_model(config.model)
-  params = train.init_params(config, model, jax.random.PRNGKey(0))
+  model = registry.build_model(config.model)
+  params = train_state.init_params(config, model, jax.random.PRNGKey(0))
   batch = {k: jnp.asarray(v) for k, v in next(input_pipeline.create_train_iterator(config)).items()
            if np.asarray(v).dtype.kind in "biuf"}
   shares = loss_shares.term_gradient_norms(model, params, batch, config)
@@ -27,7 +27,7 @@ def test_term_values_and_gradients_match_the_total(tiny_config):
   def total_and_terms(p):
     outputs = model.apply({"params": p}, batch["image"], batch["boxes"], batch["box_valid"],
                           batch["intrinsics"], train=False)
-    return losses.compute_losses(outputs, batch, config)
+    return registry.compute_losses(outputs, batch, config)
 
   total, terms = jax.jit(total_and_terms)(params)
   # The weighted values add up to the total (no category classifier in `tiny`).

@@ -42,6 +42,7 @@ def test_running_mean_hand_computed():
   np.testing.assert_allclose(plot_run.running_mean(np.asarray([1.0, 3]), 1), [1, 3])
 
 
+@pytest.mark.slow
 def test_writes_both_pngs_into_plots(tmp_path):
   run = _run_folder(tmp_path)
   assert plot_run.main([str(run)]) == 0

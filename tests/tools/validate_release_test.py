@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from nocsformer_jax.data import release
 
@@ -24,6 +25,7 @@ def _write(root, size):
   release.write_metadata(root, "sunrgbd", "test", [frame])
 
 
+@pytest.mark.slow
 def test_exit_codes(tmp_path):
   _write(tmp_path / "good", [1, 1, 1])
   _write(tmp_path / "bad", [1, -1, 1])
@@ -34,6 +36,7 @@ def test_exit_codes(tmp_path):
   assert "BAD s/frame_0: object 1: size [1.0, -1.0, 1.0] must be > 0" in bad.stdout
 
 
+@pytest.mark.slow
 def test_images_flag_checks_the_source_images(tmp_path):
   import cv2  # pylint: disable=g-import-not-at-top
   _write(tmp_path / "release", [1, 1, 1])

@@ -64,7 +64,7 @@ def build(mesh, rules, tx):
 
   def init(rng):
     params = model.init(rng, jnp.zeros((1, 6)))["params"]
-    return train_state.create_train_state(params, tx, jax.random.PRNGKey(1))
+    return train_state.initial_state(params, tx, jax.random.PRNGKey(1))
 
   state, state_sh = sharding.create_sharded(init, jax.random.PRNGKey(0), mesh=mesh, rules=rules)
 

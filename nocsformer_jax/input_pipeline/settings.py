@@ -1,0 +1,49 @@
+"""`Params`: the input-pipeline settings, read from the config in one place."""
+
+import dataclasses
+
+import ml_collections
+
+from nocsformer_jax import config_checks
+from nocsformer_jax import geometry
+
+
+@dataclasses.dataclass(frozen=True)
+class Params:
+  """The input-pipeline settings read from `config` (one place)."""
+  image_size: int
+  max_instances: int
+  roi_output_size: int
+  scale_range: tuple[float, float]
+  photometric_jitter: bool
+  box_jitter: float
+  min_box_size: float
+  nocs_resample: str
+  targets_impl: str
+  shuffle_buffer: int
+  prefetch: int
+  seed: int
+  # How the release's maps sit on the image grid (geometry.MAP_ALIGNMENTS), as measured.
+  map_alignment: str = "block"
+
+  @classmethod
+  def from_config(cls, config: ml_collections.ConfigDict) -> "Params":
+    """Raises `config_checks.ConfigError` for values no pipeline can use."""
+    problems = config_checks.input_problems(config)
+    alignment = config.data.map_alignment
+    if alignment not in geometry.MAP_ALIGNMENTS:
+      problems.append(f"config.data.map_alignment={alignment!r} must be one of "
+                      f"{geometry.MAP_ALIGNMENTS} here ('auto' is resolved from the dataset "
+                      "by with_data_conventions first)")
+    if problems:
+      raise config_checks.ConfigError("; ".join(problems))
+    inp = config.input
+    resample, impl = inp.nocs_resample, inp.targets_impl
+    lo, hi = (float(v) for v in inp.scale_range)
+    return cls(image_size=int(inp.image_size), max_instances=int(inp.max_instances),
+               roi_output_size=2 * int(config.model.roi_size), scale_range=(lo, hi),
+               photometric_jitter=bool(inp.photometric_jitter), box_jitter=float(inp.box_jitter),
+               min_box_size=float(inp.min_box_size), nocs_resample=resample,
+               targets_impl=impl,
+               shuffle_buffer=int(inp.shuffle_buffer), prefetch=int(inp.prefetch),
+               seed=int(config.seed), map_alignment=str(alignment))
