@@ -7,14 +7,16 @@ devices, 200k steps, Adam 1e-4). Variants, selected as
   synthetic   CPU-sized end-to-end run on the embedded synthetic scenes
               (a small ViT trained from scratch, small heads, 1150 steps).
   synthetic_sparse  `synthetic` trained on LiDAR-sparse NOCS, scored on dense val.
-  synthetic_long  `synthetic` trained 7000 steps (2-3 h on 2 cores), a checkpoint every
-              500 with the oracle attribution: what the method reaches with compute
-              (README "Reference run"; score it with --mode=eval alongside).
+  synthetic_long  `synthetic` trained 7000 steps, a checkpoint every 500 with the oracle
+              attribution: what the method reaches with compute (README "Reference
+              run"; score it with --mode=eval alongside).
   cubeformer  the paper's Cubeformer baseline (direct box regression).
   tiny        `synthetic` shrunk to a 56 px input and 16-wide layers: the
               same code paths in about a second per step (tests).
 
-Override any field on the command line: `--config.total_steps=6`.
+`VARIANTS` at the end of this file lists them; configs/README.md holds the
+measurements behind the values. Override any field on the command line:
+`--config.total_steps=6`.
 """
 
 import ml_collections
@@ -79,11 +81,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.backbone.depth = ml_collections.config_dict.placeholder(int)
   config.model.backbone.num_heads = ml_collections.config_dict.placeholder(int)
   config.model.backbone.mlp_dim = ml_collections.config_dict.placeholder(int)
-  # Initial LayerScale gamma: DINOv2's 1e-5 (pretrained weights replace it). For
-  # a backbone trained from scratch 1.0 is the usual start; on `synthetic` the
-  # train curves of 1.0 and 1e-5 agree over 600 steps (100-step means at step
-  # 600: mask L2 0.193 for both, NOCS L1 0.404 for both; issue #5 note,
-  # session 4), so the official value stays.
+  # Initial LayerScale gamma: DINOv2's 1e-5 (pretrained weights replace it; from scratch
+  # 1.0 trained no differently, configs/README.md).
   config.model.backbone.layer_scale_init = 1e-5
   # Pad the 1 + (H/14)(W/14) tokens to a multiple of this (0: off), masking the
   # padded keys: 4097 tokens at 896 px -> 4224 suits flash-attention kernels.
@@ -118,10 +117,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.size_head.num_blocks = 2
   config.model.size_head.width = 512
   config.model.size_head.num_heads = 8
-  # Bins of log metres (the paper gives no range): 6.7 mm .. 55 m, 0.094 wide (~10 %).
-  # The predicted size is a softmax-weighted bin centre, so nothing outside the
-  # centres can be predicted: the thickness of a picture, a pen or a phone
-  # (1-3 cm) needs the low end (it was 5.2 cm at (-3, 3.5)), a tram the high one.
+  # Bins of log metres (the paper gives no range): 6.7 mm .. 55 m, 0.094 wide (~10 %); the
+  # prediction is a weighted bin centre, so a phone's thickness and a tram must be inside.
   config.model.size_head.num_bins = 96
   config.model.size_head.log_size_range = (-5.0, 4.0)
   # > 0: a training-only category classifier on the size head's pooled token
@@ -148,9 +145,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # layers.dot_product_attention: None = einsum on CPU, jax's pick elsewhere;
   # "einsum" | "xla" | "cudnn" (flash attention on NVIDIA GPUs).
   config.model.attention_impl = ml_collections.config_dict.placeholder(str)
-  # Recompute the heads' transformer-block activations in the backward pass: the paper's
-  # 8 images per device keep 96.9 GiB of residuals without, 14.4 GiB with (+8 % FLOPs;
-  # bench/RESULTS.md), so the default fits an 80 GB GPU and a 32 GiB TPU v4 chip.
+  # Recompute the heads' block activations in the backward pass, so the paper's 8 images per
+  # device fit an 80 GB GPU or a 32 GiB TPU v4 chip (+8 % FLOPs).
   config.model.remat = True
 
   # -- Losses (paper §4.3 total = weighted sum) ------------------------------
@@ -159,11 +155,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.loss.w_nocs = 1.0
   config.loss.w_nocs_l1 = 1.0  # L_nocs = CE + w_nocs_l1 * L1 (paper: the plain sum).
   config.loss.w_category = 0.0  # CE of the auxiliary category classifier (if any).
-  # Reprojection (appendix C.3) in model-input pixels where the predicted mask is 1
-  # (losses.reprojection_loss). The paper gives no weight. Its gradient grows with the
-  # input resolution (pixels per NOCS unit), so the weight goes as 1 / image_size: at
-  # 168 px 0.1 gives it ~1/4-1/3 of the NOCS term's gradient on the NOCS head
-  # (tools/loss_shares, README "Sparse NOCS"); here 0.1 * 168 / 896.
+  # Reprojection (appendix C.3, no weight given) in input pixels: its gradient grows with the
+  # resolution, so the weight goes as 1 / image_size (0.1 at 168 px, here 0.1 * 168 / 896).
   config.loss.w_ss = 0.02
   config.loss.ss_robust_px = 0.0  # Pseudo-Huber scale (px); 0 = the paper's plain distance.
   # Symmetric objects (paper §6's open problem): the NOCS term takes, per instance, the
@@ -176,6 +169,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.loss.size_l1 = "relative"
   config.loss.w_pnp = 1.0
   config.loss.w_depth = 1.0  # Cubeformer only: L1 on log depth.
+  # L1 on the log of NOCSformer's closed-form depth (losses.solved_depth_loss): makes the
+  # NOCS spread and the size agree on the depth they compose into. Not in the paper: 0.
+  config.loss.w_solved_depth = 0.0
 
   # -- Optimizer (paper appendix C.4) ----------------------------------------
   config.optim = ml_collections.ConfigDict()
@@ -189,12 +185,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.optim.final_learning_rate_fraction = 0.0
   config.optim.conv_weight_decay = 1e-6
   config.optim.dense_weight_decay = 1e-4
-  # "decoupled" (AdamW: lr * rate * p per step) | "l2" (rate * p on the gradient, before
-  # clipping and Adam). The paper says neither. Its rates read like L2 regularisers of TF
-  # code of its time (1e-6 for convs is tiny as a decoupled decay), but L2 through Adam at
-  # 1e-4 would drive every small-gradient weight towards 0 at up to lr per step: kept
-  # "decoupled", the milder and common choice for Adam on ViT features, until a run shows
-  # otherwise (optim.py).
+  # "decoupled" (AdamW) | "l2" (on the gradient, before Adam). The paper says neither; L2
+  # through Adam would pull every small-gradient weight to 0 at up to lr per step (optim.py).
   config.optim.weight_decay_mode = "decoupled"
   config.optim.grad_clip_norm = 10.0
   # Regex over '/'-joined param paths: these params get no update and no Adam
@@ -238,26 +230,18 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """CPU-sized variant on the embedded synthetic dataset (no download).
 
-  Sized so that the main job (build + train + eval) fits 15 minutes on two CPU
-  cores. No pretrained weights exist offline and a frozen *random* DINOv2 gives
-  features the heads cannot use, so this variant trains a small ViT (4 blocks,
-  width 192, the DINOv2 code path) with everything else.
-
-  The figures in the comments below were measured on the Intel Xeon
-  (AVX-512/AMX) machine, before 2026-12-17; another CPU gives them within the
-  spread in README "Reproducibility", not bit for bit.
+  No pretrained weights exist offline and a frozen *random* DINOv2 gives features the
+  heads cannot use, so this variant trains a small ViT (4 blocks, width 192, the DINOv2
+  code path) with everything else. The measurements behind the values below are in
+  configs/README.md.
   """
   config.batch_size = 8
-  # Install + build + train + eval: 16.6 min at 1.3-1.7 steps/s (2026-12-18, EPYC), over
-  # 25 min at the slow days' 0.75-0.94. Half the compute (batch 4) costs NOCS mAE 0.0812
-  # -> 0.0865 (bench/RESULTS.md section 7), so the budget stays.
+  # Sized to the main job's ~15 min on 2 cores; half the batch costs NOCS and AP.
   config.total_steps = 1150
   config.ckpt_steps = 200
   config.log_train_steps = 10
-  # The version pins the 1.4.0 build (the 1.2.0 scenes, OpenCV-convention
-  # metadata intrinsics, recorded map alignment, symmetric objects' labels turned
-  # by a random symmetry); an older build in the same data_dir is not read:
-  # input_pipeline.ensure_dataset builds 1.4.0 next to it.
+  # The version pins the build (1.4.0: symmetric objects' labels turned by a random
+  # symmetry, as real annotations are); input_pipeline.ensure_dataset builds it if absent.
   config.data.name = "omninocs/synthetic:1.4.0"
   config.data.train_split = "train"
   config.input.image_size = 168  # 12 x 12 patches; DPT features 96 x 96.
@@ -272,88 +256,35 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   m.dpt.width = 32
   m.dpt.reassemble_widths = (32, 32, 64, 64)
   m.roi_size = 7  # NOCS grid 14 x 14 (median box 38 x 47 px at the 168 px input).
-  # Boxes of about three patches: the heads also read the image at their
-  # output grid (models/image_skip.py). Dataset 1.2.0, 96 val frames, the
-  # settings below at 1000 steps: without the branch (and L1 weight 1, 1150
-  # steps) NOCS mAE 0.0947 and mask IoU 0.683; the full-resolution `image` mode (width 16,
-  # 2 convs) 0.0835 / 0.738 at 0.67 s/step; this `roi` mode 0.0823 / 0.731 at
-  # 0.48 s/step, and 0.0808 / 0.727 in 1150 steps (the time it saves).
+  # Boxes of about three patches: the heads also read the image at their output grid.
   m.image_skip.mode, m.image_skip.width, m.image_skip.num_convs = "roi", 32, 3
-  # RoIAlign warps every box to a square, hiding its aspect ratio and angular
-  # size (cues to category and proportions). Dataset 1.2.0, 96 val frames, 1000
-  # steps, session-5 settings (image mode, lr 1e-3): NOCS mAE 0.0870 with vs
-  # 0.0897 without, mask IoU 0.742 vs 0.740.
+  # RoIAlign hides a box's aspect ratio and angular size (cues to category, proportions).
   m.box_geometry = True
   for head in (m.nocs_head, m.size_head, m.cube_head):
     head.width, head.num_heads, head.num_blocks = 64, 4, 1
-  # The NOCS head at 128 x 3 blocks (a 1.2.0 draft without the facing prior,
-  # 96 val frames, 1000 steps): NOCS mAE 0.1145 vs 0.1152 and mask IoU 0.695
-  # vs 0.677 against 64 x 2, for 14 % more step time.
+  # NOCS and mask profit from a larger NOCS head; a larger size head did not beyond the spread.
   m.nocs_head.width, m.nocs_head.num_blocks = 128, 3
-  # A wider size head helps the metric sizes but costs step time the main job's 15
-  # minutes do not have. Main job, prebuilt data, 1150 steps, one run each (64 x 1 /
-  # 128 x 1 / 128 x 2): mASE 0.402 / 0.388 / 0.382, 3D IoU 0.097 / 0.102 / 0.100, AP@25
-  # 0.053 / 0.060 / 0.067, mATE 1.04 / 0.94 / 0.96 m, car mASE 0.63 / 0.45 / 0.46,
-  # NOCS mAE 0.0801 / 0.0804 / 0.0805, mask IoU 0.735 / 0.740 / 0.746; step FLOPs +15 %
-  # and step time +10 % at 128 x 2 (bench/train_step.py, same machine).
-  # The size errors are confusions between categories: on val the per-category mean
-  # predicted size is close for most classes, but single instances scatter (log-size
-  # std 0.2-1.2 against the GT's < 0.1) and cars, ~30 px wide at 168 px, average
-  # 1.7 m long instead of 4.4 m. Training-only classifiers (loss.w_category 0.1, main
-  # job, one run each): on the size head's token (model.size_head.num_categories 83) it
-  # recognises 64-93 % of val instances per class, yet mASE 0.393, AP@25 0.062, NOCS
-  # mAE 0.0794, mask IoU 0.740; on the NOCS head 0.402 / 0.071 / 0.0803 / 0.738; both
-  # 0.400 / 0.052 / 0.0804 / 0.736. The default with seed 1 gives 0.421 / 0.066 /
-  # 0.0797 / 0.734, so none of them is beyond the seed-to-seed spread: left off.
   m.pnp_head.width = 32
   m.pnp_head.mlp_dims = (128, 64)
   m.dropout = 0.0
-  # From scratch in a few hundred steps: a larger step, and a shorter Adam
-  # second-moment memory so the large gradients of the first steps stop
-  # damping the updates after ~100 steps (measured, unit loss weights: the
-  # mask / NOCS losses left the marginal-fit plateau at ~560 steps with
-  # b2 = 0.999, at ~400 with 0.99).
-  # 1.2.0, image mode, 1000 steps: NOCS mAE 0.0870 / 0.0849 / 0.0847 at
-  # lr 1e-3 / 2e-3 / 3e-3 (mask IoU 0.742 / 0.743 / 0.740).
+  # From scratch in a few hundred steps: a larger step, and a shorter Adam second-moment
+  # memory so the large gradients of the first steps stop damping the updates.
   config.optim.learning_rate = 2e-3
   config.optim.warmup_steps = 20
   config.optim.adam_b2 = 0.99
-  # Anneal over the short run (the paper's 200k steps have no decay).
-  config.optim.decay = "cosine"
-  # The size and PnP terms (CE over 3 x 96 bins, L1 on 3 x 3 matrices) are an
-  # order of magnitude larger than the mask / NOCS terms; through the shared
-  # trunk they held mask / NOCS on the plateau until ~400 steps at unit weight,
-  # ~270 at 0.1.
+  config.optim.decay = "cosine"  # Anneal over the short run (the paper's 200k steps have none).
+  # The size and PnP terms are 10x the mask / NOCS terms and held those on a plateau.
   config.loss.w_size = 0.1
   config.loss.w_pnp = 0.1
-  # The paper's relative L1 on the size caps an under-estimate's cost at 1 and so
-  # pulls uncertain sizes low (sofas, tables, cars came out too small). Main job,
-  # 1150 steps, relative vs log: mASE 0.420 / 0.402, 3D IoU 0.079 / 0.097, AP@25
-  # 0.034 / 0.053, NOCS mAE 0.0802 / 0.0801, mask IoU 0.731 / 0.735. (w_size 1 with
-  # the relative L1: mASE 0.420, NOCS mAE 0.0826, mask IoU 0.719.)
+  # The paper's relative L1 caps an under-estimate's cost at 1 and pulls sizes low.
   config.loss.size_l1 = "log"
-  # The mask's L2 is the smallest term (~0.2 against a NOCS CE of ~10), so at
-  # unit weight it gets little of the shared trunk. Same draft (96 val
-  # frames, 1000 steps): mask IoU 0.677 at w_mask 1, 0.738 at 5 (NOCS mAE
-  # 0.1152 -> 0.1179); 3 with the head and schedule above: 0.734, NOCS 0.1151.
-  config.loss.w_mask = 3.0
-  # The metric is the L1 error, but the CE term (~9) outweighs the L1 (~0.3).
-  # 1.2.0, image mode, lr 2e-3, 1000 steps: NOCS mAE 0.0835 at 3 vs 0.0849 at
-  # 1, mask IoU 0.738 vs 0.743.
-  config.loss.w_nocs_l1 = 3.0
-  # Reprojection at 168 px (tools/loss_shares, 4 train batches): the NOCS head's
-  # gradient norm from it is 0.57 against the NOCS term's 2.25 at init, 0.73 against
-  # 2.35 at the end of a main job. 0 / 0.1 / 0.5 on synthetic_sparse: README "Sparse NOCS".
-  config.loss.w_ss = 0.1
-  # Dataset 1.4.0 labels symmetric objects like real annotations (arbitrary heading).
-  # Main job, one run each, off / on: NOCS mAE_sym 0.0905 / 0.0688, 3D IoU 0.082 /
-  # 0.179, AP@25 0.063 / 0.160 (README "Symmetric objects").
-  config.loss.symmetry = True
+  config.loss.w_mask = 3.0  # The mask L2 is the smallest term; at 1 it gets little of the trunk.
+  config.loss.w_nocs_l1 = 3.0  # The metric is the L1 error, but the CE term outweighs it.
+  config.loss.w_ss = 0.1  # ~1/4 of the NOCS term's gradient on the NOCS head at 168 px.
+  config.loss.symmetry = True  # 1.4.0 labels symmetric objects with an arbitrary heading.
   config.eval.split = "val"
   config.eval.batch_size = 8
-  # The baselines' statistics from the whole training split (2000 frames), not
-  # the default 512: the bar is then as high as it gets (category mean: NOCS
-  # mAE 0.0835 vs 0.0844 from 512 frames) for ~20 s more of the main job.
+  # The baselines' statistics from the whole training split: the bar as high as it gets.
   config.eval.baseline_frames = 2000
   return config
 

@@ -242,12 +242,14 @@ def _jsonable(value):
 
 
 def restore_state(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
-                  step: int | None, mesh) -> tuple[Any, Any, Any]:
-  """`(model, state, state_shardings)`: checkpoint `step` of `workdir` on `mesh`, read-only.
+                  step: int | None, mesh) -> tuple[Any, Any, Any, int]:
+  """`(model, state, state_shardings, step)`: checkpoint `step` of `workdir` on `mesh`.
 
-  The model and the abstract `TrainState` (with the optimizer of
-  `optim.make_optimizer`) are rebuilt from `config`, so any checkpoint the training
-  loop wrote restores, onto any mesh. `step` None = the latest readable step.
+  Read-only (a training job writing into the same workdir is not disturbed). The model
+  and the abstract `TrainState` (with the optimizer of `optim.make_optimizer`) are
+  rebuilt from `config`, so any checkpoint the training loop wrote restores, onto any
+  mesh. `step` None = the latest step; a reader restores exactly the step it names
+  (no fallback to an earlier one, unlike a resuming training run).
 
   Raises:
     MissingCheckpointError: no checkpoint in `workdir` (or no `step`).
@@ -258,14 +260,16 @@ def restore_state(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
   abstract, shardings = train_state_lib.abstract_train_state(config, model, tx, mesh)
   ckpt = Checkpointer(workdir, save_every=0, keep=None, read_only=True)
   try:
-    if step is not None and int(step) not in ckpt.all_steps():
+    steps = ckpt.all_steps()
+    if not steps:
+      raise MissingCheckpointError(f"no checkpoint in {ckpt.directory}")
+    step = steps[-1] if step is None else int(step)
+    if step not in steps:
       raise MissingCheckpointError(f"no checkpoint for step {step} in {ckpt.directory}")
-    restored = ckpt.restore(abstract, step)
+    state, _ = ckpt.restore(abstract, step)
   finally:
     ckpt.close()
-  if restored is None:
-    raise MissingCheckpointError(f"no checkpoint in {ckpt.directory}")
-  return model, restored[0], shardings
+  return model, state, shardings, step
 
 
 # Config subtrees that fix the checkpoint's contents: a workdir's checkpoints can only be

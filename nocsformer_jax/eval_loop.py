@@ -2,8 +2,8 @@
 
 Predictions are scored exactly as `nocsformer_jax.benchmark` scores a
 release-format folder: each box's RoI-grid NOCS and mask are pasted back onto
-the frame's NOCS-map grid (`geometry.paste_roi_map`; a pixel belongs to the
-object with the highest mask probability above 0.5), and the frame goes
+the frame's NOCS-map grid (`outputs.frame_predictions`; a pixel belongs to the
+object with the highest mask probability above the model's mask threshold), and the frame goes
 through `evaluation.evaluator.MetricsAccumulator` against the ground truth of
 the same TFDS example. With `config.eval.write_predictions` the same maps and
 objects are written as a release folder that `benchmark` re-scores to the
@@ -12,12 +12,9 @@ same numbers.
 Multi-host: every process scores its own shard of the split; the
 accumulators' sums and counts are gathered and merged exactly.
 
-Baselines (reported under `baselines` in `eval_<step>.json`, computed with
-the same code path): per-category statistics of the training split — mean
-NOCS map on the RoI grid, mean mask, mean size and mean allocentric
-rotation — replace the model's heads; `category_mean` uses the mean mask,
-`box_filling` a mask that fills the whole box. Both place the box centre on
-the 2D box centre and solve the depth with the model's closed form.
+Baselines (`models/baselines.py`, reported under `baselines` in `eval_<step>.json`,
+scored by the same code path): per-category statistics of the training split replace
+the model's heads; `fit_baselines` fits them here (and caches them in the workdir).
 """
 
 import contextlib
@@ -32,16 +29,15 @@ from typing import Any, Callable, Iterator, Mapping
 from absl import logging
 from clu import metric_writers
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import tensorflow_datasets as tfds
 from etils import epath
 
 from nocsformer_jax import checkpointing
-from nocsformer_jax import geometry
 from nocsformer_jax import input_pipeline
 from nocsformer_jax import machine
+from nocsformer_jax import outputs as outputs_lib
 from nocsformer_jax import sharding
 from nocsformer_jax import visualization
 from nocsformer_jax.data import categories
@@ -50,7 +46,7 @@ from nocsformer_jax.evaluation import attribution
 from nocsformer_jax.evaluation import box_metrics
 from nocsformer_jax.evaluation import evaluator
 from nocsformer_jax.evaluation import protocols
-from nocsformer_jax.models import localization
+from nocsformer_jax.models import baselines as baselines_lib
 
 # Model outputs the evaluation reads (everything else stays on device).
 _OUTPUT_KEYS = ("mask_logits", "nocs", "size", "rotation", "translation", "pose_valid",
@@ -78,53 +74,6 @@ def _local_numpy(x: jax.Array) -> np.ndarray:
   return np.concatenate([rows[k] for k in sorted(rows)], axis=0)
 
 
-def frame_predictions(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.ndarray],
-                      example: Mapping[str, Any], index: int,
-                      map_downscale: float | None = None, map_alignment: str = "block"
-                      ) -> tuple[list, np.ndarray, np.ndarray]:
-  """One example's predictions as release objects and maps at NOCS resolution.
-
-  Args:
-    outputs: model outputs of the batch (NumPy, `(B, R, ...)`).
-    batch: the input-pipeline batch (NumPy).
-    example: the raw TFDS example of this frame (original resolution).
-    index: the example's row in the batch.
-    map_downscale: image / map resolution of the output maps (default: the
-      frame's `nocs_image_downscale`).
-    map_alignment: how the output maps sit on the image grid (the dataset's
-      `config.data.map_alignment`, so predictions land on the GT's pixels).
-
-  Returns:
-    `(objects, nocs (h, w, 3), instances (h, w) uint16)`.
-  """
-  # The model input is the original image scaled by (sx, sy) (eval: no crop),
-  # so its intrinsics are the original ones scaled the same way.
-  model_k = np.asarray(batch["intrinsics"][index], np.float64)
-  orig_k = np.asarray(example["intrinsics"], np.float64)
-  sx, sy = model_k[0] / orig_k[0], model_k[1] / orig_k[1]
-  height, width = example["image"].shape[:2]
-  downscale = float(example["nocs_image_downscale"]) if map_downscale is None else map_downscale
-  h, w = (example["nocs"].shape[:2] if map_downscale is None
-          else (int(round(height / downscale)), int(round(width / downscale))))
-  objects, boxes = [], []
-  mask_prob = 1.0 / (1.0 + np.exp(-outputs["mask_logits"][index].astype(np.float64)))
-  slots = np.nonzero(batch["box_valid"][index])[0]
-  for r in slots:
-    box = np.asarray(batch["boxes"][index, r], np.float64) / [sx, sy, sx, sy]
-    boxes.append(box)
-    objects.append(release.ObjectAnnotation(
-        object_id=int(batch["object_id"][index, r]),
-        category=categories.CATEGORIES[int(batch["category"][index, r])],
-        rotation=np.asarray(outputs["rotation"][index, r], np.float64),
-        translation=np.asarray(outputs["translation"][index, r], np.float64),
-        size=np.asarray(outputs["size"][index, r], np.float64),
-        score=float(mask_prob[r].mean()), box2d=box))
-  nocs_map, instances = geometry.paste_instances(
-      mask_prob[slots], outputs["nocs"][index][slots], boxes,
-      [o.object_id for o in objects], h, w, downscale, _MASK_THRESHOLD, map_alignment)
-  return objects, nocs_map, instances
-
-
 def gt_frame(example: Mapping[str, Any]) -> tuple[list, evaluator.FrameMaps]:
   """Ground-truth objects and maps of a raw TFDS example."""
   obj = example["objects"]
@@ -141,94 +90,6 @@ def gt_frame(example: Mapping[str, Any]) -> tuple[list, evaluator.FrameMaps]:
 # -- Baselines ---------------------------------------------------------------------
 
 
-@dataclasses.dataclass
-class BaselineStats:
-  """Per-category training-split statistics on the RoI grid.
-
-  nocs: `(C, S, S, 3)` mean GT NOCS (0.5 where never observed); mask:
-  `(C, S, S)` mean GT mask; size: `(C, 3)` mean size; rotation_allo:
-  `(C, 3, 3)` chordal mean allocentric rotation.
-  """
-  nocs: np.ndarray
-  mask: np.ndarray
-  size: np.ndarray
-  rotation_allo: np.ndarray
-
-  @staticmethod
-  def sums(batches: Iterator[Mapping[str, np.ndarray]], num_categories: int,
-           grid: int) -> dict[str, np.ndarray]:
-    """The per-category sums and counts the statistics are made of (additive: the
-    sums of several processes' shards add up to the sums of the whole)."""
-    c = num_categories
-    out = {"nocs_sum": np.zeros((c, grid, grid, 3)), "nocs_n": np.zeros((c, grid, grid)),
-           "mask_sum": np.zeros((c, grid, grid)), "mask_n": np.zeros((c, grid, grid)),
-           "size_sum": np.zeros((c, 3)), "rot_sum": np.zeros((c, 3, 3)), "n": np.zeros(c)}
-    for batch in batches:
-      valid = batch["box_valid"] & batch["image_valid"][:, None]
-      cats = batch["category"][valid]
-      np.add.at(out["nocs_sum"], cats,
-                batch["nocs"][valid] * batch["nocs_valid"][valid][..., None])
-      np.add.at(out["nocs_n"], cats, batch["nocs_valid"][valid])
-      np.add.at(out["mask_sum"], cats, batch["mask"][valid] * batch["mask_valid"][valid])
-      np.add.at(out["mask_n"], cats, batch["mask_valid"][valid])
-      np.add.at(out["size_sum"], cats, batch["size"][valid])
-      np.add.at(out["rot_sum"], cats, batch["rotation_allo"][valid])
-      np.add.at(out["n"], cats, 1)
-    return out
-
-  @classmethod
-  def fit(cls, batches: Iterator[Mapping[str, np.ndarray]], num_categories: int,
-          grid: int) -> "BaselineStats":
-    return cls.from_sums(cls.sums(batches, num_categories, grid))
-
-  @classmethod
-  def from_sums(cls, sums: Mapping[str, np.ndarray]) -> "BaselineStats":
-    nocs_sum, nocs_n, mask_sum, mask_n = (sums[k] for k in ("nocs_sum", "nocs_n", "mask_sum",
-                                                             "mask_n"))
-    size_sum, rot_sum, n = sums["size_sum"], sums["rot_sum"], sums["n"]
-    seen = n > 0
-    global_size = size_sum[seen].sum(0) / max(n.sum(), 1) if seen.any() else np.ones(3)
-    size = np.where(seen[:, None], size_sum / np.maximum(n, 1)[:, None], global_size)
-    nocs = np.where(nocs_n[..., None] > 0, nocs_sum / np.maximum(nocs_n, 1)[..., None], 0.5)
-    mask = np.where(mask_n > 0, mask_sum / np.maximum(mask_n, 1), 0.5)
-    # Chordal L2 mean: project the summed matrices onto SO(3).
-    u, _, vt = np.linalg.svd(np.where(seen[:, None, None], rot_sum, np.eye(3)))
-    d = np.sign(np.linalg.det(u @ vt))
-    rotation = u @ (np.eye(3) * np.stack([np.ones_like(d), np.ones_like(d), d], -1)[:, None]) @ vt
-    return cls(nocs, mask, size, rotation)
-
-  def state_dict(self) -> dict:
-    return dataclasses.asdict(self)
-
-
-def baseline_outputs(stats: BaselineStats, batch: Mapping[str, np.ndarray], kind: str,
-                     normalization: str) -> dict[str, np.ndarray]:
-  """Model-shaped outputs of a non-learned baseline (`category_mean` | `box_filling`)."""
-  cats = batch["category"]
-  nocs = stats.nocs[cats]
-  prob = stats.mask[cats] if kind == "category_mean" else np.ones(cats.shape + stats.mask.shape[1:])
-  prob = np.clip(prob, 1e-6, 1 - 1e-6)
-  size = stats.size[cats]
-  boxes = np.asarray(batch["boxes"], np.float64)
-  centre = np.stack([(boxes[..., 0] + boxes[..., 2]) / 2, (boxes[..., 1] + boxes[..., 3]) / 2], -1)
-  k = np.broadcast_to(np.asarray(batch["intrinsics"], np.float64)[:, None], boxes.shape)
-  ray = np.asarray(localization.centroid_ray(jnp.asarray(centre), jnp.asarray(k)))
-  rotation = geometry.allocentric_to_egocentric(stats.rotation_allo[cats], ray)
-  grid = nocs.shape[2]
-  b, r = cats.shape
-  loc = localization.solve_depth(
-      jnp.asarray(nocs.reshape(b, r, -1, 3)), jnp.asarray((prob > 0.5).reshape(b, r, -1), float),
-      jnp.asarray(geometry.roi_grid_centers(boxes, grid).reshape(b, r, -1, 2)), jnp.asarray(size),
-      jnp.asarray(rotation), jnp.asarray(centre), jnp.asarray(k), jnp.asarray(boxes),
-      normalization=normalization)
-  return {"mask_logits": np.log(prob / (1 - prob)), "nocs": nocs, "size": size,
-          "rotation": rotation, "translation": np.asarray(loc["translation"]),
-          "pose_valid": np.asarray(loc["pose_valid"])}
-
-
-BASELINES = ("category_mean", "box_filling")
-
-
 def _baseline_settings(config: ml_collections.ConfigDict) -> str:
   """What the cached statistics depend on (a cache fitted otherwise is refitted)."""
   return json.dumps({"data": config.data.name, "split": config.data.train_split,
@@ -239,7 +100,7 @@ def _baseline_settings(config: ml_collections.ConfigDict) -> str:
                      "batch_size": config.eval.batch_size}, sort_keys=True)
 
 
-def fit_baselines(config: ml_collections.ConfigDict, workdir: Any) -> BaselineStats:
+def fit_baselines(config: ml_collections.ConfigDict, workdir: Any) -> baselines_lib.BaselineStats:
   """Fits (or loads the cached) baseline statistics on the training split.
 
   Every process fits on its shard of the first `eval.baseline_frames` frames; the
@@ -252,19 +113,19 @@ def fit_baselines(config: ml_collections.ConfigDict, workdir: Any) -> BaselineSt
   if cache.exists():
     with cache.open("rb") as f, np.load(f) as data:
       if "settings" in data.files and str(data["settings"]) == settings:
-        return BaselineStats(**{k: data[k] for k in data.files if k != "settings"})
+        return baselines_lib.BaselineStats(**{k: data[k] for k in data.files if k != "settings"})
     logging.info("Refitting the baselines: %s was fitted with other settings", cache)
   # The training objects as training sees them (config.input.max_instances per frame);
   # the statistics need no frame's every box.
   it = input_pipeline.create_eval_iterator(config, split=config.data.train_split,
                                            max_instances=config.input.max_instances)
   steps = min(it.num_steps, max(1, config.eval.baseline_frames // it.batch_size))
-  sums = BaselineStats.sums((next(it) for _ in range(steps)), categories.NUM_CATEGORIES,
+  sums = baselines_lib.BaselineStats.sums((next(it) for _ in range(steps)), categories.NUM_CATEGORIES,
                             2 * config.model.roi_size)
   if jax.process_count() > 1:
     from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
     sums = {k: np.asarray(multihost_utils.process_allgather(v)).sum(0) for k, v in sums.items()}
-  stats = BaselineStats.from_sums(sums)
+  stats = baselines_lib.BaselineStats.from_sums(sums)
   if jax.process_index() == 0:
     buffer = io.BytesIO()
     np.savez(buffer, settings=np.asarray(settings), **stats.state_dict())
@@ -300,7 +161,7 @@ def raw_eval_examples(config: ml_collections.ConfigDict, split: str) -> Iterator
 
 
 def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dict], mesh, *,
-             split: str, baselines: BaselineStats | None = None,
+             split: str, baselines: baselines_lib.BaselineStats | None = None,
              predictions_dir: pathlib.Path | None = None,
              visualization_dir: pathlib.Path | None = None) -> dict[str, Any]:
   """Scores `predict_fn` (global batch -> model outputs) on `split`.
@@ -310,7 +171,7 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
   """
   settings = eval_config(config)
   oracles = attribution.ORACLES if config.eval.attribution else ()
-  names = (("model",) + (BASELINES if baselines is not None else ())
+  names = (("model",) + (baselines_lib.BASELINES if baselines is not None else ())
            + tuple(f"oracle_{o}" for o in oracles))
   accs = {name: evaluator.MetricsAccumulator(settings) for name in names}
   eval_iter = input_pipeline.create_eval_iterator(config, split=split)
@@ -326,9 +187,10 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
     outputs = {k: _local_numpy(v) for k, v in predict_fn(global_batch).items()
                if k in _OUTPUT_KEYS}
     per_kind = {"model": outputs}
-    for kind in (BASELINES if baselines is not None else ()):
-      per_kind[kind] = baseline_outputs(baselines, batch, kind,
-                                        config.model.nocs_normalization)
+    for kind in (baselines_lib.BASELINES if baselines is not None else ()):
+      per_kind[kind] = baselines_lib.baseline_outputs(
+          baselines, batch, kind, config.model.nocs_normalization,
+          config.model.localization.mask_threshold)
     for oracle in oracles:
       per_kind[f"oracle_{oracle}"] = attribution.oracle_outputs(
           outputs, batch, oracle, normalization=config.model.nocs_normalization,
@@ -342,8 +204,9 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
                            f"ground truth {frame_id!r}")
       gt_objects, gt_maps = gt_frame(example)
       for kind, out in per_kind.items():
-        objects, nocs, instances = frame_predictions(out, batch, example, i,
-                                                     map_alignment=config.data.map_alignment)
+        objects, nocs, instances = outputs_lib.frame_predictions(
+            out, batch, example, i, mask_threshold=config.model.localization.mask_threshold,
+            map_alignment=config.data.map_alignment)
         pred_maps = evaluator.FrameMaps(nocs, instances > 0, instances)
         accs[kind].add_frame(gt_objects, objects, gt_maps, pred_maps, frame_name=frame_id)
         if kind == "model" and predictions_dir is not None:
@@ -351,7 +214,7 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
           written.setdefault(example["subset"].decode(), []).append(frame)
       if visualization_dir is not None and visualized < config.eval.num_visualizations:
         _write_visualization(visualization_dir / f"{visualized:03d}.png", outputs, batch,
-                             example, i, gt_objects)
+                             example, i, gt_objects, config.model.localization.mask_threshold)
         visualized += 1
   if predictions_dir is not None:
     for subset, frames in written.items():
@@ -367,7 +230,7 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
     results[kind] = merged.finalize()
   metrics = results["model"]
   if baselines is not None:
-    metrics["baselines"] = {k: results[k] for k in BASELINES}
+    metrics["baselines"] = {k: results[k] for k in baselines_lib.BASELINES}
   if oracles:
     metrics["attribution"] = attribution.table(
         metrics, {o: results[f"oracle_{o}"] for o in oracles})
@@ -384,13 +247,15 @@ def _write_prediction(root: pathlib.Path, example, frame_id: str, objects, nocs,
   return frame
 
 
-def _write_visualization(path: pathlib.Path, outputs, batch, example, index, gt_objects):
+def _write_visualization(path: pathlib.Path, outputs, batch, example, index, gt_objects,
+                         mask_threshold: float):
   """Input | prediction | ground truth (`visualization.comparison_figure`): each predicted
   object labelled with its category and its 3D IoU with the ground-truth box it was
   queried with."""
   image = example["image"]
   intrinsics = np.asarray(example["intrinsics"], np.float64)
-  objects, nocs, instances = frame_predictions(outputs, batch, example, index, map_downscale=1.0)
+  objects, nocs, instances = outputs_lib.frame_predictions(
+      outputs, batch, example, index, mask_threshold=mask_threshold, map_downscale=1.0)
   gt_nocs, gt_valid = release.nocs_from_raw(example["nocs"])
   scale = image.shape[0] // gt_nocs.shape[0]
   gt_nocs = visualization.upscale(gt_nocs, scale)[:image.shape[0], :image.shape[1]]
@@ -440,7 +305,7 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
   workdir = checkpointing.workdir_path(workdir)
   config = input_pipeline.with_data_conventions(config)
   mesh = sharding.make_mesh(config.mesh)
-  model, state, state_shardings = checkpointing.restore_state(config, workdir, step, mesh)
+  model, state, state_shardings, _ = checkpointing.restore_state(config, workdir, step, mesh)
   step = int(jax.device_get(state.step))
   predict = make_predict_fn(model, state_shardings, mesh)
   baselines = fit_baselines(config, workdir) if config.eval.baselines else None

@@ -69,6 +69,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from nocsformer_jax import geometry
+from nocsformer_jax import outputs
 from nocsformer_jax import visualization
 
 DEFAULT_FOV_DEGREES = 60.0
@@ -262,33 +263,14 @@ def solve_pose(solver: str, nocs: np.ndarray, mask: np.ndarray, box: np.ndarray,
   return {**out, "pose_valid": False, "pose_source": "learned (umeyama failed)"}
 
 
-def compose_maps(predictions: Sequence[BoxPrediction], height: int, width: int,
-                 mask_threshold: float = 0.5, downscale: float = 1.0,
-                 object_ids: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
-  """Release-format maps of one image: `(nocs (h, w, 3) float, instances (h, w) uint16)`.
-
-  Each box's RoI mask probability and NOCS are pasted (`geometry.paste_roi_map`);
-  a pixel goes to the box with the highest probability above `mask_threshold`
-  (the eval loop's rule). Object ids are `object_ids`, default `1 + index` in
-  `predictions`.
-  """
-  h, w = int(round(height / downscale)), int(round(width / downscale))
-  if not predictions:
-    return np.zeros((h, w, 3)), np.zeros((h, w), np.uint16)
-  ids = np.arange(1, len(predictions) + 1) if object_ids is None else np.asarray(object_ids)
-  return geometry.paste_instances(
-      [p.mask_prob for p in predictions], [p.nocs for p in predictions],
-      [p.box2d for p in predictions], ids, h, w, downscale, mask_threshold)
-
-
 def render(image: np.ndarray, predictions: Sequence[BoxPrediction], intrinsics: Any,
-           mask_threshold: float = 0.5) -> np.ndarray:
+           mask_threshold: float) -> np.ndarray:
   """The overlay: NOCS colours in the masks, query boxes (grey), 3D boxes and axes.
 
   `intrinsics` as `Predictor.predict` takes them (OpenCV convention).
   """
   height, width = image.shape[:2]
-  nocs, instances = compose_maps(predictions, height, width, mask_threshold)
+  nocs, instances = outputs.compose_maps(predictions, height, width, mask_threshold)
   out = image
   for pred in predictions:
     out = visualization.draw_box2d(out, pred.box2d, _QUERY_BOX_COLOR)
@@ -358,6 +340,9 @@ ADDED_CONFIG_KEYS = {
     "loss.w_category": 0.0,
     "loss.size_l1": "relative",
     "loss.ss_robust_px": 0.0,
+    "loss.symmetry": False,
+    "loss.symmetry_turns": 12,
+    "loss.w_solved_depth": 0.0,
     "eval.attribution": False,
     "model.nocs_head.num_categories": 0,
     "model.size_head.num_categories": 0,
@@ -398,7 +383,7 @@ def load_config(workdir: Any):
 def restore_params(config, workdir: Any, step: int | None = None):
   """`(model, params, step)`: params restored read-only from `workdir/checkpoints/<step>`.
 
-  `step` None = the latest readable step; the params are placed on the first device.
+  `step` None = the latest step; the params are placed on the first device.
   `checkpointing.restore_state` rebuilds the model and the train state from the config,
   as the eval loop does, so any checkpoint written by the training loop restores.
   """
@@ -410,13 +395,13 @@ def restore_params(config, workdir: Any, step: int | None = None):
   axes = [(str(entry[0]), 1) for entry in config.mesh] or [("data", 1)]
   mesh = sharding.make_mesh(axes, devices=jax.devices()[:1])
   try:
-    model, state, _ = checkpointing.restore_state(config, workdir, step, mesh)
+    model, state, _, step = checkpointing.restore_state(config, workdir, step, mesh)
   except checkpointing.MissingCheckpointError as e:
     raise PredictError(str(e)) from None
   except checkpointing.CheckpointError as e:  # Corrupt files, or a config.json of another run.
     raise PredictError(f"{e} (with the model of {str(pathlib.Path(workdir) / CONFIG_FILE)!r})"
                        ) from None
-  return model, state.params, int(jax.device_get(state.step))
+  return model, state.params, step
 
 
 # -- The predictor -------------------------------------------------------------------------

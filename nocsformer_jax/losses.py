@@ -57,10 +57,17 @@ Choices the paper leaves open (documented here, one place):
     steps of a full turn for a `"z"` class), and the rotation and reprojection
     terms use the GT rotation turned by the same turn (`turn_rotation`), so all
     terms agree on one label. Asymmetric classes are untouched, bit for bit.
+  * Solved depth (`loss.w_solved_depth`, not in the paper: 0): `|log z - log z_gt|`
+    between the model's closed-form depth (`localization.solve_depth`, from the
+    predicted NOCS, size, rotation and centroid) and the GT box centre's camera Z.
+    The other terms supervise each ingredient alone; none asks them to agree on
+    the depth they compose into (the softmax-expected NOCS shrink towards 0.5 where
+    the head is unsure, which puts the solved box too near: README "Reference run").
   * total = w_size L_size + w_mask L_mask + w_nocs L_nocs + w_ss L_ss
     + w_pnp (L_rot + L_centroid) [+ w_category L_category, the softmax CE of
     the optional auxiliary classifiers `category_logits` (NOCS head) and
-    `size_category_logits` (size head), summed (not in the paper)].
+    `size_category_logits` (size head), summed (not in the paper)]
+    [+ w_solved_depth L_solved_depth].
 
 Cubeformer (`config.model.kind == "cubeformer"`): L1 on the allocentric 6D
 rotation, L2 (Euclidean) on the centroid offset (box units), L1 on log depth
@@ -387,6 +394,20 @@ def centroid_loss(offset_pred, offset_gt, valid):
 # ----------------------------------------------------------------------------
 
 
+def solved_depth_loss(depth_pred, translation_gt, valid):
+  """`|log z - log z_gt|` per instance `(B, R)`, and `(B, R)` bool supervised.
+
+  `depth_pred` `(B, R)` is the model's solved depth (always finite and positive,
+  `localization.solve_depth`); `translation_gt` `(B, R, 3)` the GT box centre. GT
+  centres behind the camera are not supervised.
+  """
+  z_gt = jnp.asarray(translation_gt)[..., 2].astype(jnp.float32)
+  supervised = valid & (z_gt > _MIN_DEPTH)
+  z_gt = jnp.where(supervised, z_gt, 1.0)
+  z = jnp.where(supervised, jnp.maximum(depth_pred.astype(jnp.float32), _MIN_DEPTH), 1.0)
+  return jnp.where(supervised, jnp.abs(jnp.log(z) - jnp.log(z_gt)), 0.0), supervised
+
+
 def _require(mapping, keys, what):
   missing = [k for k in keys if k not in mapping]
   if missing:
@@ -462,6 +483,11 @@ def nocsformer_losses(outputs, batch, config):
                 for k in classifiers)
     terms["category"] = _instance_mean(l_cat, valid)
     total = total + lw.w_category * terms["category"]
+  if lw.w_solved_depth:  # Off: the paper's loss, bit for bit (the term is not even built).
+    _require(outputs, ("depth",), "model output")
+    l_depth, v_depth = solved_depth_loss(outputs["depth"], batch["translation"], valid)
+    terms["solved_depth"] = _instance_mean(l_depth, v_depth)
+    total = total + lw.w_solved_depth * terms["solved_depth"]
   terms["num_instances"] = jnp.sum(valid.astype(f32))
   return total, terms
 

@@ -80,6 +80,7 @@ import numpy as np
 from nocsformer_jax import geometry
 from nocsformer_jax import host_memory
 from nocsformer_jax import inference
+from nocsformer_jax import outputs
 from nocsformer_jax import visualization
 from nocsformer_jax.data import categories
 from nocsformer_jax.data import release
@@ -508,7 +509,7 @@ def run(args: argparse.Namespace) -> dict:
     # A rerun into the same --out: clouds of objects the new run does not have must go.
     for stale in (out / "point_clouds" / stem).glob("object_*.ply"):
       stale.unlink()
-    nocs_map, instances = inference.compose_maps(preds, height, width, predictor.mask_threshold,
+    nocs_map, instances = outputs.compose_maps(preds, height, width, predictor.mask_threshold,
                                                  object_ids=ids)
     objects, summary_objects, all_points, all_colors = [], [], [], []
     for q, p, object_id in zip(queries_here, preds, ids):

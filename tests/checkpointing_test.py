@@ -232,3 +232,13 @@ def test_restore_on_one_device_a_checkpoint_saved_on_16(tmp_path):
     assert x.sharding.device_set == {jax.devices()[0]}, name
     np.testing.assert_array_equal(np.asarray(x), saved[name], err_msg=name)
   assert int(restored.step) == 2
+
+
+def test_restore_state_names_a_missing_checkpoint(tmp_path):
+  from configs import omninocs  # pylint: disable=g-import-not-at-top
+  config = omninocs.get_config("tiny")
+  mesh = sharding.make_mesh([("data", 1)], devices=jax.devices()[:1])
+  with pytest.raises(checkpointing.MissingCheckpointError, match="no checkpoint in"):
+    checkpointing.restore_state(config, tmp_path, None, mesh)
+  with pytest.raises(FileNotFoundError):  # What the eval loop raised before: still caught.
+    checkpointing.restore_state(config, tmp_path, 3, mesh)

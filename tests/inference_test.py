@@ -15,6 +15,7 @@ import skimage.data
 from configs import omninocs
 from nocsformer_jax import geometry
 from nocsformer_jax import inference
+from nocsformer_jax import outputs
 from nocsformer_jax import visualization
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -216,7 +217,7 @@ def test_compose_maps_gives_each_pixel_to_the_most_probable_box():
         centroid_2d=np.zeros(2), intrinsics=np.ones(4))
   preds = [box_prediction([0, 0, 6, 6], 0.7, 0.25), box_prediction([4, 4, 10, 8], 0.9, 0.75),
            box_prediction([0, 6, 3, 10], 0.4, 0.5)]  # Below the threshold: no pixels.
-  nocs, instances = inference.compose_maps(preds, 10, 12)
+  nocs, instances = outputs.compose_maps(preds, 10, 12, mask_threshold=0.5)
   assert instances.dtype == np.uint16 and instances.shape == (10, 12)
   assert set(np.unique(instances)) == {0, 1, 2}
   assert np.all(instances[:4, :6] == 1) and np.all(instances[4:8, 4:10] == 2)  # 2 wins overlap.

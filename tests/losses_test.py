@@ -528,3 +528,56 @@ def test_symmetric_losses_have_finite_gradients_with_padding():
   for leaf in jax.tree.leaves(grads):
     assert np.all(np.isfinite(np.asarray(leaf)))
   np.testing.assert_array_equal(np.asarray(grads["nocs"])[0, 2], 0.0)
+
+
+def test_solved_depth_term_hand_computed_and_absent_when_off():
+  outputs, batch = _example()
+  config = _config()
+  off_total, off_terms = registry.compute_losses(_jnp(outputs), _jnp(batch), config)
+  assert "solved_depth" not in off_terms
+  # GT depths 2 and 4 (instance 2 is padding); predictions 1 (half) and 4 (exact).
+  outputs = dict(outputs, depth=np.asarray([[1.0, 4.0, -3.0]], np.float32))
+  config.loss.w_solved_depth = 0.5
+  total, terms = registry.compute_losses(_jnp(outputs), _jnp(batch), config)
+  np.testing.assert_allclose(terms["solved_depth"], math.log(2.0) / 2, rtol=1e-6)
+  np.testing.assert_allclose(total, off_total + 0.5 * math.log(2.0) / 2, rtol=1e-6)
+  for key, value in off_terms.items():  # Every other term unchanged.
+    np.testing.assert_array_equal(terms[key], value, err_msg=key)
+
+
+def test_solved_depth_loss_skips_centres_behind_the_camera_and_is_finite():
+  depth = jnp.asarray([[0.0, 2.0, 5.0]])
+  translation = jnp.asarray([[[0.0, 0.0, -1.0], [0.0, 0.0, 2.0], [0.0, 0.0, 5.0]]])
+  valid = jnp.asarray([[True, True, False]])
+  per_instance, supervised = losses.solved_depth_loss(depth, translation, valid)
+  np.testing.assert_array_equal(supervised, [[False, True, False]])
+  np.testing.assert_array_equal(per_instance, [[0.0, 0.0, 0.0]])
+  grad = jax.grad(lambda d: losses.solved_depth_loss(d, translation, valid)[0].sum())(depth)
+  assert np.all(np.isfinite(grad))
+
+
+def test_solved_depth_gradient_reaches_the_nocs_and_the_size():
+  """Through the closed form: a NOCS spread too small puts the object too near."""
+  from nocsformer_jax.models import localization  # pylint: disable=g-import-not-at-top
+  grid = np.stack(np.meshgrid(np.linspace(0.3, 0.7, 4), np.linspace(0.3, 0.7, 4)), -1)
+  nocs = np.concatenate([grid, np.full((4, 4, 1), 0.5)], -1).reshape(1, 1, 16, 3)
+  size = np.asarray([[[1.0, 1.0, 1.0]]])
+  k = np.asarray([[100.0, 100.0, 50.0, 50.0]])
+  rotation = np.eye(3)[None, None]
+  t = np.asarray([0.0, 0.0, 5.0])
+  points = (nocs[0, 0] - 0.5) * np.sqrt(3.0) + t  # Diagonal normalisation, unit cube.
+  pixels = (100.0 * points[:, :2] / points[:, 2:] + 50.0)[None, None]
+
+  def depth_of(nocs, size):
+    return localization.solve_depth(nocs, jnp.ones((1, 1, 16)), jnp.asarray(pixels), size,
+                                    jnp.asarray(rotation), jnp.asarray([[[50.0, 50.0]]]),
+                                    jnp.asarray(k[:, None]), jnp.asarray([[[0.0, 0.0, 99.0, 99.0]]]),
+                                    min_points=1)["depth"]
+
+  np.testing.assert_allclose(depth_of(jnp.asarray(nocs), jnp.asarray(size)), [[5.0]], rtol=1e-5)
+  shrunk = 0.5 + 0.8 * (nocs - 0.5)
+  assert float(depth_of(jnp.asarray(shrunk), jnp.asarray(size))[0, 0]) < 4.5
+  loss = lambda n, s: losses.solved_depth_loss(depth_of(n, s), jnp.asarray(t)[None, None],
+                                               jnp.ones((1, 1), bool))[0].sum()
+  g_nocs, g_size = jax.grad(loss, argnums=(0, 1))(jnp.asarray(shrunk), jnp.asarray(size))
+  assert float(jnp.abs(g_nocs).sum()) > 0 and float(g_size.sum()) < 0  # Larger size: farther.

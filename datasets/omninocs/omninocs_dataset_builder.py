@@ -60,14 +60,9 @@ _LOG = logging.getLogger("omninocs")
 
 DATASET_VERSION = "1.4.0"
 
-# The `synthetic` config (see README): frames per split and (H, W). Rendering
-# runs in parallel over cores, validation + encoding serially: 86 s for the 2192
-# frames on 2 cores. 2000 train frames because 320 were too few: a head trained on them
-# overfits (held-out mask L2 best 0.169, then rising) where 2000 frames keep
-# improving (0.147 at 3000 steps; issue #5 note, session 4). 96 val frames
-# (~330 objects, ~28 per category): 48 left categories with 1-5 instances.
-# Square images: the model input is square, so a 4:3 frame wastes a quarter
-# of the input on padding.
+# The `synthetic` config (see README): frames per split and (H, W); 2000 train frames
+# because fewer overfit, 96 val frames for ~28 objects per category, square because the
+# model input is (configs/README.md, "Synthetic data").
 SYNTHETIC_FRAMES = {"train": 2000, "val": 96, "test": 96}
 SYNTHETIC_IMAGE_SIZE = (192, 192)
 SYNTHETIC_SEED = 0

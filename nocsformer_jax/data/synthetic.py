@@ -103,10 +103,8 @@ REGIMES = {
     "street": ((1.4, 2.0), (6.0, 13.0), ("car",)),
 }
 # Photographs favour an object's front: with FACING_PROB its +X faces the
-# camera within +-FACING_SPREAD_DEG of yaw, otherwise the yaw is uniform. With
-# uniform yaw alone the horizontal NOCS of a 40 px object is close to
-# unpredictable (measured on 1.2.0 drafts: a trained model's NOCS X / Y had a
-# std of 0.04 / 0.02 against the ground truth's 0.18 / 0.19).
+# camera within +-FACING_SPREAD_DEG of yaw, otherwise the yaw is uniform (with uniform
+# yaw alone a 40 px object's horizontal NOCS is near unpredictable: configs/README.md).
 FACING_PROB = 0.75
 FACING_SPREAD_DEG = 60.0
 FOV_RANGE_DEG = (35.0, 65.0)  # Horizontal. Median box ~38 x 47 px at the 168 px input.

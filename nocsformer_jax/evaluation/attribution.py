@@ -46,8 +46,8 @@ def replaced(oracle: str) -> frozenset[str]:
 
 
 def oracle_outputs(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.ndarray],
-                   oracle: str, *, normalization: str, mask_threshold: float = 0.5,
-                   min_points: int = 4) -> dict[str, np.ndarray]:
+                   oracle: str, *, normalization: str, mask_threshold: float,
+                   min_points: int) -> dict[str, np.ndarray]:
   """Model-shaped outputs with the `oracle`'s quantities replaced by the ground truth.
 
   Args:

@@ -33,7 +33,7 @@ def _predicted(batch):
 
 def _recomposed(batch, oracle):
   return attribution.oracle_outputs(_predicted(batch), batch, oracle, normalization="diagonal",
-                                    min_points=1)
+                                    mask_threshold=0.5, min_points=1)
 
 
 def test_every_oracle_replaces_only_its_quantity(gt_batch):

@@ -1,0 +1,106 @@
+"""The non-learned baselines: per-category training statistics in place of the heads.
+
+Per category, on the RoI grid: the mean GT NOCS map, the mean mask, the mean size and the
+chordal mean allocentric rotation (`BaselineStats`, fitted from input-pipeline batches).
+`baseline_outputs` turns them into model-shaped outputs for a batch: `category_mean`
+uses the mean mask, `box_filling` a mask that fills the whole box; both put the box
+centre on the 2D box centre and solve the depth with the model's closed form
+(`localization.solve_depth`), so they are scored by the same code path as the model.
+"""
+
+import dataclasses
+from typing import Iterator, Mapping
+
+import jax.numpy as jnp
+import numpy as np
+
+from nocsformer_jax import geometry
+from nocsformer_jax.models import localization
+
+BASELINES = ("category_mean", "box_filling")
+
+
+@dataclasses.dataclass
+class BaselineStats:
+  """Per-category training-split statistics on the RoI grid.
+
+  nocs: `(C, S, S, 3)` mean GT NOCS (0.5 where never observed); mask:
+  `(C, S, S)` mean GT mask; size: `(C, 3)` mean size; rotation_allo:
+  `(C, 3, 3)` chordal mean allocentric rotation.
+  """
+  nocs: np.ndarray
+  mask: np.ndarray
+  size: np.ndarray
+  rotation_allo: np.ndarray
+
+  @staticmethod
+  def sums(batches: Iterator[Mapping[str, np.ndarray]], num_categories: int,
+           grid: int) -> dict[str, np.ndarray]:
+    """The per-category sums and counts the statistics are made of (additive: the
+    sums of several processes' shards add up to the sums of the whole)."""
+    c = num_categories
+    out = {"nocs_sum": np.zeros((c, grid, grid, 3)), "nocs_n": np.zeros((c, grid, grid)),
+           "mask_sum": np.zeros((c, grid, grid)), "mask_n": np.zeros((c, grid, grid)),
+           "size_sum": np.zeros((c, 3)), "rot_sum": np.zeros((c, 3, 3)), "n": np.zeros(c)}
+    for batch in batches:
+      valid = batch["box_valid"] & batch["image_valid"][:, None]
+      cats = batch["category"][valid]
+      np.add.at(out["nocs_sum"], cats,
+                batch["nocs"][valid] * batch["nocs_valid"][valid][..., None])
+      np.add.at(out["nocs_n"], cats, batch["nocs_valid"][valid])
+      np.add.at(out["mask_sum"], cats, batch["mask"][valid] * batch["mask_valid"][valid])
+      np.add.at(out["mask_n"], cats, batch["mask_valid"][valid])
+      np.add.at(out["size_sum"], cats, batch["size"][valid])
+      np.add.at(out["rot_sum"], cats, batch["rotation_allo"][valid])
+      np.add.at(out["n"], cats, 1)
+    return out
+
+  @classmethod
+  def fit(cls, batches: Iterator[Mapping[str, np.ndarray]], num_categories: int,
+          grid: int) -> "BaselineStats":
+    return cls.from_sums(cls.sums(batches, num_categories, grid))
+
+  @classmethod
+  def from_sums(cls, sums: Mapping[str, np.ndarray]) -> "BaselineStats":
+    nocs_sum, nocs_n, mask_sum, mask_n = (sums[k] for k in ("nocs_sum", "nocs_n", "mask_sum",
+                                                             "mask_n"))
+    size_sum, rot_sum, n = sums["size_sum"], sums["rot_sum"], sums["n"]
+    seen = n > 0
+    global_size = size_sum[seen].sum(0) / max(n.sum(), 1) if seen.any() else np.ones(3)
+    size = np.where(seen[:, None], size_sum / np.maximum(n, 1)[:, None], global_size)
+    nocs = np.where(nocs_n[..., None] > 0, nocs_sum / np.maximum(nocs_n, 1)[..., None], 0.5)
+    mask = np.where(mask_n > 0, mask_sum / np.maximum(mask_n, 1), 0.5)
+    # Chordal L2 mean: project the summed matrices onto SO(3).
+    u, _, vt = np.linalg.svd(np.where(seen[:, None, None], rot_sum, np.eye(3)))
+    d = np.sign(np.linalg.det(u @ vt))
+    rotation = u @ (np.eye(3) * np.stack([np.ones_like(d), np.ones_like(d), d], -1)[:, None]) @ vt
+    return cls(nocs, mask, size, rotation)
+
+  def state_dict(self) -> dict:
+    return dataclasses.asdict(self)
+
+
+def baseline_outputs(stats: BaselineStats, batch: Mapping[str, np.ndarray], kind: str,
+                     normalization: str, mask_threshold: float) -> dict[str, np.ndarray]:
+  """Model-shaped outputs of a non-learned baseline (`category_mean` | `box_filling`);
+  `normalization`, `mask_threshold`: the model's localization settings."""
+  cats = batch["category"]
+  nocs = stats.nocs[cats]
+  prob = stats.mask[cats] if kind == "category_mean" else np.ones(cats.shape + stats.mask.shape[1:])
+  prob = np.clip(prob, 1e-6, 1 - 1e-6)
+  size = stats.size[cats]
+  boxes = np.asarray(batch["boxes"], np.float64)
+  centre = np.stack([(boxes[..., 0] + boxes[..., 2]) / 2, (boxes[..., 1] + boxes[..., 3]) / 2], -1)
+  k = np.broadcast_to(np.asarray(batch["intrinsics"], np.float64)[:, None], boxes.shape)
+  ray = np.asarray(localization.centroid_ray(jnp.asarray(centre), jnp.asarray(k)))
+  rotation = geometry.allocentric_to_egocentric(stats.rotation_allo[cats], ray)
+  grid = nocs.shape[2]
+  b, r = cats.shape
+  loc = localization.solve_depth(
+      jnp.asarray(nocs.reshape(b, r, -1, 3)), jnp.asarray((prob > mask_threshold).reshape(b, r, -1), float),
+      jnp.asarray(geometry.roi_grid_centers(boxes, grid).reshape(b, r, -1, 2)), jnp.asarray(size),
+      jnp.asarray(rotation), jnp.asarray(centre), jnp.asarray(k), jnp.asarray(boxes),
+      normalization=normalization)
+  return {"mask_logits": np.log(prob / (1 - prob)), "nocs": nocs, "size": size,
+          "rotation": rotation, "translation": np.asarray(loc["translation"]),
+          "pose_valid": np.asarray(loc["pose_valid"])}
