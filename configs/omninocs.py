@@ -140,7 +140,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # NOCS normalisation used to scale NOCS by size; follows config.data (a reference).
   config.model.nocs_normalization = config.data.get_ref("nocs_normalization")
   config.model.dropout = 0.2
-  # Compute dtype: "auto" = bfloat16 on GPU/TPU, float32 on CPU (models.compute_dtype).
+  # Compute dtype: "auto" = bfloat16 on GPU/TPU, float32 on CPU (models.trunk.compute_dtype).
   config.model.dtype = "auto"
   # layers.dot_product_attention: None = einsum on CPU, jax's pick elsewhere;
   # "einsum" | "xla" | "cudnn" (flash attention on NVIDIA GPUs).

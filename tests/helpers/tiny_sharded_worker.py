@@ -4,9 +4,9 @@ A tiny MLP (with a frozen 'backbone' layer) trained for a few steps with the
 real optimizer, `sharding.create_sharded`, `make_global_batch` and a jitted,
 donated train step with explicit shardings. Not a test module itself.
 
-  python tests/tiny_sharded_worker.py step OUT.json MESH_JSON RULES_JSON [--multihost]
-  python tests/tiny_sharded_worker.py save CKPT_DIR OUT.npz MESH_JSON RULES_JSON
-  python tests/tiny_sharded_worker.py save_and_die CKPT_DIR
+  python tests/helpers/tiny_sharded_worker.py step OUT.json MESH_JSON RULES_JSON [--multihost]
+  python tests/helpers/tiny_sharded_worker.py save CKPT_DIR OUT.npz MESH_JSON RULES_JSON
+  python tests/helpers/tiny_sharded_worker.py save_and_die CKPT_DIR
 """
 
 import json
