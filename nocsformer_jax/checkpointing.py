@@ -255,17 +255,19 @@ def restore_state(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
     MissingCheckpointError: no checkpoint in `workdir` (or no `step`).
     CheckpointError: the step cannot be restored (corrupt, or another model's state).
   """
-  model = registry.build_model(config.model)
-  tx, _ = optim.make_optimizer(config)
-  abstract, shardings = train_state_lib.abstract_train_state(config, model, tx, mesh)
   ckpt = Checkpointer(workdir, save_every=0, keep=None, read_only=True)
   try:
+    # The step is checked before the model is built: a wrong workdir fails at once,
+    # not after tracing the model.
     steps = ckpt.all_steps()
     if not steps:
       raise MissingCheckpointError(f"no checkpoint in {ckpt.directory}")
     step = steps[-1] if step is None else int(step)
     if step not in steps:
       raise MissingCheckpointError(f"no checkpoint for step {step} in {ckpt.directory}")
+    model = registry.build_model(config.model)
+    tx, _ = optim.make_optimizer(config)
+    abstract, shardings = train_state_lib.abstract_train_state(config, model, tx, mesh)
     state, _ = ckpt.restore(abstract, step)
   finally:
     ckpt.close()

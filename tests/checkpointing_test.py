@@ -242,3 +242,16 @@ def test_restore_state_names_a_missing_checkpoint(tmp_path):
     checkpointing.restore_state(config, tmp_path, None, mesh)
   with pytest.raises(FileNotFoundError):  # What the eval loop raised before: still caught.
     checkpointing.restore_state(config, tmp_path, 3, mesh)
+
+
+def test_restore_state_checks_the_step_before_building_the_model(tmp_path, monkeypatch):
+  from configs import omninocs  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
+
+  def no_model(*args, **kwargs):
+    raise AssertionError("the model was built for a workdir without checkpoints")
+
+  monkeypatch.setattr(registry, "build_model", no_model)
+  mesh = sharding.make_mesh([("data", 1)], devices=jax.devices()[:1])
+  with pytest.raises(checkpointing.MissingCheckpointError, match="no checkpoint in"):
+    checkpointing.restore_state(omninocs.get_config("tiny"), tmp_path, None, mesh)

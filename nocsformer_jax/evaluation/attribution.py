@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nocsformer_jax import geometry
+from nocsformer_jax import outputs as outputs_lib
 from nocsformer_jax.models import localization
 
 # One oracle per composed quantity, then every one at once. "none" is the model.
@@ -86,7 +87,7 @@ def oracle_outputs(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.nda
   ray = np.asarray(localization.centroid_ray(jnp.asarray(centroid_2d), jnp.asarray(k)), f64)
   rotation = np.asarray(geometry.allocentric_to_egocentric(rotation_allo, ray), f64)
   # The model's own composition (models.nocsformer: binarised mask, cell centres).
-  weights = (1.0 / (1.0 + np.exp(-logits)) > mask_threshold).astype(f64)
+  weights = (outputs_lib.mask_probability(logits) > mask_threshold).astype(f64)
   loc = localization.solve_depth(
       jnp.asarray(nocs.reshape(b, r, s * s, 3)), jnp.asarray(weights.reshape(b, r, s * s)),
       jnp.asarray(geometry.roi_grid_centers(boxes, s).reshape(b, r, s * s, 2)),
