@@ -51,7 +51,6 @@ from nocsformer_jax.models import baselines as baselines_lib
 # Model outputs the evaluation reads (everything else stays on device).
 _OUTPUT_KEYS = ("mask_logits", "nocs", "size", "rotation", "translation", "pose_valid",
                 "rotation_allo", "centroid_2d")  # The last two: the oracles recompose from them.
-_MASK_THRESHOLD = 0.5
 
 
 def eval_config(config: ml_collections.ConfigDict) -> evaluator.EvalConfig:
@@ -174,6 +173,9 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
   names = (("model",) + (baselines_lib.BASELINES if baselines is not None else ())
            + tuple(f"oracle_{o}" for o in oracles))
   accs = {name: evaluator.MetricsAccumulator(settings) for name in names}
+  # The attribution's depth columns, of the model and each oracle.
+  depth_errors = {name: attribution.DepthErrors() for name in names
+                  if oracles and name not in baselines_lib.BASELINES}
   eval_iter = input_pipeline.create_eval_iterator(config, split=split)
   raw = raw_eval_examples(config, split)
   written: dict[str, list[release.Frame]] = {}  # Per subset.
@@ -196,6 +198,8 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
           outputs, batch, oracle, normalization=config.model.nocs_normalization,
           mask_threshold=config.model.localization.mask_threshold,
           min_points=config.model.localization.min_points)
+    for kind, errors in depth_errors.items():
+      errors.add(per_kind[kind], batch)
     for i in np.nonzero(batch["image_valid"])[0]:
       example = next(raw)
       frame_id = example["frame_id"].decode()
@@ -232,8 +236,11 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
   if baselines is not None:
     metrics["baselines"] = {k: results[k] for k in baselines_lib.BASELINES}
   if oracles:
+    depth = {kind: attribution.DepthErrors.merged(_gather_states(errors.state_dict())).finalize()
+             for kind, errors in depth_errors.items()}
     metrics["attribution"] = attribution.table(
-        metrics, {o: results[f"oracle_{o}"] for o in oracles})
+        {**metrics, **depth["model"]},
+        {o: {**results[f"oracle_{o}"], **depth[f"oracle_{o}"]} for o in oracles})
   return metrics
 
 

@@ -16,6 +16,14 @@ where the ground truth is known (`nocs_valid`, `mask_valid`), the rest stay
 predicted. The ground truth is read at training time's RoI grid, so the NOCS
 and mask metrics of the `nocs` / `mask` oracles are bounded by that grid's
 resolution, not 0 / 1.
+
+Depth is where most of the 3D error of a composed box goes (a box at the
+wrong distance misses in 3D IoU whatever its shape), and its sign says why: a
+depth solved from NOCS that spread too little, or from too small a size,
+comes out short. So every row also carries `depth_log_bias` (the median of
+`log(depth / GT depth)` over the scored instances: < 0 = too near) and
+`depth_log_mae` (the mean of its absolute value), accumulated by
+`DepthErrors`; the size row then says how much of the bias the size makes.
 """
 
 from typing import Any, Mapping, Sequence
@@ -31,8 +39,10 @@ from nocsformer_jax.models import localization
 QUANTITIES = ("nocs", "mask", "size", "rotation", "centroid", "depth")
 ORACLES = QUANTITIES + ("all",)
 # The table's columns (evaluator keys).
-COLUMNS = ("ap3d@25", "ap3d@50", "iou3d_mean", "mATE", "mASE", "mAOE", "nocs_mae", "mask_iou")
-_LOWER_IS_BETTER = {"mATE", "mASE", "mAOE", "nocs_mae"}
+DEPTH_COLUMNS = ("depth_log_bias", "depth_log_mae")
+COLUMNS = ("ap3d@25", "ap3d@50", "iou3d_mean", "mATE", "mASE", "mAOE", "nocs_mae",
+           "mask_iou") + DEPTH_COLUMNS
+_LOWER_IS_BETTER = {"mATE", "mASE", "mAOE", "nocs_mae", "depth_log_mae"}
 # |logit| standing for a certain GT mask cell (sigmoid 1 - 2e-9).
 _CERTAIN_LOGIT = 20.0
 
@@ -104,6 +114,44 @@ def oracle_outputs(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.nda
              centroid_2d=centroid_2d, rotation=rotation, translation=depth[..., None] * ray,
              depth=depth, pose_valid=pose_valid & box_valid)
   return out
+
+
+class DepthErrors:
+  """`log(depth / GT depth)` of one predictor's instances over an evaluation.
+
+  An instance counts when its box and image are valid, its pose was solved
+  (`pose_valid`) and both depths are positive. The depth is the camera Z of the
+  predicted translation (the model's, a baseline's or an oracle's alike), paired
+  with the GT translation of the same RoI (the eval boxes are the GT boxes).
+  """
+
+  def __init__(self, log_ratios: Sequence[float] = ()):
+    self.log_ratios = [float(x) for x in log_ratios]
+
+  def add(self, outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.ndarray]) -> None:
+    """Adds a batch: `outputs` with `translation (B, R, 3)`, `pose_valid (B, R)`."""
+    depth = np.asarray(outputs["translation"], np.float64)[..., 2]
+    gt_depth = np.asarray(batch["translation"], np.float64)[..., 2]
+    scored = (np.asarray(batch["box_valid"], bool)
+              & np.asarray(batch["image_valid"], bool)[:, None]
+              & np.asarray(outputs["pose_valid"], bool) & (depth > 0) & (gt_depth > 0))
+    self.log_ratios.extend(np.log(depth[scored] / gt_depth[scored]).tolist())
+
+  def state_dict(self) -> dict:
+    return {"log_ratios": list(self.log_ratios)}
+
+  @classmethod
+  def merged(cls, states: Sequence[Mapping[str, Any]]) -> "DepthErrors":
+    """One accumulator of every process's `state_dict()` (process order)."""
+    return cls([x for state in states for x in state["log_ratios"]])
+
+  def finalize(self) -> dict[str, float | None]:
+    """`{"depth_log_bias": median, "depth_log_mae": mean |.|}`; None without instances."""
+    if not self.log_ratios:
+      return dict.fromkeys(DEPTH_COLUMNS)
+    values = np.asarray(self.log_ratios, np.float64)
+    return {"depth_log_bias": float(np.median(values)),
+            "depth_log_mae": float(np.mean(np.abs(values)))}
 
 
 def table(model: Mapping[str, Any], oracles: Mapping[str, Mapping[str, Any]]) -> dict:

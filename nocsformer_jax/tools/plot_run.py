@@ -6,11 +6,15 @@ Reads `WORKDIR/metrics.jsonl` (the trainer's rows: `train/<term>` per logged
 step) and every `WORKDIR/eval_<step>.json` (the eval loop's, or the main job's
 final eval), and writes into `WORKDIR/plots/` (or `--out`):
 
-  train_losses.png   one panel per loss term (`train/*`, raw and a running
+  train_losses.png   one panel per loss term (`train/*`, raw and a centred
                      mean over `--smooth` rows), the total first
   eval_metrics.png   one panel per scalar eval metric, the model's value at
                      each evaluated step; the non-learned baselines of the same
                      file (`baselines`) as dashed lines
+  attribution.png    when the eval files carry the oracle attribution
+                     (`eval.attribution`): one panel per attribution column,
+                     one line per oracle, so the gap each quantity leaves can be
+                     followed over training
 
 With a single eval file the metric panels are single points (and the dashed
 baselines): still the comparison a reader wants. Prints the files written.
@@ -33,7 +37,7 @@ _NOT_METRICS = {"step", "eval_seconds", "skipped", "num_frames", "num_gt", "num_
 # The paper's headline metrics first, in this order; the rest alphabetically.
 _FIRST = ("nocs_mae", "nocs_psnr", "mask_iou", "ap3d@25", "ap3d@50", "iou3d_mean", "mATE",
           "mASE", "mAOE")
-_LOWER_IS_BETTER = re.compile(r"(mae|^mA[TSO]E)")
+_LOWER_IS_BETTER = re.compile(r"(mae|^mA[TSO]E)")  # nocs_mae, depth_log_mae, mATE...
 # Loss-term rows that are counts or schedules, not losses.
 _NOT_LOSSES = {"train/num_instances", "train/grad_norm"}
 
@@ -82,14 +86,19 @@ def scalar_metrics(result: dict[str, Any]) -> dict[str, float]:
 
 
 def running_mean(values: np.ndarray, window: int) -> np.ndarray:
-  """Mean of the last `window` values at each index (fewer at the start)."""
+  """Mean of a `window` of values centred on each index (fewer at the ends).
+
+  Centred, not trailing: a trailing mean drawn at its last step lags a falling
+  loss by half a window and reads as a loss higher than it is.
+  """
   values = np.asarray(values, np.float64)
   if window <= 1 or len(values) == 0:
     return values
   cumsum = np.concatenate([[0.0], np.cumsum(values)])
-  idx = np.arange(1, len(values) + 1)
-  start = np.maximum(idx - window, 0)
-  return (cumsum[idx] - cumsum[start]) / (idx - start)
+  idx = np.arange(len(values))
+  first = idx - (window - 1) // 2  # An even window reaches one further ahead than back.
+  start, stop = np.maximum(first, 0), np.minimum(first + window, len(values))
+  return (cumsum[stop] - cumsum[start]) / (stop - start)
 
 
 def _grid(n: int) -> tuple[int, int]:
@@ -164,6 +173,53 @@ def plot_evals(evals: list[tuple[int, dict[str, Any]]], path: pathlib.Path) -> b
   return True
 
 
+def attribution_series(evals: list[tuple[int, dict[str, Any]]]
+                       ) -> dict[str, dict[str, list[tuple[int, float]]]]:
+  """`{column: {oracle: [(step, value)]}}` of the eval files that carry an attribution."""
+  series: dict[str, dict[str, list[tuple[int, float]]]] = {}
+  for step, result in evals:
+    for oracle, row in (result.get("attribution") or {}).items():
+      for column, value in scalar_metrics(row).items():
+        series.setdefault(column, {}).setdefault(oracle, []).append((step, value))
+  return series
+
+
+def plot_attribution(evals: list[tuple[int, dict[str, Any]]], path: pathlib.Path) -> bool:
+  """Writes one panel per attribution column, a line per oracle; False without any."""
+  import matplotlib  # pylint: disable=g-import-not-at-top
+  matplotlib.use("Agg")
+  from matplotlib import pyplot as plt  # pylint: disable=g-import-not-at-top
+  series = attribution_series(evals)
+  if not series:
+    return False
+  columns = sorted(series, key=lambda k: (_FIRST.index(k) if k in _FIRST else len(_FIRST), k))
+  nrows, ncols = _grid(len(columns))
+  fig, axes = plt.subplots(nrows, ncols, figsize=(4 * ncols, 3 * nrows), squeeze=False)
+  for ax, column in zip(axes.flat, columns):
+    oracles = series[column]
+    for k, oracle in enumerate(oracles):
+      steps, values = zip(*oracles[oracle])
+      # The model solid and black, the all-GT check dotted: the oracles between them.
+      style = ({"color": "k", "linewidth": 2.0} if oracle == "none" else
+               {"color": "0.5", "linestyle": ":"} if oracle == "all" else
+               {"color": f"C{k % 10}", "linestyle": "-"})
+      ax.plot(steps, values, marker="o", markersize=3,
+              label="model" if oracle == "none" else oracle, **style)
+    better = "closer to 0" if column == "depth_log_bias" else (
+        "lower" if _LOWER_IS_BETTER.search(column) else "higher")
+    ax.set_title(f"{column} ({better} is better)", fontsize=10)
+    ax.set_xlabel("step")
+    ax.grid(alpha=0.3)
+  for ax in list(axes.flat)[len(columns):]:
+    ax.axis("off")
+  axes.flat[0].legend(fontsize=7, title="GT for", title_fontsize=7)
+  fig.suptitle("oracle attribution: the model, and each quantity replaced by its ground truth")
+  fig.tight_layout(rect=(0, 0, 1, 0.97))
+  fig.savefig(path, dpi=80)
+  plt.close(fig)
+  return True
+
+
 def plot_run(workdir: Any, out: Any = None, smooth: int = 10) -> list[pathlib.Path]:
   """Writes the run's PNGs; returns their paths.
 
@@ -182,6 +238,8 @@ def plot_run(workdir: Any, out: Any = None, smooth: int = 10) -> list[pathlib.Pa
     written.append(out / "train_losses.png")
   if evals and plot_evals(evals, out / "eval_metrics.png"):
     written.append(out / "eval_metrics.png")
+  if evals and plot_attribution(evals, out / "attribution.png"):
+    written.append(out / "attribution.png")
   if not written:
     raise PlotError(f"{workdir}: no metrics.jsonl rows and no eval_<step>.json to plot")
   return written

@@ -98,6 +98,57 @@ def test_table_and_largest_gain_hand_made():
   assert "largest gain in iou3d_mean: the size oracle (+0.2000" in text
 
 
+def test_depth_errors_hand_made():
+  ones = np.ones((2, 3), bool)
+  outputs = {"translation": np.zeros((2, 3, 3)), "pose_valid": ones.copy()}
+  batch = {"translation": np.zeros((2, 3, 3)), "box_valid": ones.copy(),
+           "image_valid": np.asarray([True, False])}
+  outputs["translation"][0, :, 2] = [2.0, 4.0, 8.0]  # Half, equal and twice the GT depth.
+  batch["translation"][..., 2] = 4.0
+  errors = attribution.DepthErrors()
+  errors.add(outputs, batch)  # Image 1 is padding.
+  got = errors.finalize()
+  assert got["depth_log_bias"] == pytest.approx(0.0)
+  assert got["depth_log_mae"] == pytest.approx(2 * np.log(2.0) / 3)
+  # Unsolved poses, padded boxes and non-positive depths are not scored.
+  outputs["pose_valid"][0, 0] = False
+  batch["box_valid"][0, 2] = False
+  outputs["translation"][0, 1, 2] = -1.0
+  assert attribution.DepthErrors().finalize() == {"depth_log_bias": None,
+                                                  "depth_log_mae": None}
+  empty = attribution.DepthErrors()
+  empty.add(outputs, batch)
+  assert empty.log_ratios == []
+  # Accumulators of several processes merge into the one of all their instances.
+  merged = attribution.DepthErrors.merged([errors.state_dict(), {"log_ratios": [np.log(0.5)]}])
+  assert merged.finalize()["depth_log_bias"] == pytest.approx(np.log(0.5) / 2)
+
+
+def test_a_too_large_size_puts_the_box_as_much_too_far(gt_batch):
+  # Every quantity from the GT but the size, 1.3x too large: the same projection from an
+  # object 1.3x the size is the box moved 1.3x as far along its ray (the solve is linear
+  # in the object points).
+  valid = gt_batch["box_valid"] & gt_batch["image_valid"][:, None]
+  # The solve reads the cells with known NOCS only (a cell of unknown NOCS would bend it).
+  known_nocs = np.where(gt_batch["nocs_valid"], 20.0, -20.0)
+  only_size_wrong = {"nocs": gt_batch["nocs"], "mask_logits": known_nocs,
+                     "size": gt_batch["size"] * 1.3, "rotation_allo": gt_batch["rotation_allo"],
+                     "centroid_2d": gt_batch["centroid_2d"]}
+  errors = {}
+  for oracle in ("nocs", "size"):
+    out = attribution.oracle_outputs(only_size_wrong, gt_batch, oracle, normalization="diagonal",
+                                     mask_threshold=0.5, min_points=1)
+    assert out["pose_valid"][valid].all()
+    errors[oracle] = attribution.DepthErrors()
+    errors[oracle].add(out, gt_batch)
+    assert len(errors[oracle].log_ratios) == valid.sum()
+  # Against the same solve with the GT size (whose own error is the RoI grid's sampling of
+  # the GT NOCS, a few % at the tiny data's boxes): log(1.3) further, per instance.
+  np.testing.assert_allclose(
+      np.subtract(errors["nocs"].log_ratios, errors["size"].log_ratios), np.log(1.3), atol=1e-5)
+  assert errors["nocs"].finalize()["depth_log_bias"] > errors["size"].finalize()["depth_log_bias"]
+
+
 @pytest.mark.slow
 def test_the_eval_loop_reports_attribution(tiny_config, tmp_path):
   tiny_config.total_steps = 1
@@ -110,7 +161,12 @@ def test_the_eval_loop_reports_attribution(tiny_config, tmp_path):
   rows = json.loads((workdir / "eval_1.json").read_text())["attribution"]
   assert list(rows) == ["none", *attribution.ORACLES]
   for key in attribution.COLUMNS:
-    assert rows["none"][key] == metrics[key]
+    if key not in attribution.DEPTH_COLUMNS:
+      assert rows["none"][key] == metrics[key]
+  for oracle in ("depth", "all"):  # The GT depth, exactly (all: to the solve's precision).
+    assert rows[oracle]["depth_log_bias"] == pytest.approx(0.0, abs=1e-4)
+    assert rows[oracle]["depth_log_mae"] == pytest.approx(0.0, abs=1e-4)
+  assert rows["none"]["depth_log_mae"] > 0
   # Every quantity from the ground truth: the ground-truth boxes, exactly.
   assert rows["all"]["iou3d_mean"] == pytest.approx(1.0, abs=1e-4)
   assert rows["all"]["mATE"] == pytest.approx(0.0, abs=1e-4)

@@ -38,8 +38,25 @@ def test_reads_rows_skipping_a_torn_last_line_and_evals_by_step(tmp_path):
 
 
 def test_running_mean_hand_computed():
-  np.testing.assert_allclose(plot_run.running_mean(np.asarray([1.0, 3, 5, 7]), 2), [1, 2, 4, 6])
+  # Centred windows: [1, 3], [3, 5], [5, 7], [7] for window 2; [1, 3], [1, 3, 5], ... for 3.
+  np.testing.assert_allclose(plot_run.running_mean(np.asarray([1.0, 3, 5, 7]), 2), [2, 4, 6, 7])
+  np.testing.assert_allclose(plot_run.running_mean(np.asarray([1.0, 3, 5, 7]), 3), [2, 3, 5, 6])
   np.testing.assert_allclose(plot_run.running_mean(np.asarray([1.0, 3]), 1), [1, 3])
+  # A straight line is its own centred mean away from the ends: no lag.
+  line = np.arange(20.0)
+  np.testing.assert_allclose(plot_run.running_mean(line, 5)[2:-2], line[2:-2])
+
+
+def test_attribution_series_by_column_and_oracle():
+  evals = [(500, {"attribution": {"none": {"iou3d_mean": 0.1, "mATE": None},
+                                  "size": {"iou3d_mean": 0.3, "mATE": 0.9}}}),
+           (1000, {"nocs_mae": 0.1}),  # An eval without the attribution.
+           (1500, {"attribution": {"none": {"iou3d_mean": 0.2, "mATE": 0.8},
+                                   "size": {"iou3d_mean": 0.4, "mATE": 0.7}}})]
+  assert plot_run.attribution_series(evals) == {
+      "iou3d_mean": {"none": [(500, 0.1), (1500, 0.2)], "size": [(500, 0.3), (1500, 0.4)]},
+      "mATE": {"size": [(500, 0.9), (1500, 0.7)], "none": [(1500, 0.8)]}}
+  assert plot_run.attribution_series([(1000, {"nocs_mae": 0.1})]) == {}
 
 
 @pytest.mark.slow
@@ -52,6 +69,15 @@ def test_writes_both_pngs_into_plots(tmp_path):
     assert image.std() > 5  # Something is drawn.
   out = tmp_path / "elsewhere"
   assert plot_run.plot_run(run, out) == [out / "train_losses.png", out / "eval_metrics.png"]
+  # With the oracle attribution in an eval file, its curves too.
+  result = json.loads((run / "eval_100.json").read_text())
+  result["attribution"] = {"none": {"iou3d_mean": 0.2, "depth_log_bias": -0.1},
+                           "depth": {"iou3d_mean": 0.5, "depth_log_bias": 0.0},
+                           "all": {"iou3d_mean": 1.0, "depth_log_bias": 0.0}}
+  (run / "eval_100.json").write_text(json.dumps(result))
+  assert plot_run.plot_run(run, out)[-1] == out / "attribution.png"
+  image = cv2.imread(str(out / "attribution.png"))
+  assert image is not None and image.std() > 5
 
 
 def test_nothing_to_plot_is_a_one_line_error(tmp_path, capsys):
