@@ -17,6 +17,15 @@ predicted. The ground truth is read at training time's RoI grid, so the NOCS
 and mask metrics of the `nocs` / `mask` oracles are bounded by that grid's
 resolution, not 0 / 1.
 
+A symmetric object (a bottle: any heading; a z180 class: two) has several
+equivalent labels, and a model trained with `loss.symmetry` predicts one of
+them, not necessarily the annotated one. The `nocs` and `rotation` oracles
+therefore take the ground truth in the equivalent frame nearest the predicted
+rotation (`symmetry_turns`): the GT NOCS turned by `geometry.turn_nocs`, the
+GT rotation by the same turn. Taking the annotated frame would pair, say, GT
+NOCS with a rotation predicted for another frame, a box the model never
+composed. `all` takes the annotated labels, so it stays the exact check.
+
 Depth is where most of the 3D error of a composed box goes (a box at the
 wrong distance misses in 3D IoU whatever its shape), and its sign says why: a
 depth solved from NOCS that spread too little, or from too small a size,
@@ -33,6 +42,7 @@ import numpy as np
 
 from nocsformer_jax import geometry
 from nocsformer_jax import outputs as outputs_lib
+from nocsformer_jax.data import categories
 from nocsformer_jax.models import localization
 
 # One oracle per composed quantity, then every one at once. "none" is the model.
@@ -56,6 +66,38 @@ def replaced(oracle: str) -> frozenset[str]:
   return frozenset((oracle,))
 
 
+def symmetry_turns(rotation_pred: np.ndarray, rotation_gt: np.ndarray,
+                   category: np.ndarray) -> np.ndarray:
+  """`(..., 3, 3)` turns `T` about +Z putting each GT label nearest the prediction.
+
+  The GT label `(R, n)` and `(R T^T, geometry.turn_nocs(n, T))` describe the same
+  object when `T` is a symmetry of its category (`data.categories`): any angle for
+  `"z"`, 0 or 180 degrees for `"z180"`, the identity (exactly) for `"none"`. Of
+  those, `T` maximises `trace(T R_gt^T R_pred)`, i.e. minimises the Frobenius
+  distance of `R_gt T^T` to `R_pred`: with `A = R_gt^T R_pred`,
+  `theta = atan2(A01 - A10, A00 + A11)` for `"z"`, a half turn for `"z180"` when
+  `A00 + A11 < 0`.
+
+  Args:
+    rotation_pred, rotation_gt: `(..., 3, 3)` (allocentric or egocentric alike:
+      the relative rotation `A` is the same).
+    category: `(...)` int ids (`data.categories.CATEGORIES` indices).
+  """
+  a = np.einsum("...ji,...jk->...ik", np.asarray(rotation_gt, np.float64),
+                np.asarray(rotation_pred, np.float64))
+  kinds = np.asarray([c.symmetry for c in categories.CATEGORY_TABLE])
+  kind = kinds[np.clip(np.asarray(category, np.int64), 0, categories.NUM_CATEGORIES - 1)]
+  theta = np.arctan2(a[..., 0, 1] - a[..., 1, 0], a[..., 0, 0] + a[..., 1, 1])
+  c, s = np.cos(theta), np.sin(theta)
+  half = a[..., 0, 0] + a[..., 1, 1] < 0
+  c = np.where(kind == "z", c, np.where((kind == "z180") & half, -1.0, 1.0))
+  s = np.where(kind == "z", s, 0.0)
+  turns = np.zeros(a.shape)
+  turns[..., 0, 0], turns[..., 0, 1], turns[..., 1, 0], turns[..., 1, 1] = c, -s, s, c
+  turns[..., 2, 2] = 1.0
+  return turns
+
+
 def oracle_outputs(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.ndarray],
                    oracle: str, *, normalization: str, mask_threshold: float,
                    min_points: int) -> dict[str, np.ndarray]:
@@ -65,8 +107,8 @@ def oracle_outputs(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.nda
     outputs: NumPy model outputs of a batch: `nocs (B, R, S, S, 3)`, `mask_logits
       (B, R, S, S)`, `size (B, R, 3)`, `rotation_allo (B, R, 3, 3)`, `centroid_2d (B, R, 2)`.
     batch: the input-pipeline batch (RoI-grid targets `nocs`, `nocs_valid`, `mask`,
-      `mask_valid`, `size`, `rotation_allo`, `centroid_2d`, `translation`, and `boxes`,
-      `intrinsics` of the model input).
+      `mask_valid`, `size`, `rotation_allo`, `centroid_2d`, `translation`, `category`,
+      and `boxes`, `intrinsics` of the model input).
     oracle: one of `ORACLES`.
     normalization, mask_threshold, min_points: the model's localization settings
       (`config.model.nocs_normalization`, `config.model.localization`).
@@ -80,15 +122,21 @@ def oracle_outputs(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.nda
   f64 = np.float64
   nocs = np.asarray(out["nocs"], f64)
   logits = np.asarray(out["mask_logits"], f64)
+  gt_nocs = np.asarray(batch["nocs"], f64)
+  gt_rotation_allo = np.asarray(batch["rotation_allo"], f64)
+  if oracle != "all":  # The GT in the symmetry frame nearest the prediction.
+    turns = symmetry_turns(out["rotation_allo"], gt_rotation_allo, batch["category"])
+    gt_nocs = geometry.turn_nocs(gt_nocs, turns[:, :, None, None])
+    gt_rotation_allo = gt_rotation_allo @ np.swapaxes(turns, -1, -2)
   if "nocs" in take:
     known = np.asarray(batch["nocs_valid"], bool)[..., None]
-    nocs = np.where(known, np.asarray(batch["nocs"], f64), nocs)
+    nocs = np.where(known, gt_nocs, nocs)
   if "mask" in take:
     gt_logits = np.where(np.asarray(batch["mask"]) > 0.5, _CERTAIN_LOGIT, -_CERTAIN_LOGIT)
     logits = np.where(np.asarray(batch["mask_valid"], bool), gt_logits, logits)
   size = np.asarray(batch["size"] if "size" in take else out["size"], f64)
-  rotation_allo = np.asarray(batch["rotation_allo"] if "rotation" in take
-                             else out["rotation_allo"], f64)
+  rotation_allo = gt_rotation_allo if "rotation" in take else np.asarray(
+      out["rotation_allo"], f64)
   centroid_2d = np.asarray(batch["centroid_2d"] if "centroid" in take else out["centroid_2d"],
                            f64)
   boxes = np.asarray(batch["boxes"], f64)

@@ -9,6 +9,7 @@ from nocsformer_jax import eval_loop
 from nocsformer_jax import geometry
 from nocsformer_jax import input_pipeline
 from nocsformer_jax import train
+from nocsformer_jax.data import categories
 from nocsformer_jax.evaluation import attribution
 
 
@@ -36,20 +37,29 @@ def _recomposed(batch, oracle):
                                     mask_threshold=0.5, min_points=1)
 
 
+def _turned_gt(batch, pred):
+  """The GT rotation and NOCS in the symmetry frame nearest `pred`'s rotation."""
+  turns = attribution.symmetry_turns(pred["rotation_allo"], batch["rotation_allo"],
+                                     batch["category"])
+  return {"rotation_allo": batch["rotation_allo"] @ np.swapaxes(turns, -1, -2),
+          "nocs": geometry.turn_nocs(batch["nocs"], turns[:, :, None, None])}
+
+
 def test_every_oracle_replaces_only_its_quantity(gt_batch):
   valid = gt_batch["box_valid"] & gt_batch["image_valid"][:, None]
   pred = _predicted(gt_batch)
+  turned = _turned_gt(gt_batch, pred)
   none_like = {}
   for oracle in attribution.QUANTITIES:
     out = _recomposed(gt_batch, oracle)
     for key, gt_key in (("size", "size"), ("rotation_allo", "rotation_allo"),
                         ("centroid_2d", "centroid_2d")):
       quantity = {"size": "size", "rotation_allo": "rotation", "centroid_2d": "centroid"}[key]
-      want = gt_batch[gt_key] if quantity == oracle else pred[key]
+      want = {**gt_batch, **turned}[gt_key] if quantity == oracle else pred[key]
       np.testing.assert_allclose(out[key], want, err_msg=f"{oracle}: {key}")
     known = gt_batch["nocs_valid"]
     if oracle == "nocs":
-      np.testing.assert_allclose(out["nocs"][known], gt_batch["nocs"][known])
+      np.testing.assert_allclose(out["nocs"][known], turned["nocs"][known], atol=1e-6)
     np.testing.assert_allclose(out["nocs"][~known], pred["nocs"][~known])
     seen = gt_batch["mask_valid"]
     if oracle == "mask":
@@ -71,6 +81,53 @@ def test_every_oracle_replaces_only_its_quantity(gt_batch):
   np.testing.assert_allclose(none_like["rotation"]["rotation"][valid], want[valid], atol=1e-6)
   with pytest.raises(ValueError, match="unknown oracle"):
     attribution.replaced("nocs_map")
+
+
+def _rz(angle):
+  return geometry.axis_angle_to_matrix([0.0, 0.0, 1.0], angle)
+
+
+def test_symmetry_turns_hand_made():
+  rng = np.random.default_rng(1)
+  gt = geometry.axis_angle_to_matrix(rng.normal(size=3), 1.1)
+  z, z180, none = (categories.category_index(n) for n in ("bottle", "tray", "chair"))
+  assert [categories.CATEGORY_TABLE[i].symmetry
+          for i in (z, z180, none)] == ["z", "z180", "none"]
+  # The prediction is the GT label turned by 40 / 170 degrees about +Z.
+  pred = np.stack([gt @ _rz(np.deg2rad(40)).T, gt @ _rz(np.deg2rad(170)).T,
+                   gt @ _rz(np.deg2rad(40)).T])
+  turns = attribution.symmetry_turns(pred, np.stack([gt] * 3), np.asarray([z, z180, none]))
+  np.testing.assert_allclose(turns[0], _rz(np.deg2rad(40)), atol=1e-12)
+  np.testing.assert_array_equal(turns[1], np.diag([-1.0, -1.0, 1.0]))  # The half turn.
+  np.testing.assert_array_equal(turns[2], np.eye(3))  # No symmetry: the label, exactly.
+  # A tilted prediction: no angle about +Z brings the GT closer than the chosen one.
+  tilted = pred[0] @ geometry.axis_angle_to_matrix([1.0, 0.3, 0.0], 0.4)
+  turn = attribution.symmetry_turns(tilted, gt, np.asarray(z))
+  best = np.linalg.norm(gt @ turn.T - tilted)
+  grid = [np.linalg.norm(gt @ _rz(a).T - tilted) for a in np.linspace(-np.pi, np.pi, 3601)]
+  assert best <= min(grid) + 1e-9
+
+
+def test_an_equivalent_frame_is_not_a_rotation_or_nocs_error(gt_batch):
+  # Every object a bottle (any heading is the same shape), predicted exactly but in the
+  # label frame turned by 50 degrees: the NOCS and rotation oracles change nothing.
+  batch = dict(gt_batch, category=np.full_like(gt_batch["category"],
+                                               categories.category_index("bottle")))
+  turn = _rz(np.deg2rad(50))
+  pred = {"nocs": geometry.turn_nocs(batch["nocs"], turn),
+          "mask_logits": np.where(batch["nocs_valid"], 20.0, -20.0),
+          "size": batch["size"], "rotation_allo": batch["rotation_allo"] @ turn.T,
+          "centroid_2d": batch["centroid_2d"]}
+  known = batch["nocs_valid"]
+  for oracle in ("nocs", "rotation"):
+    out = attribution.oracle_outputs(pred, batch, oracle, normalization="diagonal",
+                                     mask_threshold=0.5, min_points=1)
+    np.testing.assert_allclose(out["rotation_allo"], pred["rotation_allo"], atol=1e-9)
+    np.testing.assert_allclose(out["nocs"][known], pred["nocs"][known], atol=1e-6)  # float32 NOCS.
+  # `all` takes the annotated labels: the check that the composition is exact.
+  out = attribution.oracle_outputs(pred, batch, "all", normalization="diagonal",
+                                   mask_threshold=0.5, min_points=1)
+  np.testing.assert_allclose(out["rotation_allo"], batch["rotation_allo"])
 
 
 def test_all_ground_truth_gives_the_ground_truth_box(gt_batch):
