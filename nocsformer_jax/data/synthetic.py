@@ -567,6 +567,12 @@ def _label_turn(rng: np.random.Generator, category: str) -> np.ndarray | None:
   return None
 
 
+def _check_symmetric_labels(symmetric_labels: str) -> None:
+  if symmetric_labels not in SYMMETRIC_LABELS:
+    raise ValueError(f"symmetric_labels must be one of {SYMMETRIC_LABELS}, got "
+                     f"{symmetric_labels!r}")
+
+
 def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 256), *,
                  num_objects: tuple[int, int] = (3, 6), nocs_downscale: float = 1.0,
                  min_pixels: int | None = None, first_object_id: int | None = None,
@@ -603,9 +609,7 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
     `object_coords` float32 `(H, W, 3)` the renderer's hit points in the
     object's (label) frame (for tests; NaN off objects), `regime` str.
   """
-  if symmetric_labels not in SYMMETRIC_LABELS:
-    raise ValueError(f"symmetric_labels must be one of {SYMMETRIC_LABELS}, got "
-                     f"{symmetric_labels!r}")
+  _check_symmetric_labels(symmetric_labels)
   label_rng = rng.spawn(1)[0]  # Its own stream: the scene's draws are unchanged.
   height, width = image_size
   scene = _sample_scene(rng, image_size, num_objects)
@@ -737,9 +741,7 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
       raise ValueError(f"unknown split {split!r}; expected one of {release.SPLITS}")
   geometry.nocs_scale(np.ones(3), normalization)  # Refuses an unknown name before any work.
   geometry.map_pixel_shift(nocs_downscale, map_alignment)  # Likewise.
-  if symmetric_labels not in SYMMETRIC_LABELS:
-    raise ValueError(f"symmetric_labels must be one of {SYMMETRIC_LABELS}, got "
-                     f"{symmetric_labels!r}")
+  _check_symmetric_labels(symmetric_labels)
   jobs = [_FrameJob(out_dir, seed, split, index, tuple(image_size), tuple(num_objects),
                     float(nocs_downscale), bool(write_depth), normalization, map_alignment,
                     lidar if split in lidar_splits else None, symmetric_labels)

@@ -291,3 +291,12 @@ def test_symmetric_labels_are_the_rendered_frame_turned_by_a_symmetry():
 def test_symmetric_labels_must_be_named():
   with pytest.raises(ValueError, match="symmetric_labels"):
     synthetic.render_frame(np.random.default_rng(0), (32, 32), symmetric_labels="random")
+
+
+def test_an_unknown_symmetric_labels_mode_is_refused_before_anything_is_written(tmp_path):
+  with pytest.raises(ValueError, match="symmetric_labels must be one of"):
+    synthetic.render_frame(np.random.default_rng(0), (32, 32), symmetric_labels="turned")
+  out = tmp_path / "release"
+  with pytest.raises(ValueError, match="symmetric_labels must be one of"):
+    synthetic.generate_release(out, {"val": 1}, (32, 32), 0, symmetric_labels="turned")
+  assert not out.exists()
