@@ -50,9 +50,11 @@ QUANTITIES = ("nocs", "mask", "size", "rotation", "centroid", "depth")
 ORACLES = QUANTITIES + ("all",)
 # The table's columns (evaluator keys).
 DEPTH_COLUMNS = ("depth_log_bias", "depth_log_mae")
+# nocs_mae_sym too: the NOCS oracle's GT is turned into the prediction's symmetry frame,
+# which the plain mAE (against the annotated label) counts as an error.
 COLUMNS = ("ap3d@25", "ap3d@50", "iou3d_mean", "mATE", "mASE", "mAOE", "nocs_mae",
-           "mask_iou") + DEPTH_COLUMNS
-_LOWER_IS_BETTER = {"mATE", "mASE", "mAOE", "nocs_mae", "depth_log_mae"}
+           "nocs_mae_sym", "mask_iou") + DEPTH_COLUMNS
+_LOWER_IS_BETTER = {"mATE", "mASE", "mAOE", "nocs_mae", "nocs_mae_sym", "depth_log_mae"}
 # |logit| standing for a certain GT mask cell (sigmoid 1 - 2e-9).
 _CERTAIN_LOGIT = 20.0
 
@@ -226,10 +228,12 @@ def largest_gain(rows: Mapping[str, Mapping[str, Any]], metric: str = "iou3d_mea
 def format_table(rows: Mapping[str, Mapping[str, Any]],
                  metrics: Sequence[str] = COLUMNS) -> str:
   """The attribution table as fixed-width text, and the line naming the largest gain."""
-  head = f"{'oracle':9s}" + "".join(f"{m:>11s}" for m in metrics)
+  widths = [max(11, len(m) + 1) for m in metrics]
+  head = f"{'oracle':9s}" + "".join(f"{m:>{w}s}" for m, w in zip(metrics, widths))
   lines = [head]
   for name, row in rows.items():
-    cells = "".join(f"{'-':>11s}" if row.get(m) is None else f"{row[m]:11.4f}" for m in metrics)
+    cells = "".join(f"{'-':>{w}s}" if row.get(m) is None else f"{row[m]:{w}.4f}"
+                    for m, w in zip(metrics, widths))
     lines.append(f"{name:9s}{cells}")
   for metric in ("iou3d_mean", "ap3d@25"):
     best = largest_gain(rows, metric)

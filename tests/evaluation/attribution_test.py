@@ -153,6 +153,10 @@ def test_table_and_largest_gain_hand_made():
   assert name == "depth" and gain == pytest.approx(0.8)
   text = attribution.format_table(rows)
   assert "largest gain in iou3d_mean: the size oracle (+0.2000" in text
+  # Every column name stands apart, the long ones too, and the cells line up under them.
+  head, first = text.splitlines()[:2]
+  assert head.split() == ["oracle", *attribution.COLUMNS]
+  assert len(head) == len(first)
 
 
 def test_depth_errors_hand_made():
