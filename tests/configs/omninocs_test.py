@@ -40,7 +40,8 @@ def test_synthetic_variant_is_small_and_on_synthetic_data():
   assert config.data.name == "omninocs/synthetic:1.4.0"
   assert config.input.image_size % 14 == 0
   assert config.batch_size <= 16
-  assert config.total_steps <= 1200  # The main job must fit 15 min on 2 cores.
+  # The main job must fit 15 min on 2 cores at the slow days' ~0.8 steps/s, build included.
+  assert config.total_steps <= 600
 
 
 def test_synthetic_sparse_differs_from_synthetic_only_in_its_data():
