@@ -5,7 +5,7 @@ devices, 200k steps, Adam 1e-4). Variants, selected as
 `--config=configs/omninocs.py:ARG`:
 
   synthetic   CPU-sized end-to-end run on the embedded synthetic scenes
-              (a small ViT trained from scratch, small heads, 500 steps).
+              (a small ViT trained from scratch, small heads, 1000 steps of batch 4).
   synthetic_sparse  `synthetic` trained on LiDAR-sparse NOCS, scored on dense val.
   synthetic_long  `synthetic` trained 7000 steps, a checkpoint every 500 with the oracle
               attribution: what the method reaches with compute (README "Reference
@@ -235,11 +235,10 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   code path) with everything else. The measurements behind the values below are in
   configs/README.md.
   """
-  config.batch_size = 8
-  # Sized to the main job's 15 min at the slow days' 0.75-0.94 steps/s (with the dataset
-  # build); half the batch costs NOCS and AP. The solved-depth term below buys in these
-  # steps the 3D boxes that 1150 steps gave without it.
-  config.total_steps = 500
+  # Sized to the main job's 15 min on the slow days (build included). At that budget twice
+  # the updates of half the batch beat batch 8 (500 steps) on every 3D metric.
+  config.batch_size = 4
+  config.total_steps = 1000
   config.ckpt_steps = 200
   config.log_train_steps = 10
   # The version pins the build (1.4.0: symmetric objects' labels turned by a random
@@ -284,7 +283,8 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.loss.w_nocs_l1 = 3.0  # The metric is the L1 error, but the CE term outweighs it.
   config.loss.w_ss = 0.1  # ~1/4 of the NOCS term's gradient on the NOCS head at 168 px.
   config.loss.symmetry = True  # 1.4.0 labels symmetric objects with an arbitrary heading.
-  # The depth, not a head, limits the 3D boxes (the attribution); this term is on it.
+  # The depth, not a head, limits the 3D boxes (the attribution); this term is on it and
+  # gives, in half the compute, the 3D boxes 1150 steps of batch 8 gave without it.
   config.loss.w_solved_depth = 1.0
   config.eval.split = "val"
   config.eval.batch_size = 8
@@ -310,6 +310,7 @@ def _synthetic_long(config: ml_collections.ConfigDict) -> ml_collections.ConfigD
   schedule spans the whole run; every checkpoint is kept and scored (with the oracle
   attribution) by a separate `--mode=eval` process.
   """
+  config.batch_size = 8  # The reference run's batch (the main job's halves it for time).
   config.total_steps = 7000  # 2.1-2.6 h at the slow days' 0.75-0.94 steps/s.
   config.ckpt_steps = 500
   config.keep_checkpoints = 15  # All of them: the eval process may fall behind.

@@ -40,8 +40,9 @@ def test_synthetic_variant_is_small_and_on_synthetic_data():
   assert config.data.name == "omninocs/synthetic:1.4.0"
   assert config.input.image_size % 14 == 0
   assert config.batch_size <= 16
-  # The main job must fit 15 min on 2 cores at the slow days' ~0.8 steps/s, build included.
-  assert config.total_steps <= 600
+  # The main job must fit 15 min on 2 cores on the slow days, build included: at most the
+  # compute of 600 steps of batch 8.
+  assert config.total_steps * config.batch_size <= 600 * 8
 
 
 def test_synthetic_sparse_differs_from_synthetic_only_in_its_data():
@@ -65,7 +66,7 @@ def test_synthetic_long_is_synthetic_with_a_longer_budget():
   assert long["total_steps"] > 5 * short["total_steps"]
   assert long["keep_checkpoints"] * long["ckpt_steps"] >= long["total_steps"]  # All scored.
   assert long["eval"].pop("attribution") and not short["eval"].pop("attribution")
-  for key in ("total_steps", "ckpt_steps", "keep_checkpoints", "log_train_steps"):
+  for key in ("batch_size", "total_steps", "ckpt_steps", "keep_checkpoints", "log_train_steps"):
     long.pop(key), short.pop(key)
   long["eval"].pop("timeout_secs"), short["eval"].pop("timeout_secs")
   assert long == short  # The same model, data and recipe: the difference is the budget.
