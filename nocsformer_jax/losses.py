@@ -417,6 +417,17 @@ def _require(mapping, keys, what):
 # The weighted terms of the NOCSformer total: term name -> its `config.loss` weight.
 NOCSFORMER_WEIGHTS = {"size": "w_size", "mask": "w_mask", "nocs": "w_nocs", "ss": "w_ss",
                       "pnp": "w_pnp"}
+# Terms not in the paper, built only when their weight is non-zero.
+OPTIONAL_WEIGHTS = {"solved_depth": "w_solved_depth"}
+
+
+def weighted_terms(config) -> dict[str, str]:
+  """Term name -> weight key of every weighted term `config`'s NOCSformer total has.
+
+  (The category term is left out: it exists only with a classifier head.)
+  """
+  return {**NOCSFORMER_WEIGHTS,
+          **{t: w for t, w in OPTIONAL_WEIGHTS.items() if config.loss[w]}}
 
 
 def nocsformer_losses(outputs, batch, config):

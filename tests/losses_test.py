@@ -581,3 +581,11 @@ def test_solved_depth_gradient_reaches_the_nocs_and_the_size():
                                                jnp.ones((1, 1), bool))[0].sum()
   g_nocs, g_size = jax.grad(loss, argnums=(0, 1))(jnp.asarray(shrunk), jnp.asarray(size))
   assert float(jnp.abs(g_nocs).sum()) > 0 and float(g_size.sum()) < 0  # Larger size: farther.
+
+
+def test_weighted_terms_name_the_optional_term_only_when_it_is_on():
+  config = _config()
+  assert losses.weighted_terms(config) == losses.NOCSFORMER_WEIGHTS
+  config.loss.w_solved_depth = 1.0
+  assert losses.weighted_terms(config) == {**losses.NOCSFORMER_WEIGHTS,
+                                           "solved_depth": "w_solved_depth"}

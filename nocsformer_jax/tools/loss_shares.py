@@ -4,7 +4,7 @@ r"""How much each weighted loss term pulls on the model: values and gradient sha
       [--workdir=W [--step=N]] [--batches=4] [--config.loss.w_ss=0.1 ...]
 
 Over `--batches` training batches (augmented, as the trainer sees them), prints for
-every weighted term of the NOCSformer total (`losses.NOCSFORMER_WEIGHTS`) its
+every weighted term of the NOCSformer total (`losses.weighted_terms`) its
 weighted value and the norm of its weighted gradient, on all trainable
 parameters and on the NOCS head's: a loss weight chosen by this table gives
 the term the share it is meant to have, instead of one read off a paper that
@@ -47,8 +47,9 @@ def term_gradient_norms(model, params, batch, config, nocs_head_key="nocs_head")
   from nocsformer_jax import losses  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
 
-  names = list(losses.NOCSFORMER_WEIGHTS)
-  weights = jnp.asarray([float(config.loss[losses.NOCSFORMER_WEIGHTS[t]]) for t in names])
+  weight_keys = losses.weighted_terms(config)
+  names = list(weight_keys)
+  weights = jnp.asarray([float(config.loss[weight_keys[t]]) for t in names])
 
   def weighted_terms(p):
     outputs = model.apply({"params": p}, batch["image"], batch["boxes"], batch["box_valid"],
@@ -102,11 +103,11 @@ def main(argv):
   mean = {t: np.mean([r[t] for r in rows], axis=0) for t in rows[0]}
   total_value = sum(v[0] for v in mean.values())
   print(f"loss shares at {where}, {_BATCHES.value} batches of {config.batch_size}")
-  print(f"{'term':6s} {'weight':>8s} {'value':>9s} {'share':>6s} {'|grad|':>9s} "
+  print(f"{'term':12s} {'weight':>8s} {'value':>9s} {'share':>6s} {'|grad|':>9s} "
         f"{'|grad| nocs head':>17s}")
   for term, (value, grad, head) in mean.items():
-    weight = config.loss[losses.NOCSFORMER_WEIGHTS[term]]
-    print(f"{term:6s} {weight:8.3g} {value:9.4g} {value / total_value:6.1%} {grad:9.4g} "
+    weight = config.loss[losses.weighted_terms(config)[term]]
+    print(f"{term:12s} {weight:8.3g} {value:9.4g} {value / total_value:6.1%} {grad:9.4g} "
           f"{head:17.4g}")
   return 0
 

@@ -22,7 +22,9 @@ def test_term_values_and_gradients_match_the_total(tiny_config):
   batch = {k: jnp.asarray(v) for k, v in next(input_pipeline.create_train_iterator(config)).items()
            if np.asarray(v).dtype.kind in "biuf"}
   shares = loss_shares.term_gradient_norms(model, params, batch, config)
-  assert set(shares) == set(losses.NOCSFORMER_WEIGHTS)
+  # `tiny` (like `synthetic`) trains with the solved-depth term: it is counted too.
+  assert config.loss.w_solved_depth > 0
+  assert set(shares) == set(losses.NOCSFORMER_WEIGHTS) | {"solved_depth"}
 
   def total_and_terms(p):
     outputs = model.apply({"params": p}, batch["image"], batch["boxes"], batch["box_valid"],
