@@ -283,8 +283,8 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.loss.w_nocs_l1 = 3.0  # The metric is the L1 error, but the CE term outweighs it.
   config.loss.w_ss = 0.1  # ~1/4 of the NOCS term's gradient on the NOCS head at 168 px.
   config.loss.symmetry = True  # 1.4.0 labels symmetric objects with an arbitrary heading.
-  # The depth, not a head, limits the 3D boxes (the attribution); this term is on it and
-  # gives, in half the compute, the 3D boxes 1150 steps of batch 8 gave without it.
+  # The depth, not a head, limits the 3D boxes (the attribution); this term is on it: in
+  # half the compute, the AP@25 of 1150 steps of batch 8 without it (at a cost in sizes).
   config.loss.w_solved_depth = 1.0
   config.eval.split = "val"
   config.eval.batch_size = 8
