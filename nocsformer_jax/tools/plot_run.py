@@ -101,23 +101,51 @@ def running_mean(values: np.ndarray, window: int) -> np.ndarray:
   return (cumsum[stop] - cumsum[start]) / (stop - start)
 
 
-def _grid(n: int) -> tuple[int, int]:
+def _pyplot():
+  """matplotlib's pyplot on the file-only backend (imported late: `--help` stays light)."""
+  import matplotlib  # pylint: disable=g-import-not-at-top
+  matplotlib.use("Agg")
+  from matplotlib import pyplot as plt  # pylint: disable=g-import-not-at-top
+  return plt
+
+
+def _panels(plt, n: int):
+  """A figure of `n` panels, 4 to a row (the unused ones hidden), and those `n` axes."""
   cols = min(4, max(1, n))
-  return math.ceil(n / cols), cols
+  nrows = math.ceil(n / cols)
+  fig, axes = plt.subplots(nrows, cols, figsize=(4 * cols, 3 * nrows), squeeze=False)
+  for ax in list(axes.flat)[n:]:
+    ax.axis("off")
+  return fig, list(axes.flat)[:n]
+
+
+def _save(plt, fig, path: pathlib.Path, title: str) -> None:
+  fig.suptitle(title)
+  fig.tight_layout(rect=(0, 0, 1, 0.97))
+  fig.savefig(path, dpi=80)
+  plt.close(fig)
+
+
+def _metric_order(name: str) -> tuple[int, str]:
+  """Sort key: the paper's headline metrics first (`_FIRST`), the rest alphabetically."""
+  return (_FIRST.index(name) if name in _FIRST else len(_FIRST), name)
+
+
+def _panel_title(name: str) -> str:
+  better = "closer to 0" if name == "depth_log_bias" else (
+      "lower" if _LOWER_IS_BETTER.search(name) else "higher")
+  return f"{name} ({better} is better)"
 
 
 def plot_train(rows: list[dict[str, Any]], path: pathlib.Path, smooth: int) -> bool:
   """Writes the loss-term panels; False when there is no loss to plot."""
-  import matplotlib  # pylint: disable=g-import-not-at-top
-  matplotlib.use("Agg")
-  from matplotlib import pyplot as plt  # pylint: disable=g-import-not-at-top
   terms = sorted({k for r in rows for k in r if k.startswith("train/")} - _NOT_LOSSES,
                  key=lambda k: (k != "train/loss", k))
   if not terms:
     return False
-  nrows, ncols = _grid(len(terms))
-  fig, axes = plt.subplots(nrows, ncols, figsize=(4 * ncols, 3 * nrows), squeeze=False)
-  for ax, term in zip(axes.flat, terms):
+  plt = _pyplot()
+  fig, axes = _panels(plt, len(terms))
+  for ax, term in zip(axes, terms):
     pts = [(r["step"], r[term]) for r in rows if term in r and "step" in r]
     steps, values = (np.asarray(v, np.float64) for v in zip(*pts))
     ax.plot(steps, values, color="0.75", linewidth=0.8, label="logged")
@@ -127,30 +155,21 @@ def plot_train(rows: list[dict[str, Any]], path: pathlib.Path, smooth: int) -> b
     if np.all(values > 0) and values.max() / max(values.min(), 1e-12) > 20:
       ax.set_yscale("log")
     ax.grid(alpha=0.3)
-  for ax in list(axes.flat)[len(terms):]:
-    ax.axis("off")
-  axes.flat[0].legend(fontsize=8)
-  fig.suptitle("training losses (metrics.jsonl)")
-  fig.tight_layout(rect=(0, 0, 1, 0.97))
-  fig.savefig(path, dpi=80)
-  plt.close(fig)
+  axes[0].legend(fontsize=8)
+  _save(plt, fig, path, "training losses (metrics.jsonl)")
   return True
 
 
 def plot_evals(evals: list[tuple[int, dict[str, Any]]], path: pathlib.Path) -> bool:
   """Writes the eval-metric panels with dashed baselines; False without eval files."""
-  import matplotlib  # pylint: disable=g-import-not-at-top
-  matplotlib.use("Agg")
-  from matplotlib import pyplot as plt  # pylint: disable=g-import-not-at-top
   series = [(step, scalar_metrics(result)) for step, result in evals]
-  names = sorted({k for _, m in series for k in m},
-                 key=lambda k: (_FIRST.index(k) if k in _FIRST else len(_FIRST), k))
+  names = sorted({k for _, m in series for k in m}, key=_metric_order)
   if not names:
     return False
   baselines = evals[-1][1].get("baselines") or {}
-  nrows, ncols = _grid(len(names))
-  fig, axes = plt.subplots(nrows, ncols, figsize=(4 * ncols, 3 * nrows), squeeze=False)
-  for ax, name in zip(axes.flat, names):
+  plt = _pyplot()
+  fig, axes = _panels(plt, len(names))
+  for ax, name in zip(axes, names):
     pts = [(step, m[name]) for step, m in series if name in m]
     steps, values = zip(*pts)
     ax.plot(steps, values, "o-", color="C0", label="model")
@@ -158,18 +177,13 @@ def plot_evals(evals: list[tuple[int, dict[str, Any]]], path: pathlib.Path) -> b
       value = scalar_metrics(result).get(name) if isinstance(result, dict) else None
       if value is not None:
         ax.axhline(value, linestyle="--", color=f"C{k + 1}", label=baseline)
-    ax.set_title(f"{name} ({'lower' if _LOWER_IS_BETTER.search(name) else 'higher'} is better)",
-                 fontsize=10)
+    ax.set_title(_panel_title(name), fontsize=10)
     ax.set_xlabel("step")
     ax.set_xlim(0, 1.05 * max(step for step, _ in series))
     ax.grid(alpha=0.3)
-  for ax in list(axes.flat)[len(names):]:
-    ax.axis("off")
-  axes.flat[0].legend(fontsize=8)
-  fig.suptitle(f"eval metrics ({evals[-1][1].get('split', 'eval')} split; dashed: baselines)")
-  fig.tight_layout(rect=(0, 0, 1, 0.97))
-  fig.savefig(path, dpi=80)
-  plt.close(fig)
+  axes[0].legend(fontsize=8)
+  _save(plt, fig, path,
+        f"eval metrics ({evals[-1][1].get('split', 'eval')} split; dashed: baselines)")
   return True
 
 
@@ -186,16 +200,13 @@ def attribution_series(evals: list[tuple[int, dict[str, Any]]]
 
 def plot_attribution(evals: list[tuple[int, dict[str, Any]]], path: pathlib.Path) -> bool:
   """Writes one panel per attribution column, a line per oracle; False without any."""
-  import matplotlib  # pylint: disable=g-import-not-at-top
-  matplotlib.use("Agg")
-  from matplotlib import pyplot as plt  # pylint: disable=g-import-not-at-top
   series = attribution_series(evals)
   if not series:
     return False
-  columns = sorted(series, key=lambda k: (_FIRST.index(k) if k in _FIRST else len(_FIRST), k))
-  nrows, ncols = _grid(len(columns))
-  fig, axes = plt.subplots(nrows, ncols, figsize=(4 * ncols, 3 * nrows), squeeze=False)
-  for ax, column in zip(axes.flat, columns):
+  columns = sorted(series, key=_metric_order)
+  plt = _pyplot()
+  fig, axes = _panels(plt, len(columns))
+  for ax, column in zip(axes, columns):
     oracles = series[column]
     for k, oracle in enumerate(oracles):
       steps, values = zip(*oracles[oracle])
@@ -205,18 +216,12 @@ def plot_attribution(evals: list[tuple[int, dict[str, Any]]], path: pathlib.Path
                {"color": f"C{k % 10}", "linestyle": "-"})
       ax.plot(steps, values, marker="o", markersize=3,
               label="model" if oracle == "none" else oracle, **style)
-    better = "closer to 0" if column == "depth_log_bias" else (
-        "lower" if _LOWER_IS_BETTER.search(column) else "higher")
-    ax.set_title(f"{column} ({better} is better)", fontsize=10)
+    ax.set_title(_panel_title(column), fontsize=10)
     ax.set_xlabel("step")
     ax.grid(alpha=0.3)
-  for ax in list(axes.flat)[len(columns):]:
-    ax.axis("off")
-  axes.flat[0].legend(fontsize=7, title="GT for", title_fontsize=7)
-  fig.suptitle("oracle attribution: the model, and each quantity replaced by its ground truth")
-  fig.tight_layout(rect=(0, 0, 1, 0.97))
-  fig.savefig(path, dpi=80)
-  plt.close(fig)
+  axes[0].legend(fontsize=7, title="GT for", title_fontsize=7)
+  _save(plt, fig, path,
+        "oracle attribution: the model, and each quantity replaced by its ground truth")
   return True
 
 
