@@ -126,7 +126,8 @@ def oracle_outputs(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.nda
   logits = np.asarray(out["mask_logits"], f64)
   gt_nocs = np.asarray(batch["nocs"], f64)
   gt_rotation_allo = np.asarray(batch["rotation_allo"], f64)
-  if oracle != "all":  # The GT in the symmetry frame nearest the prediction.
+  if oracle != "all" and take & {"nocs", "rotation"}:  # The GT in the frame nearest the
+    # prediction (`all` keeps the annotated labels; the other oracles read neither).
     turns = symmetry_turns(out["rotation_allo"], gt_rotation_allo, batch["category"])
     gt_nocs = geometry.turn_nocs(gt_nocs, turns[:, :, None, None])
     gt_rotation_allo = gt_rotation_allo @ np.swapaxes(turns, -1, -2)
