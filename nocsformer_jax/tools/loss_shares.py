@@ -105,8 +105,9 @@ def main(argv):
   print(f"loss shares at {where}, {_BATCHES.value} batches of {config.batch_size}")
   print(f"{'term':12s} {'weight':>8s} {'value':>9s} {'share':>6s} {'|grad|':>9s} "
         f"{'|grad| nocs head':>17s}")
+  weight_keys = losses.weighted_terms(config)
   for term, (value, grad, head) in mean.items():
-    weight = config.loss[losses.weighted_terms(config)[term]]
+    weight = config.loss[weight_keys[term]]
     print(f"{term:12s} {weight:8.3g} {value:9.4g} {value / total_value:6.1%} {grad:9.4g} "
           f"{head:17.4g}")
   return 0
