@@ -217,16 +217,18 @@ def compute_maps(depth: np.ndarray, intrinsics: Any, objects: list[release.Objec
     rot = np.stack([np.asarray(o.rotation, np.float64) for o in objects])  # (K, 3, 3)
     trans = np.stack([np.asarray(o.translation, np.float64) for o in objects])  # (K, 3)
     size = np.stack([np.asarray(o.size, np.float64) for o in objects])  # (K, 3)
-    local = np.einsum("knj,kji->kni", points[None] - trans[:, None], rot)  # R^T (x - t)
     half = size / 2 + box_margin * np.linalg.norm(size, axis=-1, keepdims=True)
-    inside = np.all(np.abs(local) <= half[:, None], axis=-1)  # (K, N)
     if instance_mask is not None:
+      # Each object tests only the points its mask id names (ids are unique): the
+      # background and the other objects' pixels need no box test.
       point_ids = instance_mask[rows, cols].astype(np.int64)
-      match = point_ids[None] == ids[:, None]  # (K, N)
-      k_of = np.argmax(match, axis=0)
-      has = match.any(axis=0) & inside[k_of, np.arange(num)]
-      owner = np.where(has, k_of, -1)
+      for k in range(len(objects)):
+        sel = np.nonzero(point_ids == ids[k])[0]
+        local = (points[sel] - trans[k]) @ rot[k]  # R^T (x - t), row-wise.
+        owner[sel[np.all(np.abs(local) <= half[k], axis=-1)]] = k
     else:
+      local = np.einsum("knj,kji->kni", points[None] - trans[:, None], rot)  # R^T (x - t)
+      inside = np.all(np.abs(local) <= half[:, None], axis=-1)  # (K, N)
       dist = np.linalg.norm(points[None] - trans[:, None], axis=-1)  # (K, N)
       dist = np.where(inside, dist, np.inf)
       k_of = np.argmin(dist, axis=0)

@@ -444,6 +444,28 @@ def _sample_scene(rng, image_size, num_objects):
               light=light / np.linalg.norm(light), background=background)
 
 
+def _rays_near_box(uv: np.ndarray, intrinsics: np.ndarray, rotation: np.ndarray,
+                   translation: np.ndarray, half: np.ndarray) -> np.ndarray:
+  """Indices of the image points `uv (N, 2)` whose rays may hit the box `(R, t, half)`.
+
+  A box wholly in front of the camera projects into the convex hull of its
+  projected corners, so a ray outside their bounding rectangle (grown by a pixel
+  against rounding) misses it. This only skips rays; the hits of the others are
+  computed as before, so the renders are bit-identical with and without it. A
+  box reaching behind the image plane keeps every ray.
+  """
+  signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+  corners = (signs * half) @ rotation.T + translation  # (8, 3) camera frame.
+  if np.any(corners[:, 2] <= 1e-3):
+    return np.arange(len(uv))
+  fx, fy, cx, cy = intrinsics
+  u = fx * corners[:, 0] / corners[:, 2] + cx
+  v = fy * corners[:, 1] / corners[:, 2] + cy
+  inside = ((uv[:, 0] >= u.min() - 1) & (uv[:, 0] <= u.max() + 1)
+            & (uv[:, 1] >= v.min() - 1) & (uv[:, 1] <= v.max() + 1))
+  return np.nonzero(inside)[0]
+
+
 def _cast_rays(scene: dict, uv: np.ndarray, height: int) -> dict[str, np.ndarray]:
   """Casts the camera rays through image points `uv (N, 2)` into the scene.
 
@@ -489,14 +511,17 @@ def _cast_rays(scene: dict, uv: np.ndarray, height: int) -> dict[str, np.ndarray
     else:
       colour[sel] = bg["wall"] * _apply_texture(bg["wall_tex"], p_w / 3)[:, None]
 
-  # Objects: cull with the object's box, then intersect its parts.
+  # Objects: cull with the object's box (its image rectangle, then the box), then
+  # intersect its parts.
   for k, obj in enumerate(scene["objects"]):
     rot, trans = obj["rotation"], obj["translation"]
     o_obj = -trans @ rot  # R^T (0 - t)
-    d_obj = d @ rot  # R^T d, row-wise.
-    safe = np.where(np.abs(d_obj) < 1e-15, 1e-15, d_obj)
-    t_box, _ = _ray_box(o_obj, safe, 1.0 / safe, np.zeros(3), obj["size"] / 2 + 1e-6)
-    cand = np.nonzero(t_box < depth)[0]
+    d_obj = d @ rot  # R^T d, row-wise (all rays: a row's product is the same in any subset).
+    half = obj["size"] / 2 + 1e-6
+    near = _rays_near_box(uv, intr, rot, trans, half)
+    safe = np.where(np.abs(d_obj[near]) < 1e-15, 1e-15, d_obj[near])
+    t_box, _ = _ray_box(o_obj, safe, 1.0 / safe, np.zeros(3), half)
+    cand = near[t_box < depth[near]]
     if not len(cand):
       continue
     t, n, part = _cast_object(o_obj, d_obj[cand], obj["size"], obj["parts"])

@@ -65,6 +65,42 @@ def test_deterministic_per_seed():
   assert not np.array_equal(a["image"], c["image"])
 
 
+def test_image_rectangle_culling_changes_no_pixel(monkeypatch):
+  # Frames at the generator's size and a downscaled-map frame (rays off the pixel grid).
+  cases = [(synthetic.frame_rng(0, "train", i), (192, 192), 1.0) for i in range(4)]
+  cases.append((np.random.default_rng(7), (96, 128), 2.0))
+  culled = [synthetic.render_frame(rng, size, nocs_downscale=d) for rng, size, d in cases]
+  kept_all = []
+  monkeypatch.setattr(synthetic, "_rays_near_box", lambda uv, *_: np.arange(len(uv)))
+  for rng, size, d in [(synthetic.frame_rng(0, "train", i), (192, 192), 1.0) for i in range(4)]:
+    kept_all.append(synthetic.render_frame(rng, size, nocs_downscale=d))
+  kept_all.append(synthetic.render_frame(np.random.default_rng(7), (96, 128), nocs_downscale=2.0))
+  for a, b in zip(culled, kept_all):
+    for key in ("image", "depth", "instance_ids", "nocs_raw", "instances", "object_coords"):
+      np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_rays_near_box_keeps_every_ray_that_hits_and_skips_far_ones():
+  intr = np.array([100.0, 100.0, 64.0, 48.0])
+  uv = geometry.pixel_centers(96, 128).reshape(-1, 2)
+  rot = geometry.axis_angle_to_matrix([0.3, 1.0, 0.2], 0.7)
+  half = np.array([0.3, 0.2, 0.4])
+  d = np.stack([(uv[:, 0] - intr[2]) / intr[0], (uv[:, 1] - intr[3]) / intr[1],
+                np.ones(len(uv))], -1)
+  for trans, all_kept in (([0.2, -0.1, 3.0], False), ([0.3, 0.0, 0.45], True)):
+    trans = np.asarray(trans)
+    near = synthetic._rays_near_box(uv, intr, rot, trans, half)
+    d_obj = d @ rot
+    safe = np.where(np.abs(d_obj) < 1e-15, 1e-15, d_obj)
+    t, _ = synthetic._ray_box(-trans @ rot, safe, 1.0 / safe, np.zeros(3), half)
+    hits = np.nonzero(np.isfinite(t))[0]
+    assert len(hits) and np.isin(hits, near).all()
+    # In front of the camera only the box's image rectangle; reaching behind it: all.
+    assert (len(near) == len(uv)) == all_kept
+    if not all_kept:
+      assert len(near) < 2 * len(hits)
+
+
 @pytest.mark.parametrize("category", synthetic.CATEGORIES)
 def test_parts_fill_a_tight_box(category):
   rng = np.random.default_rng(0)
