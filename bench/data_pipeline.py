@@ -3,6 +3,7 @@
   python bench/data_pipeline.py [--config=configs/omninocs.py[:ARG]] [--image_size=896]
                                 [--data_dir=D --name=omninocs/synthetic] [--no-jitter]
                                 [--batch_size=8 --num_batches=12] [--json=FILE] [--quick]
+                                [--autotune]
 
 Without `--data_dir` a small synthetic dataset (`--frames` train frames at
 `--source_size`) is built in a temporary folder first (in-process TFDS
@@ -53,9 +54,12 @@ from nocsformer_jax.data import synthetic  # pylint: disable=wrong-import-positi
 
 
 def _config(spec: str, name: str, data_dir: str, image_size: int | None,
-            batch_size: int | None, jitter: bool, impl: str = "tf"):
+            batch_size: int | None, jitter: bool, impl: str = "tf",
+            autotune: bool | None = None):
   """The config `spec` names, reading `name` from `data_dir`, with the bench's overrides."""
   config = benchlib.load_config(spec)
+  if autotune is not None:
+    config.input.autotune = autotune
   config.data.name = name
   config.data.data_dir = data_dir
   if image_size:
@@ -177,6 +181,9 @@ def main() -> None:
   parser.add_argument("--batch_size", type=int, default=None, help="default: the config's")
   parser.add_argument("--jitter", action=argparse.BooleanOptionalAction, default=True,
                       help="photometric + 5%% box jitter on (default), or the config's settings")
+  parser.add_argument("--autotune", action=argparse.BooleanOptionalAction, default=None,
+                      help="tf.data autotuning on / off (default: the config's "
+                           "input.autotune)")
   parser.add_argument("--num_batches", type=int, default=12)
   parser.add_argument("--frames", type=int, default=48, help="train frames if building")
   parser.add_argument("--source_size", type=int, nargs=2, default=(192, 256), help="H W")
@@ -201,9 +208,10 @@ def main() -> None:
                                synthetic_frames={"train": args.frames, "val": 4},
                                synthetic_image_size=tuple(args.source_size))
     ob.Builder(config=config, data_dir=data_dir).download_and_prepare()
-  config = _config(args.config, name, data_dir, args.image_size, args.batch_size, args.jitter)
+  config = _config(args.config, name, data_dir, args.image_size, args.batch_size, args.jitter,
+                   autotune=args.autotune)
   numpy_config = _config(args.config, name, data_dir, args.image_size, args.batch_size,
-                         args.jitter, impl="numpy")
+                         args.jitter, impl="numpy", autotune=args.autotune)
   b, n, size = config.batch_size, args.num_batches, config.input.image_size
 
   def eval_rate(cfg):
@@ -236,13 +244,15 @@ def main() -> None:
   params = ip.Params.from_config(config)
   print(f"input pipeline of {args.config} at {size}x{size}, batch {b}, {n} batches, "
         f"targets {params.max_instances} x {params.roi_output_size}^2, "
-        f"jitter {'on' if args.jitter else 'as configured'}, dataset {name} ({data_dir})")
+        f"jitter {'on' if args.jitter else 'as configured'}, "
+        f"tf.data autotune {'on' if params.autotune else 'off'}, dataset {name} ({data_dir})")
   print(f"{'measure':<22}{'rate':>10}  {'unit':<11}{'CPU ms/item':>12}")
   for key, (rate, cpu) in rows.items():
     print(f"{key:<22}{rate:>10.2f}  {units.get(key, 'examples/s'):<11}{cpu:>12.2f}")
   print(f"{'ratio train/raw':<22}{ratio:>10.3f}")
   if args.json:
     meta = {"config": args.config, "image_size": size, "batch_size": b, "jitter": args.jitter,
+            "autotune": params.autotune,
             "max_instances": params.max_instances, "roi_output_size": params.roi_output_size,
             "num_batches": n, "dataset": name,
             "source_size": list(args.source_size)}

@@ -58,6 +58,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.input.box_jitter = 0.0  # Fraction of box size; 0 disables.
   config.input.shuffle_buffer = 2_000
   config.input.prefetch = 2
+  # tf.data autotuning. Off, map parallelism is one call per core (as fast on this 2-core
+  # machine, bench/data_pipeline.py), and deleting an iterator does not wait up to a
+  # minute for the autotuner's thread (TF 2.21; configs/README.md).
+  config.input.autotune = False
   config.input.min_box_size = 1.0  # Pixels; narrower/shorter boxes after augmentation are dropped.
   config.input.nocs_resample = "bilinear"  # GT NOCS on the RoI grid: "bilinear" | "nearest".
   config.input.targets_impl = "tf"  # Per-object targets in "tf" ops (faster) | "numpy".

@@ -342,6 +342,23 @@ def test_resume_gives_the_same_next_batch(data_dir):
   assert {"dropped_objects", "truncated_objects"} <= set(it.stats)
 
 
+def test_autotune_setting_reaches_the_datasets_and_leaves_the_stream_unchanged(data_dir):
+  raw = tfds.builder("omninocs/all", data_dir=data_dir).as_dataset(
+      split="train", decoders=ip.encoded_decoders())
+  batches = {}
+  for autotune in (False, True):
+    config = _config(data_dir, autotune=autotune, photometric_jitter=True)
+    params = ip.Params.from_config(config)
+    assert params.autotune is autotune
+    train = ip.train_dataset(raw, 6, params, 2)
+    evals, _ = ip.eval_dataset(raw, 6, 6, params, 2)
+    assert train.options().autotune.enabled is autotune
+    assert evals.options().autotune.enabled is autotune
+    batches[autotune] = [b["image"] for b in tfds.as_numpy(train.take(4))]
+  for off, on in zip(batches[False], batches[True]):  # Parallelism never reorders the stream.
+    np.testing.assert_array_equal(off, on)
+
+
 def _objects_per_epoch(config, epochs):
   """{frame_id: [set of object ids trained on in epoch e, ...]} over `epochs` epochs."""
   it = ip.create_train_iterator(config)

@@ -56,10 +56,14 @@ def process_split(builder: tfds.core.DatasetBuilder, split: str, process_index: 
   return mine, builder.info.splits[mine].num_examples, max(counts)
 
 
-def _options() -> tf.data.Options:
+def _options(params: Params) -> tf.data.Options:
   options = tf.data.Options()
   options.deterministic = True
   options.experimental_optimization.map_parallelization = True
+  # Off: AUTOTUNE parallelism stays at one call per CPU core. On, the autotuner's thread
+  # makes deleting the iterator wait out its current period (up to a minute: the main
+  # job paused 0-37 s after training, configs/README.md).
+  options.autotune.enabled = params.autotune
   return options
 
 
@@ -87,7 +91,7 @@ def train_dataset(raw: tf.data.Dataset, num_examples: int, params: Params, batch
                                             epoch=i // num_examples),
               num_parallel_calls=_num_parallel(), deterministic=True)
   ds = ds.batch(batch_size, drop_remainder=True)
-  return ds.with_options(_options()).prefetch(params.prefetch)
+  return ds.with_options(_options(params)).prefetch(params.prefetch)
 
 
 def eval_dataset(raw: tf.data.Dataset, num_examples: int, max_examples: int, params: Params,
@@ -105,7 +109,7 @@ def eval_dataset(raw: tf.data.Dataset, num_examples: int, max_examples: int, par
     blank = tf.nest.map_structure(lambda s: tf.zeros(s.shape, s.dtype), ds.element_spec)
     ds = ds.concatenate(tf.data.Dataset.from_tensors(blank).repeat(pad))
   ds = ds.batch(batch_size, drop_remainder=True)
-  return ds.with_options(_options()).prefetch(params.prefetch), num_steps
+  return ds.with_options(_options(params)).prefetch(params.prefetch), num_steps
 
 
 class InputIterator:

@@ -23,6 +23,7 @@ class Params:
   shuffle_buffer: int
   prefetch: int
   seed: int
+  autotune: bool = False
   # How the release's maps sit on the image grid (geometry.MAP_ALIGNMENTS), as measured.
   map_alignment: str = "block"
 
@@ -46,4 +47,5 @@ class Params:
                min_box_size=float(inp.min_box_size), nocs_resample=resample,
                targets_impl=impl,
                shuffle_buffer=int(inp.shuffle_buffer), prefetch=int(inp.prefetch),
-               seed=int(config.seed), map_alignment=str(alignment))
+               seed=int(config.seed), map_alignment=str(alignment),
+               autotune=bool(inp.autotune))
