@@ -343,6 +343,7 @@ ADDED_CONFIG_KEYS = {
     "loss.symmetry": False,
     "loss.symmetry_turns": 12,
     "loss.w_solved_depth": 0.0,
+    "model.localization.size_gradient": True,
     "eval.attribution": False,
     "model.nocs_head.num_categories": 0,
     "model.size_head.num_categories": 0,

@@ -118,9 +118,12 @@ class NOCSformer(nn.Module):
         (mask_prob > cfg.localization.mask_threshold).astype(jnp.float32))
     pixels = geometry.roi_grid_centers(boxes, grid)
     n = grid * grid
+    # Without the size's gradient, a depth loss (loss.w_solved_depth) trains only what
+    # places the box along its ray (NOCS spread, rotation, centroid), not the size.
+    size = out["size"] if cfg.localization.size_gradient else jax.lax.stop_gradient(out["size"])
     loc = localization.solve_depth(
         out["nocs"].reshape(batch, num_boxes, n, 3), weights.reshape(batch, num_boxes, n),
-        pixels.reshape(batch, num_boxes, n, 2), out["size"], out["rotation"],
+        pixels.reshape(batch, num_boxes, n, 2), size, out["rotation"],
         out["centroid_2d"], jnp.broadcast_to(intrinsics[:, None], (batch, num_boxes, 4)), boxes,
         normalization=cfg.nocs_normalization, min_points=cfg.localization.min_points)
     out["depth"] = loc["depth"]

@@ -197,3 +197,30 @@ def test_model_appends_box_geometry_only_when_enabled(tiny_model_config, tiny_in
       assert change > 1e-4
     else:
       assert change < 1e-6
+
+
+def test_depth_reaches_the_size_head_only_with_size_gradient(tiny_model_config, tiny_inputs,
+                                                             run_fast):
+  """`localization.size_gradient = False`: the same depth, but a loss on it trains
+  the NOCS / PnP heads and none of the size head."""
+  norms, depths = {}, {}
+  for size_gradient in (True, False):
+    cfg = tiny_model_config()
+    cfg.localization.size_gradient = size_gradient
+    model = registry.build_model(cfg)
+    variables = run_fast(lambda rng, m=model: registry.init_variables(m, rng, 1, 28, 1),
+                         jax.random.key(0))
+
+    def depth_loss(params, x, m=model):
+      out = m.apply({"params": params}, **x, train=False)
+      return jnp.sum(jnp.log(out["depth"]) * x["box_valid"]), out["depth"]
+
+    (_, depths[size_gradient]), grads = run_fast(
+        jax.value_and_grad(depth_loss, has_aux=True), variables["params"], tiny_inputs)
+    norms[size_gradient] = {k: float(sum(np.abs(np.asarray(g)).sum() for g in jax.tree.leaves(v)))
+                            for k, v in grads.items()}
+  np.testing.assert_allclose(depths[True], depths[False], rtol=1e-6)  # (fusion: last bits)
+  assert norms[True]["size_head"] > 0 and norms[False]["size_head"] == 0.0
+  for head in ("nocs_head", "pnp_head"):
+    assert norms[False][head] > 0
+    np.testing.assert_allclose(norms[False][head], norms[True][head], rtol=1e-5)
