@@ -141,6 +141,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.localization.mask_threshold = 0.5  # Cells with sigmoid(mask) above it are used.
   config.model.localization.min_points = 4  # Fewer cells -> pose_valid False (+ fallback depth).
   # Whether the solved depth's gradient (only loss.w_solved_depth has one) reaches the size.
+  # Off, `synthetic` got better sizes and a worse AP@25 (configs/README.md): kept on.
   config.model.localization.size_gradient = True
   config.model.mlp_ratio = 4.0  # MLP hidden / width in every head transformer block.
   # NOCS normalisation used to scale NOCS by size; follows config.data (a reference).
