@@ -454,16 +454,12 @@ def _rays_near_box(uv: np.ndarray, intrinsics: np.ndarray, rotation: np.ndarray,
   computed as before, so the renders are bit-identical with and without it. A
   box reaching behind the image plane keeps every ray.
   """
-  signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-  corners = (signs * half) @ rotation.T + translation  # (8, 3) camera frame.
+  corners = geometry.box_corners(rotation, translation, 2 * half)  # (8, 3) camera frame.
   if np.any(corners[:, 2] <= 1e-3):
     return np.arange(len(uv))
-  fx, fy, cx, cy = intrinsics
-  u = fx * corners[:, 0] / corners[:, 2] + cx
-  v = fy * corners[:, 1] / corners[:, 2] + cy
-  inside = ((uv[:, 0] >= u.min() - 1) & (uv[:, 0] <= u.max() + 1)
-            & (uv[:, 1] >= v.min() - 1) & (uv[:, 1] <= v.max() + 1))
-  return np.nonzero(inside)[0]
+  projected = geometry.project(corners, intrinsics)  # (8, 2)
+  lo, hi = projected.min(0) - 1, projected.max(0) + 1
+  return np.nonzero(np.all((uv >= lo) & (uv <= hi), axis=-1))[0]
 
 
 def _cast_rays(scene: dict, uv: np.ndarray, height: int) -> dict[str, np.ndarray]:

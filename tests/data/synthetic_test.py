@@ -66,16 +66,15 @@ def test_deterministic_per_seed():
 
 
 def test_image_rectangle_culling_changes_no_pixel(monkeypatch):
-  # Frames at the generator's size and a downscaled-map frame (rays off the pixel grid).
-  cases = [(synthetic.frame_rng(0, "train", i), (192, 192), 1.0) for i in range(4)]
-  cases.append((np.random.default_rng(7), (96, 128), 2.0))
-  culled = [synthetic.render_frame(rng, size, nocs_downscale=d) for rng, size, d in cases]
-  kept_all = []
+  def render_cases():  # Fresh generators each time: rendering consumes them.
+    # Frames at the generator's size and a downscaled-map frame (rays off the pixel grid).
+    cases = [(synthetic.frame_rng(0, "train", i), (192, 192), 1.0) for i in range(4)]
+    cases.append((np.random.default_rng(7), (96, 128), 2.0))
+    return [synthetic.render_frame(rng, size, nocs_downscale=d) for rng, size, d in cases]
+
+  culled = render_cases()
   monkeypatch.setattr(synthetic, "_rays_near_box", lambda uv, *_: np.arange(len(uv)))
-  for rng, size, d in [(synthetic.frame_rng(0, "train", i), (192, 192), 1.0) for i in range(4)]:
-    kept_all.append(synthetic.render_frame(rng, size, nocs_downscale=d))
-  kept_all.append(synthetic.render_frame(np.random.default_rng(7), (96, 128), nocs_downscale=2.0))
-  for a, b in zip(culled, kept_all):
+  for a, b in zip(culled, render_cases()):
     for key in ("image", "depth", "instance_ids", "nocs_raw", "instances", "object_coords"):
       np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 

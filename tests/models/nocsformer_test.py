@@ -12,6 +12,12 @@ from nocsformer_jax.models import registry
 from nocsformer_jax.models import trunk
 
 
+def _l1_norms(grads):
+  """{top-level param part: sum of |gradient|}."""
+  return {k: float(sum(np.abs(np.asarray(g)).sum() for g in jax.tree.leaves(v)))
+          for k, v in grads.items()}
+
+
 def _loss(out):
   return (jnp.sum(out["mask_logits"] ** 2) + jnp.sum(out["nocs"]) + jnp.sum(out["size"])
           + jnp.sum(out["rotation_allo"]) + jnp.sum(out["centroid_offset"]))
@@ -81,8 +87,7 @@ def test_pose_decoding_is_consistent(tiny, tiny_model_config):
 
 def test_backbone_gets_zero_gradient_and_heads_do_not(tiny):
   *_, grads = tiny
-  norms = {k: float(sum(np.abs(np.asarray(g)).sum() for g in jax.tree.leaves(v)))
-           for k, v in grads.items()}
+  norms = _l1_norms(grads)
   assert set(norms) == {"backbone", "dpt", "roi_norm", "image_skip", "image_skip_norm",
                         "nocs_head", "size_head", "pnp_head"}
   assert norms["backbone"] == 0.0
@@ -217,8 +222,7 @@ def test_depth_reaches_the_size_head_only_with_size_gradient(tiny_model_config, 
 
     (_, depths[size_gradient]), grads = run_fast(
         jax.value_and_grad(depth_loss, has_aux=True), variables["params"], tiny_inputs)
-    norms[size_gradient] = {k: float(sum(np.abs(np.asarray(g)).sum() for g in jax.tree.leaves(v)))
-                            for k, v in grads.items()}
+    norms[size_gradient] = _l1_norms(grads)
   np.testing.assert_allclose(depths[True], depths[False], rtol=1e-6)  # (fusion: last bits)
   assert norms[True]["size_head"] > 0 and norms[False]["size_head"] == 0.0
   for head in ("nocs_head", "pnp_head"):
