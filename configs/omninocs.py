@@ -104,6 +104,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.model.image_skip.num_convs = 2
   config.model.image_skip.mode = "image"  # image (convs, then RoIAlign) | roi (RoIAlign, then convs).
   config.model.roi_sampling_ratio = 2
+  # In training the heads process `keep` RoIs of every `group` consecutive frames (valid
+  # boxes first, a random subset of a crowded group; nocsformer.select_train_rois): the
+  # padding slots cost head work for nothing. 0: every slot (the paper).
+  config.model.train_rois = ml_collections.ConfigDict({"group": 0, "keep": 0})
   # Append the box's aspect ratio, angular size and cell rays to the RoI
   # features (trunk.box_geometry_channels; not in the paper: False).
   config.model.box_geometry = False

@@ -80,6 +80,16 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   need(not (config.eval.attribution and config.model.kind != "nocsformer"),
        "eval.attribution", config.eval.attribution,
        "needs model.kind='nocsformer' (the oracles recompose its NOCS-based boxes)")
+  budget = config.model.train_rois
+  for key in ("group", "keep"):
+    value = budget[key]
+    need(isinstance(value, int) and not isinstance(value, bool) and value >= 0,
+         f"model.train_rois.{key}", value, "must be an integer >= 0 (0: every RoI)")
+  if budget.keep:
+    need(budget.group > 0 and config.batch_size % budget.group == 0, "model.train_rois.group",
+         budget.group, f"must divide batch_size={config.batch_size} when train_rois.keep > 0")
+    need(config.model.kind == "nocsformer", "model.train_rois.keep", budget.keep,
+         "needs model.kind='nocsformer' (the heads it budgets)")
   robust = config.loss.ss_robust_px
   need(isinstance(robust, (int, float)) and math.isfinite(robust) and robust >= 0,
        "loss.ss_robust_px", robust, "must be finite and >= 0 (0: the plain distance)")

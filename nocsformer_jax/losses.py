@@ -112,11 +112,15 @@ def _cell_mean(per_cell: jax.Array, weight: jax.Array):
   return mean, total > 0
 
 
-def instance_valid(batch: Mapping[str, Any]) -> jax.Array:
-  """`(B, R)` bool: a real box of a real (non-padding) image."""
+def instance_valid(batch: Mapping[str, Any],
+                   outputs: Mapping[str, Any] | None = None) -> jax.Array:
+  """`(B, R)` bool: a real box of a real (non-padding) image that the heads processed
+  (`outputs["roi_trained"]`, under a `model.train_rois` budget)."""
   valid = jnp.asarray(batch["box_valid"], bool)
   if "image_valid" in batch:
     valid = valid & jnp.asarray(batch["image_valid"], bool)[:, None]
+  if outputs is not None and "roi_trained" in outputs:
+    valid = valid & outputs["roi_trained"]
   return valid
 
 
@@ -445,7 +449,7 @@ def nocsformer_losses(outputs, batch, config):
   if num_bins == 0:
     nocs_logits = None  # Continuous-regression ablation: L1 only.
   lw = config.loss
-  valid = instance_valid(batch)
+  valid = instance_valid(batch, outputs)
   f32 = jnp.float32
 
   l_mask, v_mask = mask_loss(outputs["mask_logits"], jnp.asarray(batch["mask"]),

@@ -309,6 +309,24 @@ def test_config_values_no_run_can_use_are_refused_before_the_workdir(tiny_config
   assert "Traceback" not in result.stderr and not (tmp_path / "wd2").exists()
 
 
+def test_train_roi_budget_values_are_checked(tiny_config):
+  bad = tiny_config.copy_and_resolve_references()
+  bad.model.train_rois.group, bad.model.train_rois.keep = bad.batch_size + 1, 3
+  with pytest.raises(config_checks.ConfigError) as raised:
+    config_checks.check_config(bad)
+  assert (f"config.model.train_rois.group={bad.batch_size + 1} must divide "
+          f"batch_size={bad.batch_size}") in str(raised.value)
+  bad.model.train_rois.group, bad.model.train_rois.keep = 1, -1
+  with pytest.raises(config_checks.ConfigError, match=r"train_rois.keep=-1 must be an integer"):
+    config_checks.check_config(bad)
+  bad.model.kind, bad.model.train_rois.keep = "cubeformer", 2
+  with pytest.raises(config_checks.ConfigError, match=r"train_rois.keep=2 needs model.kind"):
+    config_checks.check_config(bad)
+  good = tiny_config.copy_and_resolve_references()
+  good.model.train_rois.group, good.model.train_rois.keep = 1, 2
+  config_checks.check_config(good)
+
+
 @pytest.fixture(scope="module")
 def per_axis_data_dir(tmp_path_factory) -> str:
   """`omninocs/synthetic_tiny_per_axis`: the tiny dataset's scenes with per-axis NOCS maps."""

@@ -57,6 +57,38 @@ def head_modules(config, dtype: Any) -> dict[str, nn.Module]:
   }
 
 
+def select_train_rois(box_valid: jax.Array, group: int, keep: int,
+                      rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Which RoIs the heads process in training: `keep` of each `group` consecutive frames.
+
+  A frame holds `R` box slots but 3.5 objects on average in the synthetic data (at most 6),
+  so at `R = 6` the heads spend ~40 % of their work on padding. A budget per group of
+  frames keeps the valid boxes first; when a group holds more than `keep`, a random subset
+  of them (drawn from `rng`, so no frame or slot is favoured). Groups of whole frames keep
+  the selection inside a data-parallel shard (`batch / group` groups).
+
+  Args:
+    box_valid: `(B, R)` bool; `B` a multiple of `group`.
+    group, keep: frames per group, RoIs the heads process per group.
+    rng: PRNG key of the random order.
+
+  Returns:
+    `(indices, trained)`: `(B / group * keep,)` int32 indices into the flattened `B * R`
+    RoIs, and `(B, R)` bool: the valid boxes that were selected (the losses' boxes).
+  """
+  batch, num_boxes = box_valid.shape
+  if batch % group:
+    raise ValueError(f"model.train_rois.group={group} must divide the batch of {batch} frames")
+  slots = group * num_boxes
+  valid = box_valid.reshape(batch // group, slots)
+  # Valid boxes rank in [1, 2), padding in [0, 1): valid first, in a random order.
+  priority = valid.astype(jnp.float32) + jax.random.uniform(rng, valid.shape)
+  order = jnp.argsort(-priority, axis=1)[:, :keep].astype(jnp.int32)
+  indices = (order + slots * jnp.arange(batch // group, dtype=jnp.int32)[:, None]).reshape(-1)
+  selected = jnp.zeros(batch * num_boxes, bool).at[indices].set(True).reshape(batch, num_boxes)
+  return indices, selected & box_valid
+
+
 class NOCSformer(nn.Module):
   """NOCSformer. `config` = `config.model` (a FrozenConfigDict; see `registry.build_model`)."""
   config: Any
@@ -82,7 +114,10 @@ class NOCSformer(nn.Module):
         centroid_offset (B, R, 2); centroid_2d (B, R, 2) px;
         depth (B, R); translation (B, R, 3); pose_valid (B, R) bool;
         category_logits (B, R, num_categories) when nocs_head.num_categories > 0;
-        size_category_logits (B, R, num_categories) when size_head.num_categories > 0.
+        size_category_logits (B, R, num_categories) when size_head.num_categories > 0;
+        roi_trained (B, R) bool in training under a `train_rois` budget: the boxes the
+        heads processed (the others hold copies of another box's outputs; the losses
+        skip them, `select_train_rois`).
     """
     cfg = self.config
     dtype = trunk.compute_dtype(cfg)
@@ -93,9 +128,23 @@ class NOCSformer(nn.Module):
     rois = trunk.roi_features(cfg, images, boxes, intrinsics, dtype)
     s = cfg.roi_size
     rois = rois.reshape(batch * num_boxes, s, s, rois.shape[-1])
-    unflat = lambda x: x.reshape(batch, num_boxes, *x.shape[1:])
+    budget = cfg.train_rois
+    trained = None
+    if train and budget.keep and budget.keep < budget.group * num_boxes:
+      indices, trained = select_train_rois(box_valid, budget.group, budget.keep,
+                                           self.make_rng("dropout"))
+      # Each slot reads its own head outputs when selected, another selected RoI's when
+      # not: every output stays a finite head output, and the losses skip those slots.
+      source = jnp.zeros(batch * num_boxes, jnp.int32).at[indices].set(
+          jnp.arange(indices.shape[0], dtype=jnp.int32))
+      select = lambda x: x[indices]
+      unflat = lambda x: x[source].reshape(batch, num_boxes, *x.shape[1:])
+    else:
+      select = lambda x: x
+      unflat = lambda x: x.reshape(batch, num_boxes, *x.shape[1:])
 
     head = head_modules(cfg, dtype)
+    rois = select(rois)
     nocs_out = head["nocs_head"](rois, train)
     size_out = head["size_head"](rois, train)
     out = {k: unflat(v) for k, v in {**nocs_out, **size_out}.items()}
@@ -108,7 +157,7 @@ class NOCSformer(nn.Module):
     if cfg.pnp_head.stop_gradient:
       pnp_in = jax.lax.stop_gradient(pnp_in)
     pnp_in = jnp.concatenate([pnp_in, coords], axis=-1).reshape(batch * num_boxes, grid, grid, 6)
-    pnp_out = head["pnp_head"](pnp_in, train)
+    pnp_out = head["pnp_head"](select(pnp_in), train)
     out.update({k: unflat(v) for k, v in pnp_out.items()})
     out.update(trunk.decode_pose(out["rotation_6d_allo"], out["centroid_offset"], boxes, intrinsics))
 
@@ -129,6 +178,8 @@ class NOCSformer(nn.Module):
     out["depth"] = loc["depth"]
     out["translation"] = loc["translation"]
     out["pose_valid"] = loc["pose_valid"] & box_valid
+    if trained is not None:
+      out["roi_trained"] = trained
     return out
 
 

@@ -228,3 +228,60 @@ def test_depth_reaches_the_size_head_only_with_size_gradient(tiny_model_config, 
   for head in ("nocs_head", "pnp_head"):
     assert norms[False][head] > 0
     np.testing.assert_allclose(norms[False][head], norms[True][head], rtol=1e-5)
+
+
+def test_select_train_rois_keeps_valid_boxes_within_each_group():
+  valid = np.zeros((4, 6), bool)
+  valid[0, :5] = valid[1, :6] = True  # Group 0 (frames 0-1): 11 valid boxes.
+  valid[2, :2] = valid[3, [1, 4]] = True  # Group 1 (frames 2-3): 4 valid boxes.
+  picks = []
+  for seed in range(3):
+    indices, trained = nocsformer.select_train_rois(jnp.asarray(valid), 2, 8,
+                                                    jax.random.key(seed))
+    indices, trained = np.asarray(indices), np.asarray(trained)
+    assert indices.shape == (16,) and len(set(indices.tolist())) == 16
+    assert np.all(indices[:8] < 12) and np.all(indices[8:] >= 12)  # Inside its group.
+    flat = valid.reshape(-1)
+    assert flat[indices[:8]].all()  # Crowded group: 8 of its 11 valid boxes, no padding.
+    assert set(np.flatnonzero(flat[12:]) + 12) <= set(indices[8:].tolist())  # All 4 kept.
+    assert trained.sum() == 8 + 4 and not np.any(trained & ~valid)
+    picks.append(frozenset(indices[:8].tolist()))
+  assert len(set(picks)) > 1  # A random subset, not the first slots.
+  again, _ = nocsformer.select_train_rois(jnp.asarray(valid), 2, 8, jax.random.key(0))
+  assert frozenset(np.asarray(again)[:8].tolist()) == picks[0]  # Same key, same subset.
+  with pytest.raises(ValueError, match="must divide the batch"):
+    nocsformer.select_train_rois(jnp.asarray(valid), 3, 8, jax.random.key(0))
+
+
+def test_train_roi_budget_gives_the_selected_boxes_their_own_outputs(tiny_model_config,
+                                                                    tiny_inputs, run_fast):
+  """Under `train_rois` the heads see fewer RoIs; a selected box's outputs are those of
+  the full model (dropout is 0 here), the others are marked for the losses to skip."""
+  full_cfg = tiny_model_config()
+  budget_cfg = tiny_model_config()
+  budget_cfg.train_rois.group, budget_cfg.train_rois.keep = 2, 3  # 4 valid boxes of 6.
+  outs = {}
+  for name, cfg in (("full", full_cfg), ("budget", budget_cfg)):
+    model = registry.build_model(cfg)
+    variables = run_fast(lambda rng, m=model: registry.init_variables(m, rng, 1, 28, 1),
+                         jax.random.key(0))
+    outs[name] = run_fast(
+        lambda p, x, m=model: m.apply({"params": p}, **x, train=True,
+                                      rngs={"dropout": jax.random.key(1)}),
+        variables["params"], tiny_inputs)
+  full, budget = outs["full"], outs["budget"]
+  assert "roi_trained" not in full
+  trained = np.asarray(budget["roi_trained"])
+  assert trained.sum() == 3 and not np.any(trained & ~np.asarray(tiny_inputs["box_valid"]))
+  for key in ("mask_logits", "nocs", "size", "rotation", "centroid_2d", "depth"):
+    assert budget[key].shape == full[key].shape, key
+    assert bool(jnp.all(jnp.isfinite(budget[key]))), key
+    np.testing.assert_allclose(np.asarray(budget[key])[trained], np.asarray(full[key])[trained],
+                               rtol=1e-4, atol=1e-5, err_msg=key)
+  # Evaluation runs every box whatever the budget.
+  model = registry.build_model(budget_cfg)
+  variables = run_fast(lambda rng: registry.init_variables(model, rng, 1, 28, 1),
+                       jax.random.key(0))
+  evaluated = run_fast(lambda p, x: model.apply({"params": p}, **x, train=False),
+                       variables["params"], tiny_inputs)
+  assert "roi_trained" not in evaluated
