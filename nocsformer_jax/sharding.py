@@ -204,11 +204,11 @@ def check_process_batch_layout(global_batch: int, mesh: Mesh,
 # XLA compiler options of `create_sharded`'s one-off init, per platform. On CPU a model's init
 # is one small fusion per parameter's random draw (1163 for the `synthetic` state), each
 # through LLVM's -O2 pipeline: 14.6 s of compile for a program that runs in 0.05 s. -O1 takes
-# 8.0 s and gives the same bits (all 655 leaves; tests/sharding_test.py checks it): without
-# fast-math the level does not change IEEE results, and multiply-adds are contracted into FMAs
-# at -O1 as at -O2 (the -O0 code, which does not contract them, differs in the last bits).
-# The train step keeps the default: its ops are library kernels, and -O1 saved 3.5 s of its
-# 26 s compile while changing its results.
+# 8.0 s and gave the same bits (all 655 leaves, AMD EPYC; tests/sharding_test.py checks the
+# tiny state on whatever machine runs it): XLA:CPU compiles without fast-math, so the level
+# should not change IEEE results. -O0 did change 4 leaves in the last bits (likely its
+# multiply-adds not contracted into FMAs). The train step keeps the default: -O1 saved 3.5 s
+# of its 26 s compile but changed its results.
 INIT_COMPILER_OPTIONS = {"cpu": {"xla_backend_optimization_level": 1}}
 
 
