@@ -147,6 +147,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # Whether the solved depth's gradient (only loss.w_solved_depth has one) reaches the size.
   # Off, `synthetic` got better sizes and a worse AP@25 (configs/README.md): kept on.
   config.model.localization.size_gradient = True
+  # Whether that gradient reaches the rotation and centroid (the PnP head). From scratch,
+  # off, the rotation term leaves its plateau at ~100-150 steps instead of ~200-1000
+  # (`synthetic`, configs/README.md): early on the gradient through a solve on poor NOCS
+  # outweighs the rotation's own 0.1-weighted term.
+  config.model.localization.pose_gradient = True
   config.model.mlp_ratio = 4.0  # MLP hidden / width in every head transformer block.
   # NOCS normalisation used to scale NOCS by size; follows config.data (a reference).
   config.model.nocs_normalization = config.data.get_ref("nocs_normalization")
@@ -297,6 +302,7 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   # The depth, not a head, limits the 3D boxes (the attribution); this term is on it: in
   # half the compute, the AP@25 of 1150 steps of batch 8 without it (at a cost in sizes).
   config.loss.w_solved_depth = 1.0
+  m.localization.pose_gradient = False  # An early, reliable rotation: the better 3D boxes.
   config.eval.split = "val"
   config.eval.batch_size = 8
   # The baselines' statistics from the whole training split: the bar as high as it gets.

@@ -344,6 +344,7 @@ ADDED_CONFIG_KEYS = {
     "loss.symmetry_turns": 12,
     "loss.w_solved_depth": 0.0,
     "model.localization.size_gradient": True,
+    "model.localization.pose_gradient": True,
     "model.train_rois.group": 0,
     "model.train_rois.keep": 0,
     "eval.attribution": False,

@@ -170,10 +170,14 @@ class NOCSformer(nn.Module):
     # Without the size's gradient, a depth loss (loss.w_solved_depth) trains only what
     # places the box along its ray (NOCS spread, rotation, centroid), not the size.
     size = out["size"] if cfg.localization.size_gradient else jax.lax.stop_gradient(out["size"])
+    # Without the pose's gradient it trains neither the PnP head's rotation nor its centroid.
+    rotation, centroid_2d = out["rotation"], out["centroid_2d"]
+    if not cfg.localization.pose_gradient:
+      rotation, centroid_2d = jax.lax.stop_gradient((rotation, centroid_2d))
     loc = localization.solve_depth(
         out["nocs"].reshape(batch, num_boxes, n, 3), weights.reshape(batch, num_boxes, n),
-        pixels.reshape(batch, num_boxes, n, 2), size, out["rotation"],
-        out["centroid_2d"], jnp.broadcast_to(intrinsics[:, None], (batch, num_boxes, 4)), boxes,
+        pixels.reshape(batch, num_boxes, n, 2), size, rotation,
+        centroid_2d, jnp.broadcast_to(intrinsics[:, None], (batch, num_boxes, 4)), boxes,
         normalization=cfg.nocs_normalization, min_points=cfg.localization.min_points)
     out["depth"] = loc["depth"]
     out["translation"] = loc["translation"]

@@ -204,14 +204,17 @@ def test_model_appends_box_geometry_only_when_enabled(tiny_model_config, tiny_in
       assert change < 1e-6
 
 
-def test_depth_reaches_the_size_head_only_with_size_gradient(tiny_model_config, tiny_inputs,
-                                                             run_fast):
-  """`localization.size_gradient = False`: the same depth, but a loss on it trains
-  the NOCS / PnP heads and none of the size head."""
+@pytest.mark.parametrize("switch, stopped_head", [("size_gradient", "size_head"),
+                                                   ("pose_gradient", "pnp_head")])
+def test_depth_gradient_switches_stop_only_their_head(tiny_model_config, tiny_inputs,
+                                                      run_fast, switch, stopped_head):
+  """`localization.size_gradient` / `pose_gradient = False`: the same depth, but a loss
+  on it trains none of the size head / PnP head and the other heads as before."""
   norms, depths = {}, {}
-  for size_gradient in (True, False):
+  for enabled in (True, False):
     cfg = tiny_model_config()
-    cfg.localization.size_gradient = size_gradient
+    cfg.localization.size_gradient = cfg.localization.pose_gradient = True
+    cfg.localization[switch] = enabled
     model = registry.build_model(cfg)
     variables = run_fast(lambda rng, m=model: registry.init_variables(m, rng, 1, 28, 1),
                          jax.random.key(0))
@@ -220,14 +223,16 @@ def test_depth_reaches_the_size_head_only_with_size_gradient(tiny_model_config, 
       out = m.apply({"params": params}, **x, train=False)
       return jnp.sum(jnp.log(out["depth"]) * x["box_valid"]), out["depth"]
 
-    (_, depths[size_gradient]), grads = run_fast(
+    (_, depths[enabled]), grads = run_fast(
         jax.value_and_grad(depth_loss, has_aux=True), variables["params"], tiny_inputs)
-    norms[size_gradient] = _l1_norms(grads)
+    norms[enabled] = _l1_norms(grads)
   np.testing.assert_allclose(depths[True], depths[False], rtol=1e-6)  # (fusion: last bits)
-  assert norms[True]["size_head"] > 0 and norms[False]["size_head"] == 0.0
-  for head in ("nocs_head", "pnp_head"):
+  assert norms[True][stopped_head] > 0 and norms[False][stopped_head] == 0.0
+  for head in {"nocs_head", "size_head", "pnp_head"} - {stopped_head}:
     assert norms[False][head] > 0
-    np.testing.assert_allclose(norms[False][head], norms[True][head], rtol=1e-5)
+    # The pose's path also carries NOCS-head gradient (through the PnP input).
+    if not (switch == "pose_gradient" and head == "nocs_head"):
+      np.testing.assert_allclose(norms[False][head], norms[True][head], rtol=1e-5)
 
 
 def test_select_train_rois_keeps_valid_boxes_within_each_group():
