@@ -73,8 +73,10 @@ def select_train_rois(box_valid: jax.Array, group: int, keep: int,
     rng: PRNG key of the random order.
 
   Returns:
-    `(indices, trained)`: `(B / group * keep,)` int32 indices into the flattened `B * R`
-    RoIs, and `(B, R)` bool: the valid boxes that were selected (the losses' boxes).
+    `(indices, source, trained)`: `(B / group * keep,)` int32 indices into the flattened
+    `B * R` RoIs; `(B * R,)` int32, each slot's row among the kept RoIs (its own where
+    selected, row 0 where not); `(B, R)` bool: the valid boxes that were selected (the
+    losses' boxes).
   """
   batch, num_boxes = box_valid.shape
   if batch % group:
@@ -85,8 +87,10 @@ def select_train_rois(box_valid: jax.Array, group: int, keep: int,
   priority = valid.astype(jnp.float32) + jax.random.uniform(rng, valid.shape)
   order = jnp.argsort(-priority, axis=1)[:, :keep].astype(jnp.int32)
   indices = (order + slots * jnp.arange(batch // group, dtype=jnp.int32)[:, None]).reshape(-1)
+  rows = jnp.arange(indices.shape[0], dtype=jnp.int32)
+  source = jnp.zeros(batch * num_boxes, jnp.int32).at[indices].set(rows)
   selected = jnp.zeros(batch * num_boxes, bool).at[indices].set(True).reshape(batch, num_boxes)
-  return indices, selected & box_valid
+  return indices, source, selected & box_valid
 
 
 class NOCSformer(nn.Module):
@@ -131,12 +135,10 @@ class NOCSformer(nn.Module):
     budget = cfg.train_rois
     trained = None
     if train and budget.keep and budget.keep < budget.group * num_boxes:
-      indices, trained = select_train_rois(box_valid, budget.group, budget.keep,
-                                           self.make_rng("dropout"))
+      indices, source, trained = select_train_rois(box_valid, budget.group, budget.keep,
+                                                   self.make_rng("dropout"))
       # Each slot reads its own head outputs when selected, another selected RoI's when
       # not: every output stays a finite head output, and the losses skip those slots.
-      source = jnp.zeros(batch * num_boxes, jnp.int32).at[indices].set(
-          jnp.arange(indices.shape[0], dtype=jnp.int32))
       select = lambda x: x[indices]
       unflat = lambda x: x[source].reshape(batch, num_boxes, *x.shape[1:])
     else:

@@ -211,13 +211,15 @@ def test_depth_gradient_switches_stop_only_their_head(tiny_model_config, tiny_in
   """`localization.size_gradient` / `pose_gradient = False`: the same depth, but a loss
   on it trains none of the size head / PnP head and the other heads as before."""
   norms, depths = {}, {}
+  variables = None
   for enabled in (True, False):
     cfg = tiny_model_config()
     cfg.localization.size_gradient = cfg.localization.pose_gradient = True
     cfg.localization[switch] = enabled
     model = registry.build_model(cfg)
-    variables = run_fast(lambda rng, m=model: registry.init_variables(m, rng, 1, 28, 1),
-                         jax.random.key(0))
+    if variables is None:  # The switches leave the params alone: both models share them.
+      variables = run_fast(lambda rng, m=model: registry.init_variables(m, rng, 1, 28, 1),
+                           jax.random.key(0))
 
     def depth_loss(params, x, m=model):
       out = m.apply({"params": params}, **x, train=False)
@@ -241,10 +243,11 @@ def test_select_train_rois_keeps_valid_boxes_within_each_group():
   valid[2, :2] = valid[3, [1, 4]] = True  # Group 1 (frames 2-3): 4 valid boxes.
   picks = []
   for seed in range(3):
-    indices, trained = nocsformer.select_train_rois(jnp.asarray(valid), 2, 8,
-                                                    jax.random.key(seed))
-    indices, trained = np.asarray(indices), np.asarray(trained)
+    indices, source, trained = nocsformer.select_train_rois(jnp.asarray(valid), 2, 8,
+                                                            jax.random.key(seed))
+    indices, source, trained = np.asarray(indices), np.asarray(source), np.asarray(trained)
     assert indices.shape == (16,) and len(set(indices.tolist())) == 16
+    np.testing.assert_array_equal(source[indices], np.arange(16))  # Each kept slot's row.
     assert np.all(indices[:8] < 12) and np.all(indices[8:] >= 12)  # Inside its group.
     flat = valid.reshape(-1)
     assert flat[indices[:8]].all()  # Crowded group: 8 of its 11 valid boxes, no padding.
@@ -252,7 +255,7 @@ def test_select_train_rois_keeps_valid_boxes_within_each_group():
     assert trained.sum() == 8 + 4 and not np.any(trained & ~valid)
     picks.append(frozenset(indices[:8].tolist()))
   assert len(set(picks)) > 1  # A random subset, not the first slots.
-  again, _ = nocsformer.select_train_rois(jnp.asarray(valid), 2, 8, jax.random.key(0))
+  again, _, _ = nocsformer.select_train_rois(jnp.asarray(valid), 2, 8, jax.random.key(0))
   assert frozenset(np.asarray(again)[:8].tolist()) == picks[0]  # Same key, same subset.
   with pytest.raises(ValueError, match="must divide the batch"):
     nocsformer.select_train_rois(jnp.asarray(valid), 3, 8, jax.random.key(0))
@@ -265,9 +268,9 @@ def test_train_roi_budget_gives_the_selected_boxes_their_own_outputs(tiny_model_
   full_cfg = tiny_model_config()
   budget_cfg = tiny_model_config()
   budget_cfg.train_rois.group, budget_cfg.train_rois.keep = 2, 3  # 4 valid boxes of 6.
-  outs = {}
+  outs, models = {}, {}
   for name, cfg in (("full", full_cfg), ("budget", budget_cfg)):
-    model = registry.build_model(cfg)
+    model = models[name] = registry.build_model(cfg)
     variables = run_fast(lambda rng, m=model: registry.init_variables(m, rng, 1, 28, 1),
                          jax.random.key(0))
     outs[name] = run_fast(
@@ -283,10 +286,7 @@ def test_train_roi_budget_gives_the_selected_boxes_their_own_outputs(tiny_model_
     assert bool(jnp.all(jnp.isfinite(budget[key]))), key
     np.testing.assert_allclose(np.asarray(budget[key])[trained], np.asarray(full[key])[trained],
                                rtol=1e-4, atol=1e-5, err_msg=key)
-  # Evaluation runs every box whatever the budget.
-  model = registry.build_model(budget_cfg)
-  variables = run_fast(lambda rng: registry.init_variables(model, rng, 1, 28, 1),
-                       jax.random.key(0))
-  evaluated = run_fast(lambda p, x: model.apply({"params": p}, **x, train=False),
+  # Evaluation runs every box whatever the budget (the loop's last params: the budget's).
+  evaluated = run_fast(lambda p, x: models["budget"].apply({"params": p}, **x, train=False),
                        variables["params"], tiny_inputs)
   assert "roi_trained" not in evaluated
