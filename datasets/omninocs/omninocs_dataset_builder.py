@@ -38,10 +38,10 @@ The library never imports this module (SPEC §8): it reads prepared datasets
 by name and `data_dir`.
 """
 
+import contextlib
 import dataclasses
 import json
 import logging
-import os
 import pathlib
 from typing import Any, Iterable, Iterator, NamedTuple
 
@@ -55,6 +55,7 @@ from nocsformer_jax.data import conventions
 from nocsformer_jax.data import images
 from nocsformer_jax.data import release
 from nocsformer_jax.data import validation
+from nocsformer_jax.data import worker_pool
 
 _LOG = logging.getLogger("omninocs")
 
@@ -66,6 +67,9 @@ DATASET_VERSION = "1.4.0"
 SYNTHETIC_FRAMES = {"train": 2000, "val": 96, "test": 96}
 SYNTHETIC_IMAGE_SIZE = (192, 192)
 SYNTHETIC_SEED = 0
+# Below this many frames a split is read in the build's process: a worker's start (~1 s)
+# costs more than the frames (~15 ms each) take (OmniNocsConfig.parallel_min_frames).
+PARALLEL_MIN_FRAMES = 64
 
 # Near plane (metres) used to clip a 3D box before projecting it, so boxes that
 # reach behind the camera still give a correct 2D extent.
@@ -107,6 +111,8 @@ class OmniNocsConfig(tfds.core.BuilderConfig):
       the LiDAR subsets' ground truth. The scenes are those of the dense build.
     strict: a bad frame aborts the build (default: skipped and logged).
     use_beam: generate with Apache Beam (large subsets).
+    parallel_min_frames: without Beam, a split of at least this many frames is read
+      and checked on a process per core (at most 8); smaller ones in this process.
   """
   subsets: tuple[str, ...] = ()
   synthetic: bool = False
@@ -118,6 +124,7 @@ class OmniNocsConfig(tfds.core.BuilderConfig):
   synthetic_lidar_splits: tuple[str, ...] = ()
   strict: bool = False
   use_beam: bool = False
+  parallel_min_frames: int = PARALLEL_MIN_FRAMES
 
   def __post_init__(self):
     # JSON configs (`tfds build --config='{...}'`) give lists: normalise.
@@ -284,6 +291,15 @@ def process_frame(entry: dict, subset: str, split: str, release_root: str,
       "objects": objects,
   }
   return f"{subset}/{name}", example, maps
+
+
+def _process_frame_or_error(job: tuple) -> tuple[str, dict, validation.MapCheck] | Exception:
+  """`process_frame(*job)`, or the `BadFrame` / `ReleaseError` it raised (a pool task:
+  the caller decides, in frame order, whether a bad frame stops the build)."""
+  try:
+    return process_frame(*job)
+  except (BadFrame, release.ReleaseError) as e:
+    return e
 
 
 def read_entries(subset: str, split: str, path: pathlib.Path) -> list[tuple[str, str, Any]]:
@@ -456,7 +472,7 @@ class Builder(tfds.core.GeneratorBasedBuilder):
     if not done.exists():
       _LOG.info("generating synthetic scenes into %s", out)
       synthetic.generate_release(out, config.synthetic_frames, (h, w), config.synthetic_seed,
-                                 num_workers=min(os.cpu_count() or 1, 8),
+                                 num_workers=worker_pool.default_num_workers(),
                                  normalization=config.synthetic_normalization,
                                  lidar_splits=config.synthetic_lidar_splits)
       done.write_text("ok\n")
@@ -539,27 +555,55 @@ class Builder(tfds.core.GeneratorBasedBuilder):
 
     return generate()  # pylint: disable=no-value-for-parameter
 
+  def _processed_frames(self, entries, release_root: str, images_root: str, split: str):
+    """`process_frame` of every entry, in order: `(key, example, maps)`, or the
+    `BadFrame` / `ReleaseError` it raised.
+
+    On several processes when the split is large enough to repay their start (~1 s each):
+    reading, decoding and checking the maps is most of a local build's time, and the
+    TFDS writer in this process needs only the results.
+    """
+    jobs = ((entry, subset, split, release_root, images_root) for subset, _, entry in entries)
+    num_workers = worker_pool.default_num_workers()
+    if num_workers < 2 or len(entries) < self.builder_config.parallel_min_frames:
+      yield from map(_process_frame_or_error, jobs)
+      return
+    # The folder this module was imported from (TFDS's CLI imports it from its own).
+    module_root = pathlib.Path(__file__).resolve().parents[__name__.count(".")]
+    _LOG.info("%s/%s: reading %d frames on %d processes", self.builder_config.name, split,
+              len(entries), num_workers)
+    with worker_pool.process_pool(num_workers, sys_path=[str(module_root)]) as pool:
+      yield from worker_pool.ordered_map(pool, _process_frame_or_error, jobs,
+                                         chunk_size=16, chunks_in_flight=4 * num_workers)
+
   def _generate_local(self, entries, release_root: str, images_root: str,
                       split: str) -> Iterator[tuple[str, dict]]:
     config = self.builder_config
     bad, seen = [], set()
     objects, unmasked = 0, []  # Unmasked: (frame, object_id), no pixels in the instance map.
-    for index, (subset, _, entry) in enumerate(entries):
-      try:
-        key, example, maps = process_frame(entry, subset, split, release_root, images_root)
-        if key in seen:  # Its maps would be those of the first frame of that name.
-          raise BadFrame(f"frame {example['frame_id']!r}: omninocs_name used by several frames")
-        seen.add(key)
-        self._evidence.append(_evidence(split, index, subset, example, maps))
-        objects += len(example["objects"])
-        unmasked += [(example["frame_id"], o["object_id"]) for o in example["objects"]
-                     if not o["has_mask"]]
-        yield key, example
-      except (BadFrame, release.ReleaseError) as e:
-        if config.strict:
-          raise BadFrame(f"{config.name}/{split} (strict): {e}") from None
-        bad.append((_entry_name(entry, f"{subset} entry {index}"), str(e)))
-        _LOG.warning("skipping bad frame: %s", e)
+    # Closed on the way out, also when a strict build stops: its pool shuts down then.
+    with contextlib.closing(self._processed_frames(entries, release_root, images_root,
+                                                   split)) as processed:
+      for index, result in enumerate(processed):
+        subset, _, entry = entries[index]
+        try:
+          if isinstance(result, Exception):
+            raise result
+          key, example, maps = result
+          if key in seen:  # Its maps would be those of the first frame of that name.
+            raise BadFrame(
+                f"frame {example['frame_id']!r}: omninocs_name used by several frames")
+          seen.add(key)
+          self._evidence.append(_evidence(split, index, subset, example, maps))
+          objects += len(example["objects"])
+          unmasked += [(example["frame_id"], o["object_id"]) for o in example["objects"]
+                       if not o["has_mask"]]
+          yield key, example
+        except (BadFrame, release.ReleaseError) as e:
+          if config.strict:
+            raise BadFrame(f"{config.name}/{split} (strict): {e}") from None
+          bad.append((_entry_name(entry, f"{subset} entry {index}"), str(e)))
+          _LOG.warning("skipping bad frame: %s", e)
     if bad:
       _LOG.warning("%s/%s: skipped %d bad frame(s) of %d: %s", config.name, split, len(bad),
                    len(entries), ", ".join(name for name, _ in bad))

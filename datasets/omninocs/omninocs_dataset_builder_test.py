@@ -24,6 +24,7 @@ from nocsformer_jax.data import conventions
 from nocsformer_jax.data import release
 from nocsformer_jax.data import synthetic
 from nocsformer_jax.data import validation
+from nocsformer_jax.data import worker_pool
 
 from . import make_dummy_data
 from . import omninocs_dataset_builder as ob
@@ -235,10 +236,41 @@ def test_validate_release_with_images_names_the_frames_the_build_skips():
   assert report.num_images_checked == report.num_frames
 
 
-def test_strict_makes_a_bad_frame_fatal(tmp_path):
-  config = ob.OmniNocsConfig(name="kitti_strict", subsets=("kitti",), strict=True)
+@pytest.mark.parametrize("parallel_min_frames", [ob.PARALLEL_MIN_FRAMES, 0])
+def test_strict_makes_a_bad_frame_fatal(tmp_path, monkeypatch, parallel_min_frames):
+  monkeypatch.setattr(worker_pool, "default_num_workers", lambda: 2)
+  config = ob.OmniNocsConfig(name="kitti_strict", subsets=("kitti",), strict=True,
+                             parallel_min_frames=parallel_min_frames)
   with pytest.raises(ob.BadFrame, match="bad_missing_image.*missing"):
     _prepare(config, tmp_path)
+
+
+def test_frames_read_on_worker_processes_give_the_same_dataset(tmp_path, monkeypatch, caplog):
+  # Every subset and split of the dummy release, its bad frame included.
+  monkeypatch.setattr(worker_pool, "default_num_workers", lambda: 2)
+  serial = _prepare(ob.OmniNocsConfig(name="all_serial", parallel_min_frames=10**9),
+                    tmp_path / "serial")
+  with caplog.at_level(logging.INFO, logger=ob._LOG.name):  # pylint: disable=protected-access
+    parallel = _prepare(ob.OmniNocsConfig(name="all_parallel", parallel_min_frames=0),
+                        tmp_path / "parallel")
+  messages = [r.getMessage() for r in caplog.records]
+  assert any("frames on 2 processes" in m for m in messages), messages
+  assert any(make_dummy_data.BAD_FRAME in m and "skipping" in m for m in messages), messages
+  assert set(parallel.info.splits) == set(serial.info.splits)
+  for split in serial.info.splits:
+    def examples(builder):
+      return {ex["frame_id"]: ex for ex in tfds.as_numpy(builder.as_dataset(split=split))}
+    got, expected = examples(parallel), examples(serial)
+    assert set(got) == set(expected) and got
+    for frame_id, ex in expected.items():
+      for key in ("nocs", "instances", "image", "intrinsics"):
+        np.testing.assert_array_equal(got[frame_id][key], ex[key], err_msg=f"{frame_id} {key}")
+      for key, value in ex["objects"].items():
+        np.testing.assert_array_equal(got[frame_id]["objects"][key], value, err_msg=key)
+  keys = (conventions.METADATA_KEY, conventions.ALIGNMENT_METADATA_KEY,
+          conventions.MAX_OBJECTS_METADATA_KEY)
+  assert ({k: parallel.info.metadata[k] for k in keys}
+          == {k: serial.info.metadata[k] for k in keys})
 
 
 def test_missing_manual_dir_explains_the_layout(tmp_path):
@@ -278,8 +310,11 @@ def test_synthetic_config_generates_in_process(tmp_path):
   assert ex["image"].shape == (32, 48, 3) and ex["frame_id"].startswith(b"synthetic/train/")
 
 
+# Its frames read on worker processes (the CLI imports the builder from its folder, which
+# the workers must be told).
 _TINY = json.dumps({"name": "synthetic_cli", "synthetic": True,
-                    "synthetic_frames": {"train": 2, "val": 1}, "synthetic_image_size": [32, 48]})
+                    "synthetic_frames": {"train": 2, "val": 1}, "synthetic_image_size": [32, 48],
+                    "parallel_min_frames": 0})
 
 
 @pytest.mark.skipif(not HAS_CLI_DEPS, reason="the tfds 4.9.10 CLI imports apache_beam and "
@@ -292,6 +327,9 @@ def test_tfds_build_cli(tmp_path, cwd, target):
       [str(TFDS_CLI), "build", target, f"--config={_TINY}", f"--data_dir={tmp_path}"],
       cwd=cwd, env=env, capture_output=True, text=True, timeout=300, check=False)
   assert result.returncode == 0, result.stderr[-3000:]
+  if worker_pool.default_num_workers() > 1:
+    # TFDS's CLI logs to stdout.
+    assert "train: reading 2 frames on" in result.stdout, result.stdout[-3000:]
   builder = tfds.builder_from_directory(str(tmp_path / "omninocs" / "synthetic_cli" /
                                             ob.DATASET_VERSION))
   assert {k: v.num_examples for k, v in builder.info.splits.items()} == {"train": 2, "val": 1}

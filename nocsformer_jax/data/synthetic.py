@@ -69,9 +69,7 @@ Output layout of `generate_release(out_dir, ...)` (that of the TFDS builder's
 index)`, independent of how many frames are generated.
 """
 
-import concurrent.futures
 import dataclasses
-import multiprocessing
 import pathlib
 from typing import Any, Mapping
 
@@ -82,6 +80,7 @@ from nocsformer_jax import geometry
 from nocsformer_jax.data import categories
 from nocsformer_jax.data import nocs_prep
 from nocsformer_jax.data import release
+from nocsformer_jax.data import worker_pool
 
 SUBSET = "synthetic"
 RELEASE_DIR = "omninocs"
@@ -768,10 +767,7 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
                     lidar if split in lidar_splits else None, symmetric_labels)
           for split, count in num_frames_per_split.items() for index in range(int(count))]
   if num_workers > 1 and len(jobs) > 1:
-    # "spawn": the caller (e.g. the `tfds build` CLI) may hold TensorFlow / JAX
-    # threads, which a forked child would inherit in an undefined state.
-    context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(num_workers, mp_context=context) as pool:
+    with worker_pool.process_pool(num_workers) as pool:
       frames = list(pool.map(_render_and_write, jobs,
                              chunksize=max(1, len(jobs) // (8 * num_workers))))
   else:
