@@ -116,13 +116,21 @@ def _rz(angle: float) -> np.ndarray:
 
 
 def symmetric_iou(iou_fn: Callable[..., float], rot_pred, t_pred, size_pred, rot_gt, t_gt,
-                  size_gt, steps: int) -> float:
-  """max over k < steps of IoU(pred turned by 2 pi k / steps about its +Z, gt)."""
+                  size_gt, steps: int, half_turn_invariant: bool = False) -> float:
+  """max over k < steps of IoU(pred turned by 2 pi k / steps about its +Z, gt).
+
+  `half_turn_invariant`: `iou_fn` depends on the boxes as solids (the exact IoU), not
+  on their corner order (the legacy one does). A box turned half a turn about its own
+  axis is the same solid, so for an even `steps` the turns k and k + steps / 2 give the
+  same IoU and only the first half is computed (the same maximum up to rounding; the
+  exact IoU of the 20 turns was ~40 % of the synthetic eval's time).
+  """
   rot_pred = np.asarray(rot_pred, np.float64)
   if steps <= 1:
     return iou_fn(rot_pred, t_pred, size_pred, rot_gt, t_gt, size_gt)
+  distinct = steps // 2 if half_turn_invariant and steps % 2 == 0 else steps
   return max(iou_fn(rot_pred @ _rz(2 * math.pi * k / steps), t_pred, size_pred, rot_gt, t_gt,
-                    size_gt) for k in range(steps))
+                    size_gt) for k in range(distinct))
 
 
 def centre_distance(t_pred, t_gt, rot_gt, ground_plane: bool = False) -> float:
@@ -259,7 +267,8 @@ def match_frame(gt_objects: Sequence, pred_objects: Sequence, symmetry: Symmetry
     fn = iou_fns[kind]
     args = (p.rotation, p.translation, p.size, g.rotation, g.translation, g.size)
     if symmetric_iou_steps > 1 and symmetry.is_z_symmetric(g.category):
-      return symmetric_iou(fn, *args, steps=symmetric_iou_steps)
+      return symmetric_iou(fn, *args, steps=symmetric_iou_steps,
+                           half_turn_invariant=fn is exact_iou_3d)
     return fn(*args)
 
   scores = [1.0 if p.score is None else float(p.score) for p in pred_objects]

@@ -180,6 +180,28 @@ def test_symmetric_iou_for_z_symmetric_categories():
   assert best == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize("steps", [20, 12, 7])
+def test_symmetric_exact_iou_is_the_maximum_over_every_turn(steps):
+  # Against the brute force over all `steps` turns: the half turns it skips change nothing.
+  iou_fn = box_metrics.exact_iou_3d
+  rng = np.random.default_rng(steps)
+  rotations = geometry.random_rotations(rng, 40)
+  for i in range(20):
+    t_gt, size_gt = rng.normal(0, 0.3, 3) + [0, 0, 5], rng.uniform(0.3, 2.0, 3)
+    t_pred, size_pred = t_gt + rng.normal(0, 0.4, 3), size_gt * rng.uniform(0.6, 1.5, 3)
+    args = (t_pred, size_pred, rotations[2 * i + 1], t_gt, size_gt)
+    every = max(iou_fn(rotations[2 * i] @ _rz(360 * k / steps), *args) for k in range(steps))
+    got = box_metrics.symmetric_iou(iou_fn, rotations[2 * i], *args, steps=steps,
+                                    half_turn_invariant=True)
+    assert got == pytest.approx(every, abs=1e-12)
+    assert every > 0 or i  # The draws overlap (the first at least).
+    # The legacy IoU is not: its turns are all computed.
+    legacy = max(box_metrics.legacy_iou_3d(rotations[2 * i] @ _rz(360 * k / steps), *args)
+                 for k in range(steps))
+    assert box_metrics.symmetric_iou(box_metrics.legacy_iou_3d, rotations[2 * i], *args,
+                                     steps=steps) == pytest.approx(legacy, abs=1e-12)
+
+
 # -- Errors ------------------------------------------------------------------------
 
 
