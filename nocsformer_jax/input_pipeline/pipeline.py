@@ -87,11 +87,18 @@ def train_dataset(raw: tf.data.Dataset, num_examples: int, params: Params, batch
 
   ds = tf.data.Dataset.range(start_epoch, 2**62).flat_map(epoch)
   ds = ds.skip(within)  # Still-encoded records: cheap.
-  ds = ds.map(lambda i, ex: augmentation.prepare_example(i, ex, params, train=True,
-                                            epoch=i // num_examples),
+  ds = ds.map(_without_autograph(lambda i, ex: augmentation.prepare_example(
+      i, ex, params, train=True, epoch=i // num_examples)),
               num_parallel_calls=_num_parallel(), deterministic=True)
   ds = ds.batch(batch_size, drop_remainder=True)
   return ds.with_options(_options(params)).prefetch(params.prefetch)
+
+
+def _without_autograph(fn):
+  """`fn` traced as written. `prepare_example` is TF ops only (no Python control flow on
+  tensors, which would fail to trace here), so AutoGraph's source conversion bought nothing
+  and cost ~3 s at a process's first trace (2026-12-22, Intel Xeon; the same batches)."""
+  return tf.autograph.experimental.do_not_convert(fn)
 
 
 def eval_dataset(raw: tf.data.Dataset, num_examples: int, max_examples: int, params: Params,
@@ -102,8 +109,9 @@ def eval_dataset(raw: tf.data.Dataset, num_examples: int, max_examples: int, par
   so every process runs the same number of steps.
   """
   num_steps = max(1, math.ceil(max_examples / batch_size))
-  ds = raw.enumerate().map(lambda i, ex: augmentation.prepare_example(i, ex, params, train=False),
-                           num_parallel_calls=_num_parallel(), deterministic=True)
+  ds = raw.enumerate().map(
+      _without_autograph(lambda i, ex: augmentation.prepare_example(i, ex, params, train=False)),
+      num_parallel_calls=_num_parallel(), deterministic=True)
   pad = num_steps * batch_size - num_examples
   if pad:
     blank = tf.nest.map_structure(lambda s: tf.zeros(s.shape, s.dtype), ds.element_spec)
