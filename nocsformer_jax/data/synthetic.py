@@ -768,8 +768,9 @@ def generate_release(out_dir: Any, num_frames_per_split: Mapping[str, int],
           for split, count in num_frames_per_split.items() for index in range(int(count))]
   if num_workers > 1 and len(jobs) > 1:
     with worker_pool.process_pool(num_workers) as pool:
-      frames = list(pool.map(_render_and_write, jobs,
-                             chunksize=max(1, len(jobs) // (8 * num_workers))))
+      # Chunks of 16 frames (~1 s): the last ones leave a core idle for that long, not for
+      # the ~10 s of the 137-frame chunks that len / (8 workers) made of the default build.
+      frames = list(pool.map(_render_and_write, jobs, chunksize=16))
   else:
     frames = [_render_and_write(job) for job in jobs]
   for split in num_frames_per_split:
