@@ -19,7 +19,8 @@ bilinear samples/s (cells x r^2) of:
                         gathers) with the same semantics, checked equal to ours; a candidate
                         optimisation (cost R*S*r*(W + S)*C instead of R*S*H*W*C multiply-adds)
 
-Cases: `synthetic` = the synthetic config's DPT map (8, 96, 96, 64), 6 boxes, S 14, scale 96/168;
+Cases: `synthetic` = the synthetic config's DPT map at its former 168 px input (8, 96, 96, 64),
+6 boxes, S 14, scale 96/168 (the config reads 154 px since 2026-12-22: an 88 x 88 map);
 `paper` = (1, 512, 512, 512), 16 boxes, S 28, scale 512/896.
 """
 

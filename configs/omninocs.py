@@ -261,7 +261,9 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   # symmetry, as real annotations are); input_pipeline.ensure_dataset builds it if absent.
   config.data.name = "omninocs/synthetic:1.4.0"
   config.data.train_split = "train"
-  config.input.image_size = 168  # 12 x 12 patches; DPT features 96 x 96.
+  # 11 x 11 patches; DPT features 88 x 88. 168 px (12 x 12) scored the same over two seeds on
+  # two CPUs at a ~15 % dearer step: the slow days' 15 minutes took this (configs/README.md).
+  config.input.image_size = 154
   config.input.max_instances = 6
   config.input.shuffle_buffer = 256
   m = config.model
@@ -272,7 +274,7 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   m.remat = False  # Small activations here; keeps the README's figures bit for bit.
   m.dpt.width = 32
   m.dpt.reassemble_widths = (32, 32, 64, 64)
-  m.roi_size = 7  # NOCS grid 14 x 14 (median box 38 x 47 px at the 168 px input).
+  m.roi_size = 7  # NOCS grid 14 x 14 (median box 35 x 43 px at the 154 px input).
   # Boxes of about three patches: the heads also read the image at their output grid.
   m.image_skip.mode, m.image_skip.width, m.image_skip.num_convs = "roi", 32, 3
   # RoIAlign hides a box's aspect ratio and angular size (cues to category, proportions).
@@ -297,7 +299,8 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.loss.size_l1 = "log"
   config.loss.w_mask = 3.0  # The mask L2 is the smallest term; at 1 it gets little of the trunk.
   config.loss.w_nocs_l1 = 3.0  # The metric is the L1 error, but the CE term outweighs it.
-  config.loss.w_ss = 0.1  # ~1/4 of the NOCS term's gradient on the NOCS head at 168 px.
+  config.loss.w_ss = 0.1  # ~1/4 of the NOCS term's gradient on the NOCS head at 168 px (~8 %
+  # less at 154: the gradient grows with the resolution; the 154 px runs kept 0.1).
   config.loss.symmetry = True  # 1.4.0 labels symmetric objects with an arbitrary heading.
   # The depth, not a head, limits the 3D boxes (the attribution); this term is on it: in
   # half the compute, the AP@25 of 1150 steps of batch 8 without it (at a cost in sizes).
