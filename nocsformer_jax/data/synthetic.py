@@ -444,7 +444,8 @@ def _sample_scene(rng, image_size, num_objects):
 
 
 def _rays_near_box(uv: np.ndarray, intrinsics: np.ndarray, rotation: np.ndarray,
-                   translation: np.ndarray, half: np.ndarray) -> np.ndarray:
+                   translation: np.ndarray, half: np.ndarray,
+                   grid_width: int | None = None) -> np.ndarray:
   """Indices of the image points `uv (N, 2)` whose rays may hit the box `(R, t, half)`.
 
   A box wholly in front of the camera projects into the convex hull of its
@@ -452,17 +453,29 @@ def _rays_near_box(uv: np.ndarray, intrinsics: np.ndarray, rotation: np.ndarray,
   against rounding) misses it. This only skips rays; the hits of the others are
   computed as before, so the renders are bit-identical with and without it. A
   box reaching behind the image plane keeps every ray.
+
+  `grid_width`: `uv` is a row-major grid of that width (`geometry.pixel_centers`, u the
+  same down a column, v along a row): the rectangle's columns and rows are found on one
+  row and one column, the same indices in the same order for ~1/100 of the comparisons
+  (the test over every point was 13 % of the renderer's ray casting).
   """
   corners = geometry.box_corners(rotation, translation, 2 * half)  # (8, 3) camera frame.
   if np.any(corners[:, 2] <= 1e-3):
     return np.arange(len(uv))
   projected = geometry.project(corners, intrinsics)  # (8, 2)
   lo, hi = projected.min(0) - 1, projected.max(0) + 1
-  return np.nonzero(np.all((uv >= lo) & (uv <= hi), axis=-1))[0]
+  if grid_width is None:
+    return np.nonzero(np.all((uv >= lo) & (uv <= hi), axis=-1))[0]
+  u, v = uv[:grid_width, 0], uv[::grid_width, 1]
+  cols = np.nonzero((u >= lo[0]) & (u <= hi[0]))[0]
+  rows = np.nonzero((v >= lo[1]) & (v <= hi[1]))[0]
+  return (rows[:, None] * grid_width + cols[None, :]).reshape(-1)
 
 
-def _cast_rays(scene: dict, uv: np.ndarray, height: int) -> dict[str, np.ndarray]:
-  """Casts the camera rays through image points `uv (N, 2)` into the scene.
+def _cast_rays(scene: dict, uv: np.ndarray, height: int,
+               grid_width: int | None = None) -> dict[str, np.ndarray]:
+  """Casts the camera rays through image points `uv (N, 2)` into the scene
+  (`grid_width`: they are a row-major grid of that width, `_rays_near_box`).
 
   Returns (in this order) `depth (N,)` (inf: no surface), `owner (N,)` (object
   index, -1: none), `normal (N, 3)`, `colour (N, 3)` (unshaded), `local (N, 3)`
@@ -513,7 +526,7 @@ def _cast_rays(scene: dict, uv: np.ndarray, height: int) -> dict[str, np.ndarray
     o_obj = -trans @ rot  # R^T (0 - t)
     d_obj = d @ rot  # R^T d, row-wise (all rays: a row's product is the same in any subset).
     half = obj["size"] / 2 + 1e-6
-    near = _rays_near_box(uv, intr, rot, trans, half)
+    near = _rays_near_box(uv, intr, rot, trans, half, grid_width)
     safe = np.where(np.abs(d_obj[near]) < 1e-15, 1e-15, d_obj[near])
     t_box, _ = _ray_box(o_obj, safe, 1.0 / safe, np.zeros(3), half)
     cand = near[t_box < depth[near]]
@@ -635,7 +648,7 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
   scene = _sample_scene(rng, image_size, num_objects)
   intr = scene["intrinsics"]
   uv = geometry.pixel_centers(height, width).reshape(-1, 2)
-  depth, owner, normal, colour, local, d = _cast_rays(scene, uv, height).values()
+  depth, owner, normal, colour, local, d = _cast_rays(scene, uv, height, width).values()
 
   # Lambertian shading (normals facing the camera).
   hit_any = np.isfinite(depth)
@@ -685,7 +698,7 @@ def render_frame(rng: np.random.Generator, image_size: tuple[int, int] = (256, 2
     # the map grid as an image of its own: intrinsics in map pixels.
     h, w = nocs_prep.map_size(image_size, nocs_downscale)
     map_uv = geometry.pixel_centers(h, w, nocs_downscale, map_alignment).reshape(-1, 2)
-    cast = _cast_rays(scene, map_uv, height)
+    cast = _cast_rays(scene, map_uv, height, w)
     map_depth = np.where(np.isfinite(cast["depth"]), cast["depth"], 0.0).reshape(h, w)
     map_ids = id_of_owner[cast["owner"]].reshape(h, w)
     if lidar is not None:  # The same beams on the map grid (a return per map pixel pitch).

@@ -79,6 +79,22 @@ def test_image_rectangle_culling_changes_no_pixel(monkeypatch):
       np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
+@pytest.mark.parametrize("height,width,downscale,alignment",
+                         [(96, 128, 1.0, "block"), (48, 64, 2.0, "block"),
+                          (48, 64, 2.0, "subsample")])
+def test_rays_near_box_on_a_grid_selects_the_same_rays(height, width, downscale, alignment):
+  intr = np.array([100.0, 100.0, 64.0, 48.0])
+  uv = geometry.pixel_centers(height, width, downscale, alignment).reshape(-1, 2)
+  rng = np.random.default_rng(height + int(downscale))
+  for _ in range(30):  # Boxes inside, across and outside the image, some behind it.
+    rot = geometry.random_rotations(rng, 1)[0]
+    trans = rng.uniform([-2.0, -1.5, -0.5], [2.0, 1.5, 6.0])
+    half = rng.uniform(0.05, 0.8, 3)
+    every = synthetic._rays_near_box(uv, intr, rot, trans, half)
+    grid = synthetic._rays_near_box(uv, intr, rot, trans, half, grid_width=width)
+    np.testing.assert_array_equal(grid, every)
+
+
 def test_rays_near_box_keeps_every_ray_that_hits_and_skips_far_ones():
   intr = np.array([100.0, 100.0, 64.0, 48.0])
   uv = geometry.pixel_centers(96, 128).reshape(-1, 2)
