@@ -444,9 +444,8 @@ def _sample_scene(rng, image_size, num_objects):
 
 
 def _rays_near_box(uv: np.ndarray, intrinsics: np.ndarray, rotation: np.ndarray,
-                   translation: np.ndarray, half: np.ndarray,
-                   grid_width: int | None = None) -> np.ndarray:
-  """Indices of the image points `uv (N, 2)` whose rays may hit the box `(R, t, half)`.
+                   translation: np.ndarray, half: np.ndarray, grid_width: int) -> np.ndarray:
+  """Indices of the grid points `uv (N, 2)` whose rays may hit the box `(R, t, half)`.
 
   A box wholly in front of the camera projects into the convex hull of its
   projected corners, so a ray outside their bounding rectangle (grown by a pixel
@@ -454,18 +453,16 @@ def _rays_near_box(uv: np.ndarray, intrinsics: np.ndarray, rotation: np.ndarray,
   computed as before, so the renders are bit-identical with and without it. A
   box reaching behind the image plane keeps every ray.
 
-  `grid_width`: `uv` is a row-major grid of that width (`geometry.pixel_centers`, u the
-  same down a column, v along a row): the rectangle's columns and rows are found on one
-  row and one column, the same indices in the same order for ~1/100 of the comparisons
-  (the test over every point was 13 % of the renderer's ray casting).
+  `uv` is a row-major grid `grid_width` wide (`geometry.pixel_centers`: u the same down a
+  column, v along a row), so the rectangle's columns and rows are found on one row and
+  one column: the indices a test of every point would give, in the same order, for
+  ~1/100 of the comparisons (that test was 13 % of the renderer's ray casting).
   """
   corners = geometry.box_corners(rotation, translation, 2 * half)  # (8, 3) camera frame.
   if np.any(corners[:, 2] <= 1e-3):
     return np.arange(len(uv))
   projected = geometry.project(corners, intrinsics)  # (8, 2)
   lo, hi = projected.min(0) - 1, projected.max(0) + 1
-  if grid_width is None:
-    return np.nonzero(np.all((uv >= lo) & (uv <= hi), axis=-1))[0]
   u, v = uv[:grid_width, 0], uv[::grid_width, 1]
   cols = np.nonzero((u >= lo[0]) & (u <= hi[0]))[0]
   rows = np.nonzero((v >= lo[1]) & (v <= hi[1]))[0]
@@ -473,9 +470,9 @@ def _rays_near_box(uv: np.ndarray, intrinsics: np.ndarray, rotation: np.ndarray,
 
 
 def _cast_rays(scene: dict, uv: np.ndarray, height: int,
-               grid_width: int | None = None) -> dict[str, np.ndarray]:
-  """Casts the camera rays through image points `uv (N, 2)` into the scene
-  (`grid_width`: they are a row-major grid of that width, `_rays_near_box`).
+               grid_width: int) -> dict[str, np.ndarray]:
+  """Casts the camera rays through image points `uv (N, 2)`, a row-major grid
+  `grid_width` wide, into the scene.
 
   Returns (in this order) `depth (N,)` (inf: no surface), `owner (N,)` (object
   index, -1: none), `normal (N, 3)`, `colour (N, 3)` (unshaded), `local (N, 3)`

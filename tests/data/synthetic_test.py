@@ -90,9 +90,17 @@ def test_rays_near_box_on_a_grid_selects_the_same_rays(height, width, downscale,
     rot = geometry.random_rotations(rng, 1)[0]
     trans = rng.uniform([-2.0, -1.5, -0.5], [2.0, 1.5, 6.0])
     half = rng.uniform(0.05, 0.8, 3)
-    every = synthetic._rays_near_box(uv, intr, rot, trans, half)
     grid = synthetic._rays_near_box(uv, intr, rot, trans, half, grid_width=width)
-    np.testing.assert_array_equal(grid, every)
+    # The point test: every centre inside the projected corners' rectangle grown by a
+    # pixel, or every centre for a box reaching behind the image plane.
+    corners = geometry.box_corners(rot, trans, 2 * half)
+    if np.any(corners[:, 2] <= 1e-3):
+      expected = np.arange(len(uv))
+    else:
+      projected = geometry.project(corners, intr)
+      lo, hi = projected.min(0) - 1, projected.max(0) + 1
+      expected = np.nonzero(np.all((uv >= lo) & (uv <= hi), axis=-1))[0]
+    np.testing.assert_array_equal(grid, expected)
 
 
 def test_rays_near_box_keeps_every_ray_that_hits_and_skips_far_ones():
@@ -104,7 +112,7 @@ def test_rays_near_box_keeps_every_ray_that_hits_and_skips_far_ones():
                 np.ones(len(uv))], -1)
   for trans, all_kept in (([0.2, -0.1, 3.0], False), ([0.3, 0.0, 0.45], True)):
     trans = np.asarray(trans)
-    near = synthetic._rays_near_box(uv, intr, rot, trans, half)
+    near = synthetic._rays_near_box(uv, intr, rot, trans, half, grid_width=128)
     d_obj = d @ rot
     safe = np.where(np.abs(d_obj) < 1e-15, 1e-15, d_obj)
     t, _ = synthetic._ray_box(-trans @ rot, safe, 1.0 / safe, np.zeros(3), half)
