@@ -269,18 +269,27 @@ def sample_shape(rng: np.random.Generator, category: str, regime: str = "room"):
 # -- Ray casting ------------------------------------------------------------------
 
 
-def _ray_box(o, d, inv_d, centre, half):
-  """Entry distance (M,) (inf = miss) and object-frame normal (M, 3) of rays o + t d."""
+def _ray_box(o, d, inv_d, centre, half, with_normal: bool = True):
+  """Entry distance (M,) (inf = miss) and object-frame normal (M, 3) (None unless
+  `with_normal`) of rays o + t d."""
   t1 = (centre - half - o) * inv_d
   t2 = (centre + half - o) * inv_d
-  tn = np.minimum(t1, t2)
-  tnear, tfar = tn.max(1), np.maximum(t1, t2).min(1)
+  tn, tf = np.minimum(t1, t2), np.maximum(t1, t2)
+  # The three slabs combined column by column: the same values as `tn.max(1)` and
+  # `tf.min(1)` (a max is exact), ~5x faster than NumPy's reductions over 3-long rows,
+  # which were a fifth of the renderer's time.
+  tnear = np.maximum(np.maximum(tn[:, 0], tn[:, 1]), tn[:, 2])
+  tfar = np.minimum(np.minimum(tf[:, 0], tf[:, 1]), tf[:, 2])
   hit = (tfar >= tnear) & (tnear > _EPS)
-  axis = tn.argmax(1)
+  t = np.where(hit, tnear, np.inf)
+  if not with_normal:
+    return t, None
+  # The entry slab: `tn.argmax(1)` (the first of equal maxima; the t are never NaN).
+  axis = np.where(tn[:, 0] == tnear, 0, np.where(tn[:, 1] == tnear, 1, 2))
   normal = np.zeros_like(d)
   rows = np.arange(len(d))
   normal[rows, axis] = -np.sign(d[rows, axis])
-  return np.where(hit, tnear, np.inf), normal
+  return t, normal
 
 
 def _ray_cyl(o, d, centre, radius, half_length, axis):
@@ -525,7 +534,7 @@ def _cast_rays(scene: dict, uv: np.ndarray, height: int,
     half = obj["size"] / 2 + 1e-6
     near = _rays_near_box(uv, intr, rot, trans, half, grid_width)
     safe = np.where(np.abs(d_obj[near]) < 1e-15, 1e-15, d_obj[near])
-    t_box, _ = _ray_box(o_obj, safe, 1.0 / safe, np.zeros(3), half)
+    t_box, _ = _ray_box(o_obj, safe, 1.0 / safe, np.zeros(3), half, with_normal=False)
     cand = near[t_box < depth[near]]
     if not len(cand):
       continue

@@ -103,6 +103,34 @@ def test_rays_near_box_on_a_grid_selects_the_same_rays(height, width, downscale,
     np.testing.assert_array_equal(grid, expected)
 
 
+def test_ray_box_is_the_slab_test_bit_for_bit():
+  # The renders are pinned by the dataset version: `_ray_box` must give exactly what the
+  # row reductions of the slab test give (`max` / `min` / `argmax` over the 3 slabs),
+  # ties included (rays through an edge or a corner enter two or three slabs at once).
+  rng = np.random.default_rng(7)
+  half = np.array([0.3, 0.3, 0.4])
+  o = np.array([-0.9, -0.9, -1.3])
+  d = rng.normal(size=(4000, 3))
+  # Equal x and y: the x and y slabs give the same t, bit for bit (edges, corners).
+  d[:1000, 1] = d[:1000, 0] = np.abs(d[:1000, 0])
+  safe = np.where(np.abs(d) < 1e-15, 1e-15, d)
+  inv_d = 1.0 / safe
+  t, normal = synthetic._ray_box(o, safe, inv_d, np.zeros(3), half)
+  t1, t2 = (-half - o) * inv_d, (half - o) * inv_d
+  tn = np.minimum(t1, t2)
+  tnear, tfar = tn.max(1), np.maximum(t1, t2).min(1)
+  expected_t = np.where((tfar >= tnear) & (tnear > synthetic._EPS), tnear, np.inf)
+  axis = tn.argmax(1)
+  assert len(np.unique(axis)) == 3 and np.any(np.sum(tn == tnear[:, None], 1) > 1)  # Ties.
+  expected_normal = np.zeros_like(d)
+  expected_normal[np.arange(len(d)), axis] = -np.sign(safe[np.arange(len(d)), axis])
+  np.testing.assert_array_equal(t, expected_t)
+  np.testing.assert_array_equal(normal, expected_normal)
+  t_only, none = synthetic._ray_box(o, safe, inv_d, np.zeros(3), half, with_normal=False)
+  np.testing.assert_array_equal(t_only, expected_t)
+  assert none is None
+
+
 def test_rays_near_box_keeps_every_ray_that_hits_and_skips_far_ones():
   intr = np.array([100.0, 100.0, 64.0, 48.0])
   uv = geometry.pixel_centers(96, 128).reshape(-1, 2)
