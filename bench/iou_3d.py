@@ -101,7 +101,7 @@ def main(argv=None):
 
   ours_s, ours = timed(boxes.iou_3d)
   ref_s, ref = timed(scipy_iou)
-  rows = [{"what": "iou_3d (ours, exact clipping)", "pairs": len(pairs), "ms": 1e3 * ours_s,
+  rows = [{"what": "iou_3d (ours, vertices + hull)", "pairs": len(pairs), "ms": 1e3 * ours_s,
            "pairs/s": len(pairs) / ours_s, "ratio_vs_ref": ours_s / ref_s},
           {"what": "SciPy HalfspaceIntersection+ConvexHull", "pairs": len(pairs), "ms": 1e3 * ref_s,
            "pairs/s": len(pairs) / ref_s, "ratio_vs_ref": 1.0}]

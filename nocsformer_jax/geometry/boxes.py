@@ -8,18 +8,19 @@ Corner order: corner `k` has object-frame signs
 So corner 0 is (-,-,-), corner 7 is (+,+,+), and the +X (front) face is
 corners 4..7. `BOX_EDGES` and `BOX_FACES` use these indices.
 
-`iou_3d` is exact: box A is clipped by the six half-spaces of box B (convex
-polyhedron clipping, Sutherland-Hodgman on each face plus the cap polygon),
-and the volume of the result comes from the divergence theorem, all in
-float64 and in A's own frame (so the result is invariant to a common rigid
-transform and unaffected by large coordinates). Coplanar faces, containment
-and touching boxes are handled by a scale-relative tolerance; zero-volume
-boxes give 0.
+`iou_3d` is exact: the intersection of two boxes is a convex polytope whose
+vertices are the corners of each box inside the other and the points where an
+edge of one crosses a face plane of the other; its volume is that of their
+convex hull (Qhull), all in float64 and in A's own frame (so the result is
+invariant to a common rigid transform and unaffected by large coordinates).
+Coplanar faces, containment and touching boxes are handled by a scale-relative
+tolerance; zero-volume boxes give 0.
 """
 
 from typing import Any
 
 import numpy as np
+from scipy import spatial
 
 _SIGNS = np.array([[(k >> 2) & 1, (k >> 1) & 1, k & 1] for k in range(8)], np.float64) * 2 - 1
 
@@ -46,74 +47,32 @@ def box_volume(size: Any) -> float:
   return float(np.prod(np.asarray(size, np.float64)))
 
 
-def _clip(faces: list[np.ndarray], normal: np.ndarray, offset: float,
-          eps: float) -> list[np.ndarray]:
-  """Clips a closed convex polyhedron (outward CCW faces) to `normal . x <= offset`."""
-  kept, cap = [], []
-  for face in faces:
-    dist = face @ normal - offset
-    if np.all(np.abs(dist) <= eps):
-      # The face lies in the clipping plane; the cap (built from the same
-      # points) replaces it, so keeping it would count that area twice.
-      cap.extend(face)
-      continue
-    out = []
-    n = len(face)
-    for i in range(n):
-      p, dp = face[i], dist[i]
-      q, dq = face[(i + 1) % n], dist[(i + 1) % n]
-      if dp <= eps:
-        out.append(p)
-        if dp >= -eps:
-          cap.append(p)
-      if (dp < -eps and dq > eps) or (dp > eps and dq < -eps):
-        x = p + (dp / (dp - dq)) * (q - p)
-        out.append(x)
-        cap.append(x)
-    if len(out) >= 3:
-      kept.append(np.asarray(out))
-  if not kept:
-    return []
-  if len(cap) >= 3:
-    cap = _unique_points(np.asarray(cap), eps)
-    if len(cap) >= 3:
-      kept.append(_order_on_plane(cap, normal))
-  return kept
+# Corner index pairs of the twelve edges as arrays, for the vectorised edge / plane cuts.
+_EDGE_START = np.array([a for a, _ in BOX_EDGES])
+_EDGE_END = np.array([b for _, b in BOX_EDGES])
 
 
-def _unique_points(points: np.ndarray, eps: float) -> np.ndarray:
-  unique = []
-  for p in points:
-    if not any(np.abs(p - u).max() <= eps for u in unique):
-      unique.append(p)
-  return np.asarray(unique)
-
-
-def _order_on_plane(points: np.ndarray, normal: np.ndarray) -> np.ndarray:
-  """Orders coplanar points counter-clockwise seen from the `+normal` side."""
-  centre = points.mean(axis=0)
-  helper = np.eye(3)[np.argmin(np.abs(normal))]
-  u = np.cross(normal, helper)
-  u /= np.linalg.norm(u)
-  v = np.cross(normal, u)  # u x v = normal
-  rel = points - centre
-  return points[np.argsort(np.arctan2(rel @ v, rel @ u))]
-
-
-def _polyhedron_volume(faces: list[np.ndarray]) -> float:
-  if not faces:
-    return 0.0
-  ref = np.concatenate(faces).mean(axis=0)
-  volume = 0.0
-  for face in faces:
-    p0 = face[0] - ref
-    for i in range(1, len(face) - 1):
-      volume += np.dot(p0, np.cross(face[i] - ref, face[i + 1] - ref))
-  return max(volume / 6.0, 0.0)
+def _edge_plane_cuts(corners: np.ndarray, normals: np.ndarray, offsets: np.ndarray,
+                     eps: float) -> np.ndarray:
+  """Points where the box edges `corners (8, 3)` cross the planes `normals (P, 3) . x =
+  offsets (P,)` strictly between their ends (`(K, 3)`; an end on a plane is a corner)."""
+  dist = corners @ normals.T - offsets  # (8, P)
+  d0, d1 = dist[_EDGE_START], dist[_EDGE_END]  # (12, P)
+  edge, plane = np.nonzero(((d0 < -eps) & (d1 > eps)) | ((d0 > eps) & (d1 < -eps)))
+  s = d0[edge, plane] / (d0[edge, plane] - d1[edge, plane])
+  p, q = corners[_EDGE_START[edge]], corners[_EDGE_END[edge]]
+  return p + s[:, None] * (q - p)
 
 
 def intersection_volume(rot_a, t_a, size_a, rot_b, t_b, size_b) -> float:
-  """Exact volume of the intersection of two oriented boxes (float64)."""
+  """Exact volume of the intersection of two oriented boxes (float64).
+
+  The intersection is a convex polytope whose vertices are corners of one box inside the
+  other and points where an edge of one box crosses a face plane of the other; its volume
+  is that of their convex hull (Qhull). Vectorised, ~50x the Sutherland-Hodgman clipping
+  this replaced (Python loops over faces and vertices, ~5 ms a pair: most of the
+  evaluator's time with symmetric categories; bench/iou_3d.py).
+  """
   rot_a, t_a, size_a, rot_b, t_b, size_b = (
       np.asarray(x, np.float64) for x in (rot_a, t_a, size_a, rot_b, t_b, size_b))
   if np.any(size_a <= 0) or np.any(size_b <= 0):
@@ -126,16 +85,34 @@ def intersection_volume(rot_a, t_a, size_a, rot_b, t_b, size_b) -> float:
     return 0.0
   scale = max(np.abs(half_a).max(), np.abs(half_b).max(), np.abs(t_ba).max())
   eps = 1e-12 * scale
-  corners = _SIGNS * half_a
-  faces = [corners[list(f)] for f in BOX_FACES]
-  for axis in range(3):
-    normal = rot_ba[:, axis]
-    centre = normal @ t_ba
-    for sign in (1.0, -1.0):
-      faces = _clip(faces, sign * normal, sign * centre + half_b[axis], eps)
-      if not faces:
-        return 0.0
-  return min(_polyhedron_volume(faces), float(np.prod(size_a)), float(np.prod(size_b)))
+  corners_a = _SIGNS * half_a
+  # B's corners from its face planes (below), not as R (+-h) + t: the two differ by ~1e-7
+  # of the size for a float32 rotation (orthonormal to ~1e-7), and a corner outside
+  # its own box's planes would be dropped as outside B. For an orthonormal R, inv(R) = R^T.
+  corners_b = (_SIGNS * half_b) @ np.linalg.inv(rot_ba) + t_ba
+  # Face planes n . x = c, outward normals: A's are the axes; B's its rotated axes.
+  normals_a = np.concatenate([np.eye(3), -np.eye(3)])
+  offsets_a = np.concatenate([half_a, half_a])
+  normals_b = np.concatenate([rot_ba.T, -rot_ba.T])
+  offsets_b = normals_b @ t_ba + np.concatenate([half_b, half_b])
+  points = np.concatenate([corners_a, corners_b,
+                           _edge_plane_cuts(corners_a, normals_b, offsets_b, eps),
+                           _edge_plane_cuts(corners_b, normals_a, offsets_a, eps)])
+  inside = (np.all(points @ normals_a.T - offsets_a <= eps, axis=1)
+            & np.all(points @ normals_b.T - offsets_b <= eps, axis=1))
+  points = points[inside]
+  if len(points) < 4:
+    return 0.0
+  centred = points - points.mean(axis=0)
+  # Touching boxes (a face, an edge or a corner in common) leave a flat set: volume 0.
+  # Qhull would stop on it ("initial simplex is flat"), so it is not asked.
+  if np.linalg.svd(centred, compute_uv=False)[-1] <= 1e-9 * scale:
+    return 0.0
+  try:
+    volume = spatial.ConvexHull(centred).volume
+  except spatial.QhullError:  # Flat to Qhull's own tolerance.
+    return 0.0
+  return min(float(volume), float(np.prod(size_a)), float(np.prod(size_b)))
 
 
 def iou_3d(rot_a, t_a, size_a, rot_b, t_b, size_b) -> float:

@@ -133,6 +133,52 @@ class TestProperties:
       assert exact == pytest.approx(mc, rel=0.01)
       checked += 1
 
+  def test_matches_scipy_halfspace_intersection(self):
+    # An independent exact volume: Qhull's half-space intersection of the 12 face planes
+    # (interior point: the Chebyshev centre, by linear programming), then its hull.
+    from scipy import optimize, spatial  # pylint: disable=g-import-not-at-top
+    rng = np.random.default_rng(4)
+    compared = 0
+    for _ in range(60):
+      ra, ta, sa, rb, tb, sb = _random_pair(rng)
+      rows = []
+      for r, t, s in ((ra, ta, sa), (rb, tb, sb)):
+        normals = np.concatenate([r.T, -r.T])
+        offsets = np.concatenate([r.T @ t + s / 2, -(r.T @ t) + s / 2])
+        rows.append(np.concatenate([normals, -offsets[:, None]], 1))  # n . x - c <= 0
+      hs = np.concatenate(rows)
+      lp = optimize.linprog([0, 0, 0, -1.0], A_ub=np.hstack([hs[:, :3], np.ones((12, 1))]),
+                            b_ub=-hs[:, 3], bounds=[(None, None)] * 3 + [(0, None)],
+                            method="highs")
+      ours = geometry.iou_3d(ra, ta, sa, rb, tb, sb)
+      if not lp.success or lp.x[3] <= 1e-6:  # No interior: disjoint (or nearly touching).
+        assert ours < 1e-5
+        continue
+      inter = spatial.ConvexHull(spatial.HalfspaceIntersection(hs, lp.x[:3]).intersections).volume
+      assert ours == pytest.approx(inter / (np.prod(sa) + np.prod(sb) - inter), abs=1e-12)
+      compared += 1
+    assert compared >= 30
+
+  def test_rotated_touching_and_coplanar_faces(self):
+    # Turned about Z by 30 degrees and moved along Z by its height: a shared plane only.
+    r = rot(2, 30)
+    assert iou(np.zeros(3), UNIT, [0.1, 0.2, 1.0], UNIT, rb=r) == 0.0
+    # Moved by half the height: the overlap is the footprints' intersection x 0.5.
+    full = iou(np.zeros(3), UNIT, np.zeros(3), UNIT, rb=r)
+    inter = full * 2 / (1 + full)  # IoU = i / (2 - i) for unit boxes.
+    half = iou(np.zeros(3), UNIT, [0, 0, 0.5], UNIT, rb=r)
+    assert half == pytest.approx((inter / 2) / (2 - inter / 2), abs=1e-12)
+
+  def test_float32_rotations(self):
+    # Annotations and model outputs come as float32: rotations orthonormal to ~1e-7 only.
+    # The IoU must follow the boxes, not drop a corner that rounding put outside its own
+    # box's face planes (that once cut an IoU of 0.10 to 0.02).
+    rng = np.random.default_rng(5)
+    for _ in range(100):
+      pair = _random_pair(rng)
+      rounded = [np.asarray(x, np.float32).astype(np.float64) for x in pair]
+      assert geometry.iou_3d(*rounded) == pytest.approx(geometry.iou_3d(*pair), abs=1e-5)
+
   def test_matrix_matches_pairwise(self):
     rng = np.random.default_rng(3)
     boxes = [_random_pair(rng)[:3] for _ in range(5)]
