@@ -20,6 +20,17 @@ from nocsformer_jax.models import localization
 BASELINES = ("category_mean", "box_filling")
 
 
+def _add_by_category(total: np.ndarray, categories: np.ndarray, values: np.ndarray) -> None:
+  """`total[c] += sum of values[categories == c]` in place (`total (C, ...)`, `values (V, ...)`).
+
+  What `np.add.at(total, categories, values)` does, a few times faster: it loops over
+  the elements (~25 % of the baselines' fit over the 2000 train frames of `synthetic`).
+  """
+  for category in np.unique(categories):
+    # In float64, as np.add.at adds into the float64 totals (the values are float32).
+    total[category] += np.sum(values[categories == category], axis=0, dtype=np.float64)
+
+
 @dataclasses.dataclass
 class BaselineStats:
   """Per-category training-split statistics on the RoI grid.
@@ -45,14 +56,13 @@ class BaselineStats:
     for batch in batches:
       valid = batch["box_valid"] & batch["image_valid"][:, None]
       cats = batch["category"][valid]
-      np.add.at(out["nocs_sum"], cats,
-                batch["nocs"][valid] * batch["nocs_valid"][valid][..., None])
-      np.add.at(out["nocs_n"], cats, batch["nocs_valid"][valid])
-      np.add.at(out["mask_sum"], cats, batch["mask"][valid] * batch["mask_valid"][valid])
-      np.add.at(out["mask_n"], cats, batch["mask_valid"][valid])
-      np.add.at(out["size_sum"], cats, batch["size"][valid])
-      np.add.at(out["rot_sum"], cats, batch["rotation_allo"][valid])
-      np.add.at(out["n"], cats, 1)
+      nocs_valid, mask_valid = batch["nocs_valid"][valid], batch["mask_valid"][valid]
+      for key, values in (("nocs_sum", batch["nocs"][valid] * nocs_valid[..., None]),
+                          ("nocs_n", nocs_valid), ("mask_sum", batch["mask"][valid] * mask_valid),
+                          ("mask_n", mask_valid), ("size_sum", batch["size"][valid]),
+                          ("rot_sum", batch["rotation_allo"][valid]),
+                          ("n", np.ones(len(cats)))):
+        _add_by_category(out[key], cats, values)
     return out
 
   @classmethod
