@@ -14,9 +14,14 @@ accumulators' sums and counts are gathered and merged exactly.
 
 Baselines (`models/baselines.py`, reported under `baselines` in `eval_<step>.json`,
 scored by the same code path): per-category statistics of the training split replace
-the model's heads; `fit_baselines` fits them here (and caches them in the workdir).
+the model's heads; `fit_baselines` fits them here (and caches them in the workdir), on a
+single host in a thread beside the model's compile and first batches.
+
+Time: the model runs on the next batch while the host scores the current one
+(`_one_ahead`); `eval_seconds` in `eval_<step>.json` counts the baselines' fit too.
 """
 
+import concurrent.futures
 import contextlib
 import dataclasses
 import io
@@ -159,14 +164,30 @@ def raw_eval_examples(config: ml_collections.ConfigDict, split: str) -> Iterator
   return iter(tfds.as_numpy(ds))
 
 
+def _one_ahead(items: Iterator[Any]) -> Iterator[Any]:
+  """`items`, each yielded once the next one has been drawn: the model runs on batch i + 1
+  (JAX dispatches asynchronously) while the host scores batch i, ~1 core of Python."""
+  items = iter(items)
+  try:
+    current = next(items)
+  except StopIteration:
+    return
+  for following in items:
+    yield current
+    current = following
+  yield current
+
+
 def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dict], mesh, *,
-             split: str, baselines: baselines_lib.BaselineStats | None = None,
+             split: str,
+             baselines: baselines_lib.BaselineStats | concurrent.futures.Future | None = None,
              predictions_dir: pathlib.Path | None = None,
              visualization_dir: pathlib.Path | None = None) -> dict[str, Any]:
   """Scores `predict_fn` (global batch -> model outputs) on `split`.
 
   Returns the benchmark metrics (SPEC §5 keys + `per_category`), plus
-  `baselines` (same keys) when `baselines` is given.
+  `baselines` (same keys) when `baselines` is given (a future of them: waited for once
+  the first batches are dispatched).
   """
   settings = eval_config(config)
   oracles = attribution.ORACLES if config.eval.attribution else ()
@@ -183,11 +204,16 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
     # Each process writes a release folder of its own frames.
     predictions_dir = predictions_dir / f"process_{jax.process_index()}"
   visualized = 0
-  for _ in range(eval_iter.num_steps):
-    batch = next(eval_iter)
-    global_batch = sharding.make_global_batch(batch, mesh)
-    outputs = {k: _local_numpy(v) for k, v in predict_fn(global_batch).items()
-               if k in _OUTPUT_KEYS}
+
+  def dispatched() -> Iterator[tuple[dict, dict]]:
+    for _ in range(eval_iter.num_steps):
+      batch = next(eval_iter)
+      yield batch, predict_fn(sharding.make_global_batch(batch, mesh))  # Not waited for.
+
+  for batch, device_outputs in _one_ahead(dispatched()):
+    if isinstance(baselines, concurrent.futures.Future):  # Fitted meanwhile (the caller).
+      baselines = baselines.result()
+    outputs = {k: _local_numpy(v) for k, v in device_outputs.items() if k in _OUTPUT_KEYS}
     per_kind = {"model": outputs}
     for kind in (baselines_lib.BASELINES if baselines is not None else ()):
       per_kind[kind] = baselines_lib.baseline_outputs(
@@ -315,12 +341,20 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
   model, state, state_shardings, _ = checkpointing.restore_state(config, workdir, step, mesh)
   step = int(jax.device_get(state.step))
   predict = make_predict_fn(model, state_shardings, mesh)
-  baselines = fit_baselines(config, workdir) if config.eval.baselines else None
   split = config.eval.split
   start = time.time()
   predictions = workdir / f"predictions_{step}" if config.eval.write_predictions else None
   visualizations = workdir / f"eval_{step}_vis" if jax.process_index() == 0 else None
-  with _local_dir(predictions) as predictions_dir, _local_dir(visualizations) as vis_dir:
+  with (_local_dir(predictions) as predictions_dir, _local_dir(visualizations) as vis_dir,
+        concurrent.futures.ThreadPoolExecutor(1) as background):
+    baselines = None
+    if config.eval.baselines and jax.process_count() == 1:
+      # The fit (tf.data and NumPy on the host) runs beside the model's compile and first
+      # batches. Not with several processes: its all-gather and the model's collectives
+      # could then be issued in a different order on each and deadlock.
+      baselines = background.submit(fit_baselines, config, workdir)
+    elif config.eval.baselines:
+      baselines = fit_baselines(config, workdir)
     metrics = evaluate(
         config, lambda batch: predict(state.params, batch), mesh, split=split,
         baselines=baselines, predictions_dir=predictions_dir, visualization_dir=vis_dir)
