@@ -169,12 +169,36 @@ def _train_loop(config, state, state_shardings, model, tx, schedule, mesh, train
   return last
 
 
+def _state_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """`config` to create the fresh state with before the dataset's conventions are known.
+
+  The params do not depend on them: only the forward's localization reads the NOCS
+  normalisation, and it creates no params (tests/train_test.py checks that both
+  normalisations give the same state). An `auto` normalisation gets a placeholder.
+  """
+  if config.model.nocs_normalization != conventions.AUTO:
+    return config
+  placeholder = config.copy_and_resolve_references()
+  with placeholder.unlocked():
+    placeholder.data.nocs_normalization = placeholder.model.nocs_normalization = "diagonal"
+  return placeholder
+
+
 def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   """Trains to `config.total_steps` (resuming from `workdir`); returns the last metrics."""
   workdir = checkpointing.workdir_path(workdir)
   logging.info("Process %d/%d, local devices %s, global devices %d", jax.process_index(),
                jax.process_count(), jax.local_devices(), jax.device_count())
-  input_pipeline.ensure_dataset(config)
+  mesh = sharding.make_mesh(config.mesh)
+  local_batch = sharding.check_batch_divisible(config.batch_size, mesh)
+  tx, schedule = optim.make_optimizer(config)
+  with input_pipeline.start_dataset_build(config) as build:
+    # While the dataset builds (a process of its own; most of a minute for `synthetic`), the
+    # fresh state's init compiles (~10 s of mostly one core, beside the build's own start).
+    state_config = _state_config(config)
+    state, state_shardings = train_state_lib.create_train_state(
+        state_config, registry.build_model(state_config.model), tx, mesh)
+    build.wait()
   # Before config.json is written: the run records the convention it trains with.
   try:
     config = input_pipeline.with_data_conventions(config)
@@ -183,8 +207,6 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   workdir.mkdir(parents=True, exist_ok=True)  # Only once the run can start: nothing is left.
   logging.info("NOCS normalisation: %s; map pixel alignment: %s",
                config.data.nocs_normalization, config.data.map_alignment)
-  mesh = sharding.make_mesh(config.mesh)
-  local_batch = sharding.check_batch_divisible(config.batch_size, mesh)
   logging.info("Mesh %s; global batch %d (%d per process)", dict(mesh.shape), config.batch_size,
                local_batch)
 
@@ -206,8 +228,6 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
     # The predictor and the eval loop rebuild the model from this file.
     checkpointing.write_text_atomic(config_file, config.to_json_best_effort(indent=2))
   model = registry.build_model(config.model)
-  tx, schedule = optim.make_optimizer(config)
-  state, state_shardings = train_state_lib.create_train_state(config, model, tx, mesh)
   logging.info("Parameters per part: %s", registry.param_counts(state.params))
 
   train_iter = input_pipeline.create_train_iterator(config)

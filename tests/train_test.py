@@ -226,6 +226,32 @@ def test_ensure_dataset_looks_where_tfds_reads(tmp_path, monkeypatch):
     input_pipeline.ensure_dataset(config)
 
 
+def test_a_dataset_build_runs_beside_its_caller_and_reports_its_error(tmp_path, capsys):
+  marker = tmp_path / "dataset_info.json"
+  # Much stderr, as progress bars write: the build must not stall on an unread pipe.
+  script = (f"import pathlib, sys; sys.stderr.write('x' * 2_000_000); "
+            f"pathlib.Path({str(marker)!r}).write_text('{{}}')")
+  build = input_pipeline.DatasetBuild("demo", [sys.executable, "-c", script],
+                                      prepared=marker.exists)
+  build.wait()
+  build.wait()  # Waited for: returns at once.
+  assert marker.exists()
+  with pytest.raises(config_checks.SetupError, match=r"did not prepare demo"):
+    input_pipeline.DatasetBuild("demo", [sys.executable, "-c", "pass"],
+                                prepared=lambda: False).wait()
+  with pytest.raises(config_checks.SetupError,
+                     match=r"building demo failed .*exited 1\): ValueError: no frames"):
+    input_pipeline.DatasetBuild("demo", [sys.executable, "-c", "raise ValueError('no frames')"],
+                                prepared=lambda: False).wait()
+  assert "Traceback" in capsys.readouterr().err  # The build's own log goes on stderr.
+  # An error in the caller before wait() stops the build: it would go on alone.
+  with pytest.raises(RuntimeError, match="init failed"):
+    with input_pipeline.DatasetBuild(
+        "demo", [sys.executable, "-c", "import time; time.sleep(60)"]) as slow:
+      raise RuntimeError("init failed")
+  assert slow._process.poll() is not None
+
+
 @pytest.mark.slow
 def test_a_first_run_that_cannot_start_says_why_in_one_line(tiny_config, tmp_path):
   # A workdir that is a file.
@@ -360,6 +386,30 @@ def test_auto_normalization_trains_with_the_datasets_own_convention(
   assert saved["data"]["nocs_normalization"] == saved["model"]["nocs_normalization"] == "per_axis"
   assert saved["data"]["map_alignment"] == "block"
   assert tiny_config.data.nocs_normalization == "auto"  # The caller's config is not changed.
+
+
+@pytest.mark.slow
+def test_the_fresh_state_does_not_depend_on_the_nocs_normalization(tiny_config):
+  # train.train creates it while the dataset builds, before "auto" is resolved, with a
+  # placeholder normalisation (train._state_config): every one must give the same state.
+  import jax  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import optim, sharding, train_state  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
+  tiny_config.data.nocs_normalization = "auto"
+  placeholder = train._state_config(tiny_config)
+  assert placeholder.model.nocs_normalization in ("diagonal", "per_axis")
+  assert tiny_config.model.nocs_normalization == "auto"  # The caller's config is not changed.
+  states = []
+  for normalization in ("diagonal", "per_axis"):
+    config = tiny_config.copy_and_resolve_references()
+    config.data.nocs_normalization = config.model.nocs_normalization = normalization
+    tx, _ = optim.make_optimizer(config)
+    state, _ = train_state.create_train_state(config, registry.build_model(config.model), tx,
+                                              sharding.make_mesh(config.mesh))
+    states.append(jax.device_get(state))
+  assert jax.tree.structure(states[0]) == jax.tree.structure(states[1])
+  for a, b in zip(jax.tree.leaves(states[0]), jax.tree.leaves(states[1])):
+    np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.slow

@@ -1,9 +1,12 @@
-"""`ensure_dataset`: builds the configured TFDS dataset with the `tfds build` CLI when absent."""
+"""`ensure_dataset` / `start_dataset_build`: builds the configured TFDS dataset with the
+`tfds build` CLI when absent."""
 
 import json
 import pathlib
 import subprocess
 import sys
+import tempfile
+from typing import Callable
 
 from absl import logging
 import jax
@@ -45,22 +48,76 @@ def _last_error_line(stderr: str) -> str:
   return (errors or lines or ["(no output)"])[-1]
 
 
-def ensure_dataset(config: ml_collections.ConfigDict) -> None:
-  """Builds the TFDS dataset with the `tfds build` CLI when it is absent.
+class DatasetBuild:
+  """A `tfds build` started by `start_dataset_build` (None: nothing to build); `wait()`
+  returns once the dataset is prepared, or raises `SetupError` with the build's own
+  error line."""
+
+  def __init__(self, name: str, command: list[str] | None = None,
+               prepared: Callable[[], bool] = lambda: True, data_dir: str = "",
+               builder_dir: str = ""):
+    self.name, self.command, self._prepared = name, command, prepared
+    self._data_dir, self._builder_dir = data_dir, builder_dir
+    self._process = self._stderr = None
+    if command is not None and jax.process_index() == 0:
+      logging.info("Building %s: %s", name, " ".join(command))
+      # A file, not a pipe: nobody reads the build's stderr while it runs (its progress
+      # bars would fill a pipe and stop it).
+      self._stderr = tempfile.TemporaryFile(mode="w+")
+      self._process = subprocess.Popen(command, stderr=self._stderr, text=True)
+
+  def __enter__(self) -> "DatasetBuild":
+    return self
+
+  def __exit__(self, exc_type, exc, tb) -> None:
+    """On an error before `wait()`: stops the build (it would go on without its caller)."""
+    if exc_type is not None and self._process is not None and self._process.poll() is None:
+      self._process.terminate()
+      self._process.wait()
+
+  def wait(self) -> None:
+    if self.command is None:
+      return
+    if self._process is not None:
+      returncode = self._process.wait()
+      self._stderr.seek(0)
+      stderr = self._stderr.read()
+      self._stderr.close()
+      command = " ".join(self.command)
+      if returncode != 0:
+        sys.stderr.write(stderr)  # The build's own log, then the one line that matters.
+        raise SetupError(f"building {self.name} failed (`{command}` exited {returncode}): "
+                         f"{_last_error_line(stderr)}")
+      if not self._prepared():
+        raise SetupError(f"`{command}` did not prepare {self.name} in {self._data_dir} (the "
+                         f"builder in {self._builder_dir} makes another version?)")
+    if jax.process_count() > 1:
+      from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
+      multihost_utils.sync_global_devices("dataset_built")
+    self.command = None  # Waited for: a second wait() returns at once.
+
+
+def start_dataset_build(config: ml_collections.ConfigDict) -> DatasetBuild:
+  """Starts building the TFDS dataset with the `tfds build` CLI when it is absent.
 
   The library reads prepared datasets by name; it never imports the builder
   (SPEC §8), so building goes through the command line, exactly as a user
   would run it. Only the synthetic config can be built without manual data.
   A version in the name (`omninocs/synthetic:1.1.0`) must be the one prepared:
   an older build in the same data_dir is then rebuilt, not silently read.
+
+  The build runs in its own process (on process 0 of a multi-host run) while the
+  caller goes on (`train.train` creates the model's state meanwhile); what makes it
+  impossible (no manual data where it needs some, `data.build_if_missing` off) raises
+  `SetupError` here, before anything starts.
   """
   name, builder_config, version = split_dataset_name(config.data.name)
   # TFDS's own default ($TFDS_DATA_DIR, else ~/tensorflow_datasets): where tfds.builder reads.
   data_dir = config.data.data_dir or tfds.core.constants.get_default_data_dir()
-  prepared = lambda: list(epath.Path(data_dir, name, builder_config).glob(
-      f"{version or '*'}/dataset_info.json"))
+  prepared = lambda: bool(list(epath.Path(data_dir, name, builder_config).glob(
+      f"{version or '*'}/dataset_info.json")))
   if prepared():
-    return
+    return DatasetBuild(config.data.name)
   how = (f"`tfds build datasets/omninocs --config={builder_config} --data_dir={data_dir}"
          + ("" if _builds_without_manual_data(builder_config) else " --manual_dir=MANUAL") + "`")
   if not config.data.build_if_missing:
@@ -84,16 +141,9 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> None:
     command.append(f"--config={builder_config}")
   if config.data.manual_dir:
     command.append(f"--manual_dir={config.data.manual_dir}")
-  logging.info("Building %s: %s", config.data.name, " ".join(command))
-  if jax.process_index() == 0:
-    result = subprocess.run(command, check=False, stderr=subprocess.PIPE, text=True)
-    if result.returncode != 0:
-      sys.stderr.write(result.stderr)  # The build's own log, then the one line that matters.
-      raise SetupError(f"building {config.data.name} failed (`{' '.join(command)}` exited "
-                       f"{result.returncode}): {_last_error_line(result.stderr)}")
-    if not prepared():
-      raise SetupError(f"`{' '.join(command)}` did not prepare {config.data.name} in "
-                       f"{data_dir} (the builder in {builder_dir} makes another version?)")
-  if jax.process_count() > 1:
-    from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
-    multihost_utils.sync_global_devices("dataset_built")
+  return DatasetBuild(config.data.name, command, prepared, data_dir, builder_dir)
+
+
+def ensure_dataset(config: ml_collections.ConfigDict) -> None:
+  """Builds the TFDS dataset when it is absent (`start_dataset_build`, then waits)."""
+  start_dataset_build(config).wait()
