@@ -49,9 +49,9 @@ def _last_error_line(stderr: str) -> str:
 
 
 class DatasetBuild:
-  """A `tfds build` started by `start_dataset_build` (None: nothing to build); `wait()`
-  returns once the dataset is prepared, or raises `SetupError` with the build's own
-  error line."""
+  """A `tfds build` started by `start_dataset_build` (`command` None: nothing to build);
+  `wait()` returns once the dataset is prepared, or raises `SetupError` with the build's
+  own error line."""
 
   def __init__(self, name: str, command: list[str] | None = None,
                prepared: Callable[[], bool] = lambda: True, data_dir: str = "",
@@ -74,6 +74,7 @@ class DatasetBuild:
     if exc_type is not None and self._process is not None and self._process.poll() is None:
       self._process.terminate()
       self._process.wait()
+      self._stderr.close()
 
   def wait(self) -> None:
     if self.command is None:

@@ -24,7 +24,7 @@ def _add_by_category(total: np.ndarray, categories: np.ndarray, values: np.ndarr
   """`total[c] += sum of values[categories == c]` in place (`total (C, ...)`, `values (V, ...)`).
 
   What `np.add.at(total, categories, values)` does, a few times faster: it loops over
-  the elements (~25 % of the baselines' fit over the 2000 train frames of `synthetic`).
+  the elements (~40 % of the baselines' fit over the 2000 train frames of `synthetic`, py-spy).
   """
   for category in np.unique(categories):
     # In float64, as np.add.at adds into the float64 totals (the values are float32).
