@@ -1,4 +1,4 @@
-"""glibc malloc settings: XLA:CPU reuses its large buffers instead of faulting in fresh pages.
+"""glibc malloc settings: XLA:CPU reuses its buffers, or gets them in 2 MiB pages, not 4 KiB.
 
 Why: every jitted call on the CPU backend allocates its outputs and its temp
 arena anew. glibc serves allocations above 32 MB (and any allocation too large
@@ -27,13 +27,28 @@ same settings can be given to any process from outside:
 
   GLIBC_TUNABLES=glibc.malloc.arena_max=1:glibc.malloc.mmap_max=0:\
 glibc.malloc.trim_threshold=2147483647
+
+Huge pages, the other setting (`exec_with_huge_pages`): glibc 2.35+ can ask the
+kernel for transparent huge pages on all the memory malloc maps
+(`GLIBC_TUNABLES=glibc.malloc.hugetlb=1`; THP in `madvise` or `always` mode).
+Each fault then brings in 2 MiB instead of 4 KiB. This suits a train step of
+many mid-sized buffers that the single-arena reuse above serialises: the
+synthetic train loop faulted ~10.5 M times in 200 steps with glibc's defaults
+and ~0.55 M times with huge pages, its kernel time fell from ~25 s to ~12 s, and
+it ran 1.13x the steps per second (bench/RESULTS.md, "Host allocator"). The
+tunable is read when the process starts, so setting it means executing the
+program again, in the same process (`os.execve` keeps the PID), with it in the
+environment; children such as the dataset build inherit it.
 """
 
+from collections.abc import Mapping
 import ctypes
 import importlib.metadata
 import importlib.util
 import os
+import pathlib
 import platform
+import sys
 
 # mallopt parameter numbers (glibc <malloc.h>).
 _M_TRIM_THRESHOLD = -1
@@ -49,6 +64,16 @@ SKIPPED_ACCELERATOR = "skipped: accelerator"
 NOT_GLIBC = "not glibc"
 TOO_LATE = "too late: JAX backends already initialised"
 REJECTED = "rejected by mallopt"
+
+# Huge pages (`exec_with_huge_pages`): the glibc tunable, and the statuses besides `OFF`,
+# `NOT_GLIBC` and `SKIPPED_ACCELERATOR`.
+HUGE_PAGES_TUNABLE = "glibc.malloc.hugetlb"
+HUGE_PAGES_APPLIED = "applied: " + HUGE_PAGES_TUNABLE + "=1"
+HUGE_PAGES_SET_OUTSIDE = "left as the environment sets it"  # GLIBC_TUNABLES names it already.
+GLIBC_TOO_OLD = "glibc older than 2.35 (no hugetlb tunable)"
+NO_THP = "transparent huge pages unavailable"
+NO_PROGRAM = "no program to execute again"
+THP_ENABLED_FILE = pathlib.Path("/sys/kernel/mm/transparent_hugepage/enabled")
 
 _ACCELERATOR_MODULES = ("libtpu", "jax_cuda12_plugin", "jax_cuda13_plugin", "jax_rocm60_plugin",
                         "jax_rocm7_plugin")
@@ -101,3 +126,69 @@ def maybe_reuse_freed_memory(mode: str) -> str:
   if mode == "auto" and accelerator_plugin_installed():
     return SKIPPED_ACCELERATOR
   return reuse_freed_memory()
+
+
+def transparent_huge_pages_mode(path: pathlib.Path = THP_ENABLED_FILE) -> str | None:
+  """The kernel's THP mode (`always`, `madvise` or `never`: the bracketed word), or None."""
+  try:
+    text = path.read_text()
+  except OSError:
+    return None
+  start, end = text.find("["), text.find("]")
+  return text[start + 1:end] if 0 <= start < end else None
+
+
+def huge_pages_environment(mode: str, environ: Mapping[str, str], libc: tuple[str, str],
+                           thp_mode: str | None) -> tuple[dict[str, str] | None, str]:
+  """`(environment to execute again with, or None; the status)` for huge-page mode `mode`.
+
+  `mode` "on": wherever glibc and the kernel support it; "auto": the same, unless an
+  accelerator backend is installed (its buffers are not malloc'ed); "off": never. A
+  GLIBC_TUNABLES that already names the tunable (this process after the re-execution, or
+  a user's own choice, `=0` included) is left as it is.
+  """
+  if mode not in MODES:
+    raise ValueError(f"huge pages mode must be one of {MODES}, got {mode!r}")
+  tunables = environ.get("GLIBC_TUNABLES", "")
+  names = [item.split("=", 1)[0] for item in tunables.split(":") if item]
+  if HUGE_PAGES_TUNABLE in names:
+    applied = f"{HUGE_PAGES_TUNABLE}=1" in tunables.split(":")
+    return None, HUGE_PAGES_APPLIED if applied else HUGE_PAGES_SET_OUTSIDE
+  if mode == "off":
+    return None, OFF
+  if libc[0] != "glibc":
+    return None, NOT_GLIBC
+  try:
+    version = tuple(int(part) for part in libc[1].split(".")[:2])
+  except ValueError:
+    return None, GLIBC_TOO_OLD
+  if version < (2, 35):
+    return None, GLIBC_TOO_OLD
+  if thp_mode not in ("always", "madvise"):
+    return None, NO_THP
+  if mode == "auto" and accelerator_plugin_installed():
+    return None, SKIPPED_ACCELERATOR
+  setting = f"{HUGE_PAGES_TUNABLE}=1"
+  return {**environ, "GLIBC_TUNABLES": f"{tunables}:{setting}" if tunables else setting}, ""
+
+
+def exec_with_huge_pages(mode: str) -> str:
+  """Executes this program again with glibc's malloc on huge pages; returns why not.
+
+  Returns only when nothing is to be done: the status (`HUGE_PAGES_APPLIED` in the
+  re-executed process). Call it first thing in a program's entry point, never from a
+  library call: the process image, and everything it holds, is replaced. The command line
+  is the one this process started with (`sys.orig_argv`), so `python -m pkg.mod --flags`
+  runs again as itself.
+  """
+  environment, status = huge_pages_environment(
+      mode, os.environ, platform.libc_ver() if platform.system() == "Linux" else ("", ""),
+      transparent_huge_pages_mode())
+  if environment is None:
+    return status
+  if not sys.executable or len(sys.orig_argv) < 2:
+    return NO_PROGRAM
+  sys.stdout.flush()
+  sys.stderr.flush()
+  os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], environment)
+  raise AssertionError("os.execve returned")  # Unreachable: execve replaces the process.

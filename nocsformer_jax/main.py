@@ -10,7 +10,8 @@ the dataset's).
 
 The library is imported inside the functions, not at the top: `--help` then answers
 without loading JAX and TensorFlow (~6 s), and the host malloc settings are made before
-anything else allocates (host_memory.py). This module is the top of the import graph,
+anything else allocates (host_memory.py). On CPU hosts the program first runs itself
+again with malloc on transparent huge pages (`--huge_pages`, same PID and arguments). This module is the top of the import graph,
 so the late imports hide no cycle.
 """
 
@@ -80,7 +81,12 @@ def define_flags() -> types.SimpleNamespace:
           "host_malloc", "off", list(host_memory.MODES),
           "glibc malloc settings that let XLA:CPU reuse its large buffers (host_memory.py): "
           "1.5x on the ViT-B forward at 896 px on CPU, no measurable change on the synthetic "
-          "train step. auto = on unless an accelerator backend is installed."))
+          "train step. auto = on unless an accelerator backend is installed."),
+      huge_pages=flags.DEFINE_enum(
+          "huge_pages", "auto", list(host_memory.MODES),
+          "Run again with glibc's malloc on transparent huge pages (host_memory.py; glibc "
+          "2.35+, THP madvise or always): 1.13x the synthetic train loop's steps/s, 1.1x its "
+          "dataset build, on CPU. auto = on unless an accelerator backend is installed."))
   flags.mark_flags_as_required(["config", "workdir"])
   return defined
 
@@ -88,8 +94,10 @@ def define_flags() -> types.SimpleNamespace:
 def main(argv, defined: types.SimpleNamespace):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
-  # Before anything starts JAX (host_memory.py says why).
-  logging.info("host malloc settings: %s",
+  # First: it starts the program again when it applies. Then, before anything starts JAX,
+  # the malloc settings (host_memory.py says why).
+  huge_pages = host_memory.exec_with_huge_pages(defined.huge_pages.value)
+  logging.info("huge pages: %s; host malloc settings: %s", huge_pages,
                host_memory.maybe_reuse_freed_memory(defined.host_malloc.value))
   from nocsformer_jax import config_checks  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.data import conventions  # pylint: disable=g-import-not-at-top

@@ -9,6 +9,7 @@ the non-finite-loss stop.
 import json
 import os
 import pathlib
+import platform
 import re
 import signal
 import subprocess
@@ -21,6 +22,7 @@ import tensorflow as tf
 
 from nocsformer_jax import checkpointing
 from nocsformer_jax import config_checks
+from nocsformer_jax import host_memory
 from nocsformer_jax import input_pipeline
 from nocsformer_jax import main
 from nocsformer_jax import train
@@ -125,8 +127,11 @@ def _wait_for_step(workdir, step, proc, timeout=300):
 def test_sigkill_and_restart_ends_like_an_uninterrupted_run(tiny_config, tmp_path):
   flags = ("--mode=train", "--config.total_steps=6")
   straight, killed = tmp_path / "straight", tmp_path / "killed"
-  subprocess.run(_main_command(tiny_config, straight, *flags), cwd=REPO, env=_env(), check=True,
-                 capture_output=True, timeout=300)
+  # The straight run as started; the killed one, and its resume, run themselves again on huge
+  # pages where the host has them (the default): the signal reaches the same PID, and the
+  # allocator changes no result.
+  subprocess.run(_main_command(tiny_config, straight, *flags, "--huge_pages=off"), cwd=REPO,
+                 env=_env(), check=True, capture_output=True, timeout=300)
 
   proc = subprocess.Popen(_main_command(tiny_config, killed, *flags), cwd=REPO, env=_env(),
                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -139,8 +144,12 @@ def test_sigkill_and_restart_ends_like_an_uninterrupted_run(tiny_config, tmp_pat
       proc.kill()
   assert proc.returncode == -signal.SIGKILL
   # The same command again resumes by itself from the last checkpoint.
-  subprocess.run(_main_command(tiny_config, killed, *flags), cwd=REPO, env=_env(), check=True,
-                 capture_output=True, timeout=300)
+  resumed = subprocess.run(_main_command(tiny_config, killed, *flags), cwd=REPO, env=_env(),
+                           check=True, capture_output=True, text=True, timeout=300)
+  _, expected = host_memory.huge_pages_environment(
+      "auto", _env(), platform.libc_ver(), host_memory.transparent_huge_pages_mode())
+  expected = expected or host_memory.HUGE_PAGES_APPLIED  # "": it applies here.
+  assert f"huge pages: {expected};" in resumed.stderr, resumed.stderr[-3000:]
 
   # Steps logged by the killed run after its checkpoint are not duplicated by the resume.
   logged = {name: [r["step"] for r in _records(d)]
