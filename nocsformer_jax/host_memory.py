@@ -35,7 +35,8 @@ Each fault then brings in 2 MiB instead of 4 KiB. This suits a train step of
 many mid-sized buffers that the single-arena reuse above serialises: the
 synthetic train loop faulted ~10.5 M times in 200 steps with glibc's defaults
 and ~0.55 M times with huge pages, its kernel time fell from ~25 s to ~12 s, and
-it ran 1.13x the steps per second (bench/RESULTS.md, "Host allocator"). The
+it ran 1.11x the steps per second (medians of seven alternating runs; the main job
+0.83-0.96x the wall time: bench/RESULTS.md, section 9). The
 tunable is read when the process starts, so setting it means executing the
 program again, in the same process (`os.execve` keeps the PID), with it in the
 environment; children such as the dataset build inherit it.

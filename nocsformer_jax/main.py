@@ -85,8 +85,8 @@ def define_flags() -> types.SimpleNamespace:
       huge_pages=flags.DEFINE_enum(
           "huge_pages", "auto", list(host_memory.MODES),
           "Run again with glibc's malloc on transparent huge pages (host_memory.py; glibc "
-          "2.35+, THP madvise or always): 1.13x the synthetic train loop's steps/s, 1.1x its "
-          "dataset build, on CPU. auto = on unless an accelerator backend is installed."))
+          "2.35+, THP madvise or always): the synthetic main job in 0.83-0.96x the time on "
+          "CPU. auto = on unless an accelerator backend is installed."))
   flags.mark_flags_as_required(["config", "workdir"])
   return defined
 

@@ -2,10 +2,13 @@
 
 import json
 import pathlib
+import platform
 import subprocess
 import sys
 
 import pytest
+
+from nocsformer_jax import host_memory
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -19,6 +22,7 @@ SCRIPTS = {
     "gpu_step.py": ("step_s", "flops", "peak_flops", "mfu", "device_kind", "memory_analysis"),
     "data_pipeline.py": ("raw_png_decode", "pipeline_train", "pipeline_eval", "targets_numpy",
                          "ratio"),
+    "huge_pages.py": ("summary", "ratio", "runs", "applied"),
     "paper_compile.py": ("compile_s", "batch_per_device", "saved_residuals_per_device",
                          "memory_analysis_per_device", "train_state_bytes"),
 }
@@ -52,6 +56,12 @@ def test_quick_run_writes_json(script, tmp_path):
     assert analysis["argument"] > 0 and analysis["total"] >= analysis["argument"], analysis
   if script == "paper_compile.py":  # Sharded over the 4 fake devices: 2 examples each.
     assert result["devices"] == 4 and result["batch_per_device"] == 2, result
+  if script == "huge_pages.py":  # Both settings ran; "on" took effect where the host has THP.
+    assert len(result["runs"]["off"]) == len(result["runs"]["on"]) == 1, result["runs"]
+    assert not any(r["applied"] for r in result["runs"]["off"])
+    _, why_not = host_memory.huge_pages_environment(
+        "on", {}, platform.libc_ver(), host_memory.transparent_huge_pages_mode())
+    assert result["applied"] == (why_not == ""), (result["applied"], why_not)
   if script == "data_pipeline.py":  # Every row measured, even when a pass is short.
     for row in ("raw_png_decode", "pipeline_train", "pipeline_eval", "pipeline_eval_numpy",
                 "stage_full", "stage_no_targets", "stage_no_resize", "stage_no_antialias"):

@@ -1,0 +1,124 @@
+"""Benchmark `main`'s train loop with glibc malloc on 4 KiB pages (`--huge_pages=off`) and on
+transparent huge pages (`--huge_pages=on`).
+
+  python bench/huge_pages.py [--config=configs/omninocs.py:synthetic] [--data_dir=DIR]
+      [--steps=200] [--skip=20] [--repeats=2] [--json=FILE] [--quick]
+
+The tunable is read when a process starts, so every run is a fresh
+`python -m nocsformer_jax.main --mode=train` process, in the order off, on, on, off, off, on,
+... (a drift of the machine's speed then falls on both alike). From each: the wall time, the
+median steps/s of the logged windows after step `--skip` (from `metrics.jsonl`), and the
+child's CPU user / system seconds and minor page faults (its rusage, from `os.wait4`). The
+dataset is built once before the runs (not timed). Ratio: the median steps/s on / off.
+
+--quick: the `tiny` config on an 8-frame synthetic dataset built into a temporary folder, 6
+steps, one run each (it only shows that the script works).
+"""
+
+import argparse
+import json
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import benchlib
+
+
+def parse_args(argv=None):
+  p = argparse.ArgumentParser(description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--config", default="configs/omninocs.py:synthetic")
+  p.add_argument("--data_dir", default=None, help="TFDS data_dir (default: the config's)")
+  p.add_argument("--steps", type=int, default=200)
+  p.add_argument("--skip", type=int, default=20, help="windows up to this step are not counted")
+  p.add_argument("--repeats", type=int, default=2, help="runs per setting")
+  p.add_argument("--json", default=None)
+  p.add_argument("--quick", action="store_true")
+  args = p.parse_args(argv)
+  if args.quick:
+    args.config, args.steps, args.skip, args.repeats = "configs/omninocs.py:tiny", 6, 2, 1
+  return args
+
+
+def build_tiny_dataset(data_dir: str) -> str:
+  """`omninocs/synthetic_tiny` (train 8 / val 4 frames at 48x64) in `data_dir`; its name."""
+  sys.path.insert(0, str(benchlib.REPO / "datasets"))
+  from omninocs import omninocs_dataset_builder as ob  # pylint: disable=g-import-not-at-top
+  config = ob.OmniNocsConfig(name="synthetic_tiny", synthetic=True,
+                             synthetic_frames={"train": 8, "val": 4},
+                             synthetic_image_size=(48, 64))
+  ob.Builder(config=config, data_dir=data_dir).download_and_prepare(
+      download_dir=f"{data_dir}/downloads")
+  return "omninocs/synthetic_tiny"
+
+
+def timed_run(command: list[str], workdir: pathlib.Path, skip: int) -> dict:
+  """One training process: wall, steps/s after `skip`, its CPU seconds and page faults."""
+  env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+  env.update(JAX_PLATFORMS="cpu", TF_CPP_MIN_LOG_LEVEL="3")
+  log = workdir.parent / f"{workdir.name}.log"
+  start = time.perf_counter()
+  with open(log, "w") as out:
+    proc = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=benchlib.REPO,
+                            env=env)
+    _, status, usage = os.wait4(proc.pid, 0)
+  wall = time.perf_counter() - start
+  proc.returncode = os.waitstatus_to_exitcode(status)
+  if proc.returncode != 0:
+    raise RuntimeError(f"{' '.join(command)} exited {proc.returncode}:\n"
+                       f"{log.read_text()[-3000:]}")
+  records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+  rates = [r["steps_per_sec"] for r in records if r["step"] > skip]
+  applied = "huge pages: applied" in log.read_text()
+  return {"wall_s": wall, "steps_per_s": statistics.median(rates), "windows": len(rates),
+          "user_s": usage.ru_utime, "sys_s": usage.ru_stime, "minor_faults": usage.ru_minflt,
+          "max_rss_mb": usage.ru_maxrss / 1024, "applied": applied}
+
+
+def main(argv=None):
+  args = parse_args(argv)
+  benchlib.add_repo_to_path()
+  with tempfile.TemporaryDirectory() as tmp:
+    overrides = [f"--config.total_steps={args.steps}", f"--config.ckpt_steps={10 * args.steps}"]
+    if args.quick:
+      name = build_tiny_dataset(f"{tmp}/data")
+      overrides += [f"--config.data.name={name}", f"--config.data.data_dir={tmp}/data",
+                    "--config.data.build_if_missing=False"]
+    else:
+      from nocsformer_jax import input_pipeline  # pylint: disable=g-import-not-at-top
+      config = benchlib.load_config(args.config)
+      if args.data_dir:
+        config.data.data_dir = args.data_dir
+        overrides.append(f"--config.data.data_dir={args.data_dir}")
+      input_pipeline.ensure_dataset(config)  # Built before, not timed.
+    config_path, _, config_arg = args.config.partition(":")
+    config_flag = f"--config={benchlib.REPO / config_path}" + (f":{config_arg}" if config_arg else "")
+    order = [("off", "on"), ("on", "off")]
+    runs = {"off": [], "on": []}
+    for i in range(args.repeats):
+      for mode in order[i % 2]:
+        workdir = pathlib.Path(tmp) / f"{mode}{i}"
+        command = [sys.executable, "-m", "nocsformer_jax.main", config_flag, f"--workdir={workdir}",
+                   "--mode=train", f"--huge_pages={mode}", *overrides]
+        runs[mode].append(timed_run(command, workdir, args.skip))
+        print(f"{mode} run {i}: {runs[mode][-1]}", flush=True)
+  keys = ("wall_s", "steps_per_s", "user_s", "sys_s", "minor_faults", "max_rss_mb")
+  summary = {mode: {k: statistics.median(r[k] for r in rs) for k in keys}
+             for mode, rs in runs.items()}
+  rows = [{"huge pages": mode, **summary[mode], "runs": len(runs[mode])} for mode in ("off", "on")]
+  ratio = summary["on"]["steps_per_s"] / summary["off"]["steps_per_s"]
+  benchlib.print_table(rows, title=f"main --mode=train, {args.config}, {args.steps} steps "
+                       f"(medians; steps/s after step {args.skip}); steps/s on / off = {ratio:.3f}")
+  result = {"config": args.config, "steps": args.steps, "runs": runs, "summary": summary,
+            "ratio": ratio, "applied": all(r["applied"] for r in runs["on"]),
+            "machine": benchlib.machine_info()}
+  benchlib.write_json(args.json, result)
+  return result
+
+
+if __name__ == "__main__":
+  main(sys.argv[1:])
