@@ -201,13 +201,10 @@ def main() -> None:
   tmp = None
   data_dir, name = args.data_dir, args.name
   if data_dir is None:
-    from omninocs import omninocs_dataset_builder as ob  # pylint: disable=g-import-not-at-top
     tmp = tempfile.TemporaryDirectory()
-    data_dir, name = tmp.name, "omninocs/bench"
-    config = ob.OmniNocsConfig(name="bench", synthetic=True,
-                               synthetic_frames={"train": args.frames, "val": 4},
-                               synthetic_image_size=tuple(args.source_size))
-    ob.Builder(config=config, data_dir=data_dir).download_and_prepare()
+    data_dir = tmp.name
+    name = benchlib.build_synthetic_dataset(data_dir, "bench", {"train": args.frames, "val": 4},
+                                            args.source_size)
   config = _config(args.config, name, data_dir, args.image_size, args.batch_size, args.jitter,
                    autotune=args.autotune)
   numpy_config = _config(args.config, name, data_dir, args.image_size, args.batch_size,

@@ -44,18 +44,6 @@ def parse_args(argv=None):
   return args
 
 
-def build_tiny_dataset(data_dir: str) -> str:
-  """`omninocs/synthetic_tiny` (train 8 / val 4 frames at 48x64) in `data_dir`; its name."""
-  sys.path.insert(0, str(benchlib.REPO / "datasets"))
-  from omninocs import omninocs_dataset_builder as ob  # pylint: disable=g-import-not-at-top
-  config = ob.OmniNocsConfig(name="synthetic_tiny", synthetic=True,
-                             synthetic_frames={"train": 8, "val": 4},
-                             synthetic_image_size=(48, 64))
-  ob.Builder(config=config, data_dir=data_dir).download_and_prepare(
-      download_dir=f"{data_dir}/downloads")
-  return "omninocs/synthetic_tiny"
-
-
 def timed_run(command: list[str], workdir: pathlib.Path, skip: int) -> dict:
   """One training process: wall, steps/s after `skip`, its CPU seconds and page faults."""
   env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
@@ -73,7 +61,8 @@ def timed_run(command: list[str], workdir: pathlib.Path, skip: int) -> dict:
                        f"{log.read_text()[-3000:]}")
   records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
   rates = [r["steps_per_sec"] for r in records if r["step"] > skip]
-  applied = "huge pages: applied" in log.read_text()
+  from nocsformer_jax import host_memory  # pylint: disable=g-import-not-at-top
+  applied = f"huge pages: {host_memory.HUGE_PAGES_APPLIED};" in log.read_text()
   return {"wall_s": wall, "steps_per_s": statistics.median(rates), "windows": len(rates),
           "user_s": usage.ru_utime, "sys_s": usage.ru_stime, "minor_faults": usage.ru_minflt,
           "max_rss_mb": usage.ru_maxrss / 1024, "applied": applied}
@@ -85,7 +74,9 @@ def main(argv=None):
   with tempfile.TemporaryDirectory() as tmp:
     overrides = [f"--config.total_steps={args.steps}", f"--config.ckpt_steps={10 * args.steps}"]
     if args.quick:
-      name = build_tiny_dataset(f"{tmp}/data")
+      # The tests' tiny dataset: train 8 / val 4 frames at 48x64.
+      name = benchlib.build_synthetic_dataset(f"{tmp}/data", "synthetic_tiny",
+                                              {"train": 8, "val": 4}, (48, 64))
       overrides += [f"--config.data.name={name}", f"--config.data.data_dir={tmp}/data",
                     "--config.data.build_if_missing=False"]
     else:

@@ -69,7 +69,8 @@ REJECTED = "rejected by mallopt"
 # Huge pages (`exec_with_huge_pages`): the glibc tunable, and the statuses besides `OFF`,
 # `NOT_GLIBC` and `SKIPPED_ACCELERATOR`.
 HUGE_PAGES_TUNABLE = "glibc.malloc.hugetlb"
-HUGE_PAGES_APPLIED = "applied: " + HUGE_PAGES_TUNABLE + "=1"
+_HUGE_PAGES_SETTING = HUGE_PAGES_TUNABLE + "=1"
+HUGE_PAGES_APPLIED = "applied: " + _HUGE_PAGES_SETTING
 HUGE_PAGES_SET_OUTSIDE = "left as the environment sets it"  # GLIBC_TUNABLES names it already.
 GLIBC_TOO_OLD = "glibc older than 2.35 (no hugetlb tunable)"
 NO_THP = "transparent huge pages unavailable"
@@ -90,6 +91,11 @@ def accelerator_plugin_installed() -> bool:
   return bool(list(importlib.metadata.entry_points(group="jax_plugins")))
 
 
+def _libc() -> tuple[str, str]:
+  """`(library, version)` of this process's C library, `("", "")` outside Linux."""
+  return platform.libc_ver() if platform.system() == "Linux" else ("", "")
+
+
 def _jax_backends_initialized() -> bool:
   try:
     from jax._src import xla_bridge  # pylint: disable=g-import-not-at-top
@@ -104,7 +110,7 @@ def reuse_freed_memory() -> str:
   A no-op (with the reason returned) outside glibc, or once JAX's backends exist
   (too late to take effect for the threads that run XLA's computations).
   """
-  if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+  if _libc()[0] != "glibc":
     return NOT_GLIBC
   if _jax_backends_initialized():
     return TOO_LATE
@@ -151,10 +157,9 @@ def huge_pages_environment(mode: str, environ: Mapping[str, str], libc: tuple[st
   if mode not in MODES:
     raise ValueError(f"huge pages mode must be one of {MODES}, got {mode!r}")
   tunables = environ.get("GLIBC_TUNABLES", "")
-  names = [item.split("=", 1)[0] for item in tunables.split(":") if item]
-  if HUGE_PAGES_TUNABLE in names:
-    applied = f"{HUGE_PAGES_TUNABLE}=1" in tunables.split(":")
-    return None, HUGE_PAGES_APPLIED if applied else HUGE_PAGES_SET_OUTSIDE
+  items = [item for item in tunables.split(":") if item]
+  if HUGE_PAGES_TUNABLE in (item.split("=", 1)[0] for item in items):
+    return None, HUGE_PAGES_APPLIED if _HUGE_PAGES_SETTING in items else HUGE_PAGES_SET_OUTSIDE
   if mode == "off":
     return None, OFF
   if libc[0] != "glibc":
@@ -169,8 +174,13 @@ def huge_pages_environment(mode: str, environ: Mapping[str, str], libc: tuple[st
     return None, NO_THP
   if mode == "auto" and accelerator_plugin_installed():
     return None, SKIPPED_ACCELERATOR
-  setting = f"{HUGE_PAGES_TUNABLE}=1"
-  return {**environ, "GLIBC_TUNABLES": f"{tunables}:{setting}" if tunables else setting}, ""
+  return {**environ, "GLIBC_TUNABLES": ":".join([*items, _HUGE_PAGES_SETTING])}, ""
+
+
+def huge_pages_environment_here(mode: str, environ: Mapping[str, str]
+                                ) -> tuple[dict[str, str] | None, str]:
+  """`huge_pages_environment` with this host's C library and THP mode."""
+  return huge_pages_environment(mode, environ, _libc(), transparent_huge_pages_mode())
 
 
 def exec_with_huge_pages(mode: str) -> str:
@@ -182,9 +192,7 @@ def exec_with_huge_pages(mode: str) -> str:
   is the one this process started with (`sys.orig_argv`), so `python -m pkg.mod --flags`
   runs again as itself.
   """
-  environment, status = huge_pages_environment(
-      mode, os.environ, platform.libc_ver() if platform.system() == "Linux" else ("", ""),
-      transparent_huge_pages_mode())
+  environment, status = huge_pages_environment_here(mode, os.environ)
   if environment is None:
     return status
   if not sys.executable or len(sys.orig_argv) < 2:

@@ -11,8 +11,8 @@ the dataset's).
 The library is imported inside the functions, not at the top: `--help` then answers
 without loading JAX and TensorFlow (~6 s), and the host malloc settings are made before
 anything else allocates (host_memory.py). On CPU hosts the program first runs itself
-again with malloc on transparent huge pages (`--huge_pages`, same PID and arguments). This module is the top of the import graph,
-so the late imports hide no cycle.
+again with malloc on transparent huge pages (`--huge_pages`, same PID and arguments).
+This module is the top of the import graph, so the late imports hide no cycle.
 """
 
 import functools

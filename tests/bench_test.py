@@ -2,7 +2,6 @@
 
 import json
 import pathlib
-import platform
 import subprocess
 import sys
 
@@ -59,8 +58,7 @@ def test_quick_run_writes_json(script, tmp_path):
   if script == "huge_pages.py":  # Both settings ran; "on" took effect where the host has THP.
     assert len(result["runs"]["off"]) == len(result["runs"]["on"]) == 1, result["runs"]
     assert not any(r["applied"] for r in result["runs"]["off"])
-    _, why_not = host_memory.huge_pages_environment(
-        "on", {}, platform.libc_ver(), host_memory.transparent_huge_pages_mode())
+    _, why_not = host_memory.huge_pages_environment_here("on", {})
     assert result["applied"] == (why_not == ""), (result["applied"], why_not)
   if script == "data_pipeline.py":  # Every row measured, even when a pass is short.
     for row in ("raw_png_decode", "pipeline_train", "pipeline_eval", "pipeline_eval_numpy",

@@ -4,7 +4,6 @@ the program that asks for huge pages runs again on them."""
 import json
 import os
 import pathlib
-import platform
 import subprocess
 import sys
 
@@ -146,8 +145,7 @@ def _exec_probe(mode):
 
 
 @pytest.mark.skipif(
-    host_memory.huge_pages_environment("on", {}, platform.libc_ver(),
-                                       host_memory.transparent_huge_pages_mode())[0] is None,
+    host_memory.huge_pages_environment_here("on", {})[0] is None,
     reason="needs glibc 2.35+ and transparent huge pages (madvise or always)")
 def test_the_program_runs_again_on_huge_pages():
   pid, tuned = _exec_probe("on")

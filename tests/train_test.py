@@ -9,7 +9,6 @@ the non-finite-loss stop.
 import json
 import os
 import pathlib
-import platform
 import re
 import signal
 import subprocess
@@ -146,8 +145,7 @@ def test_sigkill_and_restart_ends_like_an_uninterrupted_run(tiny_config, tmp_pat
   # The same command again resumes by itself from the last checkpoint.
   resumed = subprocess.run(_main_command(tiny_config, killed, *flags), cwd=REPO, env=_env(),
                            check=True, capture_output=True, text=True, timeout=300)
-  _, expected = host_memory.huge_pages_environment(
-      "auto", _env(), platform.libc_ver(), host_memory.transparent_huge_pages_mode())
+  _, expected = host_memory.huge_pages_environment_here("auto", _env())
   expected = expected or host_memory.HUGE_PAGES_APPLIED  # "": it applies here.
   assert f"huge pages: {expected};" in resumed.stderr, resumed.stderr[-3000:]
 
