@@ -69,9 +69,8 @@ def intersection_volume(rot_a, t_a, size_a, rot_b, t_b, size_b) -> float:
 
   The intersection is a convex polytope whose vertices are corners of one box inside the
   other and points where an edge of one box crosses a face plane of the other; its volume
-  is that of their convex hull (Qhull). Vectorised: 3071 pairs/s against 641 for the
-  Sutherland-Hodgman clipping this replaced, whose Python loops over faces and vertices
-  were most of the evaluator's time with symmetric categories (bench/iou_3d.py).
+  is that of their convex hull (Qhull), computed without Python loops over faces or
+  vertices (`bench/iou_3d.py` measures it against SciPy's halfspace intersection).
   """
   rot_a, t_a, size_a, rot_b, t_b, size_b = (
       np.asarray(x, np.float64) for x in (rot_a, t_a, size_a, rot_b, t_b, size_b))
