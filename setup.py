@@ -54,7 +54,13 @@ setuptools.setup(
     version="0.1.0",
     description="NOCSformer on OmniNOCS: JAX/Flax training, evaluation and inference.",
     python_requires=">=3.11",
-    packages=setuptools.find_packages(include=["nocsformer_jax", "nocsformer_jax.*"]),
+    # The experiment configs install as `nocsformer_jax.configs` (from `configs/`), so an
+    # installed user passes their path: `python -m nocsformer_jax.configs` prints it.
+    packages=(setuptools.find_packages(include=["nocsformer_jax", "nocsformer_jax.*"])
+              + ["nocsformer_jax.configs"]),
+    package_dir={"nocsformer_jax.configs": "configs"},
+    # TFDS reads the builder's citation from its package folder.
+    package_data={"nocsformer_jax.tfds.omninocs": ["CITATIONS.bib"]},
     install_requires=INSTALL_REQUIRES,
     extras_require=EXTRAS_REQUIRE,
 )

@@ -195,10 +195,7 @@ def build_synthetic_dataset(data_dir: str, name: str, frames: dict[str, int],
                             image_size: tuple[int, int]) -> str:
   """Builds `omninocs/<name>` (synthetic scenes, `frames` per split at `image_size` (H, W))
   in `data_dir` with the project's own builder; returns the TFDS name."""
-  datasets = str(REPO / "datasets")
-  if datasets not in sys.path:
-    sys.path.insert(0, datasets)
-  from omninocs import omninocs_dataset_builder as ob  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.tfds.omninocs import omninocs_dataset_builder as ob  # pylint: disable=g-import-not-at-top
   config = ob.OmniNocsConfig(name=name, synthetic=True, synthetic_frames=frames,
                              synthetic_image_size=tuple(image_size))
   ob.Builder(config=config, data_dir=data_dir).download_and_prepare(

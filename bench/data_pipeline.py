@@ -44,7 +44,6 @@ import tensorflow_datasets as tfds
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "datasets"))
 sys.path.insert(0, str(REPO / "bench"))
 
 import benchlib  # pylint: disable=wrong-import-position

@@ -46,7 +46,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.data.map_alignment = "auto"
   # Absent dataset: build it with `tfds build` (only `synthetic` needs no manual data).
   config.data.build_if_missing = True
-  config.data.builder_dir = ml_collections.config_dict.placeholder(str)  # None: datasets/omninocs.
   config.data.manual_dir = ml_collections.config_dict.placeholder(str)  # tfds --manual_dir.
 
   # -- Input pipeline ------------------------------------------------------

@@ -21,8 +21,7 @@ def tiny_data_dir(tmp_path_factory) -> str:
   Built in-process with the project's own builder (the library itself only
   reads prepared datasets by name).
   """
-  sys.path.insert(0, str(REPO / "datasets"))
-  from omninocs import omninocs_dataset_builder as ob  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.tfds.omninocs import omninocs_dataset_builder as ob  # pylint: disable=g-import-not-at-top
   out = tmp_path_factory.mktemp("tfds")
   config = ob.OmniNocsConfig(name=TINY_CONFIG, synthetic=True,
                              synthetic_frames={"train": 8, "val": 4},

@@ -99,3 +99,13 @@ def test_late_package_imports_only_in_entry_points():
   offenders = {name: targets for name, targets in late.items()
                if targets and not name.startswith(LATE_IMPORTS_ALLOWED)}
   assert not offenders, f"function-local nocsformer_jax imports (move them to the top): {offenders}"
+
+
+def test_the_library_never_imports_the_dataset_builders():
+  # SPEC §8: runs read prepared datasets by name and build them with the `tfds` command line.
+  graph, _ = import_graph()
+  assert "nocsformer_jax.tfds.omninocs.omninocs_dataset_builder" in graph  # The walk saw it.
+  importers = {name: sorted(t for t in targets if t.startswith("nocsformer_jax.tfds"))
+               for name, targets in graph.items() if not name.startswith("nocsformer_jax.tfds")}
+  offenders = {name: targets for name, targets in importers.items() if targets}
+  assert not offenders, f"library modules that import a dataset builder: {offenders}"

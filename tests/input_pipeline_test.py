@@ -1,6 +1,7 @@
 """Tests of nocsformer_jax.input_pipeline on the builder's dummy data (tiny, CPU)."""
 
 import collections
+import importlib.util
 import math
 import pathlib
 import sys
@@ -13,14 +14,14 @@ import tensorflow as tf
 import tensorflow_datasets as tfds
 
 from configs import omninocs
+from nocsformer_jax import config_checks
 from nocsformer_jax import geometry
 from nocsformer_jax import input_pipeline as ip
 from nocsformer_jax.data import conventions
+from nocsformer_jax.tfds.omninocs import omninocs_dataset_builder
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 DUMMY = REPO / "datasets" / "omninocs" / "dummy_data"
-sys.path.insert(0, str(REPO / "datasets"))
-from omninocs import omninocs_dataset_builder  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 
 S_ROI = 4  # config.model.roi_size -> S = 8.
@@ -510,3 +511,24 @@ def test_eval_holds_every_box_of_the_largest_frame(data_dir):
   assert ip.eval_max_instances(config, builder, "train") == 2
   batch = next(ip.create_eval_iterator(config, split="train"))
   assert batch["boxes"].shape[1] == 2
+
+
+def test_an_absent_dataset_is_built_by_the_builder_installed_with_the_package(tmp_path):
+  # Found where this package is installed: no checkout needed (tests/packaging_test.py).
+  spec = importlib.util.find_spec(ip.BUILDER_MODULE)
+  assert pathlib.Path(spec.origin).parent.parent.parent == pathlib.Path(ip.__file__).parent.parent
+  command = ip.build_command("omninocs", "kitti", "/d", "/m")
+  assert command[:4] == [sys.executable, "-m", "tensorflow_datasets.scripts.cli.main", "build"]
+  assert command[4:] == ["omninocs", f"--imports={ip.BUILDER_MODULE}", "--data_dir=/d",
+                         "--config=kitti", "--manual_dir=/m"]
+  # Not to be built: the error names the command a user runs, anywhere.
+  config = ml_collections.ConfigDict({"data": {
+      "name": "omninocs/kitti", "data_dir": str(tmp_path), "build_if_missing": False,
+      "manual_dir": None}})
+  with pytest.raises(config_checks.SetupError, match="run `tfds build omninocs "
+                     rf"--imports={ip.BUILDER_MODULE} --data_dir={tmp_path} --config=kitti "
+                     r"--manual_dir=MANUAL`"):
+    ip.start_dataset_build(config)
+  config.data.name = "omninocs/synthetic"
+  with pytest.raises(config_checks.SetupError, match=r"--config=synthetic`"):
+    ip.start_dataset_build(config)

@@ -188,8 +188,7 @@ def test_a_pinned_dataset_version_must_be_the_prepared_one(tmp_path):
   info.parent.mkdir(parents=True)
   info.write_text("{}")
   config = ml_collections.ConfigDict({"data": {
-      "data_dir": str(tmp_path), "build_if_missing": False, "builder_dir": None,
-      "manual_dir": None}})
+      "data_dir": str(tmp_path), "build_if_missing": False, "manual_dir": None}})
   for present in ("omninocs/synthetic", "omninocs/synthetic:1.0.0"):
     config.data.name = present
     input_pipeline.ensure_dataset(config)  # Prepared: returns without building.
@@ -226,7 +225,7 @@ def test_ensure_dataset_looks_where_tfds_reads(tmp_path, monkeypatch):
   monkeypatch.setenv("TFDS_DATA_DIR", str(tmp_path))
   config = ml_collections.ConfigDict({"data": {
       "name": "omninocs/synthetic", "data_dir": None, "build_if_missing": False,
-      "builder_dir": None, "manual_dir": None}})
+      "manual_dir": None}})
   input_pipeline.ensure_dataset(config)  # Found through $TFDS_DATA_DIR, as tfds.builder finds it.
   monkeypatch.setenv("TFDS_DATA_DIR", str(tmp_path / "elsewhere"))
   with pytest.raises(config_checks.SetupError, match="elsewhere"):
@@ -363,8 +362,7 @@ def test_train_roi_budget_values_are_checked(tiny_config):
 @pytest.fixture(scope="module")
 def per_axis_data_dir(tmp_path_factory) -> str:
   """`omninocs/synthetic_tiny_per_axis`: the tiny dataset's scenes with per-axis NOCS maps."""
-  sys.path.insert(0, str(REPO / "datasets"))
-  from omninocs import omninocs_dataset_builder as ob  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.tfds.omninocs import omninocs_dataset_builder as ob  # pylint: disable=g-import-not-at-top
   out = tmp_path_factory.mktemp("tfds_per_axis")
   config = ob.OmniNocsConfig(name="synthetic_tiny_per_axis", synthetic=True,
                              synthetic_frames={"train": 4, "val": 2},

@@ -1,10 +1,10 @@
-"""Tests of the OmniNOCS TFDS builder; `dummy_data/` (see make_dummy_data.py) is the manual_dir.
+"""Tests of the OmniNOCS TFDS builder (`nocsformer_jax.tfds.omninocs`) and of this TFDS
+folder's entry; `dummy_data/` (see make_dummy_data.py) is the manual_dir.
 
 Run: `pytest datasets/omninocs -x -q`.
 """
 
 import dataclasses
-import importlib.util
 import json
 import logging
 import os
@@ -14,6 +14,7 @@ import subprocess
 import sys
 
 import cv2
+from etils import epath
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
@@ -25,41 +26,45 @@ from nocsformer_jax.data import release
 from nocsformer_jax.data import synthetic
 from nocsformer_jax.data import validation
 from nocsformer_jax.data import worker_pool
+from nocsformer_jax.tfds.omninocs import omninocs_dataset_builder as ob
 
 from . import make_dummy_data
-from . import omninocs_dataset_builder as ob
+from . import omninocs_dataset_builder as folder_entry
 
 HERE = pathlib.Path(__file__).resolve().parent
 DUMMY = HERE / "dummy_data"
 REPO = HERE.parent.parent
 TFDS_CLI = pathlib.Path(sys.executable).with_name("tfds")
-HAS_BEAM = importlib.util.find_spec("apache_beam") is not None
-HAS_CLI_DEPS = HAS_BEAM and importlib.util.find_spec("mlcroissant") is not None
-# `tfds.testing` imports `dill` (TFDS's own test dependency, not pulled in by
-# tensorflow-datasets itself): the DatasetBuilderTestCase tests need it.
-HAS_TFDS_TESTING = importlib.util.find_spec("dill") is not None
 
-if HAS_TFDS_TESTING:
 
-  class OmniNocsAllTest(tfds.testing.DatasetBuilderTestCase):
-    """Config `all`: both dummy subsets; the bad kitti frame is skipped."""
-    DATASET_CLASS = ob.Builder
-    BUILDER_CONFIG_NAMES_TO_TEST = ["all"]
-    SPLITS = make_dummy_data.EXPECTED["all"]
-    DUMMY_DATA = str(DUMMY)
+# `tfds.testing` imports `dill` (the `test` extra installs it).
+class OmniNocsAllTest(tfds.testing.DatasetBuilderTestCase):
+  """Config `all`: both dummy subsets; the bad kitti frame is skipped."""
+  DATASET_CLASS = ob.Builder
+  BUILDER_CONFIG_NAMES_TO_TEST = ["all"]
+  SPLITS = make_dummy_data.EXPECTED["all"]
+  EXAMPLE_DIR = str(DUMMY)
 
-  class OmniNocsKittiTest(tfds.testing.DatasetBuilderTestCase):
-    """A per-subset config reads only its subset."""
-    DATASET_CLASS = ob.Builder
-    BUILDER_CONFIG_NAMES_TO_TEST = ["kitti"]
-    SPLITS = make_dummy_data.EXPECTED["kitti"]
-    DUMMY_DATA = str(DUMMY)
 
-else:
+class OmniNocsKittiTest(tfds.testing.DatasetBuilderTestCase):
+  """A per-subset config reads only its subset."""
+  DATASET_CLASS = ob.Builder
+  BUILDER_CONFIG_NAMES_TO_TEST = ["kitti"]
+  SPLITS = make_dummy_data.EXPECTED["kitti"]
+  EXAMPLE_DIR = str(DUMMY)
 
-  @pytest.mark.skip(reason="tfds.testing.DatasetBuilderTestCase needs `dill` (pip install dill)")
-  def test_dataset_builder_test_case():
-    raise AssertionError("unreachable")
+
+def test_the_folder_entry_is_the_packaged_builder():
+  # What `tfds build datasets/omninocs` loads: the module's one builder, named `omninocs`.
+  with tfds.core.utils.add_sys_path(REPO / "datasets"):
+    loaded = tfds.core.community.builder_cls_from_module("omninocs.omninocs_dataset_builder")
+  for cls in (loaded, folder_entry.Builder):
+    assert issubclass(cls, ob.Builder) and cls.name == ob.Builder.name == "omninocs"
+    # Metadata (citation, description) and code path are the package's, not this folder's.
+    assert cls.get_metadata().description is None
+    assert "krishnan2024omninocs" in cls.get_metadata().citation
+    assert cls.code_path == epath.Path(ob.__file__)
+  assert tfds.builder_cls("omninocs") is ob.Builder  # The registered one.
 
 
 def _prepare(config, data_dir, manual_dir=DUMMY):
@@ -315,27 +320,32 @@ def test_synthetic_config_generates_in_process(tmp_path):
 _TINY = json.dumps({"name": "synthetic_cli", "synthetic": True,
                     "synthetic_frames": {"train": 2, "val": 1}, "synthetic_image_size": [32, 48],
                     "parallel_min_frames": 0})
+_INSTALLED = "--imports=nocsformer_jax.tfds.omninocs.omninocs_dataset_builder"
 
 
-@pytest.mark.skipif(not HAS_CLI_DEPS, reason="the tfds 4.9.10 CLI imports apache_beam and "
-                    "mlcroissant at start-up (scripts/cli/convert_format_utils.py, croissant.py); "
-                    "not installed")
-@pytest.mark.parametrize("cwd,target", [(REPO, "datasets/omninocs"), (REPO / "datasets", "omninocs")])
-def test_tfds_build_cli(tmp_path, cwd, target):
+@pytest.mark.parametrize("where,target", [("repo", ["datasets/omninocs"]),
+                                          ("datasets", ["omninocs"]),
+                                          ("elsewhere", ["omninocs", _INSTALLED])])
+def test_tfds_build_cli(tmp_path, where, target):
+  cwd = {"repo": REPO, "datasets": REPO / "datasets", "elsewhere": tmp_path}[where]
   env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3", CUDA_VISIBLE_DEVICES="")
+  data_dir = tmp_path / "data"
   result = subprocess.run(
-      [str(TFDS_CLI), "build", target, f"--config={_TINY}", f"--data_dir={tmp_path}"],
+      [str(TFDS_CLI), "build", *target, f"--config={_TINY}", f"--data_dir={data_dir}"],
       cwd=cwd, env=env, capture_output=True, text=True, timeout=300, check=False)
   assert result.returncode == 0, result.stderr[-3000:]
   if worker_pool.default_num_workers() > 1:
     # TFDS's CLI logs to stdout.
     assert "train: reading 2 frames on" in result.stdout, result.stdout[-3000:]
-  builder = tfds.builder_from_directory(str(tmp_path / "omninocs" / "synthetic_cli" /
+  builder = tfds.builder_from_directory(str(data_dir / "omninocs" / "synthetic_cli" /
                                             ob.DATASET_VERSION))
   assert {k: v.num_examples for k, v in builder.info.splits.items()} == {"train": 2, "val": 1}
+  # The description it prints (and records) is the builder's short paragraph.
+  assert builder.info.description.strip() == ob.DESCRIPTION.strip()
+  assert ob.DESCRIPTION.splitlines()[-1] in result.stdout
+  assert "krishnan2024omninocs" in builder.info.citation
 
 
-@pytest.mark.skipif(not HAS_BEAM, reason="apache_beam not installed")
 def test_beam_direct_runner_matches_local(tmp_path):
   beam = tfds.core.lazy_imports.apache_beam
   local = _prepare("kitti", tmp_path / "local")

@@ -112,8 +112,9 @@ from nocsformer_jax.input_pipeline.pipeline import (
     with_data_conventions,
 )
 from nocsformer_jax.input_pipeline.prepare import (
+    BUILDER_MODULE,
     DatasetBuild,
-    default_builder_dir,
+    build_command,
     ensure_dataset,
     split_dataset_name,
     start_dataset_build,

@@ -2,7 +2,6 @@
 `tfds build` CLI when absent."""
 
 import json
-import pathlib
 import subprocess
 import sys
 import tempfile
@@ -17,9 +16,9 @@ from etils import epath
 from nocsformer_jax.config_checks import SetupError
 
 
-def default_builder_dir() -> pathlib.Path:
-  """`datasets/omninocs` of this checkout (the TFDS builder lives outside the package)."""
-  return pathlib.Path(__file__).resolve().parents[2] / "datasets" / "omninocs"
+# The OmniNOCS builder, installed with the package; the build command imports it, the
+# library never does (SPEC §8).
+BUILDER_MODULE = "nocsformer_jax.tfds.omninocs.omninocs_dataset_builder"
 
 
 def split_dataset_name(full_name: str) -> tuple[str, str, str]:
@@ -40,6 +39,20 @@ def _builds_without_manual_data(builder_config: str) -> bool:
   return builder_config.startswith("synthetic")
 
 
+def build_command(name: str, builder_config: str, data_dir: str,
+                  manual_dir: str | None = None) -> list[str]:
+  """The `tfds build` command line, run by this interpreter, that prepares
+  `name/builder_config` in `data_dir` with the builders installed with this package
+  (`BUILDER_MODULE`): the same from any directory, with or without a checkout."""
+  command = [sys.executable, "-m", "tensorflow_datasets.scripts.cli.main", "build", name,
+             f"--imports={BUILDER_MODULE}", f"--data_dir={data_dir}"]
+  if builder_config:
+    command.append(f"--config={builder_config}")
+  if manual_dir:
+    command.append(f"--manual_dir={manual_dir}")
+  return command
+
+
 def _last_error_line(stderr: str) -> str:
   """The exception line of a Python traceback in `stderr` (else its last line)."""
   lines = [line.strip() for line in stderr.splitlines() if line.strip()]
@@ -54,10 +67,9 @@ class DatasetBuild:
   own error line."""
 
   def __init__(self, name: str, command: list[str] | None = None,
-               prepared: Callable[[], bool] = lambda: True, data_dir: str = "",
-               builder_dir: str = ""):
+               prepared: Callable[[], bool] = lambda: True, data_dir: str = ""):
     self.name, self.command, self._prepared = name, command, prepared
-    self._data_dir, self._builder_dir = data_dir, builder_dir
+    self._data_dir = data_dir
     self._process = self._stderr = None
     if command is not None and jax.process_index() == 0:
       logging.info("Building %s: %s", name, " ".join(command))
@@ -91,7 +103,7 @@ class DatasetBuild:
                          f"{_last_error_line(stderr)}")
       if not self._prepared():
         raise SetupError(f"`{command}` did not prepare {self.name} in {self._data_dir} (the "
-                         f"builder in {self._builder_dir} makes another version?)")
+                         "installed builder makes another version?)")
     if jax.process_count() > 1:
       from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
       multihost_utils.sync_global_devices("dataset_built")
@@ -102,8 +114,9 @@ def start_dataset_build(config: ml_collections.ConfigDict) -> DatasetBuild:
   """Starts building the TFDS dataset with the `tfds build` CLI when it is absent.
 
   The library reads prepared datasets by name; it never imports the builder
-  (SPEC §8), so building goes through the command line, exactly as a user
-  would run it. Only the synthetic config can be built without manual data.
+  (SPEC §8), so building goes through the command line (`build_command`: the
+  builder installed with the package), exactly as a user would run it. Only
+  the synthetic configs can be built without manual data.
   A version in the name (`omninocs/synthetic:1.1.0`) must be the one prepared:
   an older build in the same data_dir is then rebuilt, not silently read.
 
@@ -119,8 +132,9 @@ def start_dataset_build(config: ml_collections.ConfigDict) -> DatasetBuild:
       f"{version or '*'}/dataset_info.json")))
   if prepared():
     return DatasetBuild(config.data.name)
-  how = (f"`tfds build datasets/omninocs --config={builder_config} --data_dir={data_dir}"
-         + ("" if _builds_without_manual_data(builder_config) else " --manual_dir=MANUAL") + "`")
+  manual_placeholder = None if _builds_without_manual_data(builder_config) else "MANUAL"
+  how = "`" + " ".join(["tfds", *build_command(name, builder_config, data_dir,
+                                               manual_placeholder)[3:]]) + "`"
   if not config.data.build_if_missing:
     raise SetupError(f"dataset {config.data.name} is not prepared in {data_dir}; run {how}")
   if not _builds_without_manual_data(builder_config):
@@ -135,14 +149,8 @@ def start_dataset_build(config: ml_collections.ConfigDict) -> DatasetBuild:
       raise SetupError(f"--config.data.manual_dir={manual}: {manual}/omninocs/ does not exist "
                        "(it must hold the release's *_metadata.json files and maps; "
                        "datasets/omninocs/README.md)")
-  builder_dir = config.data.builder_dir or str(default_builder_dir())
-  command = [sys.executable, "-m", "tensorflow_datasets.scripts.cli.main", "build", builder_dir,
-             f"--data_dir={data_dir}"]
-  if builder_config:
-    command.append(f"--config={builder_config}")
-  if config.data.manual_dir:
-    command.append(f"--manual_dir={config.data.manual_dir}")
-  return DatasetBuild(config.data.name, command, prepared, data_dir, builder_dir)
+  command = build_command(name, builder_config, data_dir, config.data.manual_dir)
+  return DatasetBuild(config.data.name, command, prepared, data_dir)
 
 
 def ensure_dataset(config: ml_collections.ConfigDict) -> None:

@@ -1,0 +1,1 @@
+"""The OmniNOCS TFDS builder (`omninocs_dataset_builder`), with its CITATIONS.bib."""
