@@ -103,7 +103,7 @@ class DatasetBuild:
                          f"{_last_error_line(stderr)}")
       if not self._prepared():
         raise SetupError(f"`{command}` did not prepare {self.name} in {self._data_dir} (the "
-                         "installed builder makes another version?)")
+                         f"builder {BUILDER_MODULE} makes another version?)")
     if jax.process_count() > 1:
       from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
       multihost_utils.sync_global_devices("dataset_built")
