@@ -25,33 +25,44 @@ import json
 import math
 import pathlib
 import sys
+import types
 from typing import Any, Iterable, Sequence
 
-from absl import app
 from absl import flags
 
+from nocsformer_jax import cli
 from nocsformer_jax.data import release
 from nocsformer_jax.evaluation import evaluator
 from nocsformer_jax.evaluation import protocols
 
-def define_flags() -> None:
-  """Defines the command-line flags (only when run as a program: a module-level
-  definition would clash with other tools' flags of the same name on import)."""
-  flags.DEFINE_string("predictions", None, "Prediction release folder.")
-  flags.DEFINE_string("ground_truth", None, "Ground-truth release folder.")
-  flags.DEFINE_string("output", "metrics.json", "Where to write the metrics JSON.")
-  flags.DEFINE_string("subset", None, "Only this subset (name or alias).")
-  flags.DEFINE_string("split", None, "Only this split (train/val/test).")
-  flags.DEFINE_enum(
-      "protocol", None, sorted(protocols.PROTOCOLS),
-      "A paper protocol (subsets, split, classes); --subset/--split override it.")
-  flags.DEFINE_bool(
-      "evaluate_nocs", True, "Score NOCS / mask maps (False: boxes only; maps are not read).")
-  flags.DEFINE_list(
-      "subsets_without_masks", [], "Subsets whose instance maps are not mask annotations "
-      "(no mask IoU there).")
-  flags.DEFINE_bool(
-      "allow_extra_predictions", False, "Ignore prediction frames that have no GT frame.")
+def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNamespace:
+  """The command line's flags."""
+  defined = types.SimpleNamespace(
+      predictions=flags.DEFINE_string("predictions", None, "Prediction release folder.",
+                                      flag_values=flag_values),
+      ground_truth=flags.DEFINE_string("ground_truth", None, "Ground-truth release folder.",
+                                       flag_values=flag_values),
+      output=flags.DEFINE_string("output", "metrics.json", "Where to write the metrics JSON.",
+                                 flag_values=flag_values),
+      subset=flags.DEFINE_string("subset", None, "Only this subset (name or alias).",
+                                 flag_values=flag_values),
+      split=flags.DEFINE_string("split", None, "Only this split (train/val/test).",
+                                flag_values=flag_values),
+      protocol=flags.DEFINE_enum(
+          "protocol", None, sorted(protocols.PROTOCOLS),
+          "A paper protocol (subsets, split, classes); --subset/--split override it.",
+          flag_values=flag_values),
+      evaluate_nocs=flags.DEFINE_bool(
+          "evaluate_nocs", True, "Score NOCS / mask maps (False: boxes only; maps are not read).",
+          flag_values=flag_values),
+      subsets_without_masks=flags.DEFINE_list(
+          "subsets_without_masks", [], "Subsets whose instance maps are not mask annotations "
+          "(no mask IoU there).", flag_values=flag_values),
+      allow_extra_predictions=flags.DEFINE_bool(
+          "allow_extra_predictions", False, "Ignore prediction frames that have no GT frame.",
+          flag_values=flag_values))
+  flags.mark_flags_as_required(["predictions", "ground_truth"], flag_values=flag_values)
+  return defined
 
 
 TABLE_COLUMNS = ("num_gt", "nocs_mae", "nocs_psnr", "nocs_mae_sym", "mask_iou", "ap3d@25", "ap3d@50",
@@ -176,38 +187,36 @@ def format_table(metrics: dict, columns: Sequence[str] = TABLE_COLUMNS) -> str:
   return "\n".join([line(header), rule] + [line(r) for r in rows] + [rule, line(mean)])
 
 
-def main(argv: Sequence[str]) -> None:
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments {argv[1:]}")
-  if not flags.FLAGS.predictions or not flags.FLAGS.ground_truth:
-    raise app.UsageError("--predictions and --ground_truth are required")
-  subsets, split, config = None, flags.FLAGS.split, evaluator.EvalConfig(
-      evaluate_nocs=flags.FLAGS.evaluate_nocs)
+def main(argv: Sequence[str], defined: types.SimpleNamespace) -> int:
+  cli.no_arguments(argv)
+  args = cli.values(defined)
+  subsets, split, config = None, args.split, evaluator.EvalConfig(
+      evaluate_nocs=args.evaluate_nocs)
   protocol = None
-  if flags.FLAGS.protocol:
-    protocol = protocols.get_protocol(flags.FLAGS.protocol)
-    subsets = protocol.subsets if flags.FLAGS.subset is None else None
+  if args.protocol:
+    protocol = protocols.get_protocol(args.protocol)
+    subsets = protocol.subsets if args.subset is None else None
     split = split if split is not None else protocol.split
-    config = protocol.eval_config(evaluate_nocs=flags.FLAGS.evaluate_nocs)
+    config = protocol.eval_config(evaluate_nocs=args.evaluate_nocs)
   try:
-    acc = evaluate_folders(flags.FLAGS.predictions, flags.FLAGS.ground_truth,
-                           subset=flags.FLAGS.subset, split=split, subsets=subsets, config=config,
-                           subsets_without_masks=flags.FLAGS.subsets_without_masks,
-                           allow_extra_predictions=flags.FLAGS.allow_extra_predictions)
+    acc = evaluate_folders(args.predictions, args.ground_truth,
+                           subset=args.subset, split=split, subsets=subsets, config=config,
+                           subsets_without_masks=args.subsets_without_masks,
+                           allow_extra_predictions=args.allow_extra_predictions)
   except release.ReleaseError as e:
     print(f"benchmark: error: {e}", file=sys.stderr)
-    sys.exit(1)
+    return 1
   metrics = acc.finalize()
   metrics["evaluated"] = {
-      "predictions": str(flags.FLAGS.predictions), "ground_truth": str(flags.FLAGS.ground_truth),
-      "subset": flags.FLAGS.subset, "split": split, "protocol": flags.FLAGS.protocol,
+      "predictions": str(args.predictions), "ground_truth": str(args.ground_truth),
+      "subset": args.subset, "split": split, "protocol": args.protocol,
       "categories": list(config.categories) if config.categories is not None else None,
   }
   print(format_table(metrics))
-  path = write_metrics(metrics, flags.FLAGS.output)
+  path = write_metrics(metrics, args.output)
   print(f"wrote {path}")
+  return 0
 
 
 if __name__ == "__main__":
-  define_flags()
-  app.run(main)
+  cli.run(main, define_flags)

@@ -66,19 +66,20 @@ Exit status: 0 on success, 2 when an input is bad (the message names the file,
 box or flag and what is wrong).
 """
 
-import argparse
 import dataclasses
 import json
 import math
 import pathlib
 import sys
+import types
 from typing import Any, Mapping, Sequence
 
+from absl import flags
 import cv2
 import numpy as np
 
+from nocsformer_jax import cli
 from nocsformer_jax import geometry
-from nocsformer_jax import host_memory
 from nocsformer_jax import inference
 from nocsformer_jax import outputs
 from nocsformer_jax import visualization
@@ -397,49 +398,53 @@ def _jsonable(value: Any) -> Any:
 # -- Command line -------------------------------------------------------------------------------
 
 
-def build_parser() -> argparse.ArgumentParser:
-  parser = argparse.ArgumentParser(
-      prog="python -m nocsformer_jax.predict",
-      description="NOCSformer inference: 2D boxes in any image -> NOCS, masks, 3D boxes, "
-                  "point clouds (release-format predictions, overlays, PLY, summary).")
-  parser.add_argument("--checkpoint", required=True,
-                      help="training workdir (latest checkpoint) or workdir/checkpoints/<step>")
-  parser.add_argument("--step", type=int, default=None, help="checkpoint step (default latest)")
-  parser.add_argument("--image", required=True, help="an image file or a folder of images")
-  parser.add_argument("--boxes", required=True, help="JSON box file (formats: module doc)")
-  parser.add_argument("--out", required=True, help="output folder")
-  parser.add_argument("--intrinsics", default=None,
-                      help="fx,fy,cx,cy in the OpenCV convention of calibrations (pixel "
-                           "(i, j) centred at (j, i)), or a file (JSON camera / {image: "
-                           "camera} / 4 or 9 numbers); default: assumed from --fov_degrees")
-  parser.add_argument("--fov_degrees", type=float, default=inference.DEFAULT_FOV_DEGREES,
-                      help="assumed horizontal field of view without --intrinsics")
-  parser.add_argument("--pose_solver", choices=inference.POSE_SOLVERS, default="learned",
-                      help="learned (the model's), pnp (OpenCV on NOCS), umeyama (needs --depth)")
-  parser.add_argument("--depth", default=None,
-                      help="metric depth for umeyama: .npy (metres) or 16-bit PNG, or a folder "
-                           "with <stem>.npy/.png per image")
-  parser.add_argument("--depth_scale", type=float, default=1000.0,
-                      help="16-bit depth PNG units per metre")
-  parser.add_argument("--subset", default=DEFAULT_SUBSET,
-                      help="release subset name of the predictions metadata file")
-  parser.add_argument("--split", default=DEFAULT_SPLIT, choices=release.SPLITS,
-                      help="release split of the predictions metadata file")
-  parser.add_argument("--name_prefix", default="",
-                      help="prepended to each image stem to give its release frame name "
-                           "(omninocs_name), e.g. 'synthetic/val/' to score the predictions "
-                           "against a release whose frames are named so")
-  parser.add_argument("--default_category", default=DEFAULT_CATEGORY,
-                      help="vocabulary category for boxes without a known category")
-  parser.add_argument("--host_malloc", default="auto", choices=host_memory.MODES,
-                      help="glibc malloc settings that let XLA:CPU reuse its large buffers "
-                           "(host_memory.py; 1.5x on the ViT-B forward at 896 px on CPU); "
-                           "auto = on unless an accelerator backend is installed")
-  return parser
+def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNamespace:
+  """The command line's flags."""
+  fv = {"flag_values": flag_values}
+  defined = types.SimpleNamespace(
+      checkpoint=flags.DEFINE_string(
+          "checkpoint", None,
+          "Training workdir (its latest checkpoint) or workdir/checkpoints/<step>.", **fv),
+      step=flags.DEFINE_integer("step", None, "Checkpoint step (default: the latest).", **fv),
+      image=flags.DEFINE_string("image", None, "An image file or a folder of images.", **fv),
+      boxes=flags.DEFINE_string("boxes", None, "JSON box file (formats: module doc).", **fv),
+      out=flags.DEFINE_string("out", None, "Output folder.", **fv),
+      intrinsics=flags.DEFINE_string(
+          "intrinsics", None,
+          "fx,fy,cx,cy in the OpenCV convention of calibrations (pixel (i, j) centred at "
+          "(j, i)), or a file (JSON camera / {image: camera} / 4 or 9 numbers); default: "
+          "assumed from --fov_degrees.", **fv),
+      fov_degrees=flags.DEFINE_float("fov_degrees", inference.DEFAULT_FOV_DEGREES,
+                                     "Assumed horizontal field of view without --intrinsics.",
+                                     **fv),
+      pose_solver=flags.DEFINE_enum(
+          "pose_solver", "learned", list(inference.POSE_SOLVERS),
+          "learned (the model's), pnp (OpenCV on NOCS), umeyama (needs --depth).", **fv),
+      depth=flags.DEFINE_string(
+          "depth", None, "Metric depth for umeyama: .npy (metres) or 16-bit PNG, or a folder "
+          "with <stem>.npy/.png per image.", **fv),
+      depth_scale=flags.DEFINE_float("depth_scale", 1000.0, "16-bit depth PNG units per metre.",
+                                     **fv),
+      subset=flags.DEFINE_string("subset", DEFAULT_SUBSET,
+                                 "Release subset name of the predictions' metadata file.", **fv),
+      split=flags.DEFINE_enum("split", DEFAULT_SPLIT, list(release.SPLITS),
+                              "Release split of the predictions' metadata file.", **fv),
+      name_prefix=flags.DEFINE_string(
+          "name_prefix", "", "Prepended to each image stem to give its release frame name "
+          "(omninocs_name), e.g. 'synthetic/val/' to score the predictions against a release "
+          "whose frames are named so.", **fv),
+      default_category=flags.DEFINE_string(
+          "default_category", DEFAULT_CATEGORY,
+          "Vocabulary category for boxes without a known category.", **fv))
+  flags.mark_flags_as_required(["checkpoint", "image", "boxes", "out"], **fv)
+  return defined
 
 
-def run(args: argparse.Namespace) -> dict:
-  """Runs the CLI; returns the summary. Raises PredictError on bad input."""
+def run(args: types.SimpleNamespace) -> dict:
+  """Runs the command line on its flag values (`define_flags`' names); returns the summary.
+
+  Raises PredictError on bad input.
+  """
   # Check every input before loading the model: bad input fails fast.
   images, root, single = list_images(args.image)
   queries, image_names = load_boxes(args.boxes)
@@ -565,12 +570,11 @@ def run(args: argparse.Namespace) -> dict:
   return summary
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-  """CLI entry point; returns the exit status (2 on bad input, naming it)."""
-  args = build_parser().parse_args(argv)
-  host_memory.maybe_reuse_freed_memory(args.host_malloc)  # Before JAX starts.
+def main(argv, defined: types.SimpleNamespace) -> int:
+  """The command line's exit status: 2 on bad input, naming it."""
+  cli.no_arguments(argv)
   try:
-    run(args)
+    run(cli.values(defined))
   except PredictError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
@@ -578,4 +582,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main, define_flags)

@@ -10,6 +10,7 @@ import shutil
 import subprocess
 import sys
 
+import command_lines  # tests/helpers (conftest.py puts it on the path)
 import numpy as np
 import plyfile
 import pytest
@@ -199,9 +200,7 @@ def test_cli_end_to_end_on_real_photographs(workdir, tmp_path):
 
 
 def _cli(tmp_path, capsys, **flags):
-  # In-process: leave the test process's malloc alone (host_memory_test covers it).
-  args = [f"--{k}={v}" for k, v in {"host_malloc": "off", **flags}.items()]
-  status = predict.main(args)
+  status = command_lines.run(predict, *(f"--{k}={v}" for k, v in flags.items()))
   return status, capsys.readouterr().err
 
 
@@ -269,6 +268,9 @@ def test_cli_bad_inputs_exit_nonzero_naming_the_problem(workdir, tmp_path, capsy
                               [[400, 0, 0], [0, 400, 0], [225, 150, 1]])), "(transposed?)"),
       (dict(name_prefix="../elsewhere/"), "--name_prefix '../elsewhere/' must be a relative"),
       (dict(out=_write(tmp_path / "a_file", [])), "a_file' exists and is not a folder"),
+      # Flag values that do not parse, in absl's words.
+      (dict(pose_solver="magic"), "flag --pose_solver=magic: value should be one of"),
+      (dict(step="last"), "flag --step=last: invalid literal for int()"),
   ]
   for override, message in cases:
     status, err = _cli(tmp_path, capsys, **{**base, **override})

@@ -19,14 +19,16 @@ skipped); all train 6 / val 2. Everything is deterministic (fixed seeds), so
 rerunning rewrites identical files.
 """
 
-import argparse
 import pathlib
 import shutil
 import tempfile
+import types
 
+from absl import flags
 import cv2
 import numpy as np
 
+from nocsformer_jax import cli
 from nocsformer_jax.data import release
 from nocsformer_jax.data import synthetic
 
@@ -96,14 +98,20 @@ def write_dummy_data(out: pathlib.Path) -> pathlib.Path:
   return out
 
 
-def main() -> None:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--out", default=str(pathlib.Path(__file__).parent / "dummy_data"))
-  args = parser.parse_args()
-  out = write_dummy_data(pathlib.Path(args.out))
+def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNamespace:
+  """The command line's flags."""
+  return types.SimpleNamespace(
+      out=flags.DEFINE_string("out", str(pathlib.Path(__file__).parent / "dummy_data"),
+                              "Folder to (re)write.", flag_values=flag_values))
+
+
+def main(argv, defined: types.SimpleNamespace) -> int:
+  cli.no_arguments(argv)
+  out = write_dummy_data(pathlib.Path(defined.out.value))
   files = [p for p in out.rglob("*") if p.is_file()]
   print(f"wrote {len(files)} files ({sum(p.stat().st_size for p in files) / 1024:.0f} kB) to {out}")
+  return 0
 
 
 if __name__ == "__main__":
-  main()
+  cli.run(main, define_flags)

@@ -24,13 +24,13 @@ which holds for all official variants).
 import pathlib
 import re
 import sys
+import types
 from typing import Optional
 
-from absl import app
 from absl import flags
-from absl import logging
 import numpy as np
 
+from nocsformer_jax import cli
 from nocsformer_jax.models import vit
 
 # Official keys that the feature extractor does not use.
@@ -277,33 +277,36 @@ def convert_dinov2(input_path, output_dir, variant: Optional[str] = None,
   return vit.read_dinov2_config(output_dir)
 
 
-def define_flags() -> None:
-  """Defines the command-line flags (only when run as a program: a module-level
-  definition would clash with other tools' flags of the same name on import)."""
-  flags.DEFINE_string("input", None, "Official .pth or official/Hugging Face .safetensors file.")
-  flags.DEFINE_string("output", None, "Output checkpoint directory.")
-  flags.DEFINE_enum("variant", None, sorted(vit.VIT_VARIANTS),
-                               "Expected variant; inferred from shapes when omitted.")
-  flags.DEFINE_integer("num_heads", None,
-                                    "Attention heads for non-official sizes (default embed_dim // 64).")
+def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNamespace:
+  """The command line's flags."""
+  defined = types.SimpleNamespace(
+      input=flags.DEFINE_string("input", None, "Official .pth or official / Hugging Face "
+                                ".safetensors file, or a save_pretrained folder.",
+                                flag_values=flag_values),
+      output=flags.DEFINE_string("output", None, "Output checkpoint directory.",
+                                 flag_values=flag_values),
+      variant=flags.DEFINE_enum("variant", None, sorted(vit.VIT_VARIANTS),
+                                "Expected variant; inferred from the shapes when omitted.",
+                                flag_values=flag_values),
+      num_heads=flags.DEFINE_integer("num_heads", None, "Attention heads for non-official "
+                                     "sizes (default embed_dim // 64).", lower_bound=1,
+                                     flag_values=flag_values))
+  flags.mark_flags_as_required(["input", "output"], flag_values=flag_values)
+  return defined
 
 
-
-def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
-  f = flags.FLAGS
+def main(argv, defined: types.SimpleNamespace) -> int:
+  cli.no_arguments(argv)
+  args = cli.values(defined)
   try:
-    config = convert_dinov2(f.input, f.output, f.variant, f.num_heads)
+    config = convert_dinov2(args.input, args.output, args.variant, args.num_heads)
   except ConversionError as e:
     print(f"convert_dinov2: error: {e}", file=sys.stderr)
     return 1
-  logging.info("Wrote %s (%s).", flags.FLAGS.output, config)
-  print(f"Wrote {flags.FLAGS.output}: variant {config['variant']}, depth {config['depth']}, "
+  print(f"Wrote {args.output}: variant {config['variant']}, depth {config['depth']}, "
         f"embed_dim {config['embed_dim']}.")
+  return 0
 
 
 if __name__ == "__main__":
-  define_flags()
-  flags.mark_flags_as_required(["input", "output"])
-  app.run(main)
+  cli.run(main, define_flags)

@@ -12,18 +12,29 @@ does not state it. With `--workdir`, the parameters of that run's checkpoint
 (the latest, or `--step`) under that run's config; without, a fresh init.
 """
 
-import sys
+import types
 
-from absl import app
 from absl import flags
 from ml_collections import config_flags
 
-_CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config.",
-                                          lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Run whose checkpoint to read (optional).")
-_STEP = flags.DEFINE_integer("step", None, "Checkpoint step (default: the latest).")
-_BATCHES = flags.DEFINE_integer("batches", 4, "Training batches to average over.")
-_SEED = flags.DEFINE_integer("seed", 0, "Init seed without --workdir.")
+from nocsformer_jax import cli
+
+
+def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNamespace:
+  """The command line's flags."""
+  defined = types.SimpleNamespace(
+      config=config_flags.DEFINE_config_file("config", None, "Experiment config.",
+                                             flag_values=flag_values, lock_config=True),
+      workdir=flags.DEFINE_string("workdir", None, "Run whose checkpoint to read (optional).",
+                                  flag_values=flag_values),
+      step=flags.DEFINE_integer("step", None, "Checkpoint step (default: the latest).",
+                                flag_values=flag_values),
+      batches=flags.DEFINE_integer("batches", 4, "Training batches to average over.",
+                                   lower_bound=1, flag_values=flag_values),
+      seed=flags.DEFINE_integer("seed", 0, "Init seed without --workdir.",
+                                flag_values=flag_values))
+  flags.mark_flag_as_required("config", flag_values=flag_values)
+  return defined
 
 
 def term_gradient_norms(model, params, batch, config, nocs_head_key="nocs_head"):
@@ -73,9 +84,9 @@ def term_gradient_norms(model, params, batch, config, nocs_head_key="nocs_head")
   return {t: (float(values[i]), float(total[i]), float(head[i])) for i, t in enumerate(names)}
 
 
-def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
+def main(argv, defined: types.SimpleNamespace) -> int:
+  cli.no_arguments(argv)
+  args = cli.values(defined)
   import jax  # pylint: disable=g-import-not-at-top
   import numpy as np  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import inference  # pylint: disable=g-import-not-at-top
@@ -84,25 +95,25 @@ def main(argv):
   from nocsformer_jax import train_state  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
 
-  config = input_pipeline.with_data_conventions(_CONFIG.value)
-  if _WORKDIR.value:
+  config = input_pipeline.with_data_conventions(args.config)
+  if args.workdir:
     # The run's model, with the loss weights of --config (the ones being chosen).
-    run_config = inference.load_config(_WORKDIR.value)
-    model, params, step = inference.restore_params(run_config, _WORKDIR.value, _STEP.value)
-    where = f"{_WORKDIR.value} step {step}"
+    run_config = inference.load_config(args.workdir)
+    model, params, step = inference.restore_params(run_config, args.workdir, args.step)
+    where = f"{args.workdir} step {step}"
   else:
     model = registry.build_model(config.model)
-    params = train_state.init_params(config, model, jax.random.PRNGKey(_SEED.value))
-    where = f"init (seed {_SEED.value})"
+    params = train_state.init_params(config, model, jax.random.PRNGKey(args.seed))
+    where = f"init (seed {args.seed})"
   iterator = input_pipeline.create_train_iterator(config)
   rows = []
-  for _ in range(_BATCHES.value):
+  for _ in range(args.batches):
     batch = {k: jax.numpy.asarray(v) for k, v in next(iterator).items()
              if np.asarray(v).dtype.kind in "biuf"}
     rows.append(term_gradient_norms(model, params, batch, config))
   mean = {t: np.mean([r[t] for r in rows], axis=0) for t in rows[0]}
   total_value = sum(v[0] for v in mean.values())
-  print(f"loss shares at {where}, {_BATCHES.value} batches of {config.batch_size}")
+  print(f"loss shares at {where}, {args.batches} batches of {config.batch_size}")
   print(f"{'term':12s} {'weight':>8s} {'value':>9s} {'share':>6s} {'|grad|':>9s} "
         f"{'|grad| nocs head':>17s}")
   weight_keys = losses.weighted_terms(config)
@@ -114,5 +125,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  flags.mark_flags_as_required(["config"])
-  sys.exit(app.run(main))
+  cli.run(main, define_flags)

@@ -11,11 +11,14 @@ the rest, and prints their RMS and the share of the squared error along the
 ray: what the loss can and cannot fix (README "Sparse NOCS").
 """
 
-import argparse
 import sys
+import types
 
+from absl import app
+from absl import flags
 import numpy as np
 
+from nocsformer_jax import cli
 from nocsformer_jax import geometry
 
 
@@ -44,20 +47,26 @@ def ray_error_components(nocs_pred, nocs_gt, known, boxes, intrinsics, rotation)
   return along[known], across[known], np.abs(error).mean(-1)[known]
 
 
-def main(argv: list[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(prog="python -m nocsformer_jax.tools.nocs_ray_error",
-                                   description=__doc__.split("\n\n")[0])
-  parser.add_argument("workdir")
-  parser.add_argument("--step", type=int, default=None, help="checkpoint (default: latest)")
-  parser.add_argument("--data_dir", default=None, help="TFDS data_dir (default: the run's)")
-  parser.add_argument("--split", default="val")
-  args = parser.parse_args(argv)
+def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNamespace:
+  """The command line's flags (WORKDIR is the one argument)."""
+  return types.SimpleNamespace(
+      step=flags.DEFINE_integer("step", None, "Checkpoint step (default: the latest).",
+                                flag_values=flag_values),
+      data_dir=flags.DEFINE_string("data_dir", None, "TFDS data_dir (default: the run's).",
+                                   flag_values=flag_values),
+      split=flags.DEFINE_string("split", "val", "Eval split.", flag_values=flag_values))
+
+
+def main(argv, defined: types.SimpleNamespace) -> int:
+  if len(argv) != 2:
+    raise app.UsageError("give one WORKDIR: the run's --workdir")
+  workdir, args = argv[1], cli.values(defined)
   import jax  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import inference  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import input_pipeline  # pylint: disable=g-import-not-at-top
   try:
-    config = inference.load_config(args.workdir)
-    model, params, step = inference.restore_params(config, args.workdir, args.step)
+    config = inference.load_config(workdir)
+    model, params, step = inference.restore_params(config, workdir, args.step)
   except inference.PredictError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
@@ -78,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
                                       batch["intrinsics"], batch["rotation"]))
   along, across, l1 = (np.concatenate(p) for p in zip(*parts))
   sq_along, sq_across = np.sum(along ** 2), np.sum(across ** 2)
-  print(f"{args.workdir} step {step}, {args.split}: {len(l1)} cells; mean |error| per "
+  print(f"{workdir} step {step}, {args.split}: {len(l1)} cells; mean |error| per "
         f"coordinate {l1.mean():.4f}; RMS along the ray {np.sqrt(np.mean(along ** 2)):.4f}, "
         f"across {np.sqrt(np.mean(across ** 2)):.4f}; squared error along the ray "
         f"{sq_along / max(sq_along + sq_across, 1e-30):.1%}")
@@ -86,4 +95,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main, define_flags)

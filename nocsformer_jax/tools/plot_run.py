@@ -20,15 +20,19 @@ With a single eval file the metric panels are single points (and the dashed
 baselines): still the comparison a reader wants. Prints the files written.
 """
 
-import argparse
 import json
 import math
 import pathlib
 import re
 import sys
+import types
 from typing import Any
 
+from absl import app
+from absl import flags
 import numpy as np
+
+from nocsformer_jax import cli
 
 _EVAL_FILE = re.compile(r"^eval_(\d+)\.json$")
 # Bookkeeping entries of an eval file that are not metrics.
@@ -250,15 +254,20 @@ def plot_run(workdir: Any, out: Any = None, smooth: int = 10) -> list[pathlib.Pa
   return written
 
 
-def main(argv: list[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(prog="python -m nocsformer_jax.tools.plot_run",
-                                   description=__doc__.split("\n\n")[0])
-  parser.add_argument("workdir", help="the run's --workdir")
-  parser.add_argument("--out", default=None, help="output folder (default WORKDIR/plots)")
-  parser.add_argument("--smooth", type=int, default=10, help="running-mean window (rows)")
-  args = parser.parse_args(argv)
+def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNamespace:
+  """The command line's flags (WORKDIR is the one argument)."""
+  return types.SimpleNamespace(
+      out=flags.DEFINE_string("out", None, "Output folder (default WORKDIR/plots).",
+                              flag_values=flag_values),
+      smooth=flags.DEFINE_integer("smooth", 10, "Running-mean window (rows).",
+                                  flag_values=flag_values))
+
+
+def main(argv, defined: types.SimpleNamespace) -> int:
+  if len(argv) != 2:
+    raise app.UsageError("give one WORKDIR: the run's --workdir")
   try:
-    for path in plot_run(args.workdir, args.out, max(1, args.smooth)):
+    for path in plot_run(argv[1], defined.out.value, max(1, defined.smooth.value)):
       print(path)
   except PlotError as e:
     print(f"error: {e}", file=sys.stderr)
@@ -267,4 +276,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main, define_flags)

@@ -34,12 +34,14 @@ Without a mask, the depth points inside each box are used (nearest box centre
 wins). Writes `<out>/<subset>_<split>_metadata.json` and the maps.
 """
 
-import argparse
 import json
 import pathlib
 import sys
+import types
 
+from absl import flags
 
+from nocsformer_jax import cli
 from nocsformer_jax.data import nocs_prep
 from nocsformer_jax.data import release
 
@@ -123,18 +125,32 @@ def prepare(manifest_path: str, out: str, data_root: str | None = None, downscal
   return release.write_metadata(out, subset, split, frames)
 
 
-def main(argv: list[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(prog="python -m nocsformer_jax.tools.prepare_nocs",
-                                   description=__doc__.split("\n\n")[0])
-  parser.add_argument("--manifest", required=True, help="JSON manifest (layout in the module doc)")
-  parser.add_argument("--out", required=True, help="release root to write")
-  parser.add_argument("--data_root", default=None, help="root of manifest paths (default: its folder)")
-  parser.add_argument("--downscale", type=float, default=1.0, help="image / NOCS-map resolution")
-  parser.add_argument("--offsets", default=None, help="JSON with extra orientation offsets")
-  parser.add_argument("--normalization", default="diagonal", choices=("diagonal", "per_axis"))
-  parser.add_argument("--box_margin", type=float, default=nocs_prep.DEFAULT_BOX_MARGIN,
-                      help="box growth per side, fraction of the diagonal")
-  args = parser.parse_args(argv)
+def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNamespace:
+  """The command line's flags."""
+  defined = types.SimpleNamespace(
+      manifest=flags.DEFINE_string("manifest", None, "JSON manifest (layout in the module doc).",
+                                   flag_values=flag_values),
+      out=flags.DEFINE_string("out", None, "Release root to write.", flag_values=flag_values),
+      data_root=flags.DEFINE_string("data_root", None,
+                                    "Root of the manifest's paths (default: its folder).",
+                                    flag_values=flag_values),
+      downscale=flags.DEFINE_float("downscale", 1.0, "Image / NOCS-map resolution.",
+                                   flag_values=flag_values),
+      offsets=flags.DEFINE_string("offsets", None, "JSON with extra orientation offsets.",
+                                  flag_values=flag_values),
+      normalization=flags.DEFINE_enum("normalization", "diagonal", ("diagonal", "per_axis"),
+                                      "NOCS convention of the maps (SPEC §2).",
+                                      flag_values=flag_values),
+      box_margin=flags.DEFINE_float("box_margin", nocs_prep.DEFAULT_BOX_MARGIN,
+                                    "Box growth per side, fraction of the diagonal.",
+                                    flag_values=flag_values))
+  flags.mark_flags_as_required(["manifest", "out"], flag_values=flag_values)
+  return defined
+
+
+def main(argv, defined: types.SimpleNamespace) -> int:
+  cli.no_arguments(argv)
+  args = cli.values(defined)
   try:
     path = prepare(args.manifest, args.out, args.data_root, args.downscale, args.offsets,
                    args.normalization, args.box_margin)
@@ -146,4 +162,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main, define_flags)

@@ -13,29 +13,40 @@ decodes every source image, as the build will, and checks its size. Exit
 status 1 when any entry is bad, 0 otherwise (2 for command-line errors).
 """
 
-import argparse
-import sys
+import types
 
+from absl import app
+from absl import flags
+
+from nocsformer_jax import cli
 from nocsformer_jax.data import validation
 
 
-def main(argv: list[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(
-      prog="python -m nocsformer_jax.tools.validate_release",
-      description="Validate an OmniNOCS release-format folder (SPEC §3).")
-  parser.add_argument("root", help="release root holding <subset>_<split>_metadata.json files")
-  parser.add_argument("--subset", default=None, help="only this subset (aliases accepted)")
-  parser.add_argument("--split", default=None, help="only this split (train/val/test)")
-  parser.add_argument("--no_maps", action="store_true", help="check metadata only, not the PNG maps")
-  parser.add_argument("--images", default=None, metavar="DIR",
-                      help="also check the source images under DIR/<subset>/<image_name>")
-  parser.add_argument("--max_problems", type=int, default=None, help="print at most N bad entries")
-  args = parser.parse_args(argv)
-  report = validation.validate_release(args.root, subset=args.subset, split=args.split,
+def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNamespace:
+  """The command line's flags (ROOT is the one argument)."""
+  return types.SimpleNamespace(
+      subset=flags.DEFINE_string("subset", None, "Only this subset (aliases accepted).",
+                                 flag_values=flag_values),
+      split=flags.DEFINE_string("split", None, "Only this split (train/val/test).",
+                                flag_values=flag_values),
+      no_maps=flags.DEFINE_bool("no_maps", False, "Check metadata only, not the PNG maps.",
+                                flag_values=flag_values),
+      images=flags.DEFINE_string("images", None, "Also check the source images under "
+                                 "DIR/<subset>/<image_name>.", flag_values=flag_values),
+      max_problems=flags.DEFINE_integer("max_problems", None, "Print at most N bad entries.",
+                                        lower_bound=0, flag_values=flag_values))
+
+
+def main(argv, defined: types.SimpleNamespace) -> int:
+  if len(argv) != 2:
+    raise app.UsageError("give one ROOT: the release root holding "
+                         "<subset>_<split>_metadata.json files")
+  args = cli.values(defined)
+  report = validation.validate_release(argv[1], subset=args.subset, split=args.split,
                                        check_maps=not args.no_maps, images_root=args.images)
   print(report.format(max_problems=args.max_problems))
   return 0 if report.ok else 1
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main, define_flags)

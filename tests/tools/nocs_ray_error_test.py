@@ -1,5 +1,6 @@
 """`tools/nocs_ray_error`: the error split along / across each cell's ray (hand-made cells)."""
 
+import command_lines  # tests/helpers (conftest.py puts it on the path)
 import numpy as np
 
 from nocsformer_jax import geometry
@@ -30,5 +31,5 @@ def test_errors_along_and_across_the_ray_hand_made():
 
 
 def test_a_missing_run_is_a_one_line_error(tmp_path, capsys):
-  assert nocs_ray_error.main([str(tmp_path)]) == 2
+  assert command_lines.run(nocs_ray_error, tmp_path) == 2
   assert capsys.readouterr().err.startswith("error: ")

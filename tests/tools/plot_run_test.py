@@ -2,6 +2,7 @@
 
 import json
 
+import command_lines  # tests/helpers (conftest.py puts it on the path)
 import cv2
 import numpy as np
 import pytest
@@ -62,7 +63,7 @@ def test_attribution_series_by_column_and_oracle():
 @pytest.mark.slow
 def test_writes_both_pngs_into_plots(tmp_path):
   run = _run_folder(tmp_path)
-  assert plot_run.main([str(run)]) == 0
+  assert command_lines.run(plot_run, run) == 0
   for name in ("train_losses.png", "eval_metrics.png"):
     image = cv2.imread(str(run / "plots" / name))
     assert image is not None and min(image.shape[:2]) >= 200, name
@@ -81,9 +82,11 @@ def test_writes_both_pngs_into_plots(tmp_path):
 
 
 def test_nothing_to_plot_is_a_one_line_error(tmp_path, capsys):
-  assert plot_run.main([str(tmp_path)]) == 2
+  assert command_lines.run(plot_run, tmp_path) == 2
   assert "no metrics.jsonl rows and no eval_<step>.json" in capsys.readouterr().err
   assert not (tmp_path / "plots").exists()  # Nothing written.
-  assert plot_run.main([str(tmp_path / "missing")]) == 2
+  assert command_lines.run(plot_run, tmp_path / "missing") == 2
   err = capsys.readouterr().err
   assert err.startswith("error: ") and "not a run folder" in err
+  assert command_lines.run(plot_run) == 2  # WORKDIR left out.
+  assert capsys.readouterr().err == "error: give one WORKDIR: the run's --workdir\n"

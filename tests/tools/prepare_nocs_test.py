@@ -2,6 +2,7 @@
 
 import json
 
+import command_lines  # tests/helpers (conftest.py puts it on the path)
 import cv2
 import numpy as np
 import pytest
@@ -34,7 +35,7 @@ def test_manifest_to_release(tmp_path):
        "intrinsics": [9, 9, 3, 2], "objects": []}]}
   (tmp_path / "frames.json").write_text(json.dumps(manifest))
   out = tmp_path / "release"
-  assert prepare_nocs.main(["--manifest", str(tmp_path / "frames.json"), "--out", str(out)]) == 0
+  assert command_lines.run(prepare_nocs, "--manifest", tmp_path / "frames.json", "--out", out) == 0
   report = validation.validate_release(out)
   assert report.ok, report.format()
   frames = list(release.read_frames(out))
@@ -55,7 +56,8 @@ def test_bad_manifest_exit_code(tmp_path, capsys):
   (tmp_path / "frames.json").write_text(json.dumps(
       {"subset": "kitti", "split": "val",
        "frames": [{"image": "a.png", "depth": "../x.png", "intrinsics": [1, 1, 1, 1]}]}))
-  assert prepare_nocs.main(["--manifest", str(tmp_path / "frames.json"), "--out", str(tmp_path / "o")]) == 1
+  assert command_lines.run(prepare_nocs, "--manifest", tmp_path / "frames.json",
+                           "--out", tmp_path / "o") == 1
   assert "escapes" in capsys.readouterr().err
 
 
@@ -69,7 +71,7 @@ def test_duplicate_frame_names_fail_before_any_map_is_written(tmp_path, capsys):
   (tmp_path / "frames.json").write_text(json.dumps(
       {"subset": "kitti", "split": "val", "frames": [_frame("a"), _frame("b"), _frame("a")]}))
   out = tmp_path / "o"
-  assert prepare_nocs.main(["--manifest", str(tmp_path / "frames.json"), "--out", str(out)]) == 1
+  assert command_lines.run(prepare_nocs, "--manifest", tmp_path / "frames.json", "--out", out) == 1
   assert "frames 0 and 2 are both named 'a'" in capsys.readouterr().err
   assert not out.exists() or not any(out.rglob("*.png"))
 
@@ -82,7 +84,7 @@ def test_duplicate_frame_names_fail_before_any_map_is_written(tmp_path, capsys):
 ])
 def test_malformed_manifests_are_named_errors(tmp_path, capsys, manifest, message):
   (tmp_path / "frames.json").write_text(json.dumps(manifest))
-  assert prepare_nocs.main(["--manifest", str(tmp_path / "frames.json"),
-                            "--out", str(tmp_path / "o")]) == 1
+  assert command_lines.run(prepare_nocs, "--manifest", tmp_path / "frames.json",
+                           "--out", tmp_path / "o") == 1
   err = capsys.readouterr().err
   assert "frames.json" in err and message in err, err
