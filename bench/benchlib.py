@@ -41,13 +41,32 @@ def limit_threads(n: int | None) -> int:
   return len(cpus)
 
 
-def add_host_malloc_arg(parser) -> None:
-  """`--host_malloc=auto|on|off`: `nocsformer_jax.host_memory`'s malloc settings (default auto)."""
+def run(main: Callable[[Any], Any], define_flags: Callable[[], Any]) -> None:
+  """Runs a bench script: absl flags, as the library's command lines (`nocsformer_jax.cli`);
+  `main` gets the flag values as a namespace it may amend (e.g. the `--quick` settings)."""
   add_repo_to_path()
+  from nocsformer_jax import cli  # pylint: disable=g-import-not-at-top
+
+  def main_on_values(argv, defined):
+    cli.no_arguments(argv)
+    main(cli.values(defined))  # Its result is the JSON, not an exit status.
+    return 0
+
+  cli.run(main_on_values, define_flags)
+
+
+def define_host_malloc_flag():
+  """`--host_malloc=auto|on|off`: `nocsformer_jax.host_memory`'s malloc settings (default auto).
+
+  The script then lists it in its --help with `flags.declare_key_flag("host_malloc")`.
+  """
+  add_repo_to_path()
+  from absl import flags  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import host_memory  # pylint: disable=g-import-not-at-top
-  parser.add_argument("--host_malloc", default="auto", choices=host_memory.MODES,
-                      help="glibc malloc settings that let XLA:CPU reuse its large buffers "
-                           "(nocsformer_jax/host_memory.py); auto = on without an accelerator")
+  return flags.DEFINE_enum(
+      "host_malloc", "auto", list(host_memory.MODES),
+      "glibc malloc settings that let XLA:CPU reuse its large buffers "
+      "(nocsformer_jax/host_memory.py); auto = on without an accelerator.")
 
 
 def apply_host_malloc(mode: str) -> str:

@@ -1,7 +1,7 @@
 """Input-pipeline throughput: examples/s at the model resolution vs raw PNG decode.
 
   python bench/data_pipeline.py [--config=configs/omninocs.py[:ARG]] [--image_size=896]
-                                [--data_dir=D --name=omninocs/synthetic] [--no-jitter]
+                                [--data_dir=D --name=omninocs/synthetic] [--nojitter]
                                 [--batch_size=8 --num_batches=12] [--json=FILE] [--quick]
                                 [--autotune]
 
@@ -30,14 +30,15 @@ CPU ms/item column (process CPU time over all threads / items) is the steadier
 number on a shared machine.
 """
 
-import argparse
 import contextlib
 import json
 import pathlib
 import sys
 import tempfile
 import time
+import types
 
+from absl import flags
 import numpy as np
 import tensorflow as tf
 import tensorflow_datasets as tfds
@@ -51,6 +52,7 @@ import benchlib  # pylint: disable=wrong-import-position
 
 from nocsformer_jax import input_pipeline as ip  # pylint: disable=wrong-import-position
 from nocsformer_jax.data import synthetic  # pylint: disable=wrong-import-position
+from nocsformer_jax.tools import make_synthetic  # pylint: disable=wrong-import-position
 
 
 def _config(spec: str, name: str, data_dir: str, image_size: int | None,
@@ -171,29 +173,32 @@ def _render_rate(size: tuple[int, int], n: int = 8) -> tuple[float, float]:
   return n / wall, 1000 * cpu / n
 
 
-def main() -> None:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--data_dir", default=None, help="prepared TFDS data_dir")
-  parser.add_argument("--name", default="omninocs/synthetic")
-  parser.add_argument("--config", default="configs/omninocs.py",
-                      help="config spec (default: the paper settings, S = 56, 16 instances)")
-  parser.add_argument("--image_size", type=int, default=None, help="default: the config's")
-  parser.add_argument("--batch_size", type=int, default=None, help="default: the config's")
-  parser.add_argument("--jitter", action=argparse.BooleanOptionalAction, default=True,
-                      help="photometric + 5%% box jitter on (default), or the config's settings")
-  parser.add_argument("--autotune", action=argparse.BooleanOptionalAction, default=None,
-                      help="tf.data autotuning on / off (default: the config's "
-                           "input.autotune)")
-  parser.add_argument("--num_batches", type=int, default=12)
-  parser.add_argument("--frames", type=int, default=48, help="train frames if building")
-  parser.add_argument("--source_size", type=int, nargs=2, default=(192, 256), help="H W")
-  parser.add_argument("--json", default=None, help="also write the numbers here")
-  parser.add_argument("--stages", action="store_true",
-                      help="also time pipeline_train with one stage replaced (stage_* rows)")
-  parser.add_argument("--quick", action="store_true",
-                      help="seconds-long smoke run: 8 frames of 96 x 128, 56 px, batch 2, "
-                           "3 batches")
-  args = parser.parse_args()
+def define_flags() -> types.SimpleNamespace:
+  return types.SimpleNamespace(
+      data_dir=flags.DEFINE_string("data_dir", None, "Prepared TFDS data_dir."),
+      name=flags.DEFINE_string("name", "omninocs/synthetic", "TFDS name in --data_dir."),
+      config=flags.DEFINE_string(
+          "config", "configs/omninocs.py",
+          "Config file[:ARG] (default: the paper settings, S = 56, 16 instances)."),
+      image_size=flags.DEFINE_integer("image_size", None, "Default: the config's."),
+      batch_size=flags.DEFINE_integer("batch_size", None, "Default: the config's."),
+      jitter=flags.DEFINE_bool("jitter", True, "Photometric + 5% box jitter on (default), or "
+                               "the config's settings (--nojitter)."),
+      autotune=flags.DEFINE_bool("autotune", None, "tf.data autotuning on / off (default: the "
+                                 "config's input.autotune)."),
+      num_batches=flags.DEFINE_integer("num_batches", 12, "Batches per measure."),
+      frames=flags.DEFINE_integer("frames", 48, "Train frames if building."),
+      source_size=flags.DEFINE(make_synthetic.ImageSizeParser(), "source_size", "192x256",
+                               "Image size of the frames built, N or HxW.",
+                               serializer=make_synthetic.ImageSizeSerializer()),
+      json=flags.DEFINE_string("json", None, "Also write the numbers here."),
+      stages=flags.DEFINE_bool("stages", False, "Also time pipeline_train with one stage "
+                               "replaced (stage_* rows)."),
+      quick=flags.DEFINE_bool("quick", False, "Seconds-long smoke run: 8 frames of 96 x 128, "
+                              "56 px, batch 2, 3 batches."))
+
+
+def main(args) -> None:
   if args.quick:
     args.frames, args.source_size = 8, (96, 128)
     args.image_size, args.batch_size, args.num_batches = 56, 2, 3
@@ -262,4 +267,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-  main()
+  benchlib.run(main, define_flags)

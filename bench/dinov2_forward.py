@@ -24,42 +24,45 @@ the attention core of one block (softmax(q k^T / sqrt(d)) v at the resolution's 
 for each kind against torch's F.scaled_dot_product_attention.
 """
 
-import argparse
-import sys
+import types
+
+from absl import app
+from absl import flags
 
 import benchlib
 
 
-def parse_args(argv=None):
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--resolution", type=int, default=518, help="square input size (multiple of 14)")
-  p.add_argument("--variant", default="vitb14", choices=["vits14", "vitb14", "vitl14", "vitg14"])
-  p.add_argument("--depth", type=int, default=None, help="override the number of blocks")
-  p.add_argument("--threads", type=int, default=0, help="CPUs for both frameworks (0: all)")
-  p.add_argument("--repeats", type=int, default=5)
-  p.add_argument("--torch_attention", default="sdpa", choices=["sdpa", "eager"])
-  p.add_argument("--attention", default="default",
-                 help="comma-separated formulations of our attention, timed side by side: "
-                      "default (the library's: einsum in BNTH layout on CPU), xla "
-                      "(jax.nn.dot_product_attention's XLA formulation), chunkedN (einsum over "
-                      "blocks of N queries); 'both' = default,xla")
-  p.add_argument("--core_only", action="store_true",
-                 help="time only one block's attention core (B=1, all heads) for each "
-                      "--attention kind vs torch F.scaled_dot_product_attention")
-  benchlib.add_host_malloc_arg(p)
-  p.add_argument("--json", default=None, help="write the results here")
-  p.add_argument("--quick", action="store_true",
-                 help="seconds-long smoke run: vits14, 2 blocks, 56 px, 2 repeats")
-  args = p.parse_args(argv)
+def define_flags() -> types.SimpleNamespace:
+  defined = types.SimpleNamespace(
+      resolution=flags.DEFINE_integer("resolution", 518, "Square input size (multiple of 14)."),
+      variant=flags.DEFINE_enum("variant", "vitb14", ["vits14", "vitb14", "vitl14", "vitg14"],
+                                "DINOv2 variant."),
+      depth=flags.DEFINE_integer("depth", None, "Override the number of blocks."),
+      threads=flags.DEFINE_integer("threads", 0, "CPUs for both frameworks (0: all)."),
+      repeats=flags.DEFINE_integer("repeats", 5, "Timed runs of each model."),
+      torch_attention=flags.DEFINE_enum("torch_attention", "sdpa", ["sdpa", "eager"],
+                                        "The reference's attention implementation."),
+      attention=flags.DEFINE_string(
+          "attention", "default",
+          "Comma-separated formulations of our attention, timed side by side: default (the "
+          "library's: einsum in BNTH layout on CPU), xla (jax.nn.dot_product_attention's XLA "
+          "formulation), chunkedN (einsum over blocks of N queries); 'both' = default,xla."),
+      core_only=flags.DEFINE_bool(
+          "core_only", False, "Time only one block's attention core (B=1, all heads) for each "
+          "--attention kind vs torch F.scaled_dot_product_attention."),
+      host_malloc=benchlib.define_host_malloc_flag(),
+      json=flags.DEFINE_string("json", None, "Write the results here."),
+      quick=flags.DEFINE_bool("quick", False,
+                              "Seconds-long smoke run: vits14, 2 blocks, 56 px, 2 repeats."))
+  flags.declare_key_flag("host_malloc")
+  return defined
+
+
+def main(args):
   if args.quick:
     args.variant, args.depth, args.resolution, args.repeats = "vits14", 2, 56, 2
   if args.resolution % 14:
-    p.error("--resolution must be a multiple of 14")
-  return args
-
-
-def main(argv=None):
-  args = parse_args(argv)
+    raise app.UsageError("--resolution must be a multiple of 14")
   threads = benchlib.limit_threads(args.threads)
   args.host_malloc_status = benchlib.apply_host_malloc(args.host_malloc)
   benchlib.add_repo_to_path()
@@ -193,4 +196,4 @@ def core_only(args, arch, tokens, threads, variants):
 
 
 if __name__ == "__main__":
-  main(sys.argv[1:])
+  benchlib.run(main, define_flags)

@@ -14,26 +14,23 @@ plus noise, written with `data.release` (so both folders are the real on-disk fo
   read maps     reading the GT + prediction NOCS and instance PNGs alone (no metrics)
 """
 
-import argparse
-import sys
 import tempfile
 import time
+import types
+
+from absl import flags
 
 import benchlib
 
 
-def parse_args(argv=None):
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--frames", type=int, default=16)
-  p.add_argument("--image_size", type=int, default=256)
-  p.add_argument("--nocs_downscale", type=float, default=1.0)
-  p.add_argument("--repeats", type=int, default=3)
-  p.add_argument("--json", default=None)
-  p.add_argument("--quick", action="store_true")
-  args = p.parse_args(argv)
-  if args.quick:
-    args.frames, args.image_size, args.repeats = 3, 64, 1
-  return args
+def define_flags() -> types.SimpleNamespace:
+  return types.SimpleNamespace(
+      frames=flags.DEFINE_integer("frames", 16, "Frames of the test split."),
+      image_size=flags.DEFINE_integer("image_size", 256, "Square image size."),
+      nocs_downscale=flags.DEFINE_float("nocs_downscale", 1.0, "Image / NOCS-map resolution."),
+      repeats=flags.DEFINE_integer("repeats", 3, "Timed runs of each row."),
+      json=flags.DEFINE_string("json", None, "Write the results here."),
+      quick=flags.DEFINE_bool("quick", False, "3 frames at 64 px, one repeat (tests)."))
 
 
 def write_predictions(gt_root, pred_root, rng):
@@ -62,8 +59,9 @@ def write_predictions(gt_root, pred_root, rng):
   return count
 
 
-def main(argv=None):
-  args = parse_args(argv)
+def main(args):
+  if args.quick:
+    args.frames, args.image_size, args.repeats = 3, 64, 1
   benchlib.add_repo_to_path()
   import numpy as np  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import benchmark  # pylint: disable=g-import-not-at-top
@@ -115,4 +113,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-  main(sys.argv[1:])
+  benchlib.run(main, define_flags)

@@ -32,8 +32,9 @@ scheduler is not memory-aware), the saved residuals do not.
 (how tests/bench_test.py keeps this script working on machines without an accelerator).
 """
 
-import argparse
-import sys
+import types
+
+from absl import flags
 
 import benchlib
 
@@ -103,31 +104,30 @@ def _gib(analysis: dict) -> str:
   return ", ".join(f"{k} {v / 2**30:.2f}" for k, v in analysis.items())
 
 
-def parse_args(argv=None):
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--config", default="configs/omninocs.py")
-  p.add_argument("--batch_per_device", type=int, default=8)
-  p.add_argument("--dtype", default=None, help="compute dtype (default: bfloat16 on GPU/TPU, "
-                 "float32 on CPU)")
-  p.add_argument("--image_size", type=int, default=None)
-  p.add_argument("--repeats", type=int, default=10)
-  p.add_argument("--peak_n", type=int, default=8192)
-  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                 help="config override, e.g. --set model.attention_impl=cudnn (repeatable)")
-  p.add_argument("--json", default=None)
-  p.add_argument("--quick", action="store_true")
-  p.add_argument("--compile_only", action="store_true",
-                 help="compile, print FLOPs and XLA's memory analysis, do not run")
-  args = p.parse_args(argv)
+def define_flags() -> types.SimpleNamespace:
+  return types.SimpleNamespace(
+      config=flags.DEFINE_string("config", "configs/omninocs.py", "Config file[:ARG]."),
+      batch_per_device=flags.DEFINE_integer("batch_per_device", 8, "Batch of the one device."),
+      dtype=flags.DEFINE_string("dtype", None, "Compute dtype (default: bfloat16 on GPU/TPU, "
+                                "float32 on CPU)."),
+      image_size=flags.DEFINE_integer("image_size", None, "Override config.input.image_size."),
+      repeats=flags.DEFINE_integer("repeats", 10, "Timed steps."),
+      peak_n=flags.DEFINE_integer("peak_n", 8192, "Side of the peak-FLOP/s matmul."),
+      set=flags.DEFINE_multi_string(
+          "set", [], "KEY=VALUE config override, e.g. --set model.attention_impl=cudnn "
+          "(repeatable)."),
+      json=flags.DEFINE_string("json", None, "Write the results here."),
+      quick=flags.DEFINE_bool("quick", False, "The tiny config at batch 2, float32, a 512 peak "
+                              "matmul: seconds on a CPU (tests)."),
+      compile_only=flags.DEFINE_bool("compile_only", False, "Compile, print FLOPs and XLA's "
+                                     "memory analysis, do not run."))
+
+
+def main(args):
   if args.quick:
     args.config, args.batch_per_device, args.repeats, args.peak_n = (
         "configs/omninocs.py:tiny", 2, 2, 512)
     args.dtype = args.dtype or "float32"
-  return args
-
-
-def main(argv=None):
-  args = parse_args(argv)
   benchlib.add_repo_to_path()
   import jax  # pylint: disable=g-import-not-at-top
 
@@ -202,4 +202,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-  main(sys.argv[1:])
+  benchlib.run(main, define_flags)

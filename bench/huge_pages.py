@@ -15,7 +15,6 @@ dataset is built once before the runs (not timed). Ratio: the median steps/s on 
 steps, one run each (it only shows that the script works).
 """
 
-import argparse
 import json
 import os
 import pathlib
@@ -24,24 +23,22 @@ import subprocess
 import sys
 import tempfile
 import time
+import types
+
+from absl import flags
 
 import benchlib
 
 
-def parse_args(argv=None):
-  p = argparse.ArgumentParser(description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--config", default="configs/omninocs.py:synthetic")
-  p.add_argument("--data_dir", default=None, help="TFDS data_dir (default: the config's)")
-  p.add_argument("--steps", type=int, default=200)
-  p.add_argument("--skip", type=int, default=20, help="windows up to this step are not counted")
-  p.add_argument("--repeats", type=int, default=2, help="runs per setting")
-  p.add_argument("--json", default=None)
-  p.add_argument("--quick", action="store_true")
-  args = p.parse_args(argv)
-  if args.quick:
-    args.config, args.steps, args.skip, args.repeats = "configs/omninocs.py:tiny", 6, 2, 1
-  return args
+def define_flags() -> types.SimpleNamespace:
+  return types.SimpleNamespace(
+      config=flags.DEFINE_string("config", "configs/omninocs.py:synthetic", "Config file[:ARG]."),
+      data_dir=flags.DEFINE_string("data_dir", None, "TFDS data_dir (default: the config's)."),
+      steps=flags.DEFINE_integer("steps", 200, "Training steps of each run."),
+      skip=flags.DEFINE_integer("skip", 20, "Windows up to this step are not counted."),
+      repeats=flags.DEFINE_integer("repeats", 2, "Runs per setting."),
+      json=flags.DEFINE_string("json", None, "Write the results here."),
+      quick=flags.DEFINE_bool("quick", False, "The tiny config, 6 steps, one run each (tests)."))
 
 
 def timed_run(command: list[str], workdir: pathlib.Path, skip: int) -> dict:
@@ -68,8 +65,9 @@ def timed_run(command: list[str], workdir: pathlib.Path, skip: int) -> dict:
           "max_rss_mb": usage.ru_maxrss / 1024, "applied": applied}
 
 
-def main(argv=None):
-  args = parse_args(argv)
+def main(args):
+  if args.quick:
+    args.config, args.steps, args.skip, args.repeats = "configs/omninocs.py:tiny", 6, 2, 1
   benchlib.add_repo_to_path()
   with tempfile.TemporaryDirectory() as tmp:
     overrides = [f"--config.total_steps={args.steps}", f"--config.ckpt_steps={10 * args.steps}"]
@@ -112,4 +110,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-  main(sys.argv[1:])
+  benchlib.run(main, define_flags)

@@ -13,24 +13,21 @@ perturbed predictions, `iou_3d_matrix(gt, pred)` (bounding-sphere rejection, the
 the close pairs): ms per call, pairs/s over all N^2 and over the exact (close) ones.
 """
 
-import argparse
-import sys
 import time
+import types
+
+from absl import flags
 
 import benchlib
 
 
-def parse_args(argv=None):
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--pairs", type=int, default=500)
-  p.add_argument("--matrix", default="16,64", help="comma-separated N of the N x N matrices")
-  p.add_argument("--repeats", type=int, default=3)
-  p.add_argument("--json", default=None)
-  p.add_argument("--quick", action="store_true")
-  args = p.parse_args(argv)
-  if args.quick:
-    args.pairs, args.matrix, args.repeats = 20, "4", 1
-  return args
+def define_flags() -> types.SimpleNamespace:
+  return types.SimpleNamespace(
+      pairs=flags.DEFINE_integer("pairs", 500, "Random overlapping box pairs."),
+      matrix=flags.DEFINE_string("matrix", "16,64", "Comma-separated N of the N x N matrices."),
+      repeats=flags.DEFINE_integer("repeats", 3, "Timed runs of each row."),
+      json=flags.DEFINE_string("json", None, "Write the results here."),
+      quick=flags.DEFINE_bool("quick", False, "20 pairs, one 4 x 4 matrix, one repeat (tests)."))
 
 
 def random_rotations(rng, n):
@@ -72,8 +69,9 @@ def scipy_iou(ra, ta, sa, rb, tb, sb):
   return inter / (va + vb - inter)
 
 
-def main(argv=None):
-  args = parse_args(argv)
+def main(args):
+  if args.quick:
+    args.pairs, args.matrix, args.repeats = 20, "4", 1
   benchlib.add_repo_to_path()
   import numpy as np  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.geometry import boxes  # pylint: disable=g-import-not-at-top
@@ -140,4 +138,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-  main(sys.argv[1:])
+  benchlib.run(main, define_flags)

@@ -15,37 +15,35 @@ scheduler ignores remat, see gpu_step.py) and the per-device saved residuals of
 the backward at the per-device batch, which do not depend on the backend.
 """
 
-import argparse
 import os
-import sys
 import time
+import types
+
+from absl import flags
+
+import benchlib
 
 
-def parse_args(argv=None):
-  p = argparse.ArgumentParser(description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--config", default="configs/omninocs.py")
-  p.add_argument("--devices", type=int, default=16)
-  p.add_argument("--batch_size", type=int, default=128)
-  p.add_argument("--dtype", default="bfloat16", help="compute dtype of the accelerators")
-  p.add_argument("--image_size", type=int, default=None)
-  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-  p.add_argument("--json", default=None)
-  p.add_argument("--quick", action="store_true",
-                 help="the tiny config, batch 8 over 4 devices, float32 (tests)")
-  args = p.parse_args(argv)
+def define_flags() -> types.SimpleNamespace:
+  return types.SimpleNamespace(
+      config=flags.DEFINE_string("config", "configs/omninocs.py", "Config file[:ARG]."),
+      devices=flags.DEFINE_integer("devices", 16, "Fake CPU devices of the mesh."),
+      batch_size=flags.DEFINE_integer("batch_size", 128, "Global batch."),
+      dtype=flags.DEFINE_string("dtype", "bfloat16", "Compute dtype of the accelerators."),
+      image_size=flags.DEFINE_integer("image_size", None, "Override config.input.image_size."),
+      set=flags.DEFINE_multi_string("set", [], "KEY=VALUE config override (repeatable)."),
+      json=flags.DEFINE_string("json", None, "Write the results here."),
+      quick=flags.DEFINE_bool("quick", False,
+                              "The tiny config, batch 8 over 4 devices, float32 (tests)."))
+
+
+def main(args):
   if args.quick:
     args.config, args.devices, args.batch_size, args.dtype = (
         "configs/omninocs.py:tiny", 4, 8, "float32")
-  return args
-
-
-def main(argv=None):
-  args = parse_args(argv)
   # Before JAX initialises: the fake devices of the mesh.
   os.environ["JAX_NUM_CPU_DEVICES"] = str(args.devices)
   os.environ.setdefault("JAX_PLATFORMS", "cpu")
-  import benchlib  # pylint: disable=g-import-not-at-top
   benchlib.add_repo_to_path()
   import jax  # pylint: disable=g-import-not-at-top
   import numpy as np  # pylint: disable=g-import-not-at-top
@@ -100,5 +98,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-  sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-  main(sys.argv[1:])
+  benchlib.run(main, define_flags)

@@ -19,13 +19,14 @@ bilinear samples/s (cells x r^2) of:
                         gathers) with the same semantics, checked equal to ours; a candidate
                         optimisation (cost R*S*r*(W + S)*C instead of R*S*H*W*C multiply-adds)
 
-Cases: `synthetic` = the synthetic config's DPT map at its former 168 px input (8, 96, 96, 64),
-6 boxes, S 14, scale 96/168 (the config reads 154 px since 2026-12-22: an 88 x 88 map);
+Cases: `synthetic` = the DPT map of a 168 px input (8, 96, 96, 64), 6 boxes, S 14, scale
+96/168 (the synthetic config's 154 px input gives an 88 x 88 map);
 `paper` = (1, 512, 512, 512), 16 boxes, S 28, scale 512/896.
 """
 
-import argparse
-import sys
+import types
+
+from absl import flags
 
 import benchlib
 
@@ -37,18 +38,16 @@ CASES = {
 }
 
 
-def parse_args(argv=None):
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--case", default="all", choices=["synthetic", "paper", "all"])
-  p.add_argument("--repeats", type=int, default=5)
-  p.add_argument("--threads", type=int, default=0)
-  benchlib.add_host_malloc_arg(p)
-  p.add_argument("--json", default=None)
-  p.add_argument("--quick", action="store_true")
-  args = p.parse_args(argv)
-  if args.quick:
-    args.repeats = 2
-  return args
+def define_flags() -> types.SimpleNamespace:
+  defined = types.SimpleNamespace(
+      case=flags.DEFINE_enum("case", "all", ["synthetic", "paper", "all"], "Shapes to time."),
+      repeats=flags.DEFINE_integer("repeats", 5, "Timed runs of each implementation."),
+      threads=flags.DEFINE_integer("threads", 0, "CPUs for both frameworks (0: all)."),
+      host_malloc=benchlib.define_host_malloc_flag(),
+      json=flags.DEFINE_string("json", None, "Write the results here."),
+      quick=flags.DEFINE_bool("quick", False, "The quick case only, 2 repeats (tests)."))
+  flags.declare_key_flag("host_malloc")
+  return defined
 
 
 def gather_roi_align(features, boxes, output_size, spatial_scale, sampling_ratio):
@@ -170,8 +169,9 @@ def run_case(name, repeats):
   return info
 
 
-def main(argv=None):
-  args = parse_args(argv)
+def main(args):
+  if args.quick:
+    args.repeats = 2
   threads = benchlib.limit_threads(args.threads)
   host_malloc = benchlib.apply_host_malloc(args.host_malloc)
   benchlib.add_repo_to_path()
@@ -198,4 +198,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-  main(sys.argv[1:])
+  benchlib.run(main, define_flags)

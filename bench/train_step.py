@@ -28,40 +28,41 @@ all its other work were free, so `mfu_bound = flops / contraction_s / peak` is t
 step can reach with XLA's kernels for these shapes on this machine.
 """
 
-import argparse
-import sys
+import types
+
+from absl import flags
 
 import benchlib
 
 
-def parse_args(argv=None):
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--config", default="configs/omninocs.py:synthetic")
-  p.add_argument("--batch_size", type=int, default=None, help="override config.batch_size")
-  p.add_argument("--repeats", type=int, default=5)
-  p.add_argument("--threads", type=int, default=0)
-  p.add_argument("--peak_n", type=int, default=2048)
-  p.add_argument("--no_parts", action="store_true", help="skip the per-part breakdown")
-  p.add_argument("--no_contractions", action="store_true",
-                 help="skip the contraction bound (every dot/conv of the step timed alone)")
-  p.add_argument("--top", type=int, default=12, help="contraction rows printed (all in the JSON)")
-  p.add_argument("--max_contractions", type=int, default=0,
-                 help="time only the first N distinct dots/convs (0: all; --quick: 6)")
-  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                 help="config override, e.g. --set model.backbone.frozen=False (repeatable)")
-  p.add_argument("--attention", default="default", choices=["default", "xla", "both"],
-                 help="the library's attention (default: einsum on CPU) or jax.nn's XLA "
-                      "formulation patched in while tracing (both: the two steps side by side)")
-  benchlib.add_host_malloc_arg(p)
-  p.add_argument("--json", default=None)
-  p.add_argument("--quick", action="store_true",
-                 help="tiny config, 2 repeats, 512 peak matmul, 2 part rows (compile-bound: "
-                      "~1 min on a loaded 2-core machine, mostly create_train_state + step compile)")
-  args = p.parse_args(argv)
-  if args.quick:
-    args.config, args.repeats, args.peak_n = "configs/omninocs.py:tiny", 2, 512
-    args.max_contractions = args.max_contractions or 6
-  return args
+def define_flags() -> types.SimpleNamespace:
+  defined = types.SimpleNamespace(
+      config=flags.DEFINE_string("config", "configs/omninocs.py:synthetic", "Config file[:ARG]."),
+      batch_size=flags.DEFINE_integer("batch_size", None, "Override config.batch_size."),
+      repeats=flags.DEFINE_integer("repeats", 5, "Timed steps."),
+      threads=flags.DEFINE_integer("threads", 0, "CPUs to use (0: all)."),
+      peak_n=flags.DEFINE_integer("peak_n", 2048, "Side of the peak-FLOP/s matmul."),
+      no_parts=flags.DEFINE_bool("no_parts", False, "Skip the per-part breakdown."),
+      no_contractions=flags.DEFINE_bool(
+          "no_contractions", False,
+          "Skip the contraction bound (every dot/conv of the step timed alone)."),
+      top=flags.DEFINE_integer("top", 12, "Contraction rows printed (all in the JSON)."),
+      max_contractions=flags.DEFINE_integer(
+          "max_contractions", 0, "Time only the first N distinct dots/convs (0: all; --quick: 6)."),
+      set=flags.DEFINE_multi_string(
+          "set", [], "KEY=VALUE config override, e.g. --set model.backbone.frozen=False "
+          "(repeatable)."),
+      attention=flags.DEFINE_enum(
+          "attention", "default", ["default", "xla", "both"],
+          "The library's attention (default: einsum on CPU) or jax.nn's XLA formulation patched "
+          "in while tracing (both: the two steps side by side)."),
+      host_malloc=benchlib.define_host_malloc_flag(),
+      json=flags.DEFINE_string("json", None, "Write the results here."),
+      quick=flags.DEFINE_bool(
+          "quick", False, "Tiny config, 2 repeats, 512 peak matmul, 2 part rows, 6 contractions "
+          "(tests; compile-bound: mostly create_train_state and the step's compile)."))
+  flags.declare_key_flag("host_malloc")
+  return defined
 
 
 def _roi_features_module(model_config, dtype):
@@ -280,8 +281,10 @@ def contraction_bound(step_fn, args, repeats: int, limit: int = 0) -> tuple[list
   return rows, summary
 
 
-def main(argv=None):
-  args = parse_args(argv)
+def main(args):
+  if args.quick:
+    args.config, args.repeats, args.peak_n = "configs/omninocs.py:tiny", 2, 512
+    args.max_contractions = args.max_contractions or 6
   threads = benchlib.limit_threads(args.threads)
   host_malloc = benchlib.apply_host_malloc(args.host_malloc)
   benchlib.add_repo_to_path()
@@ -381,4 +384,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-  main(sys.argv[1:])
+  benchlib.run(main, define_flags)

@@ -18,13 +18,18 @@ non-zero child status (killing the others) or 0 when all succeed; the
 `--timeout` kills every child past the limit (exit 124). Used by the tests.
 """
 
-import argparse
 import os
 import socket
 import subprocess
 import sys
 import threading
 import time
+import types
+
+from absl import app
+from absl import flags
+
+from nocsformer_jax import cli
 
 
 def free_port() -> int:
@@ -104,23 +109,30 @@ def run(command: list[str], num_processes: int, devices_per_process: int,
   return status
 
 
-def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--num_processes", type=int, default=2)
-  parser.add_argument("--devices_per_process", type=int, default=8)
-  parser.add_argument("--timeout", type=float, default=600.0, help="seconds for the whole run")
-  parser.add_argument("--init_timeout", type=int, default=60,
-                      help="seconds jax.distributed waits for all processes")
-  parser.add_argument("--log_dir", default=None)
-  parser.add_argument("command", nargs=argparse.REMAINDER,
-                      help="after '--': the command every process runs")
-  args = parser.parse_args(argv)
-  command = args.command[1:] if args.command[:1] == ["--"] else args.command
+def define_flags() -> types.SimpleNamespace:
+  """The command line's flags (the command every process runs follows `--`)."""
+  # The children's logs go to absl's own --log_dir ("directory to write logfiles into").
+  flags.declare_key_flag("log_dir")
+  return types.SimpleNamespace(
+      num_processes=flags.DEFINE_integer("num_processes", 2, "Processes to start.",
+                                         lower_bound=1),
+      devices_per_process=flags.DEFINE_integer("devices_per_process", 8,
+                                               "Fake CPU devices of each process.",
+                                               lower_bound=1),
+      timeout=flags.DEFINE_float("timeout", 600.0, "Seconds for the whole run."),
+      init_timeout=flags.DEFINE_integer("init_timeout", 60,
+                                        "Seconds jax.distributed waits for all processes."),
+      log_dir=flags.FLAGS["log_dir"])
+
+
+def main(argv, defined: types.SimpleNamespace) -> int:
+  command = argv[1:]
   if not command:
-    parser.error("give the command to run after '--'")
+    raise app.UsageError("give the command to run after '--'")
+  args = cli.values(defined)
   return run(command, args.num_processes, args.devices_per_process, args.timeout,
              args.init_timeout, args.log_dir)
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main, define_flags)

@@ -32,8 +32,8 @@ SCRIPTS = {
 def test_quick_run_writes_json(script, tmp_path):
   out = tmp_path / "result.json"
   extra = ["--stages"] if script == "data_pipeline.py" else []
-  # The timeout only guards against a hang: train_step --quick took 143 s alone
-  # on a 2-core AMD EPYC (2026-12-17) and more beside another xdist worker.
+  # The timeout only guards against a hang (train_step --quick compiles for minutes on a
+  # small CPU).
   proc = subprocess.run([sys.executable, str(REPO / "bench" / script), "--quick", f"--json={out}",
                          *extra],
                         capture_output=True, text=True, timeout=900, cwd=REPO)
