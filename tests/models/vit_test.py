@@ -21,8 +21,19 @@ import pytest
 from nocsformer_jax.models import vit
 from nocsformer_jax.tools import convert_dinov2
 
-torch = pytest.importorskip("torch")
-transformers = pytest.importorskip("transformers")
+# The references of the parity tests (the `test` extra); the other tests need neither.
+try:
+  import torch
+except ImportError:
+  torch = None
+try:
+  import transformers
+except ImportError:
+  transformers = None
+needs_torch = pytest.mark.skipif(torch is None, reason="compares with PyTorch (the test extra)")
+needs_transformers = pytest.mark.skipif(
+    torch is None or transformers is None,
+    reason="compares with transformers.Dinov2Model (the test extra)")
 
 TAPS = (3, 6, 9, 12)
 
@@ -138,6 +149,7 @@ def converted(tmp_path_factory):
   return model, module, variables
 
 
+@needs_transformers
 @pytest.mark.parametrize("height,width", [(518, 518), (644, 644), (518, 392)])
 def test_parity_with_transformers(converted, height, width):
   model, module, variables = converted
@@ -163,6 +175,7 @@ def test_parity_with_transformers(converted, height, width):
                              atol=2e-6)
 
 
+@needs_transformers
 def test_swiglu_parity(tmp_path):
   """ViT-g style fused SwiGLU FFN (w12 = [gate; up], hidden (int(4d * 2/3) + 7) // 8 * 8)."""
   model = make_hf_model(seed=3, hidden=48, heads=2, layers=3, swiglu=True)
@@ -184,6 +197,7 @@ def test_vitg_swiglu_hidden_matches_official():
   assert vit.swiglu_hidden_dim(1536) == 4096 == vit.VIT_VARIANTS["vitg14"]["mlp_dim"]
 
 
+@needs_torch
 @pytest.mark.parametrize("m,out_h,out_w", [(37, 64, 64), (37, 46, 28), (37, 20, 37), (5, 9, 3),
                                            (4, 4, 7)])
 def test_interpolation_matrices_match_torch(m, out_h, out_w):
@@ -212,6 +226,7 @@ def test_interpolation_matrices_match_torch(m, out_h, out_w):
   assert np.minimum(*errors).max() <= 5e-6, (errors[0].max(), errors[1].max())
 
 
+@needs_torch
 def test_interpolate_pos_embed_native_grid_is_identity_and_matches_torch():
   pos = np.random.default_rng(1).normal(size=(1, 1 + 37 * 37, 8)).astype(np.float32)
   np.testing.assert_array_equal(np.asarray(vit.interpolate_pos_embed(pos, 37, 37)), pos)
@@ -224,6 +239,7 @@ def test_interpolate_pos_embed_native_grid_is_identity_and_matches_torch():
   np.testing.assert_array_equal(got[:, 0], pos[:, 0])
 
 
+@needs_torch
 def test_hf_default_interpolation_differs_from_official():
   """transformers 5 interpolates with size=(gh, gw): not the official rule (hence the patch)."""
   table = torch.from_numpy(np.random.default_rng(2).normal(size=(1, 4, 37, 37)))

@@ -20,9 +20,16 @@ import pytest
 from nocsformer_jax.models import vit
 from nocsformer_jax.tools import convert_dinov2 as conv
 
-torch = pytest.importorskip("torch")
-transformers = pytest.importorskip("transformers")
-safetensors_torch = pytest.importorskip("safetensors.torch")
+# The weights of most tests come from a random transformers.Dinov2Model written with torch
+# (the `test` extra); the tests marked so need them, the others neither.
+try:
+  import safetensors.torch as safetensors_torch
+  import torch
+  import transformers
+except ImportError:
+  safetensors_torch = torch = transformers = None
+needs_torch = pytest.mark.skipif(
+    torch is None, reason="writes its weights with torch and transformers (the test extra)")
 
 HIDDEN, HEADS, LAYERS = 48, 2, 3
 
@@ -79,6 +86,7 @@ def _assert_same_params(a, b):
     np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
 
 
+@needs_torch
 @pytest.mark.parametrize("swiglu", [False, True])
 def test_all_layouts_give_identical_params(tmp_path, swiglu):
   model = _hf_model(swiglu)
@@ -114,6 +122,7 @@ def test_all_layouts_give_identical_params(tmp_path, swiglu):
                                 official["blocks.1.attn.qkv.weight"].numpy().T)
 
 
+@needs_torch
 def test_hf_safetensors_end_to_end(tmp_path):
   model = _hf_model(swiglu=False, seed=5)
   model.save_pretrained(tmp_path / "hf")
@@ -148,6 +157,7 @@ def test_infers_official_variants_from_shapes(variant):
   assert name == variant and got == dict(arch, native_grid=37)
 
 
+@needs_torch
 @pytest.mark.slow
 def test_cli(tmp_path):
   model = _hf_model(swiglu=False, seed=2)
@@ -167,7 +177,8 @@ def test_cli(tmp_path):
   assert "--variant=vitb14" in bad.stderr and "Traceback" not in bad.stderr
 
 
-def test_errors(tmp_path, monkeypatch):
+@needs_torch
+def test_errors(tmp_path):
   official = _official(_hf_model(swiglu=False, seed=1))
   torch.save(official, tmp_path / "w.pth")
   with pytest.raises(conv.ConversionError, match="w.pth.*--variant=vits14"):
@@ -182,27 +193,10 @@ def test_errors(tmp_path, monkeypatch):
   torch.save(missing, tmp_path / "missing.pth")
   with pytest.raises(conv.ConversionError, match="missing 'blocks.1.ls2.gamma'"):
     conv.convert_dinov2(tmp_path / "missing.pth", tmp_path / "o")
-  (tmp_path / "w.ckpt").write_bytes(b"")
-  with pytest.raises(conv.ConversionError, match="unknown checkpoint type"):
-    conv.convert_dinov2(tmp_path / "w.ckpt", tmp_path / "o")
-  with pytest.raises(conv.ConversionError, match="no such file"):
-    conv.convert_dinov2(tmp_path / "absent.pth", tmp_path / "o")
   data = (tmp_path / "w.pth").read_bytes()
   (tmp_path / "cut.pth").write_bytes(data[:len(data) // 2])  # A download cut short.
   with pytest.raises(conv.ConversionError, match="cut.pth: not a readable PyTorch checkpoint"):
     conv.convert_dinov2(tmp_path / "cut.pth", tmp_path / "o")
-  (tmp_path / "cut.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{")
-  with pytest.raises(conv.ConversionError, match="cut.safetensors: not a readable .safetensors"):
-    conv.convert_dinov2(tmp_path / "cut.safetensors", tmp_path / "o")
-  (tmp_path / "empty_dir").mkdir()
-  with pytest.raises(conv.ConversionError, match="empty_dir: a folder without model.safetensors"):
-    conv.convert_dinov2(tmp_path / "empty_dir", tmp_path / "o")
-  monkeypatch.setitem(sys.modules, "torch", None)  # import torch -> ImportError.
-  with pytest.raises(conv.ConversionError, match="needs PyTorch"):
-    conv.read_state_dict(tmp_path / "w.pth")
-  monkeypatch.undo()
-  with pytest.raises(FileNotFoundError, match="config.json: not found"):
-    vit.load_dinov2(tmp_path / "nowhere")
   conv.convert_dinov2(tmp_path / "w.pth", tmp_path / "good", num_heads=HEADS)
   with pytest.raises(ValueError, match="architecture fields"):
     vit.load_dinov2(tmp_path / "good", depth=12)
@@ -210,3 +204,61 @@ def test_errors(tmp_path, monkeypatch):
   (tmp_path / "good" / "config.json").write_text(json.dumps(dict(config, depth=4)))
   with pytest.raises(ValueError, match="params.npz: params do not match"):
     vit.load_dinov2_params(tmp_path / "good")
+
+
+def test_errors_that_need_no_torch(tmp_path, monkeypatch):
+  (tmp_path / "w.ckpt").write_bytes(b"")
+  with pytest.raises(conv.ConversionError, match="unknown checkpoint type"):
+    conv.convert_dinov2(tmp_path / "w.ckpt", tmp_path / "o")
+  with pytest.raises(conv.ConversionError, match="no such file"):
+    conv.convert_dinov2(tmp_path / "absent.pth", tmp_path / "o")
+  (tmp_path / "empty_dir").mkdir()
+  with pytest.raises(conv.ConversionError, match="empty_dir: a folder without model.safetensors"):
+    conv.convert_dinov2(tmp_path / "empty_dir", tmp_path / "o")
+  (tmp_path / "w.pth").write_bytes(b"PK")
+  monkeypatch.setitem(sys.modules, "torch", None)  # import torch -> ImportError.
+  with pytest.raises(conv.ConversionError, match="w.pth: reading .pth checkpoints needs PyTorch"):
+    conv.read_state_dict(tmp_path / "w.pth")
+  monkeypatch.undo()
+  with pytest.raises(FileNotFoundError, match="config.json: not found"):
+    vit.load_dinov2(tmp_path / "nowhere")
+  pytest.importorskip("safetensors.numpy")
+  (tmp_path / "cut.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{")
+  with pytest.raises(conv.ConversionError, match="cut.safetensors: not a readable .safetensors"):
+    conv.convert_dinov2(tmp_path / "cut.safetensors", tmp_path / "o")
+
+
+def _official_numpy(rng):
+  """Random weights of the tiny model in the official key layout, as NumPy arrays."""
+  d, hidden = HIDDEN, 4 * HIDDEN
+  shapes = {"cls_token": (1, 1, d), "mask_token": (1, d), "pos_embed": (1, 1 + 37 * 37, d),
+            "patch_embed.proj.weight": (d, 3, 14, 14), "patch_embed.proj.bias": (d,),
+            "norm.weight": (d,), "norm.bias": (d,)}
+  for i in range(LAYERS):
+    b = f"blocks.{i}."
+    shapes.update({b + "norm1.weight": (d,), b + "norm1.bias": (d,),
+                   b + "attn.qkv.weight": (3 * d, d), b + "attn.qkv.bias": (3 * d,),
+                   b + "attn.proj.weight": (d, d), b + "attn.proj.bias": (d,),
+                   b + "ls1.gamma": (d,), b + "norm2.weight": (d,), b + "norm2.bias": (d,),
+                   b + "mlp.fc1.weight": (hidden, d), b + "mlp.fc1.bias": (hidden,),
+                   b + "mlp.fc2.weight": (d, hidden), b + "mlp.fc2.bias": (d,),
+                   b + "ls2.gamma": (d,)})
+  return {k: rng.normal(size=s).astype(np.float32) for k, s in shapes.items()}
+
+
+def test_official_safetensors_converts_without_torch(tmp_path, monkeypatch):
+  safetensors_numpy = pytest.importorskip("safetensors.numpy")
+  official = _official_numpy(np.random.default_rng(0))
+  safetensors_numpy.save_file(official, str(tmp_path / "official.safetensors"))
+  monkeypatch.setitem(sys.modules, "torch", None)  # The .safetensors path never imports torch.
+  config = conv.convert_dinov2(tmp_path / "official.safetensors", tmp_path / "out",
+                               num_heads=HEADS)
+  assert (config["variant"], config["depth"], config["num_heads"]) == ("custom", LAYERS, HEADS)
+  flat = _flat(tmp_path / "out")
+  # torch (C_out, C_in, kh, kw) -> flax (kh, kw, C_in, C_out); Linear (out, in) -> (in, out).
+  np.testing.assert_array_equal(flat["patch_embed/kernel"],
+                                official["patch_embed.proj.weight"].transpose(2, 3, 1, 0))
+  np.testing.assert_array_equal(flat["blocks_2/mlp/fc2/kernel"],
+                                official["blocks.2.mlp.fc2.weight"].T)
+  np.testing.assert_array_equal(flat["blocks_1/ls2/gamma"], official["blocks.1.ls2.gamma"])
+  assert "mask_token" not in flat  # Unused by the feature extractor.
