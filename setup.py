@@ -32,7 +32,10 @@ EXTRAS_REQUIRE = {
     "test": [
         "pytest>=8,<10",
         "pytest-xdist>=3.5,<4",
-        # CPU build that lies on local disk; any other spec pulls CUDA.
+        # The torch release the parity tests (against PyTorch and transformers) were checked
+        # with; its CPU build is all they need. On Linux, PyPI's wheel brings the CUDA
+        # libraries: install the CPU build first, `pip install torch==2.13.0
+        # --index-url https://download.pytorch.org/whl/cpu`. Other releases are untested.
         "torch==2.13.0",
         "transformers>=4.45,<6",
         "safetensors>=0.4,<1",
@@ -45,7 +48,8 @@ EXTRAS_REQUIRE = {
     # Accelerator builds of jax; install instead of the CPU default.
     "tpu": ["jax[tpu]>=0.6.0,<0.11"],
     "cuda": ["jax[cuda12]>=0.6.0,<0.11"],
-    # Official .pth DINOv2 checkpoints need torch to unpickle.
+    # Official .pth DINOv2 checkpoints need torch to unpickle (the test extra's release; the
+    # CPU build is enough, see there). .safetensors files need no torch.
     "convert": ["torch==2.13.0", "safetensors>=0.4,<1"],
 }
 
