@@ -209,10 +209,33 @@ def check_intrinsics(intrinsics: Any, where: str = "intrinsics") -> np.ndarray:
 # -- Pose solvers and outputs ---------------------------------------------------------------
 
 
+def check_pose_solver(solver: str, depth: np.ndarray | None,
+                      image_shape: tuple[int, int] | None = None) -> np.ndarray | None:
+  """The depth map as float64 (or None), once `solver` is known and has what it needs.
+
+  Raises:
+    PredictError: an unknown solver, `umeyama` without a depth map, or a depth map whose
+      shape is not `image_shape` `(H, W)` (when given).
+  """
+  if solver not in POSE_SOLVERS:
+    raise PredictError(f"unknown pose solver {solver!r}; expected one of {POSE_SOLVERS}")
+  if depth is None:
+    if solver == "umeyama":
+      raise PredictError("pose solver 'umeyama' needs a depth map (--depth)")
+    return None
+  depth = np.asarray(depth, np.float64)
+  if image_shape is not None and depth.shape != tuple(image_shape):
+    raise PredictError(f"depth map is {depth.shape}, the image is {tuple(image_shape)}")
+  return depth
+
+
 def solve_pose(solver: str, nocs: np.ndarray, mask: np.ndarray, box: np.ndarray,
                learned: Mapping[str, Any], intrinsics: np.ndarray, *,
                depth: np.ndarray | None = None, normalization: str = "diagonal") -> dict:
   """The pose of one box with the chosen solver.
+
+  The solver and the depth map are taken as `check_pose_solver` passed them (the
+  predictor checks them once per image, before running the model).
 
   Args:
     solver: one of `POSE_SOLVERS`.
@@ -222,7 +245,8 @@ def solve_pose(solver: str, nocs: np.ndarray, mask: np.ndarray, box: np.ndarray,
     learned: the model's `rotation (3, 3)`, `translation (3,)`, `size (3,)`,
       `pose_valid`.
     intrinsics: `[fx, fy, cx, cy]` of the image.
-    depth: `(H, W)` metric depth of the image (umeyama only; <= 0 or NaN = missing).
+    depth: `(H, W)` float64 metric depth of the image (umeyama only, and required there;
+      <= 0 or NaN = missing).
     normalization: NOCS normalisation (SPEC §2).
 
   Returns:
@@ -234,8 +258,6 @@ def solve_pose(solver: str, nocs: np.ndarray, mask: np.ndarray, box: np.ndarray,
          "pose_valid": bool(learned["pose_valid"]), "pose_source": "learned"}
   if solver == "learned":
     return out
-  if solver not in POSE_SOLVERS:
-    raise PredictError(f"unknown pose solver {solver!r}; expected one of {POSE_SOLVERS}")
   size_grid = nocs.shape[0]
   pixels = geometry.roi_grid_centers(np.asarray(box, np.float64), size_grid)[mask]
   cells = np.asarray(nocs, np.float64)[mask]
@@ -247,8 +269,7 @@ def solve_pose(solver: str, nocs: np.ndarray, mask: np.ndarray, box: np.ndarray,
       return {**out, "rotation": result["rotation"], "translation": result["translation"],
               "pose_valid": True, "pose_source": "pnp"}
     return {**out, "pose_valid": False, "pose_source": "learned (pnp failed)"}
-  if depth is None:
-    raise PredictError("pose solver 'umeyama' needs a depth map (--depth)")
+  # The one solver left: umeyama.
   height, width = depth.shape
   rc = geometry.pixel_index(pixels)
   rows, cols = np.clip(rc[:, 0], 0, height - 1), np.clip(rc[:, 1], 0, width - 1)
@@ -531,14 +552,7 @@ class NOCSformerPredictor:
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
       raise PredictError(f"image must be (H, W, 3) uint8 RGB, got {image.dtype} {image.shape}")
     height, width = image.shape[:2]
-    if pose_solver not in POSE_SOLVERS:
-      raise PredictError(f"unknown pose solver {pose_solver!r}; expected one of {POSE_SOLVERS}")
-    if depth is not None:
-      depth = np.asarray(depth, np.float64)
-      if depth.shape != (height, width):
-        raise PredictError(f"depth map is {depth.shape}, the image is {(height, width)}")
-    elif pose_solver == "umeyama":
-      raise PredictError("pose solver 'umeyama' needs a depth map (--depth)")
+    depth = check_pose_solver(pose_solver, depth, (height, width))
     k_opencv = (self.default_intrinsics(width, height) if intrinsics is None
                 else check_intrinsics(intrinsics))
     k = geometry.intrinsics_from_opencv(k_opencv)  # The one conversion at this boundary.

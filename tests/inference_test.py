@@ -205,6 +205,18 @@ def test_solve_pose_pnp_and_umeyama_recover_an_exact_pose():
   assert not failed["pose_valid"] and failed["pose_source"] == "learned (umeyama failed)"
 
 
+def test_check_pose_solver_names_what_is_wrong():
+  assert inference.check_pose_solver("learned", None) is None
+  depth = inference.check_pose_solver("umeyama", np.ones((2, 3), np.float32), (2, 3))
+  assert depth.dtype == np.float64 and depth.shape == (2, 3)
+  with pytest.raises(inference.PredictError, match="unknown pose solver 'ransac'"):
+    inference.check_pose_solver("ransac", None)
+  with pytest.raises(inference.PredictError, match="'umeyama' needs a depth map"):
+    inference.check_pose_solver("umeyama", None)
+  with pytest.raises(inference.PredictError, match=r"depth map is \(3, 2\), the image is \(2, 3\)"):
+    inference.check_pose_solver("pnp", np.ones((3, 2)), (2, 3))
+
+
 def test_compose_maps_gives_each_pixel_to_the_most_probable_box():
   s = 4
   def box_prediction(box, prob, value):

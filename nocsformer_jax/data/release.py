@@ -29,7 +29,6 @@ checks (rotations, sizes, map sizes, ids, categories) live in
 
 import dataclasses
 import json
-import math
 import os
 import pathlib
 import re
@@ -439,11 +438,3 @@ def write_frame_maps(root: Any, frame: Frame, nocs_raw: np.ndarray, instances: n
     path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), np.ascontiguousarray(image)):
       raise ReleaseError(f"frame {name!r}: cannot write {str(path)!r}")
-
-
-def frame_image_size(frame: Frame, map_shape: tuple[int, int]) -> tuple[int, int]:
-  """Full-resolution `(H, W)`: `frame.image_size`, else map size x downscale."""
-  if frame.image_size is not None:
-    return tuple(frame.image_size)
-  d = frame.nocs_image_downscale
-  return (int(math.floor(map_shape[0] * d + 1e-6)), int(math.floor(map_shape[1] * d + 1e-6)))

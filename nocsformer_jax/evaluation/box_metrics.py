@@ -106,10 +106,6 @@ def legacy_iou_3d(rot_a, t_a, size_a, rot_b, t_b, size_b, *, axis_fixed: bool = 
   return inter / union if union > 0 else 0.0
 
 
-def exact_iou_3d(rot_a, t_a, size_a, rot_b, t_b, size_b) -> float:
-  return geometry.iou_3d(rot_a, t_a, size_a, rot_b, t_b, size_b)
-
-
 def _rz(angle: float) -> np.ndarray:
   c, s = math.cos(angle), math.sin(angle)
   return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -261,14 +257,14 @@ def match_frame(gt_objects: Sequence, pred_objects: Sequence, symmetry: Symmetry
     thresholds: AP thresholds by key suffix.
     symmetric_iou_steps: rotations tried for Z-symmetric categories.
   """
-  iou_fns = {"ap3d": exact_iou_3d, "ap3d_legacy": legacy_iou_3d}
+  iou_fns = {"ap3d": geometry.iou_3d, "ap3d_legacy": legacy_iou_3d}
 
   def iou(kind, p, g):
     fn = iou_fns[kind]
     args = (p.rotation, p.translation, p.size, g.rotation, g.translation, g.size)
     if symmetric_iou_steps > 1 and symmetry.is_z_symmetric(g.category):
       return symmetric_iou(fn, *args, steps=symmetric_iou_steps,
-                           half_turn_invariant=fn is exact_iou_3d)
+                           half_turn_invariant=fn is geometry.iou_3d)
     return fn(*args)
 
   scores = [1.0 if p.score is None else float(p.score) for p in pred_objects]

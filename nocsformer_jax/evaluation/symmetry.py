@@ -84,7 +84,3 @@ class SymmetryTable:
 
 def _canonical(name: str) -> str:
   return categories_lib.canonical_category(name) if categories_lib.is_known(name) else name
-
-
-def default_table() -> SymmetryTable:
-  return SymmetryTable.from_vocabulary()

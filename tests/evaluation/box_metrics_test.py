@@ -88,10 +88,10 @@ def test_greedy_match_by_score_then_iou():
 
 def test_iou_of_offset_unit_cubes():
   for offset, expected in ((0.0, 1.0), (0.5, 0.5 / 1.5), (0.75, 0.25 / 1.75), (1.0, 0.0)):
-    value = box_metrics.exact_iou_3d(I3, [0, 0, 5], [1, 1, 1], I3, [offset, 0, 5], [1, 1, 1])
+    value = geometry.iou_3d(I3, [0, 0, 5], [1, 1, 1], I3, [offset, 0, 5], [1, 1, 1])
     assert value == pytest.approx(expected, abs=1e-12)
   # Diagonal offset (0.5, 0.5, 0.5): intersection 1/8, union 2 - 1/8.
-  value = box_metrics.exact_iou_3d(I3, [0, 0, 5], [1, 1, 1], I3, [0.5, 0.5, 5.5], [1, 1, 1])
+  value = geometry.iou_3d(I3, [0, 0, 5], [1, 1, 1], I3, [0.5, 0.5, 5.5], [1, 1, 1])
   assert value == pytest.approx((1 / 8) / (2 - 1 / 8))
 
 
@@ -145,7 +145,7 @@ def test_legacy_iou_differs_from_exact_in_the_documented_way():
   # Unit cube vs the same cube turned 45 degrees about the vertical axis.
   r45 = _rz(45)
   t = [0.0, 0.0, 3.0]
-  exact = box_metrics.exact_iou_3d(I3, t, [1, 1, 1], r45, t, [1, 1, 1])
+  exact = geometry.iou_3d(I3, t, [1, 1, 1], r45, t, [1, 1, 1])
   # Octagon of area 2 (sqrt 2 - 1) x height 1: IoU = 0.828 / (2 - 0.828) = 1 / sqrt 2.
   assert exact == pytest.approx(1 / math.sqrt(2))
   legacy = box_metrics.legacy_iou_3d(I3, t, [1, 1, 1], r45, t, [1, 1, 1])
@@ -159,7 +159,7 @@ def test_legacy_iou_differs_from_exact_in_the_documented_way():
   # Per-corner reduction over x, y, z: moving both boxes together changes the
   # legacy value, never the exact one.
   shift = np.array([2.0, -1.0, 4.0])
-  assert box_metrics.exact_iou_3d(I3, t + shift, [1, 1, 1], r45, t + shift, [1, 1, 1]) == (
+  assert geometry.iou_3d(I3, t + shift, [1, 1, 1], r45, t + shift, [1, 1, 1]) == (
       pytest.approx(exact))
   moved = box_metrics.legacy_iou_3d(I3, t + shift, [1, 1, 1], r45, t + shift, [1, 1, 1])
   assert abs(moved - legacy) > 0.01
@@ -173,17 +173,17 @@ def test_legacy_iou_differs_from_exact_in_the_documented_way():
 def test_symmetric_iou_for_z_symmetric_categories():
   size = [1.0, 2.0, 1.0]  # Non-square footprint: a yaw error lowers the IoU.
   t = [0, 0, 4]
-  plain = box_metrics.exact_iou_3d(_rz(36), t, size, I3, t, size)
+  plain = geometry.iou_3d(_rz(36), t, size, I3, t, size)
   assert plain < 0.9
   # 20 steps of 18 degrees include -36 degrees.
-  best = box_metrics.symmetric_iou(box_metrics.exact_iou_3d, _rz(36), t, size, I3, t, size, 20)
+  best = box_metrics.symmetric_iou(geometry.iou_3d, _rz(36), t, size, I3, t, size, 20)
   assert best == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("steps", [20, 12, 7])
 def test_symmetric_exact_iou_is_the_maximum_over_every_turn(steps):
   # Against the brute force over all `steps` turns: the half turns it skips change nothing.
-  iou_fn = box_metrics.exact_iou_3d
+  iou_fn = geometry.iou_3d
   rng = np.random.default_rng(steps)
   rotations = geometry.random_rotations(rng, 40)
   for i in range(20):
