@@ -18,10 +18,12 @@ and `input` a small JSON dict (the input iterator position, e.g.
   written on one mesh restores onto any other mesh / device count. A latest
   step that cannot be read (corrupt files) is logged and set aside as
   `<step>.unreadable`, and the previous one is restored; errors name the step.
-* `restore_state(config, workdir, step, mesh)` is how the eval loop and the
-  predictor read a run: the model and abstract state rebuilt from the config,
-  restored read-only. `check_resume_config` guards a resumed run against a
-  config of another model.
+* `restore_params(workdir, abstract_params, step)` is how the eval loop and the
+  predictor read a run: only the `params` of the saved state (no optimizer state),
+  restored read-only onto the shardings of `abstract_params`, which the caller builds
+  from its model (this module knows no model and no optimizer). `saved_step` checks
+  a step before the caller builds anything. `check_resume_config` guards a resumed
+  run against a config of another model.
 """
 
 import json
@@ -35,10 +37,6 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 from etils import epath
-
-from nocsformer_jax import optim
-from nocsformer_jax import train_state as train_state_lib
-from nocsformer_jax.models import registry
 
 STATE = "state"
 INPUT = "input"
@@ -241,37 +239,95 @@ def _jsonable(value):
   return value
 
 
-def restore_state(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
-                  step: int | None, mesh) -> tuple[Any, Any, Any, int]:
-  """`(model, state, state_shardings, step)`: checkpoint `step` of `workdir` on `mesh`.
+def _path_names(tree: Any) -> set[str]:
+  """The '/'-joined key paths of `tree`'s leaves."""
+  return {"/".join(str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k))))
+                   for k in path)
+          for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
-  Read-only (a training job writing into the same workdir is not disturbed). The model
-  and the abstract `TrainState` (with the optimizer of `optim.make_optimizer`) are
-  rebuilt from `config`, so any checkpoint the training loop wrote restores, onto any
-  mesh. `step` None = the latest step; a reader restores exactly the step it names
-  (no fallback to an earlier one, unlike a resuming training run).
+
+class _ParamsReader(Checkpointer):
+  """A read-only `Checkpointer` that restores the `params` of a saved state, nothing else."""
+
+  def __init__(self, workdir: str | os.PathLike):
+    super().__init__(workdir, save_every=0, keep=None, read_only=True)
+
+  def saved_step(self, step: int | None) -> int:
+    steps = self.all_steps()
+    if not steps:
+      raise MissingCheckpointError(f"no checkpoint in {self.directory}")
+    step = steps[-1] if step is None else int(step)
+    if step not in steps:
+      raise MissingCheckpointError(f"no checkpoint for step {step} in {self.directory} "
+                                   f"(saved steps: {steps})")
+    return step
+
+  def restore_params(self, abstract_params: Any, step: int) -> Any:
+    target = {"params": jax.tree.map(_abstract, abstract_params)}
+    try:
+      # A partial restore: the optimizer state, step and RNG of the saved state stay on disk.
+      restored = self.manager.restore(step, args=ocp.args.Composite(**{
+          STATE: ocp.args.PyTreeRestore(
+              item=target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
+              partial_restore=True)}))[STATE]["params"]
+      saved = self.manager.item_metadata(step)[STATE]
+      saved_names = _path_names(saved.tree["params"] if hasattr(saved, "tree")
+                                else saved["params"])
+    except Exception as e:  # pylint: disable=broad-except  # Orbax/TensorStore raise many kinds.
+      raise CheckpointError(f"checkpoint {self.directory / str(step)} cannot be restored: "
+                            f"{type(e).__name__}: {str(e)[:500]}") from e
+    # A partial restore leaves a leaf the checkpoint lacks abstract, and ignores a saved leaf
+    # the target lacks: either way the checkpoint is another model's.
+    wanted = _path_names(target["params"])
+    if saved_names != wanted:
+      missing, unexpected = sorted(wanted - saved_names), sorted(saved_names - wanted)
+      raise CheckpointError(
+          f"checkpoint {self.directory / str(step)} holds the params of another model: "
+          f"missing {missing[:5]}{' ...' if len(missing) > 5 else ''}, unexpected "
+          f"{unexpected[:5]}{' ...' if len(unexpected) > 5 else ''}")
+    return restored
+
+
+def saved_step(workdir: str | os.PathLike, step: int | None = None) -> int:
+  """`step` (None: the latest) once it is known to be saved in `workdir`.
+
+  Raises:
+    MissingCheckpointError: no checkpoint in `workdir`, or not `step` (the message names
+      the saved steps).
+  """
+  reader = _ParamsReader(workdir)
+  try:
+    return reader.saved_step(step)
+  finally:
+    reader.close()
+
+
+def restore_params(workdir: str | os.PathLike, abstract_params: Any,
+                   step: int | None = None) -> tuple[Any, int]:
+  """`(params, step)`: the model params of checkpoint `step` (None: the latest) of `workdir`.
+
+  Read-only (a training job writing into the same workdir is not disturbed), and only the
+  `params` of the saved `TrainState` are read: no optimizer is built and no optimizer state
+  is loaded. A reader restores exactly the step it names (no fallback to an earlier one,
+  unlike a resuming training run).
+
+  Args:
+    workdir: the training run's folder.
+    abstract_params: the model's params as `jax.ShapeDtypeStruct`s carrying their target
+      shardings (e.g. `jax.eval_shape` of the model's init with shardings from the mesh),
+      or concrete arrays (their shardings are used): any mesh, whatever the saving one was.
+    step: a saved step; None = the latest.
 
   Raises:
     MissingCheckpointError: no checkpoint in `workdir` (or no `step`).
-    CheckpointError: the step cannot be restored (corrupt, or another model's state).
+    CheckpointError: the step cannot be restored (corrupt, or another model's params).
   """
-  ckpt = Checkpointer(workdir, save_every=0, keep=None, read_only=True)
+  reader = _ParamsReader(workdir)
   try:
-    # The step is checked before the model is built: a wrong workdir fails at once,
-    # not after tracing the model.
-    steps = ckpt.all_steps()
-    if not steps:
-      raise MissingCheckpointError(f"no checkpoint in {ckpt.directory}")
-    step = steps[-1] if step is None else int(step)
-    if step not in steps:
-      raise MissingCheckpointError(f"no checkpoint for step {step} in {ckpt.directory}")
-    model = registry.build_model(config.model)
-    tx, _ = optim.make_optimizer(config)
-    abstract, shardings = train_state_lib.abstract_train_state(config, model, tx, mesh)
-    state, _ = ckpt.restore(abstract, step)
+    step = reader.saved_step(step)
+    return reader.restore_params(abstract_params, step), step
   finally:
-    ckpt.close()
-  return model, state, shardings, step
+    reader.close()
 
 
 # Config subtrees that fix the checkpoint's contents: a workdir's checkpoints can only be

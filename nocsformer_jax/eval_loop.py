@@ -44,6 +44,7 @@ from nocsformer_jax import input_pipeline
 from nocsformer_jax import machine
 from nocsformer_jax import outputs as outputs_lib
 from nocsformer_jax import sharding
+from nocsformer_jax import train_state
 from nocsformer_jax import visualization
 from nocsformer_jax.data import categories
 from nocsformer_jax.data import release
@@ -52,6 +53,7 @@ from nocsformer_jax.evaluation import box_metrics
 from nocsformer_jax.evaluation import evaluator
 from nocsformer_jax.evaluation import protocols
 from nocsformer_jax.models import baselines as baselines_lib
+from nocsformer_jax.models import registry
 
 # Model outputs the evaluation reads (everything else stays on device).
 _OUTPUT_KEYS = ("mask_logits", "nocs", "size", "rotation", "translation", "pose_valid",
@@ -322,14 +324,28 @@ def _local_dir(target: Any):
         dest.write_bytes(path.read_bytes())
 
 
-def make_predict_fn(model, state_shardings, mesh) -> Callable[[Any, dict], dict]:
+def make_predict_fn(model, param_shardings) -> Callable[[Any, dict], dict]:
   """Jitted `(params, global batch) -> outputs` (batch-sharded outputs)."""
 
   def predict(params, batch):
     return model.apply({"params": params}, batch["image"], batch["boxes"], batch["box_valid"],
                        batch["intrinsics"], train=False)
 
-  return jax.jit(predict, in_shardings=(state_shardings.params, None))
+  return jax.jit(predict, in_shardings=(param_shardings, None))
+
+
+def restore_model(config: ml_collections.ConfigDict, workdir: Any, step: int | None,
+                  mesh) -> tuple[Any, Any, Any, int]:
+  """`(model, params, param_shardings, step)` of checkpoint `step` (None: the latest).
+
+  The step is checked before the model is built (a wrong workdir fails at once); only
+  the params are restored (`checkpointing.restore_params`).
+  """
+  step = checkpointing.saved_step(workdir, step)
+  model = registry.build_model(config.model)
+  abstract, shardings = train_state.abstract_params(config, model, mesh)
+  params, step = checkpointing.restore_params(workdir, abstract, step)
+  return model, params, shardings, step
 
 
 def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
@@ -338,9 +354,8 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
   workdir = checkpointing.workdir_path(workdir)
   config = input_pipeline.with_data_conventions(config)
   mesh = sharding.make_mesh(config.mesh)
-  model, state, state_shardings, _ = checkpointing.restore_state(config, workdir, step, mesh)
-  step = int(jax.device_get(state.step))
-  predict = make_predict_fn(model, state_shardings, mesh)
+  model, params, param_shardings, step = restore_model(config, workdir, step, mesh)
+  predict = make_predict_fn(model, param_shardings)
   split = config.eval.split
   start = time.time()
   predictions = workdir / f"predictions_{step}" if config.eval.write_predictions else None
@@ -356,7 +371,7 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str,
     elif config.eval.baselines:
       baselines = fit_baselines(config, workdir)
     metrics = evaluate(
-        config, lambda batch: predict(state.params, batch), mesh, split=split,
+        config, lambda batch: predict(params, batch), mesh, split=split,
         baselines=baselines, predictions_dir=predictions_dir, visualization_dir=vis_dir)
     # Next to the scalars in TensorBoard (read back while the folder is still local).
     figures = {f"eval/vis_{p.stem}": visualization.read_png(p)[None]

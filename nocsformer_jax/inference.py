@@ -408,25 +408,30 @@ def load_config(workdir: Any):
 def restore_params(config, workdir: Any, step: int | None = None):
   """`(model, params, step)`: params restored read-only from `workdir/checkpoints/<step>`.
 
-  `step` None = the latest step; the params are placed on the first device.
-  `checkpointing.restore_state` rebuilds the model and the train state from the config,
+  `step` None = the latest step; the params are placed on the first device. The model is
+  rebuilt from the config and only its params are read (`checkpointing.restore_params`),
   as the eval loop does, so any checkpoint written by the training loop restores.
   """
   import jax  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import checkpointing  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import sharding  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax import train_state  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
 
   # One device, every mesh axis of the run of size 1: partition rules stay valid.
   axes = [(str(entry[0]), 1) for entry in config.mesh] or [("data", 1)]
   mesh = sharding.make_mesh(axes, devices=jax.devices()[:1])
   try:
-    model, state, _, step = checkpointing.restore_state(config, workdir, step, mesh)
+    step = checkpointing.saved_step(workdir, step)  # Before the model is built.
+    model = registry.build_model(config.model)
+    abstract, _ = train_state.abstract_params(config, model, mesh)
+    params, step = checkpointing.restore_params(workdir, abstract, step)
   except checkpointing.MissingCheckpointError as e:
     raise PredictError(str(e)) from None
   except checkpointing.CheckpointError as e:  # Corrupt files, or a config.json of another run.
     raise PredictError(f"{e} (with the model of {str(pathlib.Path(workdir) / CONFIG_FILE)!r})"
                        ) from None
-  return model, state.params, step
+  return model, params, step
 
 
 # -- The predictor -------------------------------------------------------------------------

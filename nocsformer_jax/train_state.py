@@ -12,7 +12,9 @@ no update, so it is stored once, next to the trainable params.
 The state is created already sharded: shapes from `jax.eval_shape`, shardings
 from `config.partition_rules`, `jax.jit(init, out_shardings=...)`
 (`create_train_state`); `abstract_train_state` gives the same structure and
-shardings with nothing materialised, which is what a restore needs.
+shardings with nothing materialised, which is what a resumed run restores, and
+`abstract_params` the params alone, which is what evaluation and prediction restore
+(`checkpointing.restore_params`: no optimizer).
 """
 
 from typing import Any
@@ -76,6 +78,18 @@ def abstract_train_state(config: ml_collections.ConfigDict, model, tx, mesh):
   abstract = jax.eval_shape(_state_init_fn(config, model, tx), jax.random.PRNGKey(config.seed))
   shardings = sharding.tree_shardings(abstract, mesh, config.partition_rules)
   return sharding.abstract_with_shardings(abstract, shardings), shardings
+
+
+def abstract_params(config: ml_collections.ConfigDict, model, mesh):
+  """`(abstract params with shardings, shardings)` of `model`, nothing materialised.
+
+  The shardings are those the params have inside the `TrainState` (the partition rules
+  match the state's paths, `params/...`), so a restore lays them out as training does.
+  """
+  abstract = jax.eval_shape(lambda rng: {"params": init_params(config, model, rng)},
+                            jax.random.PRNGKey(config.seed))
+  shardings = sharding.tree_shardings(abstract, mesh, config.partition_rules)["params"]
+  return sharding.abstract_with_shardings(abstract["params"], shardings), shardings
 
 
 def create_train_state(config: ml_collections.ConfigDict, model, tx, mesh):

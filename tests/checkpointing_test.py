@@ -232,26 +232,50 @@ def test_restore_on_one_device_a_checkpoint_saved_on_16(tmp_path):
     assert x.sharding.device_set == {jax.devices()[0]}, name
     np.testing.assert_array_equal(np.asarray(x), saved[name], err_msg=name)
   assert int(restored.step) == 2
+  # The params alone (what the eval loop and the predictor read), onto the same device.
+  params, step = checkpointing.restore_params(tmp_path, abstract.params)
+  assert step == 2
+  _assert_trees_equal(params, restored.params)
 
 
-def test_restore_state_names_a_missing_checkpoint(tmp_path):
-  from configs import omninocs  # pylint: disable=g-import-not-at-top
-  config = omninocs.get_config("tiny")
+def test_restore_params_reads_only_the_params_of_a_saved_train_state(tmp_path):
+  state, tx = _state()
+  state = train_state.apply_gradients(state, jax.tree.map(jnp.ones_like, state.params), tx)
+  ckpt = checkpointing.Checkpointer(tmp_path, async_save=False)  # As the train loop saves.
+  ckpt.save(3, state, {"examples": 6}, force=True)
+  ckpt.save(5, state.replace(params=jax.tree.map(lambda x: x + 1, state.params)), {},
+            force=True)
+  ckpt.close()
   mesh = sharding.make_mesh([("data", 1)], devices=jax.devices()[:1])
+  on_mesh = lambda tree: sharding.abstract_with_shardings(tree, sharding.tree_shardings(tree, mesh))
+  abstract = on_mesh(state.params)
+  params, step = checkpointing.restore_params(tmp_path, abstract, 3)
+  assert step == 3
+  _assert_trees_equal(params, state.params)
+  for leaf in jax.tree.leaves(params):
+    assert leaf.sharding.device_set == {jax.devices()[0]}
+  latest, step = checkpointing.restore_params(tmp_path, abstract)  # None: the latest.
+  assert step == 5
+  _assert_trees_equal(latest, jax.tree.map(lambda x: x + 1, state.params))
+  # Another model's params: a leaf missing or one too many names the step.
+  missing = dict(state.params)
+  missing.pop(sorted(missing)[0])
+  extra = {**state.params, "Dense_9": {"kernel": jnp.zeros((2, 2))}}
+  for other, message in ((missing, "unexpected"), (extra, "missing.*Dense_9/kernel")):
+    with pytest.raises(checkpointing.CheckpointError, match=f"checkpoints/3 holds the params "
+                       f"of another model.*{message}"):
+      checkpointing.restore_params(tmp_path, on_mesh(other), 3)
+
+
+def test_saved_step_names_a_missing_checkpoint(tmp_path):
   with pytest.raises(checkpointing.MissingCheckpointError, match="no checkpoint in"):
-    checkpointing.restore_state(config, tmp_path, None, mesh)
-  with pytest.raises(FileNotFoundError):  # What the eval loop raised before: still caught.
-    checkpointing.restore_state(config, tmp_path, 3, mesh)
-
-
-def test_restore_state_checks_the_step_before_building_the_model(tmp_path, monkeypatch):
-  from configs import omninocs  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
-
-  def no_model(*args, **kwargs):
-    raise AssertionError("the model was built for a workdir without checkpoints")
-
-  monkeypatch.setattr(registry, "build_model", no_model)
-  mesh = sharding.make_mesh([("data", 1)], devices=jax.devices()[:1])
-  with pytest.raises(checkpointing.MissingCheckpointError, match="no checkpoint in"):
-    checkpointing.restore_state(omninocs.get_config("tiny"), tmp_path, None, mesh)
+    checkpointing.saved_step(tmp_path)
+  state, _ = _state()
+  ckpt = checkpointing.Checkpointer(tmp_path, async_save=False)
+  ckpt.save(2, state, {}, force=True)
+  ckpt.close()
+  assert checkpointing.saved_step(tmp_path) == checkpointing.saved_step(tmp_path, 2) == 2
+  with pytest.raises(FileNotFoundError, match=r"no checkpoint for step 3 .*saved steps: \[2\]"):
+    checkpointing.saved_step(tmp_path, 3)
+  with pytest.raises(checkpointing.MissingCheckpointError):
+    checkpointing.restore_params(tmp_path, jax.eval_shape(lambda: state.params), 3)

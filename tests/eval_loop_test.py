@@ -10,6 +10,7 @@ import tensorflow_datasets as tfds
 from nocsformer_jax import benchmark
 from nocsformer_jax import eval_loop
 from nocsformer_jax import input_pipeline
+from nocsformer_jax import optim
 from nocsformer_jax import predict
 from nocsformer_jax import train
 from nocsformer_jax.data import categories
@@ -30,7 +31,7 @@ def _assert_same_metrics(got, want, atol):
 
 @pytest.mark.slow
 def test_the_eval_predicts_every_box_and_equals_predict_plus_benchmark(
-    tiny_config, tiny_data_dir, tmp_path):
+    tiny_config, tiny_data_dir, tmp_path, monkeypatch):
   # Training samples 2 objects of a frame; the val frames hold 3 and 4: a dense split for
   # this cap. The eval predicts all of them (config.eval.max_instances = 0).
   tiny_config.input.max_instances = 2
@@ -39,6 +40,11 @@ def test_the_eval_predicts_every_box_and_equals_predict_plus_benchmark(
   tiny_config.eval.baselines = False
   workdir = tmp_path / "run"
   train.train(tiny_config, str(workdir))
+
+  def no_optimizer(*args, **kwargs):
+    raise AssertionError("evaluation and prediction restore the params only")
+
+  monkeypatch.setattr(optim, "make_optimizer", no_optimizer)
   builder = input_pipeline.dataset_builder(tiny_config)
   assert input_pipeline.max_objects_per_frame(builder, "val") == 4  # The build's record.
   metrics = eval_loop.evaluate_checkpoint(tiny_config, str(workdir), step=2)

@@ -67,6 +67,17 @@ def test_restored_params_equal_the_saved_ones(workdir, predictor):
   assert inference.resolve_checkpoint(workdir[0]) == (workdir[0], None)
 
 
+def test_restore_checks_the_step_before_building_the_model(tmp_path, monkeypatch):
+  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
+
+  def no_model(*args, **kwargs):
+    raise AssertionError("the model was built for a workdir without checkpoints")
+
+  monkeypatch.setattr(registry, "build_model", no_model)
+  with pytest.raises(inference.PredictError, match="no checkpoint in"):
+    inference.restore_params(tiny_config(), tmp_path)
+
+
 def test_predict_outputs_are_consistent_and_compiled_once_per_bucket(predictor):
   image = skimage.data.chelsea()
   height, width = image.shape[:2]
