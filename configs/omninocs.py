@@ -229,7 +229,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.eval.attribution = False
   # A named paper protocol (evaluation/protocols.py); None: every category.
   config.eval.protocol = ml_collections.config_dict.placeholder(str)
-  config.eval.baselines = True  # Also score the non-learned baselines.
+  # Also score the non-learned baselines (models/baselines.py): two given the GT category,
+  # one class-agnostic; eval_<step>.json "baselines".
+  config.eval.baselines = True
   config.eval.baseline_frames = 512  # Training frames the baseline statistics use.
   config.eval.poll_secs = 10.0  # --mode=eval: how often to look for checkpoints,
   config.eval.timeout_secs = 3600.0  # and how long to wait for a new one.

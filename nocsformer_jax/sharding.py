@@ -15,7 +15,8 @@
   when `config.multihost` (auto-detected on TPU pods / SLURM; explicit via
   `JAX_COORDINATOR_ADDRESS`, `JAX_NUM_PROCESSES`, `JAX_PROCESS_ID`, as
   `launch/local_multiprocess.py` sets them). Each process feeds its own slice
-  of the global batch; `make_global_batch` assembles the global `jax.Array`s.
+  of the global batch; `make_global_batch` assembles the global `jax.Array`s and
+  `local_rows` takes a process's rows back.
 """
 
 import os
@@ -148,12 +149,6 @@ def batch_sharding(mesh: Mesh, batch_axes: Sequence[str] = DEFAULT_BATCH_AXES,
   if ndim == 0:
     return NamedSharding(mesh, P())
   return NamedSharding(mesh, P(batch_axes_in(mesh, batch_axes)))
-
-
-def batch_shardings(batch: Any, mesh: Mesh,
-                    batch_axes: Sequence[str] = DEFAULT_BATCH_AXES) -> Any:
-  """`batch_sharding` for every leaf of a batch tree."""
-  return jax.tree.map(lambda x: batch_sharding(mesh, batch_axes, np.ndim(x)), batch)
 
 
 def check_batch_divisible(global_batch: int, mesh: Mesh,
@@ -293,3 +288,14 @@ def make_global_batch(local_batch: Any, mesh: Mesh,
     global_shape = (value.shape[0] * jax.process_count(),) + value.shape[1:]
     out[key] = jax.make_array_from_process_local_data(sharding, value, global_shape)
   return out
+
+
+def local_rows(x: jax.Array) -> np.ndarray:
+  """This process's rows of a batch-sharded global array, in order (the inverse of
+  `make_global_batch` for one leaf)."""
+  if x.is_fully_addressable:
+    return np.asarray(x)
+  rows = {}
+  for shard in x.addressable_shards:
+    rows.setdefault(shard.index[0].start or 0, np.asarray(shard.data))
+  return np.concatenate([rows[k] for k in sorted(rows)], axis=0)

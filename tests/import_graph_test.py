@@ -16,6 +16,30 @@ LATE_IMPORTS_ALLOWED = ("nocsformer_jax.main", "nocsformer_jax.predict",
                         "nocsformer_jax.inference", "nocsformer_jax.tools.")
 
 
+# SPEC §8: the project modules a package may import directly (its own included). Each
+# allowed set is closed under these rules, so they also hold for what is imported through.
+_GEOMETRY = ("nocsformer_jax.geometry",)
+_DATA = _GEOMETRY + ("nocsformer_jax.data",)
+_EVALUATION = _DATA + ("nocsformer_jax.evaluation",)
+ALLOWED_IMPORTS = {
+    "nocsformer_jax.geometry": _GEOMETRY,
+    "nocsformer_jax.data": _DATA,
+    # Scoring predictions never builds or loads a model.
+    "nocsformer_jax.evaluation": _EVALUATION,
+    # The evaluators read the datasets and the model's non-learned parts, never a Flax model.
+    "nocsformer_jax.evaluators": _EVALUATION + (
+        "nocsformer_jax.evaluators", "nocsformer_jax.outputs", "nocsformer_jax.visualization",
+        "nocsformer_jax.input_pipeline", "nocsformer_jax.models.baselines",
+        "nocsformer_jax.models.localization"),
+}
+# Modules that must not reach these, directly or through others: reading a checkpoint
+# builds no model and no optimizer.
+FORBIDDEN_REACH = {
+    "nocsformer_jax.checkpointing": ("nocsformer_jax.models", "nocsformer_jax.optim",
+                                     "nocsformer_jax.train_state"),
+}
+
+
 def module_name(path: pathlib.Path) -> str:
   parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
   return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
@@ -99,3 +123,47 @@ def test_late_package_imports_only_in_entry_points():
   offenders = {name: targets for name, targets in late.items()
                if targets and not name.startswith(LATE_IMPORTS_ALLOWED)}
   assert not offenders, f"function-local nocsformer_jax imports (move them to the top): {offenders}"
+
+
+def reachable(graph: dict[str, set[str]], module: str) -> set[str]:
+  """Every module `module` imports, directly or through others."""
+  seen, todo = set(), [module]
+  while todo:
+    for nxt in graph[todo.pop()]:
+      if nxt not in seen:
+        seen.add(nxt)
+        todo.append(nxt)
+  return seen
+
+
+def _in(module: str, prefixes) -> bool:
+  return any(module == p or module.startswith(p + ".") for p in prefixes)
+
+
+def test_packages_import_only_their_layers():
+  graph, _ = import_graph()
+  offenders = {}
+  for package, allowed in ALLOWED_IMPORTS.items():
+    members = [m for m in graph if _in(m, (package,))]
+    assert members, package  # The rule names a package that exists.
+    for module in members:
+      bad = sorted(t for t in graph[module] if not _in(t, allowed))
+      if bad:
+        offenders[module] = bad
+  assert not offenders, f"imports across SPEC §8's layers: {offenders}"
+
+
+def test_modules_do_not_reach_what_they_must_not_build():
+  graph, _ = import_graph()
+  for module, forbidden in FORBIDDEN_REACH.items():
+    reached = sorted(m for m in reachable(graph, module) if _in(m, forbidden))
+    assert not reached, f"{module} imports {reached}"
+
+
+def test_the_layer_checks_catch_planted_imports():
+  graph = {"nocsformer_jax.checkpointing": {"nocsformer_jax.sharding"},
+           "nocsformer_jax.sharding": {"nocsformer_jax.optim"}, "nocsformer_jax.optim": set()}
+  assert reachable(graph, "nocsformer_jax.checkpointing") == {"nocsformer_jax.sharding",
+                                                               "nocsformer_jax.optim"}
+  assert _in("nocsformer_jax.models.registry", ("nocsformer_jax.models",))
+  assert not _in("nocsformer_jax.models_extra", ("nocsformer_jax.models",))

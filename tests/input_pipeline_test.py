@@ -458,18 +458,6 @@ def test_eval_batches_are_padded_and_equal_across_processes(data_dir):
                              * 64 / 64, rtol=1e-6)
 
 
-def test_make_global_keeps_values_and_host_keys(data_dir):
-  batch = next(ip.create_train_iterator(_config(data_dir)))
-  mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
-  sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
-  out = ip.make_global(batch, sharding)
-  assert isinstance(out["frame_id"], np.ndarray)
-  for key in batch:
-    if key != "frame_id":
-      assert isinstance(out[key], jax.Array) and out[key].sharding == sharding
-      np.testing.assert_array_equal(np.asarray(out[key]), batch[key])
-
-
 @pytest.mark.parametrize("resample", ["bilinear", "nearest"])
 def test_tf_and_numpy_targets_agree(data_dir, resample):
   params = ip.Params.from_config(_config(data_dir, nocs_resample=resample, box_jitter=0.1,

@@ -52,11 +52,14 @@ def test_partition_rules_on_one_device():
 
 def test_make_global_batch_single_process():
   mesh = sharding.make_mesh([("data", 1)], devices=jax.devices()[:1])
-  batch = sharding.make_global_batch(
-      {"image": np.ones((2, 3)), "frame_id": np.asarray([b"a", b"b"]), "n": np.asarray(3)},
-      mesh)
+  local = {"image": np.arange(6.0).reshape(2, 3), "frame_id": np.asarray([b"a", b"b"]),
+           "n": np.asarray(3)}
+  batch = sharding.make_global_batch(local, mesh)
   assert set(batch) == {"image", "n"}  # Bytes stay on the host.
   assert batch["image"].shape == (2, 3) and batch["image"].sharding.spec == P("data")
+  assert batch["n"].sharding.spec == P()  # Rank 0: replicated.
+  np.testing.assert_array_equal(np.asarray(batch["image"]), local["image"])
+  assert int(batch["n"]) == 3
 
 
 def test_create_sharded_init_has_the_default_compiles_bits():

@@ -91,16 +91,17 @@ def test_train_with_a_separate_eval_loop(tiny_config, tmp_path, monkeypatch):
     for key in SPEC_KEYS:
       assert key in metrics, key
     assert metrics["num_frames"] == 4  # The whole val split.
-    for baseline in ("category_mean", "box_filling"):
-      base = metrics["baselines"][baseline]
+    assert list(metrics["baselines"]) == ["gt_category_mean", "gt_category_box_filling",
+                                          "class_agnostic_mean"]
+    for base in metrics["baselines"].values():
       assert 0 < base["mask_iou"] <= 1 and 0 <= base["nocs_mae"] < 1
     # Box filling predicts every pixel of the box, so every instance with a GT
     # mask is scored. The category-mean mask, thresholded at 0.5, can miss a
     # tiny object's few pixels (a last-bit change of the paste flipped one), so
     # it may skip a few, never most.
     baselines = metrics["baselines"]
-    assert baselines["box_filling"]["skipped"] == 0
-    assert 0 <= baselines["category_mean"]["skipped"] <= metrics["num_gt"] // 4
+    assert baselines["gt_category_box_filling"]["skipped"] == 0
+    assert 0 <= baselines["gt_category_mean"]["skipped"] <= metrics["num_gt"] // 4
   figure = visualization.read_png(tmp_path / "eval_4_vis" / "000.png")
   assert figure.shape[0] >= visualization.PANEL_MIN_HEIGHT and figure.shape[1] > figure.shape[0]
   # The same figures in TensorBoard, next to the eval scalars.

@@ -3,7 +3,7 @@
 Flow (per process): TFDS by name (`config.data.name`, `config.data.data_dir`)
 -> `tfds.split_for_jax_process` -> [train: deterministic per-epoch shuffle]
 -> decode -> augment -> resize/pad to `config.input.image_size` -> per-object
-targets -> batch -> `make_global` (done by the caller, who owns the mesh).
+targets -> batch -> `sharding.make_global_batch` (done by the caller, who owns the mesh).
 
 Geometry of one example (all exact, SPEC §2 half-pixel convention):
 
@@ -104,9 +104,9 @@ from nocsformer_jax.input_pipeline.pipeline import (
     eval_dataset,
     eval_max_instances,
     eval_read_config,
-    make_global,
     max_objects_per_frame,
     process_split,
+    raw_eval_examples,
     read_config,
     train_dataset,
     with_data_conventions,

@@ -215,7 +215,7 @@ def create_train_iterator(config: ml_collections.ConfigDict, *, data_dir: str | 
   """Training iterator over this process's share of `config.data.train_split`.
 
   Yields process-local batches of `config.batch_size / process_count`
-  examples (NumPy; pass them through `make_global`). Infinite.
+  examples (NumPy; `sharding.make_global_batch` makes them global). Infinite.
   """
   params = Params.from_config(config)
   pi = jax.process_index() if process_index is None else process_index
@@ -290,23 +290,11 @@ def create_eval_iterator(config: ml_collections.ConfigDict, *, data_dir: str | N
   return InputIterator(make, batch, num_steps=num_steps)
 
 
-def make_global(batch: Mapping[str, np.ndarray], sharding: Any) -> dict[str, Any]:
-  """Process-local NumPy batch -> global `jax.Array`s (host-only keys stay NumPy).
-
-  Args:
-    batch: one process-local batch (leading axis = local batch).
-    sharding: a `jax.sharding.Sharding` for every entry (e.g.
-      `NamedSharding(mesh, P("data"))`), or a mapping key -> sharding.
-
-  Returns:
-    The batch with every device entry a global array of leading size
-    `local batch * process_count`.
-  """
-  out = {}
-  for key, value in batch.items():
-    if key in HOST_KEYS:
-      out[key] = value
-      continue
-    s = sharding[key] if isinstance(sharding, Mapping) else sharding
-    out[key] = jax.make_array_from_process_local_data(s, np.asarray(value))
-  return out
+def raw_eval_examples(config: ml_collections.ConfigDict, split: str) -> Iterator[dict]:
+  """This process's raw (original-resolution, decoded) examples of `split`, in the order of
+  `create_eval_iterator`'s valid rows (the eval loop's ground truth)."""
+  builder = dataset_builder(config)
+  split_name, _, _ = process_split(builder, split, jax.process_index(), jax.process_count())
+  ds = builder.as_dataset(split=split_name, shuffle_files=False,
+                          read_config=eval_read_config(config.seed))
+  return iter(tfds.as_numpy(ds))

@@ -1,11 +1,18 @@
-"""The non-learned baselines: per-category training statistics in place of the heads.
+"""The non-learned baselines: training statistics in place of the heads.
 
-Per category, on the RoI grid: the mean GT NOCS map, the mean mask, the mean size and the
-chordal mean allocentric rotation (`BaselineStats`, fitted from input-pipeline batches).
-`baseline_outputs` turns them into model-shaped outputs for a batch: `category_mean`
-uses the mean mask, `box_filling` a mask that fills the whole box; both put the box
-centre on the 2D box centre and solve the depth with the model's closed form
-(`localization.solve_depth`), so they are scored by the same code path as the model.
+On the RoI grid: the mean GT NOCS map, the mean mask, the mean size and the chordal mean
+allocentric rotation (`BaselineStats`, fitted from input-pipeline batches), per category
+or pooled over every category. `baseline_outputs` turns them into model-shaped outputs
+for a batch (`BASELINES`):
+
+  gt_category_mean         the statistics of each object's GT category, the mean mask
+  gt_category_box_filling  the same, with a mask that fills the whole box
+  class_agnostic_mean      the statistics of every category pooled, the mean mask
+
+The first two are *given the GT category*, which the model never sees (it is prompted
+with boxes only); the third, like the model, is not. Each puts the box centre on the 2D
+box centre and solves the depth with the model's closed form (`localization.solve_depth`),
+so they are scored by the same code path as the model.
 """
 
 import dataclasses
@@ -17,7 +24,21 @@ import numpy as np
 from nocsformer_jax import geometry
 from nocsformer_jax.models import localization
 
-BASELINES = ("category_mean", "box_filling")
+
+
+@dataclasses.dataclass(frozen=True)
+class Baseline:
+  """given_gt_category: reads the statistics of each object's GT category (else those
+  pooled over every category); fills_box: its mask is the whole box (else the mean mask)."""
+  given_gt_category: bool
+  fills_box: bool
+
+
+BASELINES = {
+    "gt_category_mean": Baseline(given_gt_category=True, fills_box=False),
+    "gt_category_box_filling": Baseline(given_gt_category=True, fills_box=True),
+    "class_agnostic_mean": Baseline(given_gt_category=False, fills_box=False),
+}
 
 
 def _add_by_category(total: np.ndarray, categories: np.ndarray, values: np.ndarray) -> None:
@@ -33,7 +54,7 @@ def _add_by_category(total: np.ndarray, categories: np.ndarray, values: np.ndarr
 
 @dataclasses.dataclass
 class BaselineStats:
-  """Per-category training-split statistics on the RoI grid.
+  """Training-split statistics on the RoI grid, per category (`C` rows) or pooled (1 row).
 
   nocs: `(C, S, S, 3)` mean GT NOCS (0.5 where never observed); mask:
   `(C, S, S)` mean GT mask; size: `(C, 3)` mean size; rotation_allo:
@@ -67,11 +88,17 @@ class BaselineStats:
 
   @classmethod
   def fit(cls, batches: Iterator[Mapping[str, np.ndarray]], num_categories: int,
-          grid: int) -> "BaselineStats":
-    return cls.from_sums(cls.sums(batches, num_categories, grid))
+          grid: int, *, pool_categories: bool = False) -> "BaselineStats":
+    return cls.from_sums(cls.sums(batches, num_categories, grid),
+                         pool_categories=pool_categories)
 
   @classmethod
-  def from_sums(cls, sums: Mapping[str, np.ndarray]) -> "BaselineStats":
+  def from_sums(cls, sums: Mapping[str, np.ndarray], *,
+                pool_categories: bool = False) -> "BaselineStats":
+    """The means of `sums`: one row per category, or with `pool_categories` one row of every
+    category's objects together (the class-agnostic statistics)."""
+    if pool_categories:
+      sums = {k: np.sum(v, axis=0, keepdims=True) for k, v in sums.items()}
     nocs_sum, nocs_n, mask_sum, mask_n = (sums[k] for k in ("nocs_sum", "nocs_n", "mask_sum",
                                                              "mask_n"))
     size_sum, rot_sum, n = sums["size_sum"], sums["rot_sum"], sums["n"]
@@ -92,11 +119,23 @@ class BaselineStats:
 
 def baseline_outputs(stats: BaselineStats, batch: Mapping[str, np.ndarray], kind: str,
                      normalization: str, mask_threshold: float) -> dict[str, np.ndarray]:
-  """Model-shaped outputs of a non-learned baseline (`category_mean` | `box_filling`);
-  `normalization`, `mask_threshold`: the model's localization settings."""
-  cats = batch["category"]
+  """Model-shaped outputs of the baseline `kind` (a key of `BASELINES`).
+
+  `stats`: per-category statistics for a baseline given the GT category, statistics pooled
+  over categories (`from_sums(..., pool_categories=True)`) for the class-agnostic one;
+  `normalization`, `mask_threshold`: the model's localization settings.
+  """
+  baseline = BASELINES[kind]
+  if baseline.given_gt_category:
+    cats = batch["category"]
+  elif len(stats.size) == 1:
+    cats = np.zeros_like(batch["category"])  # Every object reads the pooled row.
+  else:
+    raise ValueError(f"{kind} reads statistics pooled over the categories; got "
+                     f"{len(stats.size)} rows (BaselineStats.from_sums(..., "
+                     "pool_categories=True))")
   nocs = stats.nocs[cats]
-  prob = stats.mask[cats] if kind == "category_mean" else np.ones(cats.shape + stats.mask.shape[1:])
+  prob = np.ones(cats.shape + stats.mask.shape[1:]) if baseline.fills_box else stats.mask[cats]
   prob = np.clip(prob, 1e-6, 1 - 1e-6)
   size = stats.size[cats]
   boxes = np.asarray(batch["boxes"], np.float64)

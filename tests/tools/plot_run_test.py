@@ -18,7 +18,7 @@ def _run_folder(path, torn=True):
     (path / f"eval_{step}.json").write_text(json.dumps({
         "step": step, "split": "val", "nocs_mae": mae, "mask_iou": 0.5, "num_gt": 30,
         "per_category": {"car": {"nocs_mae": mae}}, "skipped": 0, "mATE": float("nan"),
-        "baselines": {"category_mean": {"nocs_mae": 0.15, "mask_iou": 0.4}}}))
+        "baselines": {"gt_category_mean": {"nocs_mae": 0.15, "mask_iou": 0.4}}}))
   (path / "eval_100_vis").mkdir()  # Not an eval file.
   return path
 

@@ -10,7 +10,7 @@ from nocsformer_jax import geometry
 from nocsformer_jax import input_pipeline
 from nocsformer_jax import train
 from nocsformer_jax.data import categories
-from nocsformer_jax.evaluation import attribution
+from nocsformer_jax.evaluators import attribution
 
 
 @pytest.fixture

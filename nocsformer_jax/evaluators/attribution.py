@@ -33,6 +33,9 @@ comes out short. So every row also carries `depth_log_bias` (the median of
 `log(depth / GT depth)` over the scored instances: < 0 = too near) and
 `depth_log_mae` (the mean of its absolute value), accumulated by
 `DepthErrors`; the size row then says how much of the bias the size makes.
+
+`AttributionEvaluator` runs every oracle beside the model and gives `eval_<step>.json`
+its `attribution` table (`config.eval.attribution`).
 """
 
 from typing import Any, Mapping, Sequence
@@ -43,6 +46,7 @@ import numpy as np
 from nocsformer_jax import geometry
 from nocsformer_jax import outputs as outputs_lib
 from nocsformer_jax.data import categories
+from nocsformer_jax.evaluators import common
 from nocsformer_jax.models import localization
 
 # One oracle per composed quantity, then every one at once. "none" is the model.
@@ -242,3 +246,35 @@ def format_table(rows: Mapping[str, Mapping[str, Any]],
       lines.append(f"largest gain in {metric}: the {best[0]} oracle (+{best[1]:.4f} over the "
                    "model)")
   return "\n".join(lines)
+
+
+class AttributionEvaluator:
+  """The model and each oracle of `ORACLES`, scored alike; `result()` is their `table`.
+
+  `normalization`, `min_points`: the model's localization settings
+  (`config.model.nocs_normalization`, `config.model.localization.min_points`).
+  """
+
+  def __init__(self, scoring: common.Scoring, *, normalization: str, min_points: int):
+    self._scoring = scoring
+    self._normalization = normalization
+    self._min_points = min_points
+    names = ("none",) + ORACLES
+    self._scorers = {name: common.FrameScorer(scoring) for name in names}
+    self._depth_errors = {name: DepthErrors() for name in names}
+
+  def update(self, batch: Mapping[str, np.ndarray], outputs: Mapping[str, np.ndarray],
+             frames: Sequence[common.EvalFrame]) -> None:
+    for name, scorer in self._scorers.items():
+      out = outputs if name == "none" else oracle_outputs(
+          outputs, batch, name, normalization=self._normalization,
+          mask_threshold=self._scoring.mask_threshold, min_points=self._min_points)
+      self._depth_errors[name].add(out, batch)
+      scorer.add(out, batch, frames)
+
+  def result(self) -> dict[str, Any]:
+    rows = {}
+    for name, scorer in self._scorers.items():
+      depth = DepthErrors.merged(common.gather_states(self._depth_errors[name].state_dict()))
+      rows[name] = {**scorer.result(), **depth.finalize()}
+    return {"attribution": table(rows["none"], {o: rows[o] for o in ORACLES})}
