@@ -223,7 +223,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   config.eval.max_instances = 0
   config.eval.write_predictions = False
   config.eval.num_visualizations = 4
-  # Oracle attribution (evaluation/attribution.py): the metrics again with each
+  # Oracle attribution (evaluators/attribution.py): the metrics again with each
   # composed quantity (NOCS, mask, size, rotation, centroid, depth), then all, taken
   # from the ground truth; eval_<step>.json "attribution".
   config.eval.attribution = False

@@ -241,8 +241,7 @@ def _jsonable(value):
 
 def _path_names(tree: Any) -> set[str]:
   """The '/'-joined key paths of `tree`'s leaves."""
-  return {"/".join(str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k))))
-                   for k in path)
+  return {jax.tree_util.keystr(path, simple=True, separator="/")
           for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
@@ -270,9 +269,7 @@ class _ParamsReader(Checkpointer):
           STATE: ocp.args.PyTreeRestore(
               item=target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
               partial_restore=True)}))[STATE]["params"]
-      saved = self.manager.item_metadata(step)[STATE]
-      saved_names = _path_names(saved.tree["params"] if hasattr(saved, "tree")
-                                else saved["params"])
+      saved_names = _path_names(self.manager.item_metadata(step)[STATE].tree["params"])
     except Exception as e:  # pylint: disable=broad-except  # Orbax/TensorStore raise many kinds.
       raise CheckpointError(f"checkpoint {self.directory / str(step)} cannot be restored: "
                             f"{type(e).__name__}: {str(e)[:500]}") from e

@@ -5,7 +5,6 @@ import math
 import pathlib
 import sys
 
-import jax
 import ml_collections
 import numpy as np
 import pytest
