@@ -67,6 +67,17 @@ def test_restored_params_equal_the_saved_ones(workdir, predictor):
   assert inference.resolve_checkpoint(workdir[0]) == (workdir[0], None)
 
 
+def test_restore_checks_the_step_before_building_the_model(tmp_path, monkeypatch):
+  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
+
+  def no_model(*args, **kwargs):
+    raise AssertionError("the model was built for a workdir without checkpoints")
+
+  monkeypatch.setattr(registry, "build_model", no_model)
+  with pytest.raises(inference.PredictError, match="no checkpoint in"):
+    inference.restore_params(tiny_config(), tmp_path)
+
+
 def test_predict_outputs_are_consistent_and_compiled_once_per_bucket(predictor):
   image = skimage.data.chelsea()
   height, width = image.shape[:2]
@@ -203,6 +214,18 @@ def test_solve_pose_pnp_and_umeyama_recover_an_exact_pose():
   np.testing.assert_array_equal(failed["rotation"], np.eye(3))
   failed = inference.solve_pose("umeyama", nocs, mask, box, learned, k, depth=np.zeros_like(depth))
   assert not failed["pose_valid"] and failed["pose_source"] == "learned (umeyama failed)"
+
+
+def test_check_pose_solver_names_what_is_wrong():
+  assert inference.check_pose_solver("learned", None) is None
+  depth = inference.check_pose_solver("umeyama", np.ones((2, 3), np.float32), (2, 3))
+  assert depth.dtype == np.float64 and depth.shape == (2, 3)
+  with pytest.raises(inference.PredictError, match="unknown pose solver 'ransac'"):
+    inference.check_pose_solver("ransac", None)
+  with pytest.raises(inference.PredictError, match="'umeyama' needs a depth map"):
+    inference.check_pose_solver("umeyama", None)
+  with pytest.raises(inference.PredictError, match=r"depth map is \(3, 2\), the image is \(2, 3\)"):
+    inference.check_pose_solver("pnp", np.ones((3, 2)), (2, 3))
 
 
 def test_compose_maps_gives_each_pixel_to_the_most_probable_box():

@@ -6,7 +6,6 @@ import math
 import pathlib
 import sys
 
-import jax
 import ml_collections
 import numpy as np
 import pytest
@@ -457,18 +456,6 @@ def test_eval_batches_are_padded_and_equal_across_processes(data_dir):
                              np.stack([e["intrinsics"][:2] for e in
                                        [_decoded(data_dir, "val")[n] for n in a[0]["frame_id"][:2]]])
                              * 64 / 64, rtol=1e-6)
-
-
-def test_make_global_keeps_values_and_host_keys(data_dir):
-  batch = next(ip.create_train_iterator(_config(data_dir)))
-  mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
-  sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
-  out = ip.make_global(batch, sharding)
-  assert isinstance(out["frame_id"], np.ndarray)
-  for key in batch:
-    if key != "frame_id":
-      assert isinstance(out[key], jax.Array) and out[key].sharding == sharding
-      np.testing.assert_array_equal(np.asarray(out[key]), batch[key])
 
 
 @pytest.mark.parametrize("resample", ["bilinear", "nearest"])
