@@ -201,36 +201,21 @@ def check_process_batch_layout(global_batch: int, mesh: Mesh,
           "with k <= the devices per host)")
 
 
-# XLA compiler options of `create_sharded`'s one-off init, per platform. On CPU a model's init
-# is one small fusion per parameter's random draw (1163 for the `synthetic` state), each
-# through LLVM's -O2 pipeline: 14.6 s of compile for a program that runs in 0.05 s. -O1 takes
-# 8.0 s and gave the same bits (all 655 leaves, AMD EPYC; tests/sharding_test.py checks the
-# tiny state on whatever machine runs it): XLA:CPU compiles without fast-math, so the level
-# should not change IEEE results. -O0 did change 4 leaves in the last bits (likely its
-# multiply-adds not contracted into FMAs). The train step keeps the default: -O1 saved 3.5 s
-# of its 26 s compile but changed its results.
-INIT_COMPILER_OPTIONS = {"cpu": {"xla_backend_optimization_level": 1}}
-
-
 def create_sharded(init_fn: Callable[..., Any], *args, mesh: Mesh,
                    rules: Sequence[Sequence[Any]] = ()) -> tuple[Any, Any]:
   """Runs `init_fn(*args)` so its outputs are created already sharded.
 
   Shapes come from `jax.eval_shape` (nothing is materialised), the shardings
   from the partition rules, and `jax.jit(init_fn, out_shardings=...)` writes
-  every leaf straight into its shards (compiled with `INIT_COMPILER_OPTIONS`
-  of the mesh's platform). `args` must be replicable (e.g. a PRNG key, small
-  example inputs).
+  every leaf straight into its shards. `args` must be replicable (e.g. a PRNG
+  key, small example inputs).
 
   Returns:
     `(state, shardings)`.
   """
   abstract = jax.eval_shape(init_fn, *args)
   shardings = tree_shardings(abstract, mesh, rules)
-  options = INIT_COMPILER_OPTIONS.get(mesh.devices.flat[0].platform)
-  compiled = jax.jit(init_fn, out_shardings=shardings).lower(*args).compile(
-      compiler_options=options)
-  return compiled(*args), shardings
+  return jax.jit(init_fn, out_shardings=shardings)(*args), shardings
 
 
 def sharded_abstract(init_fn: Callable[..., Any], *args, mesh: Mesh,

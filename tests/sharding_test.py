@@ -59,27 +59,6 @@ def test_make_global_batch_single_process():
   assert batch["image"].shape == (2, 3) and batch["image"].sharding.spec == P("data")
 
 
-def test_create_sharded_init_has_the_default_compiles_bits():
-  """The init's compiler options (`INIT_COMPILER_OPTIONS`: LLVM -O1 on CPU) change no bit."""
-  from configs import omninocs  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax import optim, train_state  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
-  config = omninocs.get_config("tiny")
-  model = registry.build_model(config.model)
-  tx, _ = optim.make_optimizer(config)
-  init_fn = train_state._state_init_fn(config, model, tx)  # pylint: disable=protected-access
-  key = jax.random.PRNGKey(config.seed)
-  mesh = sharding.make_mesh([("data", 1)], devices=jax.devices()[:1])
-  state, _ = sharding.create_sharded(init_fn, key, mesh=mesh)
-  assert sharding.INIT_COMPILER_OPTIONS.get(jax.devices()[0].platform)  # Options in force.
-  reference = jax.tree_util.tree_leaves_with_path(jax.jit(init_fn)(key))
-  leaves = jax.tree_util.tree_leaves_with_path(state)
-  assert len(leaves) == len(reference) > 100
-  for (path, leaf), (_, ref) in zip(leaves, reference):
-    np.testing.assert_array_equal(np.asarray(leaf), np.asarray(ref),
-                                  err_msg=jax.tree_util.keystr(path))
-
-
 @pytest.mark.slow
 def test_sharded_step_equals_single_device_and_params_follow_rules(tmp_path):
   out = tmp_path / "step.json"
