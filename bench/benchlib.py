@@ -1,4 +1,5 @@
-"""Helpers shared by the bench/ scripts (timing, threads, FLOPs, peak, tables, JSON).
+"""Helpers shared by the bench/ scripts (timing, threads, malloc settings, FLOPs, peak, tables,
+JSON).
 
 `limit_threads(n)` must run before jax / torch / tensorflow are imported: it
 pins the process to the first `n` CPUs (`os.sched_setaffinity`). That is what
@@ -10,9 +11,13 @@ flags abort). Torch gets `torch.set_num_threads(n)` from the caller.
 """
 
 import contextlib
+import ctypes
+import importlib.metadata
+import importlib.util
 import json
 import os
 import pathlib
+import platform
 import statistics
 import subprocess
 import sys
@@ -41,20 +46,92 @@ def limit_threads(n: int | None) -> int:
   return len(cpus)
 
 
+# -- glibc malloc settings for the CPU benches -----------------------------------------------
+#
+# XLA:CPU allocates every jitted call's outputs and temp arena anew; glibc serves blocks above
+# its mmap threshold (32 MiB) with a fresh mmap and unmaps them on free, so each call faults
+# its pages in again (one fault per 4 KiB). `--host_malloc=on` keeps freed memory on one heap
+# for reuse instead (bench/RESULTS.md, "Host allocator"); `GLIBC_TUNABLES=glibc.malloc.
+# arena_max=1:glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=2147483647` does the same
+# from outside. It must be applied before JAX creates its CPU client.
+
+HOST_MALLOC_MODES = ("auto", "on", "off")
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8  # mallopt parameters (<malloc.h>).
+_ACCELERATOR_MODULES = ("libtpu", "jax_cuda12_plugin", "jax_cuda13_plugin", "jax_rocm60_plugin",
+                        "jax_rocm7_plugin")
+HUGE_PAGES_TUNABLE = "glibc.malloc.hugetlb=1"
+THP_ENABLED_FILE = pathlib.Path("/sys/kernel/mm/transparent_hugepage/enabled")
+
+
+def accelerator_plugin_installed() -> bool:
+  """Whether JAX may find a GPU/TPU backend (`JAX_PLATFORMS`, plugins); does not start JAX."""
+  platforms = os.environ.get("JAX_PLATFORMS", "").strip().lower()
+  if platforms:
+    return platforms != "cpu"
+  if any(importlib.util.find_spec(name) is not None for name in _ACCELERATOR_MODULES):
+    return True
+  return bool(list(importlib.metadata.entry_points(group="jax_plugins")))
+
+
 def add_host_malloc_arg(parser) -> None:
-  """`--host_malloc=auto|on|off`: `nocsformer_jax.host_memory`'s malloc settings (default auto)."""
-  add_repo_to_path()
-  from nocsformer_jax import host_memory  # pylint: disable=g-import-not-at-top
-  parser.add_argument("--host_malloc", default="auto", choices=host_memory.MODES,
+  """`--host_malloc=auto|on|off` (default auto: on unless an accelerator backend is installed)."""
+  parser.add_argument("--host_malloc", default="auto", choices=HOST_MALLOC_MODES,
                       help="glibc malloc settings that let XLA:CPU reuse its large buffers "
-                           "(nocsformer_jax/host_memory.py); auto = on without an accelerator")
+                           "(bench/benchlib.py); auto = on without an accelerator")
 
 
 def apply_host_malloc(mode: str) -> str:
   """Applies `--host_malloc` (before JAX starts); returns the status for the JSON."""
-  add_repo_to_path()
-  from nocsformer_jax import host_memory  # pylint: disable=g-import-not-at-top
-  return host_memory.maybe_reuse_freed_memory(mode)
+  if mode not in HOST_MALLOC_MODES:
+    raise ValueError(f"host malloc mode must be one of {HOST_MALLOC_MODES}, got {mode!r}")
+  if mode == "off":
+    return "off"
+  if mode == "auto" and accelerator_plugin_installed():
+    return "skipped: accelerator"  # Device buffers are not malloc'ed.
+  if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+    return "not glibc"
+  xla_bridge = sys.modules.get("jax._src.xla_bridge")
+  if xla_bridge is not None and xla_bridge.backends_are_initialized():
+    return "too late: JAX backends already initialised"  # Its threads keep their arenas.
+  libc = ctypes.CDLL(None)
+  ok = all(libc.mallopt(param, value) == 1
+           for param, value in ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0),
+                                (_M_TRIM_THRESHOLD, 2**31 - 1)))
+  return "applied" if ok else "rejected by mallopt"
+
+
+def transparent_huge_pages_mode(path: pathlib.Path = THP_ENABLED_FILE) -> str | None:
+  """The kernel's THP mode (`always`, `madvise` or `never`: the bracketed word), or None."""
+  try:
+    text = path.read_text()
+  except OSError:
+    return None
+  start, end = text.find("["), text.find("]")
+  return text[start + 1:end] if 0 <= start < end else None
+
+
+def huge_pages_unsupported(libc: tuple[str, str] | None = None,
+                           thp_mode: str | None = "") -> str:
+  """Why `GLIBC_TUNABLES=glibc.malloc.hugetlb=1` would not take effect here ('' if it would).
+
+  It needs glibc 2.35+ and transparent huge pages in `madvise` or `always` mode. `libc` and
+  `thp_mode` default to this host's.
+  """
+  if libc is None:
+    libc = platform.libc_ver() if platform.system() == "Linux" else ("", "")
+  if thp_mode == "":
+    thp_mode = transparent_huge_pages_mode()
+  if libc[0] != "glibc":
+    return "not glibc"
+  try:
+    version = tuple(int(part) for part in libc[1].split(".")[:2])
+  except ValueError:
+    version = ()
+  if version < (2, 35):
+    return "glibc older than 2.35 (no hugetlb tunable)"
+  if thp_mode not in ("always", "madvise"):
+    return "transparent huge pages unavailable"
+  return ""
 
 
 def cpu_model() -> str:

@@ -1,5 +1,6 @@
-"""Benchmark `main`'s train loop with glibc malloc on 4 KiB pages (`--huge_pages=off`) and on
-transparent huge pages (`--huge_pages=on`).
+"""Benchmark `main`'s train loop with glibc malloc on 4 KiB pages and on transparent huge pages
+(`GLIBC_TUNABLES=glibc.malloc.hugetlb=1` in the training process's environment; glibc 2.35+,
+THP in `madvise` or `always` mode).
 
   python bench/huge_pages.py [--config=configs/omninocs.py:synthetic] [--data_dir=DIR]
       [--steps=200] [--skip=20] [--repeats=2] [--json=FILE] [--quick]
@@ -44,10 +45,15 @@ def parse_args(argv=None):
   return args
 
 
-def timed_run(command: list[str], workdir: pathlib.Path, skip: int) -> dict:
-  """One training process: wall, steps/s after `skip`, its CPU seconds and page faults."""
+def timed_run(command: list[str], workdir: pathlib.Path, skip: int, huge_pages: bool) -> dict:
+  """One training process: wall, steps/s after `skip`, its CPU seconds and page faults.
+
+  glibc reads the tunable when the process starts: it is set in the child's environment.
+  """
   env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
   env.update(JAX_PLATFORMS="cpu", TF_CPP_MIN_LOG_LEVEL="3")
+  if huge_pages:
+    env["GLIBC_TUNABLES"] = benchlib.HUGE_PAGES_TUNABLE
   log = workdir.parent / f"{workdir.name}.log"
   start = time.perf_counter()
   with open(log, "w") as out:
@@ -61,8 +67,7 @@ def timed_run(command: list[str], workdir: pathlib.Path, skip: int) -> dict:
                        f"{log.read_text()[-3000:]}")
   records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
   rates = [r["steps_per_sec"] for r in records if r["step"] > skip]
-  from nocsformer_jax import host_memory  # pylint: disable=g-import-not-at-top
-  applied = f"huge pages: {host_memory.HUGE_PAGES_APPLIED};" in log.read_text()
+  applied = huge_pages and not benchlib.huge_pages_unsupported()
   return {"wall_s": wall, "steps_per_s": statistics.median(rates), "windows": len(rates),
           "user_s": usage.ru_utime, "sys_s": usage.ru_stime, "minor_faults": usage.ru_minflt,
           "max_rss_mb": usage.ru_maxrss / 1024, "applied": applied}
@@ -94,8 +99,8 @@ def main(argv=None):
       for mode in order[i % 2]:
         workdir = pathlib.Path(tmp) / f"{mode}{i}"
         command = [sys.executable, "-m", "nocsformer_jax.main", config_flag, f"--workdir={workdir}",
-                   "--mode=train", f"--huge_pages={mode}", *overrides]
-        runs[mode].append(timed_run(command, workdir, args.skip))
+                   "--mode=train", *overrides]
+        runs[mode].append(timed_run(command, workdir, args.skip, huge_pages=mode == "on"))
         print(f"{mode} run {i}: {runs[mode][-1]}", flush=True)
   keys = ("wall_s", "steps_per_s", "user_s", "sys_s", "minor_faults", "max_rss_mb")
   summary = {mode: {k: statistics.median(r[k] for r in rs) for k in keys}

@@ -7,9 +7,9 @@ import sys
 
 import pytest
 
-from nocsformer_jax import host_memory
-
 REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+import benchlib  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 SCRIPTS = {
     "dinov2_forward.py": ("ours_s", "reference_s", "ratio", "flops", "ours_gflops_per_s"),
@@ -32,8 +32,7 @@ SCRIPTS = {
 def test_quick_run_writes_json(script, tmp_path):
   out = tmp_path / "result.json"
   extra = ["--stages"] if script == "data_pipeline.py" else []
-  # The timeout only guards against a hang: train_step --quick took 143 s alone
-  # on a 2-core AMD EPYC (2026-12-17) and more beside another xdist worker.
+  # The timeout only guards against a hang (train_step --quick compiles for minutes on 2 cores).
   proc = subprocess.run([sys.executable, str(REPO / "bench" / script), "--quick", f"--json={out}",
                          *extra],
                         capture_output=True, text=True, timeout=900, cwd=REPO)
@@ -58,7 +57,7 @@ def test_quick_run_writes_json(script, tmp_path):
   if script == "huge_pages.py":  # Both settings ran; "on" took effect where the host has THP.
     assert len(result["runs"]["off"]) == len(result["runs"]["on"]) == 1, result["runs"]
     assert not any(r["applied"] for r in result["runs"]["off"])
-    _, why_not = host_memory.huge_pages_environment_here("on", {})
+    why_not = benchlib.huge_pages_unsupported()
     assert result["applied"] == (why_not == ""), (result["applied"], why_not)
   if script == "data_pipeline.py":  # Every row measured, even when a pass is short.
     for row in ("raw_png_decode", "pipeline_train", "pipeline_eval", "pipeline_eval_numpy",
@@ -71,7 +70,6 @@ def test_contraction_ops_counts_every_dot_and_conv():
   """The contraction bound sees dots inside jit, grad and scan bodies (counted per trip)."""
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  sys.path.insert(0, str(REPO / "bench"))
   import train_step  # pylint: disable=g-import-not-at-top
 
   def f(w, x, k):
