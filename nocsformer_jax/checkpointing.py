@@ -75,6 +75,12 @@ def write_text_atomic(path: epath.Path, text: str) -> None:
   tmp.replace(path)
 
 
+def saved_steps(workdir: str | os.PathLike, subdir: str = "checkpoints") -> list[int]:
+  """The finalized checkpoint steps of `workdir`, ascending (no manager opened: nothing is
+  created, cleaned up or logged)."""
+  return sorted(ocp.path.step.checkpoint_steps(workdir_path(workdir) / subdir))
+
+
 class Checkpointer:
   """Wrapper around `ocp.CheckpointManager` for `TrainState` + input position.
 
@@ -98,7 +104,8 @@ class Checkpointer:
     if not read_only:
       self._remove_interrupted_saves()
     options = ocp.CheckpointManagerOptions(
-        save_interval_steps=1,  # `save` decides; Orbax must not skip forced saves.
+        # `save` decides; Orbax must not skip forced saves (0 when read-only, as Orbax sets it).
+        save_interval_steps=0 if read_only else 1,
         max_to_keep=keep,
         create=not read_only,
         read_only=read_only,

@@ -1,7 +1,9 @@
-"""Training: `train(config, workdir)`, the train loop and the sharded train step.
+"""Training: `train(config, workdir)`, the train loop and the sharded train step;
+`train_and_evaluate` (the main job) trains, then evaluates the final checkpoint; `run`
+checks the config and dispatches on the command line's `--mode`.
 
-Composes the input pipeline, the model, the losses, the optimizer, the mesh
-and the checkpoints (`main.run` puts training and evaluation together).
+Composes the input pipeline, the model, the losses, the optimizer, the mesh,
+the checkpoints and the eval loop.
 
 * The state is created already sharded (`train_state.create_train_state`).
 * The step is `jax.jit` with explicit in/out shardings and the state donated.
@@ -15,7 +17,7 @@ and the checkpoints (`main.run` puts training and evaluation together).
   `workdir/checkpoints/` restores params, optimizer state, step, RNG and the
   input position.
 * Metrics go to TensorBoard (clu) and to `workdir/metrics.jsonl`, one JSON
-  object per logged step.
+  object per logged step; the terminal gets a progress line (steps/s, ETA).
 """
 
 import json
@@ -24,7 +26,6 @@ from typing import Any, Mapping
 
 from absl import logging
 from clu import metric_writers
-from clu import periodic_actions
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -34,9 +35,11 @@ from etils import epath
 
 from nocsformer_jax import checkpointing
 from nocsformer_jax import config_checks
+from nocsformer_jax import eval_loop
 from nocsformer_jax import input_pipeline
 from nocsformer_jax import optim
 from nocsformer_jax import sharding
+from nocsformer_jax import terminal
 from nocsformer_jax import train_state as train_state_lib
 from nocsformer_jax.data import conventions
 from nocsformer_jax.models import registry
@@ -139,12 +142,15 @@ def _mean_metrics(history: list[tuple[int, dict]]) -> dict[str, float]:
 
 
 def _train_loop(config, state, state_shardings, model, tx, schedule, mesh, train_iter, ckpt,
-                writer, jsonl, progress, start_step: int) -> dict[str, float]:
+                writer, jsonl, start_step: int) -> dict[str, float]:
   """Steps `start_step + 1 .. total_steps`; returns the last logged scalars."""
   train_step = None
   history: list[tuple[int, dict]] = []
   last = {}
   window_start, window_steps = time.time(), 0
+  # (step, time) of this process's first log: the ETA's rate is measured from there, after
+  # the step's compile.
+  first_log = None
   for step in range(start_step + 1, config.total_steps + 1):
     batch = next(train_iter)
     global_batch = sharding.make_global_batch(batch, mesh)
@@ -154,34 +160,26 @@ def _train_loop(config, state, state_shardings, model, tx, schedule, mesh, train
     state, metrics = train_step(state, global_batch)
     history.append((step, metrics))
     window_steps += 1
-    progress(step)
     log_now = step % config.log_train_steps == 0 or step == config.total_steps
     if log_now or ckpt.should_save(step):
       _check_finite(history)
     if log_now:
       scalars = _mean_metrics(history)
-      scalars["steps_per_sec"] = window_steps / max(time.time() - window_start, 1e-9)
+      now = time.time()
+      scalars["steps_per_sec"] = window_steps / max(now - window_start, 1e-9)
       writer.write_scalars(step, scalars)
       jsonl.write(step, scalars)
+      eta = None
+      if first_log is None:
+        first_log = (step, now)
+      elif step > first_log[0]:
+        eta = (config.total_steps - step) * (now - first_log[1]) / (step - first_log[0])
+      logging.info(terminal.progress_line(step, config.total_steps, scalars["train/loss"],
+                                          scalars["steps_per_sec"], eta))
       last = scalars
       history, window_start, window_steps = [], time.time(), 0
     ckpt.save(step, state, train_iter.get_state(), force=step == config.total_steps)
   return last
-
-
-def _state_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  """`config` to create the fresh state with before the dataset's conventions are known.
-
-  The params do not depend on them: only the forward's localization reads the NOCS
-  normalisation, and it creates no params (tests/train_test.py checks that both
-  normalisations give the same state). An `auto` normalisation gets a placeholder.
-  """
-  if config.model.nocs_normalization != conventions.AUTO:
-    return config
-  placeholder = config.copy_and_resolve_references()
-  with placeholder.unlocked():
-    placeholder.data.nocs_normalization = placeholder.model.nocs_normalization = "diagonal"
-  return placeholder
 
 
 def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
@@ -191,19 +189,15 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
                jax.process_count(), jax.local_devices(), jax.device_count())
   mesh = sharding.make_mesh(config.mesh)
   local_batch = sharding.check_batch_divisible(config.batch_size, mesh)
-  tx, schedule = optim.make_optimizer(config)
-  with input_pipeline.start_dataset_build(config) as build:
-    # While the dataset builds (a process of its own; most of a minute for `synthetic`), the
-    # fresh state's init compiles (~10 s of mostly one core, beside the build's own start).
-    state_config = _state_config(config)
-    state, state_shardings = train_state_lib.create_train_state(
-        state_config, registry.build_model(state_config.model), tx, mesh)
-    build.wait()
+  input_pipeline.ensure_dataset(config)
   # Before config.json is written: the run records the convention it trains with.
   try:
     config = input_pipeline.with_data_conventions(config)
   except conventions.ConventionError as e:
     raise config_checks.SetupError(str(e)) from None
+  tx, schedule = optim.make_optimizer(config)
+  model = registry.build_model(config.model)
+  state, state_shardings = train_state_lib.create_train_state(config, model, tx, mesh)
   workdir.mkdir(parents=True, exist_ok=True)  # Only once the run can start: nothing is left.
   logging.info("NOCS normalisation: %s; map pixel alignment: %s",
                config.data.nocs_normalization, config.data.map_alignment)
@@ -227,7 +221,6 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   if jax.process_index() == 0:
     # The predictor and the eval loop rebuild the model from this file.
     checkpointing.write_text_atomic(config_file, config.to_json_best_effort(indent=2))
-  model = registry.build_model(config.model)
   logging.info("Parameters per part: %s", registry.param_counts(state.params))
 
   train_iter = input_pipeline.create_train_iterator(config)
@@ -241,11 +234,9 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   is_chief = jax.process_index() == 0
   writer = metric_writers.create_default_writer(str(workdir), just_logging=not is_chief)
   jsonl = JsonlWriter(workdir / "metrics.jsonl", enabled=is_chief, resume_step=start_step)
-  progress = periodic_actions.ReportProgress(num_train_steps=config.total_steps, writer=writer,
-                                             every_steps=config.log_train_steps)
   try:
     last = _train_loop(config, state, state_shardings, model, tx, schedule, mesh, train_iter,
-                       ckpt, writer, jsonl, progress, start_step)
+                       ckpt, writer, jsonl, start_step)
   finally:
     # Waits for in-flight saves, so the last checkpoint is whole even when the
     # loop stops with an error.
@@ -255,3 +246,48 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
     logging.info("Already trained to step %d; nothing to do.", start_step)
   return {"step": config.total_steps, **last, "dropped_objects":
           train_iter.stats["dropped_objects"]}
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
+  """Trains, then evaluates the final checkpoint; returns `{"train": ..., "eval": ...}`."""
+  train_metrics = train(config, workdir)
+  eval_metrics = eval_loop.evaluate_checkpoint(config, workdir, step=config.total_steps)
+  if jax.process_index() == 0:
+    logging.info(terminal.files_summary(checkpointing.workdir_path(workdir), config.total_steps))
+  return {"train": train_metrics, "eval": eval_metrics}
+
+
+MODES = ("train", "eval", "train_and_eval")
+
+
+def run(config: ml_collections.ConfigDict, workdir: str, mode: str = "train_and_eval",
+        eval_step: int | None = None) -> dict[str, Any]:
+  """The command line's job: config check, multi-host init, then train / eval / both.
+
+  `mode` "eval" evaluates checkpoint `eval_step` of `workdir`, or every checkpoint as it
+  appears (`eval_step` None).
+
+  Raises:
+    config_checks.ConfigError: config values no run can use, or (`SetupError`) a run that
+      cannot start here: a workdir that is a file, an `eval_step` that was never saved.
+  """
+  if mode not in MODES:
+    raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
+  config_checks.check_config(config)
+  path = checkpointing.workdir_path(workdir)
+  if path.exists() and not path.is_dir():
+    raise config_checks.SetupError(f"--workdir={workdir} exists and is not a directory; give "
+                                   "a new or an existing run's folder")
+  sharding.initialize_multihost(config)
+  if mode == "train":
+    return train(config, workdir)
+  if mode == "train_and_eval":
+    return train_and_evaluate(config, workdir)
+  if eval_step is None:
+    return eval_loop.continuous_eval(config, workdir)
+  saved = checkpointing.saved_steps(workdir)
+  if eval_step not in saved:
+    raise config_checks.SetupError(
+        f"--eval_step={eval_step}: no checkpoint of that step in {path / 'checkpoints'}; saved "
+        f"steps: {', '.join(map(str, saved)) if saved else 'none'}")
+  return eval_loop.evaluate_checkpoint(config, workdir, step=eval_step)

@@ -21,11 +21,10 @@ import tensorflow as tf
 
 from nocsformer_jax import checkpointing
 from nocsformer_jax import config_checks
-from nocsformer_jax import host_memory
 from nocsformer_jax import input_pipeline
-from nocsformer_jax import main
 from nocsformer_jax import train
 from nocsformer_jax import visualization
+from nocsformer_jax.input_pipeline import prepare
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -126,11 +125,8 @@ def _wait_for_step(workdir, step, proc, timeout=300):
 def test_sigkill_and_restart_ends_like_an_uninterrupted_run(tiny_config, tmp_path):
   flags = ("--mode=train", "--config.total_steps=6")
   straight, killed = tmp_path / "straight", tmp_path / "killed"
-  # The straight run as started; the killed one, and its resume, run themselves again on huge
-  # pages where the host has them (the default): the signal reaches the same PID, and the
-  # allocator changes no result.
-  subprocess.run(_main_command(tiny_config, straight, *flags, "--huge_pages=off"), cwd=REPO,
-                 env=_env(), check=True, capture_output=True, timeout=300)
+  subprocess.run(_main_command(tiny_config, straight, *flags), cwd=REPO, env=_env(), check=True,
+                 capture_output=True, timeout=300)
 
   proc = subprocess.Popen(_main_command(tiny_config, killed, *flags), cwd=REPO, env=_env(),
                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -145,9 +141,14 @@ def test_sigkill_and_restart_ends_like_an_uninterrupted_run(tiny_config, tmp_pat
   # The same command again resumes by itself from the last checkpoint.
   resumed = subprocess.run(_main_command(tiny_config, killed, *flags), cwd=REPO, env=_env(),
                            check=True, capture_output=True, text=True, timeout=300)
-  _, expected = host_memory.huge_pages_environment_here("auto", _env())
-  expected = expected or host_memory.HUGE_PAGES_APPLIED  # "": it applies here.
-  assert f"huge pages: {expected};" in resumed.stderr, resumed.stderr[-3000:]
+  # The terminal: a progress line per logged step, and INFO lines from the library only
+  # (absl's prefix names the file: none of Orbax's, TFDS's, clu's or JAX's).
+  assert re.search(r"step 6/6  loss \d+\.\d{4}  \d+\.\d\d steps/s  ETA 0s",
+                   resumed.stderr), resumed.stderr[-3000:]
+  library_files = {p.name for p in (REPO / "nocsformer_jax").rglob("*.py")}
+  info_files = set(re.findall(r"^I\d{4} [\d:.]+ +\d+ ([\w.]+):\d+\]", resumed.stderr,
+                              re.MULTILINE))
+  assert info_files and info_files <= library_files, info_files - library_files
 
   # Steps logged by the killed run after its checkpoint are not duplicated by the resume.
   logged = {name: [r["step"] for r in _records(d)]
@@ -233,30 +234,25 @@ def test_ensure_dataset_looks_where_tfds_reads(tmp_path, monkeypatch):
     input_pipeline.ensure_dataset(config)
 
 
-def test_a_dataset_build_runs_beside_its_caller_and_reports_its_error(tmp_path, capsys):
+def test_a_dataset_build_prints_one_line_and_reports_its_error(tmp_path, capfd):
   marker = tmp_path / "dataset_info.json"
-  # Much stderr, as progress bars write: the build must not stall on an unread pipe.
-  script = (f"import pathlib, sys; sys.stderr.write('x' * 2_000_000); "
-            f"pathlib.Path({str(marker)!r}).write_text('{{}}')")
-  build = input_pipeline.DatasetBuild("demo", [sys.executable, "-c", script],
-                                      prepared=marker.exists)
-  build.wait()
-  build.wait()  # Waited for: returns at once.
+  # Much output, as the builder's description and progress bars write: none of it reaches the
+  # terminal, and the build does not stall on an unread pipe.
+  script = (f"import pathlib, sys; sys.stdout.write('d' * 100_000); sys.stderr.write('x' * "
+            f"2_000_000); pathlib.Path({str(marker)!r}).write_text('{{}}')")
+  prepare._run_build("demo", [sys.executable, "-c", script], marker.exists, str(tmp_path), "b")
   assert marker.exists()
+  out, err = capfd.readouterr()
+  assert "xxx" not in err and "ddd" not in out
   with pytest.raises(config_checks.SetupError, match=r"did not prepare demo"):
-    input_pipeline.DatasetBuild("demo", [sys.executable, "-c", "pass"],
-                                prepared=lambda: False).wait()
-  with pytest.raises(config_checks.SetupError,
-                     match=r"building demo failed .*exited 1\): ValueError: no frames"):
-    input_pipeline.DatasetBuild("demo", [sys.executable, "-c", "raise ValueError('no frames')"],
-                                prepared=lambda: False).wait()
-  assert "Traceback" in capsys.readouterr().err  # The build's own log goes on stderr.
-  # An error in the caller before wait() stops the build: it would go on alone.
-  with pytest.raises(RuntimeError, match="init failed"):
-    with input_pipeline.DatasetBuild(
-        "demo", [sys.executable, "-c", "import time; time.sleep(60)"]) as slow:
-      raise RuntimeError("init failed")
-  assert slow._process.poll() is not None
+    prepare._run_build("demo", [sys.executable, "-c", "pass"], lambda: False, "d", "b")
+  failing = [sys.executable, "-c", "raise ValueError('no frames')"]
+  with pytest.raises(config_checks.SetupError, match=r"building demo failed .*exited 1\): "
+                     r"ValueError: no frames; its log: ") as failed:
+    prepare._run_build("demo", failing, lambda: False, "d", "b")
+  log = pathlib.Path(str(failed.value).rsplit("its log: ", 1)[1])
+  assert "Traceback" in log.read_text()  # The build's own log is kept for a failed build.
+  log.unlink()
 
 
 @pytest.mark.slow
@@ -265,23 +261,23 @@ def test_a_first_run_that_cannot_start_says_why_in_one_line(tiny_config, tmp_pat
   a_file = tmp_path / "a_file"
   a_file.write_text("x")
   with pytest.raises(config_checks.SetupError, match="a_file exists and is not a directory"):
-    main.run(tiny_config, str(a_file), mode="train")
+    train.run(tiny_config, str(a_file), mode="train")
   # A manual-data dataset that is not prepared, with no manual data given: before any build.
   config = tiny_config.copy_and_resolve_references()
   config.data.name, config.data.data_dir = "omninocs/kitti", str(tmp_path / "data")
   config.data.build_if_missing = True
   with pytest.raises(config_checks.SetupError, match=r"needs the OmniNOCS release: pass "
                      r"--config.data.manual_dir=MANUAL.*:synthetic needs no data"):
-    main.run(config, str(tmp_path / "wd"), mode="train")
+    train.run(config, str(tmp_path / "wd"), mode="train")
   config.data.manual_dir = str(tmp_path / "nothing_here")
   with pytest.raises(config_checks.SetupError, match=r"nothing_here/omninocs/ does not exist"):
-    main.run(config, str(tmp_path / "wd"), mode="train")
+    train.run(config, str(tmp_path / "wd"), mode="train")
   # A build that fails: its error line, not CalledProcessError.
   (tmp_path / "manual" / "omninocs").mkdir(parents=True)
   config.data.manual_dir = str(tmp_path / "manual")
   with pytest.raises(config_checks.SetupError, match=r"building omninocs/kitti failed .*exited 1\): "
                      r".*no metadata files for subsets \['kitti'\]"):
-    main.run(config, str(tmp_path / "wd"), mode="train")
+    train.run(config, str(tmp_path / "wd"), mode="train")
   assert not (tmp_path / "wd").exists()  # Nothing written by any of them.
   # The command line: one line, exit 2, no traceback.
   result = subprocess.run(
@@ -328,7 +324,7 @@ def test_config_values_no_run_can_use_are_refused_before_the_workdir(tiny_config
   bad.data.nocs_normalization = "unit_cube"
   bad.loss.ss_robust_px = -1.0
   with pytest.raises(config_checks.ConfigError) as raised:
-    main.run(bad, str(tmp_path / "wd"), mode="train")
+    train.run(bad, str(tmp_path / "wd"), mode="train")
   message = str(raised.value)
   assert "config.batch_size=0 must be a positive integer" in message
   assert "config.total_steps=-1 must be an integer >= 0" in message
@@ -393,30 +389,6 @@ def test_auto_normalization_trains_with_the_datasets_own_convention(
   assert saved["data"]["nocs_normalization"] == saved["model"]["nocs_normalization"] == "per_axis"
   assert saved["data"]["map_alignment"] == "block"
   assert tiny_config.data.nocs_normalization == "auto"  # The caller's config is not changed.
-
-
-@pytest.mark.slow
-def test_the_fresh_state_does_not_depend_on_the_nocs_normalization(tiny_config):
-  # train.train creates it while the dataset builds, before "auto" is resolved, with a
-  # placeholder normalisation (train._state_config): every one must give the same state.
-  import jax  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax import optim, sharding, train_state  # pylint: disable=g-import-not-at-top
-  from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
-  tiny_config.data.nocs_normalization = "auto"
-  placeholder = train._state_config(tiny_config)
-  assert placeholder.model.nocs_normalization in ("diagonal", "per_axis")
-  assert tiny_config.model.nocs_normalization == "auto"  # The caller's config is not changed.
-  states = []
-  for normalization in ("diagonal", "per_axis"):
-    config = tiny_config.copy_and_resolve_references()
-    config.data.nocs_normalization = config.model.nocs_normalization = normalization
-    tx, _ = optim.make_optimizer(config)
-    state, _ = train_state.create_train_state(config, registry.build_model(config.model), tx,
-                                              sharding.make_mesh(config.mesh))
-    states.append(jax.device_get(state))
-  assert jax.tree.structure(states[0]) == jax.tree.structure(states[1])
-  for a, b in zip(jax.tree.leaves(states[0]), jax.tree.leaves(states[1])):
-    np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.slow

@@ -85,7 +85,7 @@ at epoch `n // N` and skips `n % N` still-encoded records (no decoding).
 Modules: `settings` (`Params`, read from the config), `targets` (per-object targets,
 NumPy and TF), `augmentation` (one example: augmentation, object selection,
 `prepare_example`), `pipeline` (tf.data datasets, `InputIterator`, the factories), `prepare`
-(`ensure_dataset`, `start_dataset_build`: build the TFDS dataset when absent). The names below are the API.
+(`ensure_dataset`: builds the TFDS dataset when absent). The names below are the API.
 """
 
 # pylint: disable=g-importing-member
@@ -112,11 +112,9 @@ from nocsformer_jax.input_pipeline.pipeline import (
     with_data_conventions,
 )
 from nocsformer_jax.input_pipeline.prepare import (
-    DatasetBuild,
     default_builder_dir,
     ensure_dataset,
     split_dataset_name,
-    start_dataset_build,
 )
 from nocsformer_jax.input_pipeline.settings import (
     Params,

@@ -96,8 +96,8 @@ def train_dataset(raw: tf.data.Dataset, num_examples: int, params: Params, batch
 
 def _without_autograph(fn):
   """`fn` traced as written. `prepare_example` is TF ops only (no Python control flow on
-  tensors, which would fail to trace here), so AutoGraph's source conversion bought nothing
-  and cost ~3 s at a process's first trace (2026-12-22, Intel Xeon; the same batches)."""
+  tensors, which would fail to trace here), so AutoGraph's source conversion would only add
+  seconds to a process's first trace (the batches are the same)."""
   return tf.autograph.experimental.do_not_convert(fn)
 
 

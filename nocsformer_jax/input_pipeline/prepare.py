@@ -1,11 +1,12 @@
-"""`ensure_dataset` / `start_dataset_build`: builds the configured TFDS dataset with the
-`tfds build` CLI when absent."""
+"""`ensure_dataset`: builds the configured TFDS dataset with the `tfds build` CLI when absent."""
 
 import json
+import os
 import pathlib
 import subprocess
 import sys
 import tempfile
+import time
 from typing import Callable
 
 from absl import logging
@@ -48,58 +49,36 @@ def _last_error_line(stderr: str) -> str:
   return (errors or lines or ["(no output)"])[-1]
 
 
-class DatasetBuild:
-  """A `tfds build` started by `start_dataset_build` (`command` None: nothing to build);
-  `wait()` returns once the dataset is prepared, or raises `SetupError` with the build's
-  own error line."""
+def _run_build(name: str, command: list[str], prepared: Callable[[], bool], data_dir: str,
+               builder_dir: str) -> None:
+  """Runs the `tfds build` `command` (on process 0) and waits; one log line, not its output.
 
-  def __init__(self, name: str, command: list[str] | None = None,
-               prepared: Callable[[], bool] = lambda: True, data_dir: str = "",
-               builder_dir: str = ""):
-    self.name, self.command, self._prepared = name, command, prepared
-    self._data_dir, self._builder_dir = data_dir, builder_dir
-    self._process = self._stderr = None
-    if command is not None and jax.process_index() == 0:
-      logging.info("Building %s: %s", name, " ".join(command))
-      # A file, not a pipe: nobody reads the build's stderr while it runs (its progress
-      # bars would fill a pipe and stop it).
-      self._stderr = tempfile.TemporaryFile(mode="w+")
-      self._process = subprocess.Popen(command, stderr=self._stderr, text=True)
-
-  def __enter__(self) -> "DatasetBuild":
-    return self
-
-  def __exit__(self, exc_type, exc, tb) -> None:
-    """On an error before `wait()`: stops the build (it would go on without its caller)."""
-    if exc_type is not None and self._process is not None and self._process.poll() is None:
-      self._process.terminate()
-      self._process.wait()
-      self._stderr.close()
-
-  def wait(self) -> None:
-    if self.command is None:
-      return
-    if self._process is not None:
-      returncode = self._process.wait()
-      self._stderr.seek(0)
-      stderr = self._stderr.read()
-      self._stderr.close()
-      command = " ".join(self.command)
-      if returncode != 0:
-        sys.stderr.write(stderr)  # The build's own log, then the one line that matters.
-        raise SetupError(f"building {self.name} failed (`{command}` exited {returncode}): "
-                         f"{_last_error_line(stderr)}")
-      if not self._prepared():
-        raise SetupError(f"`{command}` did not prepare {self.name} in {self._data_dir} (the "
-                         f"builder in {self._builder_dir} makes another version?)")
-    if jax.process_count() > 1:
-      from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
-      multihost_utils.sync_global_devices("dataset_built")
-    self.command = None  # Waited for: a second wait() returns at once.
+  Its output goes to a log file (not a pipe, which its progress bars would fill unread):
+  deleted after a good build, named in the `SetupError` of a failed one.
+  """
+  if jax.process_index() == 0:
+    logging.info("Building %s in %s", name, data_dir)
+    start = time.time()
+    with tempfile.NamedTemporaryFile("w+", prefix="tfds_build_", suffix=".log",
+                                     delete=False) as log:
+      returncode = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT).returncode
+      log.seek(0)
+      output = log.read()
+    if returncode != 0:
+      raise SetupError(f"building {name} failed (`{' '.join(command)}` exited {returncode}): "
+                       f"{_last_error_line(output)}; its log: {log.name}")
+    os.remove(log.name)
+    if not prepared():
+      raise SetupError(f"`{' '.join(command)}` did not prepare {name} in {data_dir} (the "
+                       f"builder in {builder_dir} makes another version?)")
+    logging.info("Built %s in %.0f s at %s", name, time.time() - start, data_dir)
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
+    multihost_utils.sync_global_devices("dataset_built")
 
 
-def start_dataset_build(config: ml_collections.ConfigDict) -> DatasetBuild:
-  """Starts building the TFDS dataset with the `tfds build` CLI when it is absent.
+def ensure_dataset(config: ml_collections.ConfigDict) -> None:
+  """Builds the TFDS dataset with the `tfds build` CLI when it is absent.
 
   The library reads prepared datasets by name; it never imports the builder
   (SPEC §8), so building goes through the command line, exactly as a user
@@ -107,10 +86,9 @@ def start_dataset_build(config: ml_collections.ConfigDict) -> DatasetBuild:
   A version in the name (`omninocs/synthetic:1.1.0`) must be the one prepared:
   an older build in the same data_dir is then rebuilt, not silently read.
 
-  The build runs in its own process (on process 0 of a multi-host run) while the
-  caller goes on (`train.train` creates the model's state meanwhile); what makes it
-  impossible (no manual data where it needs some, `data.build_if_missing` off) raises
-  `SetupError` here, before anything starts.
+  The build runs on process 0 of a multi-host run, the others wait for it. What
+  makes it impossible (no manual data where it needs some, `data.build_if_missing`
+  off) raises `SetupError` before anything starts.
   """
   name, builder_config, version = split_dataset_name(config.data.name)
   # TFDS's own default ($TFDS_DATA_DIR, else ~/tensorflow_datasets): where tfds.builder reads.
@@ -118,7 +96,7 @@ def start_dataset_build(config: ml_collections.ConfigDict) -> DatasetBuild:
   prepared = lambda: bool(list(epath.Path(data_dir, name, builder_config).glob(
       f"{version or '*'}/dataset_info.json")))
   if prepared():
-    return DatasetBuild(config.data.name)
+    return
   how = (f"`tfds build datasets/omninocs --config={builder_config} --data_dir={data_dir}"
          + ("" if _builds_without_manual_data(builder_config) else " --manual_dir=MANUAL") + "`")
   if not config.data.build_if_missing:
@@ -142,9 +120,4 @@ def start_dataset_build(config: ml_collections.ConfigDict) -> DatasetBuild:
     command.append(f"--config={builder_config}")
   if config.data.manual_dir:
     command.append(f"--manual_dir={config.data.manual_dir}")
-  return DatasetBuild(config.data.name, command, prepared, data_dir, builder_dir)
-
-
-def ensure_dataset(config: ml_collections.ConfigDict) -> None:
-  """Builds the TFDS dataset when it is absent (`start_dataset_build`, then waits)."""
-  start_dataset_build(config).wait()
+  _run_build(config.data.name, command, prepared, data_dir, builder_dir)
