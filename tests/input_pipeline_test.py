@@ -515,7 +515,7 @@ def test_an_absent_dataset_is_built_by_the_builder_installed_with_the_package(tm
   with pytest.raises(config_checks.SetupError, match="run `tfds build omninocs "
                      rf"--imports={ip.BUILDER_MODULE} --data_dir={tmp_path} --config=kitti "
                      r"--manual_dir=MANUAL`"):
-    ip.start_dataset_build(config)
+    ip.ensure_dataset(config)
   config.data.name = "omninocs/synthetic"
   with pytest.raises(config_checks.SetupError, match=r"--config=synthetic`"):
-    ip.start_dataset_build(config)
+    ip.ensure_dataset(config)

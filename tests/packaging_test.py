@@ -68,14 +68,15 @@ def test_the_installed_package_builds_the_synthetic_dataset_outside_the_checkout
       config = omninocs.get_config("tiny")
       config.data.data_dir, config.data.build_if_missing = {str(data_dir)!r}, False
       try:
-        input_pipeline.start_dataset_build(config)
+        input_pipeline.ensure_dataset(config)
         how = None
       except config_checks.SetupError as e:
         how = str(e)
       # The prepare path's build, with a tiny config of the synthetic scenes.
       prepared = lambda: (pathlib.Path({str(data_dir)!r}) / "omninocs" / "synthetic_pkg").is_dir()
       command = input_pipeline.build_command("omninocs", {json.dumps(TINY)!r}, {str(data_dir)!r})
-      input_pipeline.DatasetBuild("omninocs/synthetic_pkg", command, prepared).wait()
+      subprocess.run(command, check=True, capture_output=True)
+      assert prepared()
       print(json.dumps({{"package": nocsformer_jax.__file__, "builder": builder,
                          "configs": configs, "tiny_name": config.data.name, "how": how,
                          "command": command}}))
