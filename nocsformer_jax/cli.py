@@ -47,6 +47,38 @@ def parse_flags(argv: Sequence[str], flag_values: flags.FlagValues = flags.FLAGS
     sys.exit(usage_error(e))
 
 
+def parse_config_flags(argv: Sequence[str], config_flag,
+                       flag_values: flags.FlagValues = flags.FLAGS) -> list[str]:
+  """`parse_flags` for a program with an ml_collections `DEFINE_config_file` flag
+  (`config_flag`, its holder): a config file that cannot be loaded, an unknown variant and a
+  `--config.FIELD=` override of a field that does not exist (with ml_collections' "Did you
+  mean" hint) also end in one line and exit status 2."""
+  try:
+    remaining = flag_values(list(argv))
+    config_flag.value.keys()  # A config file that cannot be read raises only when accessed.
+  except flags.Error as e:
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    head = lines[0].removeprefix("flag ")
+    if len(lines) > 1:  # A config file's own error, with its traceback: the exception's line.
+      head = head.split(": Error whilst parsing config file")[0].removesuffix(":")
+      head += ": " + lines[-1].split(": ", 1)[-1]
+    sys.exit(usage_error(head))
+  except (AttributeError, KeyError) as e:  # `--config.FIELD=...` for a field that does not exist.
+    missing = e
+    while missing is not None and not isinstance(missing, KeyError):
+      missing = missing.__context__
+    if missing is None or not missing.args:
+      raise
+    key, _, hint = str(missing.args[0]).partition("\n")  # ml_collections: "'key'\nDid you mean".
+    overrides = [arg.split("=", 1)[0] for arg in argv if arg.startswith("--config.")]
+    named = [arg for arg in overrides if key.strip("'") in arg.split(".")] or ["--config"]
+    sys.exit(usage_error(f"{named[0]}: the config has no field {key}. {hint}".strip()))
+  except OSError as e:
+    config = next((arg for arg in argv if arg.startswith("--config=")), "--config")
+    sys.exit(usage_error(f"{config}: {str(e).strip().splitlines()[-1].strip()}"))
+  return remaining
+
+
 def call_main(main: Callable, argv: Sequence[str], defined: types.SimpleNamespace) -> int:
   """`main(argv, defined)`'s exit status (None counts as 0); an `app.UsageError` becomes
   `usage_error`'s line and status 2."""

@@ -7,10 +7,13 @@ start here ends in one line on stderr and exit status 2. The library is imported
 `main`: `--help` answers without loading JAX and TensorFlow.
 """
 
+import sys
+
 from absl import app
 from absl import flags
 from ml_collections import config_flags
 
+from nocsformer_jax import cli  # absl only.
 from nocsformer_jax import terminal  # Standard library and absl only.
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -27,7 +30,7 @@ flags.mark_flags_as_required(["config", "workdir"])
 
 def main(argv: list[str]) -> int:
   if len(argv) > 1:
-    terminal.exit_with(f"unexpected arguments {argv[1:]}; flags are written --name=value")
+    sys.exit(cli.usage_error(f"unexpected arguments {argv[1:]}; flags are written --name=value"))
   if not flags.FLAGS["verbosity"].present:
     terminal.show_library_info_only()
   # pylint: disable=g-import-not-at-top
@@ -38,9 +41,9 @@ def main(argv: list[str]) -> int:
   try:
     train.run(_CONFIG.value, _WORKDIR.value, mode=_MODE.value, eval_step=_EVAL_STEP.value)
   except (config_checks.ConfigError, conventions.ConventionError) as e:
-    terminal.exit_with(str(e))
+    sys.exit(cli.usage_error(e))
   return 0
 
 
 if __name__ == "__main__":
-  app.run(main, flags_parser=lambda argv: terminal.parse_flags(argv, _CONFIG))
+  app.run(main, flags_parser=lambda argv: cli.parse_config_flags(argv, _CONFIG))

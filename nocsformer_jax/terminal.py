@@ -1,5 +1,4 @@
-"""What the main job prints: the library's INFO lines, a progress line, where the files are,
-and a command-line mistake in one line.
+"""What the main job prints: the library's INFO lines, a progress line, where the files are.
 
 Orbax, TFDS and clu log through `absl.logging`, JAX through Python's `logging`: every record
 reaches absl's handler on the root logger, most from the 'absl' logger. `show_library_info_only`
@@ -11,9 +10,7 @@ imports it before JAX or TensorFlow load.
 import logging as std_logging
 import math
 import os
-import sys
 
-from absl import flags
 from absl import logging
 
 PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__)) + os.sep
@@ -79,38 +76,3 @@ def files_summary(workdir, step: int) -> str:
       lines.append(f"  {shown:<{width}}  {what}")
   lines.append(f"  TensorBoard: tensorboard --logdir={workdir}")
   return "\n".join(lines)
-
-
-def exit_with(message: str) -> None:
-  """Ends the program: `error: MESSAGE` on stderr, exit status 2 (a usage error)."""
-  print(f"error: {message}", file=sys.stderr)
-  sys.exit(2)
-
-
-def parse_flags(argv: list[str], config_flag) -> list[str]:
-  """absl's flag parsing (`app.run`'s `flags_parser`), a mistake in one line and exit
-  status 2 instead of a traceback. `config_flag`: the `DEFINE_config_file` holder."""
-  try:
-    remaining = flags.FLAGS(argv)
-    config_flag.value.keys()  # A config file that cannot be read raises only when accessed.
-  except flags.Error as e:
-    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
-    head = lines[0].removeprefix("flag ")
-    if len(lines) > 1:  # A config file's own error, with its traceback: the exception's line.
-      head = head.split(": Error whilst parsing config file")[0].removesuffix(":")
-      head += ": " + lines[-1].split(": ", 1)[-1]
-    exit_with(head)
-  except (AttributeError, KeyError) as e:  # `--config.FIELD=...` for a field that does not exist.
-    missing = e
-    while missing is not None and not isinstance(missing, KeyError):
-      missing = missing.__context__
-    if missing is None or not missing.args:
-      raise
-    key, _, hint = str(missing.args[0]).partition("\n")  # ml_collections: "'key'\nDid you mean".
-    overrides = [arg.split("=", 1)[0] for arg in argv if arg.startswith("--config.")]
-    named = [arg for arg in overrides if key.strip("'") in arg.split(".")] or ["--config"]
-    exit_with(f"{named[0]}: the config has no field {key}. {hint}".strip())
-  except OSError as e:
-    config = next((arg for arg in argv if arg.startswith("--config=")), "--config")
-    exit_with(f"{config}: {str(e).strip().splitlines()[-1].strip()}")
-  return remaining
