@@ -297,7 +297,7 @@ def check_resume_config(config: ml_collections.ConfigDict, saved_json: str, wher
     change = f"{key}: {old.get(key, _ABSENT)!r} -> {new.get(key, _ABSENT)!r}"
     changed.append(change)
     # A key only one side has was added or removed by a code change since the run was
-    # saved (new keys default to the old behaviour, inference.ADDED_CONFIG_KEYS): logged only.
+    # saved: logged only (the model or the restore then names what is missing).
     if key.startswith(_STATE_DEFINING) and key in old and key in new:
       fatal.append(change)
   if fatal:

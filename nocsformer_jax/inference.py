@@ -320,41 +320,6 @@ def resolve_checkpoint(path: Any, step: int | None = None) -> tuple[pathlib.Path
   return workdir, step
 
 
-# Config keys added after runs were already being saved, each with the value
-# that reproduces what runs saved before it were trained with. `load_config`
-# fills the ones a saved config lacks, so an older workdir still restores with
-# its own architecture (instead of a KeyError in the model code).
-ADDED_CONFIG_KEYS = {
-    "model.attention_impl": None,
-    "model.remat": False,
-    "model.backbone.layer_scale_init": 1e-5,
-    "model.backbone.pad_tokens_to": 0,
-    "model.backbone.allow_random_frozen": False,
-    "model.image_skip.width": 0,
-    "model.image_skip.num_convs": 2,
-    "model.image_skip.mode": "image",
-    "optim.decay": "none",
-    "optim.weight_decay_mode": "decoupled",
-    "optim.final_learning_rate_fraction": 0.0,
-    "loss.w_nocs_l1": 1.0,
-    "loss.w_category": 0.0,
-    "loss.size_l1": "relative",
-    "loss.ss_robust_px": 0.0,
-    "loss.symmetry": False,
-    "loss.symmetry_turns": 12,
-    "loss.w_solved_depth": 0.0,
-    "model.localization.size_gradient": True,
-    "model.localization.pose_gradient": True,
-    "model.train_rois.group": 0,
-    "model.train_rois.keep": 0,
-    "eval.attribution": False,
-    "model.nocs_head.num_categories": 0,
-    "model.size_head.num_categories": 0,
-    "model.box_geometry": False,
-    "data.map_alignment": "auto",  # Resolved from the dataset where a run reads one.
-}
-
-
 def backbone_origin(config) -> str:
   """Where a run's backbone weights came from, for summaries: pretrained, trained, or never
   initialised (frozen and random: its features mean nothing)."""
@@ -367,20 +332,13 @@ def backbone_origin(config) -> str:
 
 
 def load_config(workdir: Any):
-  """The run's `ml_collections.ConfigDict` from `workdir/config.json`, with any of
-  `ADDED_CONFIG_KEYS` it predates filled in."""
+  """The run's `ml_collections.ConfigDict` from `workdir/config.json`."""
   import ml_collections  # pylint: disable=g-import-not-at-top
   path = pathlib.Path(workdir) / CONFIG_FILE
   try:
     saved = json.loads(path.read_text())
   except (OSError, json.JSONDecodeError) as e:
     raise PredictError(f"cannot read the run config {str(path)!r}: {e}") from None
-  for dotted, value in ADDED_CONFIG_KEYS.items():
-    *parents, leaf = dotted.split(".")
-    node = saved
-    for name in parents:
-      node = node.setdefault(name, {})
-    node.setdefault(leaf, value)
   return ml_collections.ConfigDict(saved)
 
 

@@ -230,36 +230,3 @@ def test_config_file_name_matches_the_training_loop():
   # inference keeps its own copy of the name so `predict --help` loads no JAX.
   from nocsformer_jax import checkpointing  # pylint: disable=g-import-not-at-top
   assert inference.CONFIG_FILE == checkpointing.CONFIG_FILE
-
-
-def test_a_config_saved_before_newer_keys_still_loads_and_restores(workdir, tmp_path):
-  """A config.json lacking keys added later (at their recorded defaults) loads as the full
-  config and restores its checkpoint; keys a config does have are never overwritten."""
-  from nocsformer_jax import checkpointing  # pylint: disable=g-import-not-at-top
-  path, state = workdir
-  full = json.loads((path / checkpointing.CONFIG_FILE).read_text())
-  old = json.loads(json.dumps(full))
-  removed = []
-  for dotted, value in inference.ADDED_CONFIG_KEYS.items():
-    *parents, leaf = dotted.split(".")
-    node = old
-    for name in parents:
-      node = node[name]
-    if node[leaf] == value:
-      del node[leaf]
-      removed.append(dotted)
-  assert "model.remat" in removed and "model.backbone.pad_tokens_to" in removed
-  old_dir = tmp_path / "old_run"
-  old_dir.mkdir()
-  (old_dir / checkpointing.CONFIG_FILE).write_text(json.dumps(old))
-  (old_dir / "checkpoints").symlink_to(path / "checkpoints")
-  loaded = inference.load_config(old_dir)
-  assert json.loads(loaded.to_json_best_effort()) == full
-  _, params, step = inference.restore_params(loaded, old_dir)
-  assert step == STEP
-  np.testing.assert_array_equal(np.asarray(params["pnp_head"]["rotation"]["kernel"]),
-                                np.asarray(state.params["pnp_head"]["rotation"]["kernel"]))
-  changed = json.loads(json.dumps(full))
-  changed["model"]["remat"] = True
-  (old_dir / checkpointing.CONFIG_FILE).write_text(json.dumps(changed))
-  assert inference.load_config(old_dir).model.remat is True
