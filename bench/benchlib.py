@@ -288,7 +288,7 @@ def build_train_step(config, batch: dict, devices=None):
   from nocsformer_jax import optim, sharding, train, train_state  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
   mesh = sharding.make_mesh(config.mesh, devices=devices)
-  model = registry.build_model(config.model)
+  model = registry.build_model(config)
   tx, schedule = optim.make_optimizer(config)
   state, state_shardings = train_state.create_train_state(config, model, tx, mesh)
   global_batch = sharding.make_global_batch(batch, mesh)
@@ -298,33 +298,26 @@ def build_train_step(config, batch: dict, devices=None):
 
 
 def chunked_attention(q, k, v, bias=None, mask=None, *, scale=None, is_causal=False,
-                      query_seq_lengths=None, key_value_seq_lengths=None, implementation=None,
-                      local_window_size=None, chunk=256, **unused):
+                      implementation=None, local_window_size=None, chunk=256, **unused):
   """The einsum attention over blocks of `chunk` queries (lax.map), so only a
   (B, N, chunk, S) block of logits is live at a time (cache-sized on CPU)."""
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  del implementation, local_window_size, query_seq_lengths, unused
+  del implementation, local_window_size, unused
   if bias is not None or mask is not None or is_causal:
     raise NotImplementedError("chunked_attention: bias/mask/causal not supported")
   b, t, n, h = q.shape
   if t <= chunk:
     from nocsformer_jax.models import layers  # pylint: disable=g-import-not-at-top
-    return layers.dot_product_attention(q, k, v, scale=scale, kv_lengths=key_value_seq_lengths,
-                                        implementation="einsum")
+    return layers.dot_product_attention(q, k, v, scale=scale, implementation="einsum")
   scale = h ** -0.5 if scale is None else scale
   num = -(-t // chunk)
   qp = jnp.pad(q * jnp.asarray(scale, q.dtype), ((0, 0), (0, num * chunk - t), (0, 0), (0, 0)))
   qp = jnp.moveaxis(qp.reshape(b, num, chunk, n, h), 1, 0)  # (num, B, chunk, N, H)
   kt, vt = jnp.swapaxes(k, 1, 2), jnp.swapaxes(v, 1, 2)  # (B, N, S, H)
-  keep = None
-  if key_value_seq_lengths is not None:
-    keep = jnp.arange(k.shape[1])[None, :] < key_value_seq_lengths[:, None]
 
   def block(qc):
     logits = jnp.einsum("bqnh,bnsh->bnqs", qc, kt)
-    if keep is not None:
-      logits = jnp.where(keep[:, None, None, :], logits, -1e30)
     probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
     return jnp.einsum("bnqs,bnsh->bqnh", probs, vt)
 
@@ -345,12 +338,11 @@ def attention_patch(kind: str = "default"):
   from nocsformer_jax.models import layers  # pylint: disable=g-import-not-at-top
   original = layers.dot_product_attention
 
-  def forced(q, k, v, *, scale=None, kv_lengths=None, implementation=None):
+  def forced(q, k, v, *, scale=None, implementation=None):
     del implementation
     if kind == "xla":
-      return original(q, k, v, scale=scale, kv_lengths=kv_lengths, implementation="xla")
-    return chunked_attention(q, k, v, scale=scale, key_value_seq_lengths=kv_lengths,
-                             chunk=int(kind[7:] or 256))
+      return original(q, k, v, scale=scale, implementation="xla")
+    return chunked_attention(q, k, v, scale=scale, chunk=int(kind[7:] or 256))
 
   if kind not in ("default", "xla") and not kind.startswith("chunked"):
     raise ValueError(f"unknown attention kind {kind!r} (default | xla | chunkedN)")

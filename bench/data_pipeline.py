@@ -1,9 +1,8 @@
 """Input-pipeline throughput: examples/s at the model resolution vs raw PNG decode.
 
   python bench/data_pipeline.py [--config=configs/omninocs.py[:ARG]] [--image_size=896]
-                                [--data_dir=D --name=omninocs/synthetic] [--no-jitter]
+                                [--data_dir=D --name=omninocs/synthetic]
                                 [--batch_size=8 --num_batches=12] [--json=FILE] [--quick]
-                                [--autotune]
 
 Without `--data_dir` a small synthetic dataset (`--frames` train frames at
 `--source_size`) is built in a temporary folder first (in-process TFDS
@@ -12,13 +11,9 @@ builder, no download). Rows of the table:
   raw_png_decode        tf.data reading the same TFDS records and decoding the
                         image, NOCS and instance PNGs (nothing else), parallel map
   pipeline_train        `input_pipeline.create_train_iterator` (decode, random
-                        scale/crop, photometric + box jitter, resize/pad to
-                        image_size, targets in TF ops), batched, NumPy out
-  pipeline_train_numpy  the same with `config.input.targets_impl = "numpy"`
-                        (targets through tf.numpy_function)
-  pipeline_eval         `create_eval_iterator` (no augmentation), TF targets
-  pipeline_eval_numpy   the same with NumPy targets
-  targets_numpy         `compute_targets` alone, one thread, per example
+                        scale/crop, resize/pad to image_size, targets in TF ops),
+                        batched, NumPy out
+  pipeline_eval         `create_eval_iterator` (no augmentation)
   synthetic_render      `data.synthetic.render_frame` frames/s at source_size
   stage_*               (--stages) pipeline_train with one stage replaced, to split its
                         cost: `no_targets` (targets zeros; the decoded maps still consumed),
@@ -38,7 +33,6 @@ import sys
 import tempfile
 import time
 
-import numpy as np
 import tensorflow as tf
 import tensorflow_datasets as tfds
 
@@ -54,21 +48,14 @@ from nocsformer_jax.data import synthetic  # pylint: disable=wrong-import-positi
 
 
 def _config(spec: str, name: str, data_dir: str, image_size: int | None,
-            batch_size: int | None, jitter: bool, impl: str = "tf",
-            autotune: bool | None = None):
+            batch_size: int | None):
   """The config `spec` names, reading `name` from `data_dir`, with the bench's overrides."""
   config = benchlib.load_config(spec)
-  if autotune is not None:
-    config.input.autotune = autotune
   config.data.name = name
   config.data.data_dir = data_dir
   if image_size:
     config.input.image_size = image_size
-  if jitter:  # The most work the pipeline can do per example.
-    config.input.photometric_jitter = True
-    config.input.box_jitter = 0.05
   config.input.shuffle_buffer = 64
-  config.input.targets_impl = impl
   if batch_size:
     config.batch_size = batch_size
   config.eval.batch_size = config.batch_size
@@ -100,26 +87,6 @@ def _raw_decode_rate(config, batch_size: int, num_batches: int) -> float:
   ds = ds.map(lambda a, b, c: tf.reduce_sum(tf.cast(a[:1, :1], tf.int32)))  # Keep the work.
   ds = ds.batch(batch_size).prefetch(2)
   return _rate(iter(tfds.as_numpy(ds)), batch_size, num_batches)
-
-
-def _targets_rate(config, n: int = 16) -> tuple[float, float]:
-  params = ip.Params.from_config(config)
-  builder = tfds.builder(config.data.name, data_dir=config.data.data_dir)
-  examples = list(tfds.as_numpy(builder.as_dataset(split=config.data.train_split).take(n)))
-  wall, cpu = time.perf_counter(), time.process_time()
-  for ex in examples:
-    objs = ex["objects"]
-    h, w = ex["image"].shape[:2]
-    s = config.input.image_size / max(h, w)
-    ip.compute_targets(
-        intrinsics=ex["intrinsics"], downscale=ex["nocs_image_downscale"], nocs_raw=ex["nocs"],
-        instances=ex["instances"], category=objs["category"], object_id=objs["object_id"],
-        rotation=objs["rotation"], translation=objs["translation"], size=objs["size"],
-        box2d=objs["box2d"], has_mask=objs["has_mask"], scale=(s, s), offset=(0, 0),
-        visible=(round(s * w), round(s * h)), box_noise=np.zeros((len(objs["object_id"]), 4)),
-        params=params)
-  wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-  return len(examples) / wall, 1000 * cpu / len(examples)
 
 
 STAGE_VARIANTS = ("full", "no_targets", "no_resize", "no_antialias")
@@ -179,11 +146,6 @@ def main() -> None:
                       help="config spec (default: the paper settings, S = 56, 16 instances)")
   parser.add_argument("--image_size", type=int, default=None, help="default: the config's")
   parser.add_argument("--batch_size", type=int, default=None, help="default: the config's")
-  parser.add_argument("--jitter", action=argparse.BooleanOptionalAction, default=True,
-                      help="photometric + 5%% box jitter on (default), or the config's settings")
-  parser.add_argument("--autotune", action=argparse.BooleanOptionalAction, default=None,
-                      help="tf.data autotuning on / off (default: the config's "
-                           "input.autotune)")
   parser.add_argument("--num_batches", type=int, default=12)
   parser.add_argument("--frames", type=int, default=48, help="train frames if building")
   parser.add_argument("--source_size", type=int, nargs=2, default=(192, 256), help="H W")
@@ -205,10 +167,7 @@ def main() -> None:
     data_dir = tmp.name
     name = benchlib.build_synthetic_dataset(data_dir, "bench", {"train": args.frames, "val": 4},
                                             args.source_size)
-  config = _config(args.config, name, data_dir, args.image_size, args.batch_size, args.jitter,
-                   autotune=args.autotune)
-  numpy_config = _config(args.config, name, data_dir, args.image_size, args.batch_size,
-                         args.jitter, impl="numpy", autotune=args.autotune)
+  config = _config(args.config, name, data_dir, args.image_size, args.batch_size)
   b, n, size = config.batch_size, args.num_batches, config.input.image_size
 
   def eval_rate(cfg):
@@ -228,10 +187,7 @@ def main() -> None:
   rows = {
       "raw_png_decode": _raw_decode_rate(config, b, n),
       "pipeline_train": _rate(ip.create_train_iterator(config), b, n),
-      "pipeline_train_numpy": _rate(ip.create_train_iterator(numpy_config), b, n),
       "pipeline_eval": eval_rate(config),
-      "pipeline_eval_numpy": eval_rate(numpy_config),
-      "targets_numpy": _targets_rate(config),
       "synthetic_render": _render_rate(tuple(args.source_size)),
   }
   if args.stages:
@@ -241,15 +197,13 @@ def main() -> None:
   params = ip.Params.from_config(config)
   print(f"input pipeline of {args.config} at {size}x{size}, batch {b}, {n} batches, "
         f"targets {params.max_instances} x {params.roi_output_size}^2, "
-        f"jitter {'on' if args.jitter else 'as configured'}, "
-        f"tf.data autotune {'on' if params.autotune else 'off'}, dataset {name} ({data_dir})")
+        f"dataset {name} ({data_dir})")
   print(f"{'measure':<22}{'rate':>10}  {'unit':<11}{'CPU ms/item':>12}")
   for key, (rate, cpu) in rows.items():
     print(f"{key:<22}{rate:>10.2f}  {units.get(key, 'examples/s'):<11}{cpu:>12.2f}")
   print(f"{'ratio train/raw':<22}{ratio:>10.3f}")
   if args.json:
-    meta = {"config": args.config, "image_size": size, "batch_size": b, "jitter": args.jitter,
-            "autotune": params.autotune,
+    meta = {"config": args.config, "image_size": size, "batch_size": b,
             "max_instances": params.max_instances, "roi_output_size": params.roi_output_size,
             "num_batches": n, "dataset": name,
             "source_size": list(args.source_size)}

@@ -6,9 +6,8 @@
 
   The paper's batch of 8 per device needs remat (or a flash attention) to fit in 80 GB: its
   backward keeps 96.9 GiB of residuals without, 14.4 GiB with (`--compile_only`, RESULTS.md).
-  e.g. the flash-attention path on an NVIDIA GPU, 4097 tokens padded to 4224, heads rematerialised:
-  python bench/gpu_step.py --set model.attention_impl=cudnn --set model.backbone.pad_tokens_to=128 \
-                           --set model.remat=True
+  e.g. the flash-attention path on an NVIDIA GPU (cuDNN takes the 4097 tokens as they are):
+  python bench/gpu_step.py --set model.attention_impl=cudnn --set model.remat=True
 
 Runs on `jax.devices()[0]` (GPU or TPU; CPU works too) with a one-device mesh: the config is
 `configs/omninocs.py` default (DINOv2 B/14 frozen at 896, DPT 512, 16 instances, NOCS head 10 x

@@ -62,7 +62,7 @@ def main(argv=None):
   mesh = sharding.make_mesh(config.mesh)
   sharding.check_batch_divisible(config.batch_size, mesh)  # Per process; all in one here.
   per_device = config.batch_size // mesh.devices.size
-  model = registry.build_model(config.model)
+  model = registry.build_model(config)
   tx, schedule = optim.make_optimizer(config)
   state, state_shardings = train_state.abstract_train_state(config, model, tx, mesh)
   # One example's arrays give the shapes; the batch of 128 is never made.

@@ -14,14 +14,14 @@ bilinear samples/s (cells x r^2) of:
   ours r=1 fwd          models.roi_align.roi_align(sampling_ratio=1) jitted, as the model calls
                         it (precision=None)
   tf crop_and_resize    the reference (eager TF op, forward only)
-  ours r=2 fwd / fwd+bwd  the model's setting (roi_sampling_ratio 2); backward w.r.t. features
+  ours r=2 fwd / fwd+bwd  the model's setting (trunk.ROI_SAMPLING_RATIO); backward w.r.t. features
   gather r=2 fwd / fwd+bwd  an alternative formulation (2 row gathers per sample, then 2 column
                         gathers) with the same semantics, checked equal to ours; a candidate
                         optimisation (cost R*S*r*(W + S)*C instead of R*S*H*W*C multiply-adds)
 
-Cases: `synthetic` = the synthetic config's DPT map at its former 168 px input (8, 96, 96, 64),
-6 boxes, S 14, scale 96/168 (the config reads 154 px since 2026-12-22: an 88 x 88 map);
-`paper` = (1, 512, 512, 512), 16 boxes, S 28, scale 512/896.
+Cases: `synthetic` = a DPT map of the synthetic config's size at a 168 px input
+(8, 96, 96, 64), 6 boxes, S 14, scale 96/168; `paper` = (1, 512, 512, 512), 16 boxes, S 28,
+scale 512/896.
 """
 
 import argparse

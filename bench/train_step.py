@@ -139,16 +139,16 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
                   (dpt_params, feats["taps"], feats["tap_cls_tokens"])))
 
     def roi_loss(f, bx):
-      return jnp.sum(ra.roi_align(f, bx, m.roi_size, f.shape[1] / size, int(m.roi_sampling_ratio),
+      return jnp.sum(ra.roi_align(f, bx, m.roi_size, f.shape[1] / size, trunk.ROI_SAMPLING_RATIO,
                                   precision=None))
     parts.append(("RoIAlign fwd+bwd", jax.jit(jax.value_and_grad(roi_loss)), (fused, boxes)))
     if skip_branch is not None:
       skip_params = jax.jit(lambda k, x, bx: skip_branch.init(
-          k, x, bx, m.roi_size, int(m.roi_sampling_ratio)))(key, images, boxes)
+          k, x, bx, m.roi_size, trunk.ROI_SAMPLING_RATIO))(key, images, boxes)
 
       def skip_loss(params):
         return total(skip_branch.apply(params, images, boxes, m.roi_size,
-                                       int(m.roi_sampling_ratio)))
+                                       trunk.ROI_SAMPLING_RATIO))
       parts.append(("image branch fwd+bwd", jax.jit(jax.value_and_grad(skip_loss)),
                     (skip_params,)))
     parts.append(("NOCS head fwd+bwd", fwd_bwd(nocs_head, train=False), (nocs_params, rois)))
@@ -160,7 +160,7 @@ def part_benchmarks(config, batch, repeats, select=None, ops_only=False):
   heads_n = int(nh.num_heads)
   x = jax.random.normal(key, (n_tok, width), dtype)
   w_qkv = jax.random.normal(key, (width, 3 * width), dtype)
-  hidden = int(m.mlp_ratio * width)
+  hidden = heads.MLP_RATIO * width
   w_fc1 = jax.random.normal(key, (width, hidden), dtype)
   q = jax.random.normal(key, (b * r, m.roi_size ** 2, heads_n, width // heads_n), dtype)
   logits = jax.random.normal(key, (b * r, grid, grid, 3, max(int(nh.num_bins), 1)), jnp.float32)

@@ -7,16 +7,14 @@ devices, 200k steps, Adam 1e-4). Variants, selected as
   synthetic   CPU-sized end-to-end run on the embedded synthetic scenes
               (a small ViT trained from scratch, small heads, 1000 steps of batch 4).
   synthetic_sparse  `synthetic` trained on LiDAR-sparse NOCS, scored on dense val.
-  synthetic_long  `synthetic` trained 7000 steps, a checkpoint every 500 with the oracle
-              attribution: what the method reaches with compute (README "Reference
-              run"; score it with --mode=eval alongside).
+  synthetic_long  `synthetic` trained 7000 steps, a checkpoint every 500 scored with the
+              oracle attribution (run --mode=eval alongside).
   cubeformer  the paper's Cubeformer baseline (direct box regression).
   tiny        `synthetic` shrunk to a 56 px input and 16-wide layers: the
               same code paths in about a second per step (tests).
 
-`VARIANTS` at the end of this file lists them; configs/README.md holds the
-measurements behind the values. Override any field on the command line:
-`--config.total_steps=6`.
+`VARIANTS` at the end of this file lists them. Override any field on the command
+line: `--config.total_steps=6`.
 """
 
 import ml_collections
@@ -25,21 +23,21 @@ import ml_collections
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   """Returns the paper configuration, or the variant named by `arg`."""
   config = ml_collections.ConfigDict()
-  config.seed = 0
+  config.seed = 0  # Seeds the init, dropout and every draw of the input pipeline.
 
   # -- Durations (global batch; steps count optimizer updates). ------------
-  config.batch_size = 128
-  config.total_steps = 200_000
-  config.ckpt_steps = 5_000
-  config.log_train_steps = 50
-  config.keep_checkpoints = 3
+  config.batch_size = 128  # Paper appendix C.4: 8 images on each of 16 devices.
+  config.total_steps = 200_000  # Paper appendix C.4.
+  config.ckpt_steps = 5_000  # A checkpoint (and the eval loop's next step) every this many.
+  config.log_train_steps = 50  # Mean train metrics over this many steps to metrics.jsonl.
+  config.keep_checkpoints = 3  # The newest checkpoints kept; older ones are deleted.
 
   # -- Data ---------------------------------------------------------------
   config.data = ml_collections.ConfigDict()
   config.data.name = "omninocs/all"  # TFDS name/config.
-  config.data.data_dir = ml_collections.config_dict.placeholder(str)
+  config.data.data_dir = ml_collections.config_dict.placeholder(str)  # None: TFDS's default.
   config.data.train_split = "train"  # The eval split is config.eval.split.
-  # SPEC §2: "diagonal" | "per_axis", or "auto": what the TFDS build measured in the maps.
+  # SPEC §2 "diagonal" | "per_axis", or "auto" (measured by the build); targets, losses, depth.
   config.data.nocs_normalization = "auto"
   # How the maps sit on the image grid, "block" | "subsample" (geometry.cameras), or "auto":
   # what the TFDS build measured (the same at nocs_image_downscale 1).
@@ -51,168 +49,103 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
   # -- Input pipeline ------------------------------------------------------
   config.input = ml_collections.ConfigDict()
-  config.input.image_size = 896  # Model resolution (square, multiple of 14).
-  config.input.max_instances = 16  # Per image; padded with valid = False.
-  config.input.scale_range = (0.5, 1.5)  # Paper appendix C.1.
-  config.input.photometric_jitter = False
-  config.input.box_jitter = 0.0  # Fraction of box size; 0 disables.
-  config.input.shuffle_buffer = 2_000
-  config.input.prefetch = 2
-  # tf.data autotuning. Off, map parallelism is one call per core (as fast on this 2-core
-  # machine, bench/data_pipeline.py), and deleting an iterator does not wait up to a
-  # minute for the autotuner's thread (TF 2.21; configs/README.md).
-  config.input.autotune = False
-  config.input.min_box_size = 1.0  # Pixels; narrower/shorter boxes after augmentation are dropped.
-  config.input.nocs_resample = "bilinear"  # GT NOCS on the RoI grid: "bilinear" | "nearest".
-  config.input.targets_impl = "tf"  # Per-object targets in "tf" ops (faster) | "numpy".
+  config.input.image_size = 896  # Paper appendix C.2 (square, a multiple of the 14 px patch).
+  config.input.max_instances = 16  # Boxes per training image; padded with box_valid False.
+  config.input.scale_range = (0.5, 1.5)  # Paper appendix C.1: random resize, intrinsics follow.
+  config.input.shuffle_buffer = 2_000  # Examples; each epoch reshuffled with its own seed.
 
   # -- Model ---------------------------------------------------------------
   config.model = ml_collections.ConfigDict()
-  config.model.kind = "nocsformer"  # "nocsformer" | "cubeformer".
+  config.model.kind = "nocsformer"  # "nocsformer" | "cubeformer" (models.registry).
   config.model.backbone = ml_collections.ConfigDict()
-  config.model.backbone.variant = "vitb14"  # vits14 | vitb14 | vitl14 | vitg14.
-  config.model.backbone.tap_blocks = (3, 6, 9, 12)
-  config.model.backbone.init_from = ml_collections.config_dict.placeholder(str)
-  # The paper freezes pretrained DINOv2 (stop_gradient, no optimizer state).
-  # Without pretrained weights (the offline synthetic run) a frozen random
-  # backbone is useless, so `synthetic` trains a small one.
-  config.model.backbone.frozen = True
+  config.model.backbone.variant = "vitb14"  # Paper appendix C.2: DINOv2 B/14 (or s, l, g).
+  config.model.backbone.tap_blocks = (3, 6, 9, 12)  # Paper appendix C.2: every third block.
+  config.model.backbone.init_from = ml_collections.config_dict.placeholder(str)  # convert_dinov2.
+  config.model.backbone.frozen = True  # Paper §4.1 (`synthetic`, with no weights, trains its ViT).
   # A frozen backbone without init_from is random DINOv2 features for the heads: refused
   # (config_checks.check_config) unless this names it as intended (test configs).
   config.model.backbone.allow_random_frozen = False
-  # Architecture overrides of the variant (None = the variant's; for tiny test models).
+  # Architecture overrides of the variant (None = the variant's), for small ViTs.
   config.model.backbone.embed_dim = ml_collections.config_dict.placeholder(int)
   config.model.backbone.depth = ml_collections.config_dict.placeholder(int)
   config.model.backbone.num_heads = ml_collections.config_dict.placeholder(int)
   config.model.backbone.mlp_dim = ml_collections.config_dict.placeholder(int)
-  # Initial LayerScale gamma: DINOv2's 1e-5 (pretrained weights replace it; from scratch
-  # 1.0 trained no differently, configs/README.md).
-  config.model.backbone.layer_scale_init = 1e-5
-  # Pad the 1 + (H/14)(W/14) tokens to a multiple of this (0: off), masking the
-  # padded keys: 4097 tokens at 896 px -> 4224 suits flash-attention kernels.
-  config.model.backbone.pad_tokens_to = 0
   config.model.dpt = ml_collections.ConfigDict()
-  config.model.dpt.width = 512
-  config.model.dpt.readout = "project"  # ignore | add | project.
-  config.model.dpt.tap_norm = False  # Backbone final LayerNorm on the taps (DinoV2.tap_norm).
-  config.model.dpt.reassemble_widths = (96, 192, 384, 768)  # DPT ViT-B reassemble channels.
-  config.model.roi_size = 28
-  # Optional full-resolution conv branch concatenated to the RoI features
-  # (models/image_skip.py; not in the paper: 0 = off).
+  config.model.dpt.width = 512  # Paper appendix C.2: DPT features of dimension 512 at 8x.
+  config.model.dpt.reassemble_widths = (96, 192, 384, 768)  # DPT's ViT-B reassemble channels.
+  config.model.roi_size = 28  # Paper §4.1: RoIAlign into 28 x 28 (NOCS maps 56 x 56).
+  # Conv branch on each box's pixels beside the RoI features (models/image_skip.py), for
+  # backbones trained from scratch whose patches are coarser than the objects.
   config.model.image_skip = ml_collections.ConfigDict()
-  config.model.image_skip.width = 0
-  config.model.image_skip.num_convs = 2
-  config.model.image_skip.mode = "image"  # image (convs, then RoIAlign) | roi (RoIAlign, then convs).
-  config.model.roi_sampling_ratio = 2
-  # In training the heads process `keep` RoIs of every `group` consecutive frames (valid
-  # boxes first, a random subset of a crowded group; nocsformer.select_train_rois): the
-  # padding slots cost head work for nothing. 0: every slot (the paper).
-  config.model.train_rois = ml_collections.ConfigDict({"group": 0, "keep": 0})
-  # Append the box's aspect ratio, angular size and cell rays to the RoI
-  # features (trunk.box_geometry_channels; not in the paper: False).
+  config.model.image_skip.width = 0  # Channels per conv; 0: no branch (the paper).
+  config.model.image_skip.num_convs = 2  # 3x3 convs (>= 2: the second halves the grid).
+  # The box's aspect ratio, angular size and cell rays as RoI channels (RoIAlign hides them).
   config.model.box_geometry = False
   config.model.nocs_head = ml_collections.ConfigDict()
-  config.model.nocs_head.kind = "transformer"  # transformer | maskrcnn | hourglass.
-  config.model.nocs_head.num_blocks = 10
-  config.model.nocs_head.width = 512
-  config.model.nocs_head.num_heads = 8
-  config.model.nocs_head.num_bins = 50  # 0 = continuous regression (ablation).
-  config.model.nocs_head.hourglass_depth = 2  # Stride-2 levels of the "hourglass" kind.
-  # > 0: a training-only category classifier on the NOCS head's features
-  # (heads.NOCSHead; loss.w_category). 0 = none, as in the paper.
-  config.model.nocs_head.num_categories = 0
+  config.model.nocs_head.kind = "transformer"  # Paper §4.1 (maskrcnn | hourglass: Table 6).
+  config.model.nocs_head.num_blocks = 10  # Paper §4.1: 10 self-attention blocks.
+  config.model.nocs_head.width = 512  # The paper gives none: the DPT width it reads.
+  config.model.nocs_head.num_heads = 8  # 64-wide attention heads.
+  config.model.nocs_head.num_bins = 50  # Paper §5.4: 50 bins; 0 = continuous regression.
   config.model.size_head = ml_collections.ConfigDict()
-  config.model.size_head.num_blocks = 2
+  config.model.size_head.num_blocks = 2  # The paper gives none: a few blocks on a pooled token.
   config.model.size_head.width = 512
   config.model.size_head.num_heads = 8
-  # Bins of log metres (the paper gives no range): 6.7 mm .. 55 m, 0.094 wide (~10 %); the
-  # prediction is a weighted bin centre, so a phone's thickness and a tram must be inside.
+  # Log-metre bins, 6.7 mm .. 55 m, 0.094 (~10 %) wide: a phone's thickness and a tram inside.
   config.model.size_head.num_bins = 96
   config.model.size_head.log_size_range = (-5.0, 4.0)
-  # > 0: a training-only category classifier on the size head's pooled token
-  # (heads.SizeHead; loss.w_category). 0 = none, as in the paper.
-  config.model.size_head.num_categories = 0
   config.model.pnp_head = ml_collections.ConfigDict()
-  config.model.pnp_head.width = 128
-  config.model.pnp_head.num_convs = 3
+  config.model.pnp_head.width = 128  # GDR-Net's Patch-PnP conv width.
+  config.model.pnp_head.num_convs = 3  # Stride-2 convs: the 56 x 56 NOCS grid to 7 x 7.
   config.model.pnp_head.mlp_dims = (1024, 256)  # FC widths after the convs (GDR-Net Patch-PnP).
-  config.model.pnp_head.stop_gradient = False  # True: PnP losses do not reach the NOCS head.
-  config.model.cube_head = ml_collections.ConfigDict()  # Cubeformer only (paper: unspecified).
+  config.model.cube_head = ml_collections.ConfigDict()  # Cubeformer (the paper gives no sizes).
   config.model.cube_head.num_blocks = 4
   config.model.cube_head.width = 512
   config.model.cube_head.num_heads = 8
   config.model.localization = ml_collections.ConfigDict()  # Closed-form depth (paper §4.2).
   config.model.localization.mask_threshold = 0.5  # Cells with sigmoid(mask) above it are used.
   config.model.localization.min_points = 4  # Fewer cells -> pose_valid False (+ fallback depth).
-  # Whether the solved depth's gradient (only loss.w_solved_depth has one) reaches the size.
-  # Off, `synthetic` got better sizes and a worse AP@25 (configs/README.md): kept on.
-  config.model.localization.size_gradient = True
-  # Whether that gradient reaches the rotation and centroid (the PnP head). From scratch,
-  # off, the rotation term leaves its plateau at ~100-150 steps instead of ~200-1000
-  # (`synthetic`, configs/README.md): early on the gradient through a solve on poor NOCS
-  # outweighs the rotation's own 0.1-weighted term.
+  # Whether the solved depth's gradient (loss.w_solved_depth) reaches the PnP head's pose.
   config.model.localization.pose_gradient = True
-  config.model.mlp_ratio = 4.0  # MLP hidden / width in every head transformer block.
-  # NOCS normalisation used to scale NOCS by size; follows config.data (a reference).
-  config.model.nocs_normalization = config.data.get_ref("nocs_normalization")
-  config.model.dropout = 0.2
+  config.model.dropout = 0.2  # Paper appendix C.4: 20 % in the MLPs.
   # Compute dtype: "auto" = bfloat16 on GPU/TPU, float32 on CPU (models.trunk.compute_dtype).
   config.model.dtype = "auto"
-  # layers.dot_product_attention: None = einsum on CPU, jax's pick elsewhere;
-  # "einsum" | "xla" | "cudnn" (flash attention on NVIDIA GPUs).
+  # layers.dot_product_attention: None (einsum on CPU, jax's pick elsewhere) | einsum | xla | cudnn.
   config.model.attention_impl = ml_collections.config_dict.placeholder(str)
-  # Recompute the heads' block activations in the backward pass, so the paper's 8 images per
-  # device fit an 80 GB GPU or a 32 GiB TPU v4 chip (+8 % FLOPs).
+  # Recompute block activations in the backward pass: 8 images per 80 GB GPU (+8 % FLOPs).
   config.model.remat = True
 
-  # -- Losses (paper §4.3 total = weighted sum) ------------------------------
+  # -- Losses (paper §4.3: total = weighted sum) -----------------------------
   config.loss = ml_collections.ConfigDict()
-  config.loss.w_mask = 1.0
+  config.loss.w_mask = 1.0  # The paper gives no weights: 1 each.
   config.loss.w_nocs = 1.0
   config.loss.w_nocs_l1 = 1.0  # L_nocs = CE + w_nocs_l1 * L1 (paper: the plain sum).
-  config.loss.w_category = 0.0  # CE of the auxiliary category classifier (if any).
-  # Reprojection (appendix C.3, no weight given) in input pixels: its gradient grows with the
-  # resolution, so the weight goes as 1 / image_size (0.1 at 168 px, here 0.1 * 168 / 896).
+  # Reprojection (appendix C.3), in input pixels: weight ~ 1 / image_size (0.1 at 168 px).
   config.loss.w_ss = 0.02
-  config.loss.ss_robust_px = 0.0  # Pseudo-Huber scale (px); 0 = the paper's plain distance.
-  # Symmetric objects (paper §6's open problem): the NOCS term takes, per instance, the
-  # lowest loss over the turns about +Z that map the GT category onto itself, and the
-  # rotation / reprojection terms use that turn (losses.symmetric_nocs_loss).
-  config.loss.symmetry = False  # The paper's recipe has none; `synthetic` turns it on.
-  config.loss.symmetry_turns = 12  # Even; candidates of a "z" class (k * 30 degrees).
+  # Symmetric objects: the NOCS, rotation and reprojection terms take the best turn about +Z.
+  config.loss.symmetry = False
   config.loss.w_size = 1.0
   # The size head's L1 term: "relative" |s - s_gt| / s_gt (paper) or "log" |log s - log s_gt|.
   config.loss.size_l1 = "relative"
-  config.loss.w_pnp = 1.0
+  config.loss.w_pnp = 1.0  # L_rot + L_centroid.
   config.loss.w_depth = 1.0  # Cubeformer only: L1 on log depth.
-  # L1 on the log of NOCSformer's closed-form depth (losses.solved_depth_loss): makes the
-  # NOCS spread and the size agree on the depth they compose into. Not in the paper: 0.
+  # L1 on the log of the closed-form depth (losses.solved_depth_loss). Not in the paper: 0.
   config.loss.w_solved_depth = 0.0
 
-  # -- Optimizer (paper appendix C.4) ----------------------------------------
+  # -- Optimizer (paper appendix C.4; Adam b1 0.9, decoupled weight decay: optim.py) ----
   config.optim = ml_collections.ConfigDict()
-  config.optim.learning_rate = 1e-4
-  # Adam moment decays (the paper gives none: optax/PyTorch defaults).
-  config.optim.adam_b1 = 0.9
-  config.optim.adam_b2 = 0.999
-  config.optim.warmup_steps = 1_000
-  # After the warmup (optim.learning_rate_schedule): the paper names no decay.
-  config.optim.decay = "none"  # none | cosine | linear (to the fraction below at total_steps).
-  config.optim.final_learning_rate_fraction = 0.0
-  config.optim.conv_weight_decay = 1e-6
-  config.optim.dense_weight_decay = 1e-4
-  # "decoupled" (AdamW) | "l2" (on the gradient, before Adam). The paper says neither; L2
-  # through Adam would pull every small-gradient weight to 0 at up to lr per step (optim.py).
-  config.optim.weight_decay_mode = "decoupled"
-  config.optim.grad_clip_norm = 10.0
-  # Regex over '/'-joined param paths: these params get no update and no Adam
-  # state (the frozen DINOv2 backbone, SPEC §6).
-  config.optim.frozen_params = r"^backbone(/|$)"
+  config.optim.learning_rate = 1e-4  # Paper appendix C.4.
+  config.optim.adam_b2 = 0.999  # The paper gives none: optax's and PyTorch's default.
+  config.optim.warmup_steps = 1_000  # Paper appendix C.4: linear warmup.
+  config.optim.decay = "none"  # After the warmup: none (paper) | cosine | linear, to 0 at the end.
+  config.optim.conv_weight_decay = 1e-6  # Paper appendix C.4.
+  config.optim.dense_weight_decay = 1e-4  # Paper appendix C.4: the MLP (dense) layers.
+  config.optim.grad_clip_norm = 10.0  # Paper appendix C.4: global norm of the trainable grads.
 
   # -- Sharding ------------------------------------------------------------
-  config.mesh = [("data", -1)]
+  config.mesh = [("data", -1)]  # (axis, size) pairs; -1: every device on the data axis.
   config.partition_rules = []  # [(regex over param path, PartitionSpec tuple)].
-  config.multihost = False
+  config.multihost = False  # jax.distributed.initialize() first (one process per host).
 
   # -- Evaluation ----------------------------------------------------------
   config.eval = ml_collections.ConfigDict()
@@ -248,22 +181,16 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 
   No pretrained weights exist offline and a frozen *random* DINOv2 gives features the
   heads cannot use, so this variant trains a small ViT (4 blocks, width 192, the DINOv2
-  code path) with everything else. The measurements behind the values below are in
-  configs/README.md.
+  code path) with everything else.
   """
-  # Sized to the main job's 15 min on the slow days (build included). At that budget twice
-  # the updates of half the batch beat batch 8 (500 steps) on every 3D metric.
+  # CPU-sized: at equal compute, more updates of a smaller batch score better.
   config.batch_size = 4
   config.total_steps = 1000
   config.ckpt_steps = 200
   config.log_train_steps = 10
-  # The version pins the build (1.4.0: symmetric objects' labels turned by a random
-  # symmetry, as real annotations are); input_pipeline.ensure_dataset builds it if absent.
+  # The version pins the build (1.4.0: symmetric objects' labels turned by a random symmetry).
   config.data.name = "omninocs/synthetic:1.4.0"
-  config.data.train_split = "train"
-  # 11 x 11 patches; DPT features 88 x 88. 168 px (12 x 12) scored the same over two seeds on
-  # two CPUs at a ~15 % dearer step: the slow days' 15 minutes took this (configs/README.md).
-  config.input.image_size = 154
+  config.input.image_size = 154  # 11 x 11 patches: 168 px scores the same at a dearer step.
   config.input.max_instances = 6
   config.input.shuffle_buffer = 256
   m = config.model
@@ -271,12 +198,12 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   m.backbone.embed_dim, m.backbone.depth, m.backbone.num_heads, m.backbone.mlp_dim = 192, 4, 3, 768
   m.backbone.tap_blocks = (1, 2, 3, 4)
   m.backbone.frozen = False
-  m.remat = False  # Small activations here; keeps the README's figures bit for bit.
+  m.remat = False  # The activations of this size fit; recomputing them would cost time.
   m.dpt.width = 32
   m.dpt.reassemble_widths = (32, 32, 64, 64)
   m.roi_size = 7  # NOCS grid 14 x 14 (median box 35 x 43 px at the 154 px input).
-  # Boxes of about three patches: the heads also read the image at their output grid.
-  m.image_skip.mode, m.image_skip.width, m.image_skip.num_convs = "roi", 32, 3
+  # Boxes of about three patches: the heads also read each box's pixels at their output grid.
+  m.image_skip.width, m.image_skip.num_convs = 32, 3
   # RoIAlign hides a box's aspect ratio and angular size (cues to category, proportions).
   m.box_geometry = True
   for head in (m.nocs_head, m.size_head, m.cube_head):
@@ -286,11 +213,9 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   m.pnp_head.width = 32
   m.pnp_head.mlp_dims = (128, 64)
   m.dropout = 0.0
-  # From scratch in a few hundred steps: a larger step, and a shorter Adam second-moment
-  # memory so the large gradients of the first steps stop damping the updates.
-  config.optim.learning_rate = 2e-3
+  config.optim.learning_rate = 2e-3  # From scratch in a few hundred steps: a larger step.
   config.optim.warmup_steps = 20
-  config.optim.adam_b2 = 0.99
+  config.optim.adam_b2 = 0.99  # A shorter memory: the first steps' large gradients stop damping.
   config.optim.decay = "cosine"  # Anneal over the short run (the paper's 200k steps have none).
   # The size and PnP terms are 10x the mask / NOCS terms and held those on a plateau.
   config.loss.w_size = 0.1
@@ -299,13 +224,12 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.loss.size_l1 = "log"
   config.loss.w_mask = 3.0  # The mask L2 is the smallest term; at 1 it gets little of the trunk.
   config.loss.w_nocs_l1 = 3.0  # The metric is the L1 error, but the CE term outweighs it.
-  config.loss.w_ss = 0.1  # ~1/4 of the NOCS term's gradient on the NOCS head at 168 px (~8 %
-  # less at 154: the gradient grows with the resolution; the 154 px runs kept 0.1).
+  config.loss.w_ss = 0.1  # ~1/4 of the NOCS term's gradient on the NOCS head at this size.
   config.loss.symmetry = True  # 1.4.0 labels symmetric objects with an arbitrary heading.
-  # The depth, not a head, limits the 3D boxes (the attribution); this term is on it: in
-  # half the compute, the AP@25 of 1150 steps of batch 8 without it (at a cost in sizes).
+  # The depth, not a head, limits the 3D boxes (the oracle attribution): this term trains it.
   config.loss.w_solved_depth = 1.0
-  m.localization.pose_gradient = False  # An early, reliable rotation: the better 3D boxes.
+  # From scratch, the gradient through a solve on poor NOCS outweighs the rotation's own term.
+  m.localization.pose_gradient = False
   config.eval.split = "val"
   config.eval.batch_size = 8
   # The baselines' statistics from the whole training split: the bar as high as it gets.
@@ -317,7 +241,7 @@ def _synthetic_sparse(config: ml_collections.ConfigDict) -> ml_collections.Confi
   """`synthetic` trained on LiDAR-sparse NOCS (the same scenes), scored on dense val.
 
   The KITTI / nuScenes / Waymo case: NOCS ground truth on a few % of an object's
-  pixels, masks dense. What the reprojection loss is for (README "Sparse NOCS").
+  pixels, masks dense. What the reprojection loss is for.
   """
   config.data.name = "omninocs/synthetic_sparse:1.4.0"
   return config
@@ -330,8 +254,8 @@ def _synthetic_long(config: ml_collections.ConfigDict) -> ml_collections.ConfigD
   schedule spans the whole run; every checkpoint is kept and scored (with the oracle
   attribution) by a separate `--mode=eval` process.
   """
-  config.batch_size = 8  # The reference run's batch (the main job's halves it for time).
-  config.total_steps = 7000  # 2.1-2.6 h at the slow days' 0.75-0.94 steps/s.
+  config.batch_size = 8
+  config.total_steps = 7000
   config.ckpt_steps = 500
   config.keep_checkpoints = 15  # All of them: the eval process may fall behind.
   config.log_train_steps = 50
@@ -340,34 +264,46 @@ def _synthetic_long(config: ml_collections.ConfigDict) -> ml_collections.ConfigD
   return config
 
 
-def _tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  """`synthetic` at test size: 56 px input, 4-block 16-wide backbone, 16-wide heads."""
+def tiny_sizes(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """`config` at test size: 56 px input, 4-block 16-wide backbone, 16-wide heads, batch 2.
+
+  Shrinks sizes only; the architecture choices (head kinds, regression or bins, switches)
+  stay, so any variant's code path runs in seconds (tests/configs builds each one).
+  """
   config.batch_size = 2
-  config.total_steps = 4
-  config.ckpt_steps = 2
-  config.log_train_steps = 1
   config.input.image_size = 56
   config.input.max_instances = 4
   config.input.shuffle_buffer = 16
+  m = config.model
+  m.backbone.embed_dim, m.backbone.depth, m.backbone.num_heads, m.backbone.mlp_dim = 16, 4, 2, 32
+  m.backbone.tap_blocks = (1, 2, 3, 4)
+  m.dpt.width, m.dpt.reassemble_widths = 16, (8, 8, 16, 16)
+  m.roi_size = 7  # NOCS grid 14 x 14.
+  if m.image_skip.width:
+    m.image_skip.width = 4
+  for head in (m.nocs_head, m.size_head, m.cube_head):
+    head.width, head.num_heads, head.num_blocks = 16, 2, 1
+  m.nocs_head.num_bins = min(m.nocs_head.num_bins, 5)  # 0 (regression) stays 0.
+  m.size_head.num_bins = 7
+  m.pnp_head.width, m.pnp_head.mlp_dims = 8, (16,)
+  m.localization.min_points = 1
+  return config
+
+
+def _tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """`synthetic` at test size (`tiny_sizes`), a few steps, on the paper's frozen backbone."""
+  tiny_sizes(config)
+  config.total_steps = 4
+  config.ckpt_steps = 2
+  config.log_train_steps = 1
   # Explicit, so model tests run without a prepared dataset to resolve "auto"
   # from; runs on the (synthetic, diagonal) tiny data check it against the record.
   config.data.nocs_normalization = "diagonal"
   config.data.map_alignment = "block"
   m = config.model
-  m.backbone.embed_dim, m.backbone.depth, m.backbone.num_heads, m.backbone.mlp_dim = 16, 4, 2, 32
-  m.backbone.tap_blocks = (1, 2, 3, 4)
   m.backbone.frozen = True  # The paper's path (no backbone gradient or Adam state).
   # Tests run that path on a random tiny backbone (no weights offline), on purpose.
   m.backbone.allow_random_frozen = True
-  m.dpt.width, m.dpt.reassemble_widths = 16, (8, 8, 16, 16)
-  m.roi_size = 7  # NOCS grid 14 x 14.
-  m.image_skip.width = 4
-  for head in (m.nocs_head, m.size_head, m.cube_head):
-    head.width, head.num_heads, head.num_blocks = 16, 2, 1
-  m.nocs_head.num_bins = 5
-  m.size_head.num_bins = 7
-  m.pnp_head.width, m.pnp_head.mlp_dims = 8, (16,)
-  m.localization.min_points = 1
   config.eval.batch_size = 2
   config.eval.baseline_frames = 16
   config.eval.num_visualizations = 1

@@ -265,7 +265,7 @@ def restore_state(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
     step = steps[-1] if step is None else int(step)
     if step not in steps:
       raise MissingCheckpointError(f"no checkpoint for step {step} in {ckpt.directory}")
-    model = registry.build_model(config.model)
+    model = registry.build_model(config)
     tx, _ = optim.make_optimizer(config)
     abstract, shardings = train_state_lib.abstract_train_state(config, model, tx, mesh)
     state, _ = ckpt.restore(abstract, step)

@@ -20,21 +20,11 @@ class SetupError(ConfigError):
   """The run cannot start here (workdir, dataset); the message says what to do."""
 
 
-NOCS_RESAMPLE = ("bilinear", "nearest")
-TARGETS_IMPLS = ("tf", "numpy")
-
-
 def input_problems(config: ml_collections.ConfigDict) -> list[str]:
   """What is wrong with the input pipeline's fields (part of `check_config`; also run by
   `input_pipeline.Params.from_config`, which tools and tests reach without it)."""
   inp = config.input
   problems = []
-  if inp.nocs_resample not in NOCS_RESAMPLE:
-    problems.append(f"config.input.nocs_resample={inp.nocs_resample!r} must be one of "
-                    f"{NOCS_RESAMPLE}")
-  if inp.targets_impl not in TARGETS_IMPLS:
-    problems.append(f"config.input.targets_impl={inp.targets_impl!r} must be one of "
-                    f"{TARGETS_IMPLS}")
   try:
     lo, hi = (float(v) for v in inp.scale_range)
     ordered = 0 < lo <= hi
@@ -80,22 +70,6 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   need(not (config.eval.attribution and config.model.kind != "nocsformer"),
        "eval.attribution", config.eval.attribution,
        "needs model.kind='nocsformer' (the oracles recompose its NOCS-based boxes)")
-  budget = config.model.train_rois
-  for key in ("group", "keep"):
-    value = budget[key]
-    need(isinstance(value, int) and not isinstance(value, bool) and value >= 0,
-         f"model.train_rois.{key}", value, "must be an integer >= 0 (0: every RoI)")
-  if budget.keep:
-    need(budget.group > 0 and config.batch_size % budget.group == 0, "model.train_rois.group",
-         budget.group, f"must divide batch_size={config.batch_size} when train_rois.keep > 0")
-    need(config.model.kind == "nocsformer", "model.train_rois.keep", budget.keep,
-         "needs model.kind='nocsformer' (the heads it budgets)")
-  robust = config.loss.ss_robust_px
-  need(isinstance(robust, (int, float)) and math.isfinite(robust) and robust >= 0,
-       "loss.ss_robust_px", robust, "must be finite and >= 0 (0: the plain distance)")
-  turns = config.loss.symmetry_turns
-  need(isinstance(turns, int) and not isinstance(turns, bool) and turns >= 2 and turns % 2 == 0,
-       "loss.symmetry_turns", turns, "must be an even integer >= 2 (it includes the half turn)")
   need(not (config.loss.symmetry and config.model.kind != "nocsformer"), "loss.symmetry",
        config.loss.symmetry, "needs model.kind='nocsformer' (it picks the turn by the NOCS loss)")
   lr = config.optim.learning_rate

@@ -100,7 +100,7 @@ def _baseline_settings(config: ml_collections.ConfigDict) -> str:
                      "frames": config.eval.baseline_frames, "grid": 2 * config.model.roi_size,
                      "image_size": config.input.image_size,
                      "max_instances": config.input.max_instances,
-                     "normalization": config.model.nocs_normalization,
+                     "normalization": config.data.nocs_normalization,
                      "batch_size": config.eval.batch_size}, sort_keys=True)
 
 
@@ -217,11 +217,11 @@ def evaluate(config: ml_collections.ConfigDict, predict_fn: Callable[[dict], dic
     per_kind = {"model": outputs}
     for kind in (baselines_lib.BASELINES if baselines is not None else ()):
       per_kind[kind] = baselines_lib.baseline_outputs(
-          baselines, batch, kind, config.model.nocs_normalization,
+          baselines, batch, kind, config.data.nocs_normalization,
           config.model.localization.mask_threshold)
     for oracle in oracles:
       per_kind[f"oracle_{oracle}"] = attribution.oracle_outputs(
-          outputs, batch, oracle, normalization=config.model.nocs_normalization,
+          outputs, batch, oracle, normalization=config.data.nocs_normalization,
           mask_threshold=config.model.localization.mask_threshold,
           min_points=config.model.localization.min_points)
     for kind, errors in depth_errors.items():

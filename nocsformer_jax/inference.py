@@ -384,7 +384,7 @@ class NOCSformerPredictor:
     self.image_size = int(config.input.image_size)
     self.max_instances = int(config.input.max_instances)
     self.mask_threshold = float(config.model.localization.mask_threshold)
-    self.normalization = str(config.model.nocs_normalization)
+    self.normalization = str(config.data.nocs_normalization)
     self.trace_counts = {"model": 0, "resize": 0}
     self._model_fns: dict[tuple[int, ...], Callable] = {}
     self._resize_fns: dict[tuple[int, int], Callable] = {}

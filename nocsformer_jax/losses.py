@@ -35,10 +35,7 @@ Choices the paper leaves open (documented here, one place):
     probability > 0.5, the threshold of `evaluation`), a binary mask that
     carries no gradient; per instance, the mean over those cells (an
     instance whose predicted mask is empty contributes 0 and is not
-    counted). `loss.ss_robust_px = delta > 0` replaces the distance `d` by the
-    pseudo-Huber `sqrt(d^2 + delta^2) - delta` (smooth at 0, linear beyond
-    delta px); 0 keeps the paper's plain distance. Cells whose point lands
-    behind the camera (z < `_MIN_DEPTH`) are dropped. Pixels make the term
+    counted). Cells whose point lands behind the camera (z < `_MIN_DEPTH`) are dropped. Pixels make the term
     grow with the input resolution and the object's image size: its weight
     is set per config (`configs/omninocs.py`), by measurement.
   * Size: CE over log-size bins (uniform over `model.size_head.log_size_range`
@@ -53,7 +50,7 @@ Choices the paper leaves open (documented here, one place):
     — box units from the box centre, the PnP head's output space.
   * Symmetric objects (`loss.symmetry`, off by default): per instance the NOCS
     term is the minimum over the GT turned by each symmetry of its category
-    (`symmetric_nocs_loss`: the half turn of a `"z180"` class, `symmetry_turns`
+    (`symmetric_nocs_loss`: the half turn of a `"z180"` class, `SYMMETRY_TURNS`
     steps of a full turn for a `"z"` class), and the rotation and reprojection
     terms use the GT rotation turned by the same turn (`turn_rotation`), so all
     terms agree on one label. Asymmetric classes are untouched, bit for bit.
@@ -64,10 +61,7 @@ Choices the paper leaves open (documented here, one place):
     the depth they compose into (the softmax-expected NOCS shrink towards 0.5 where
     the head is unsure, which puts the solved box too near: README "Reference run").
   * total = w_size L_size + w_mask L_mask + w_nocs L_nocs + w_ss L_ss
-    + w_pnp (L_rot + L_centroid) [+ w_category L_category, the softmax CE of
-    the optional auxiliary classifiers `category_logits` (NOCS head) and
-    `size_category_logits` (size head), summed (not in the paper)]
-    [+ w_solved_depth L_solved_depth].
+    + w_pnp (L_rot + L_centroid) [+ w_solved_depth L_solved_depth].
 
 Cubeformer (`config.model.kind == "cubeformer"`): L1 on the allocentric 6D
 rotation, L2 (Euclidean) on the centroid offset (box units), L1 on log depth
@@ -87,6 +81,9 @@ from nocsformer_jax.data import categories
 _MIN_DEPTH = 1e-3
 # Smallest box side (pixels) used as a divisor: padding boxes may be empty.
 _MIN_BOX_SIDE = 1e-3
+# Candidate turns of a `"z"`-symmetric class: k * 30 degrees. Even, so the half turn of a
+# `"z180"` class is among them.
+SYMMETRY_TURNS = 12
 
 
 def _safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
@@ -112,15 +109,11 @@ def _cell_mean(per_cell: jax.Array, weight: jax.Array):
   return mean, total > 0
 
 
-def instance_valid(batch: Mapping[str, Any],
-                   outputs: Mapping[str, Any] | None = None) -> jax.Array:
-  """`(B, R)` bool: a real box of a real (non-padding) image that the heads processed
-  (`outputs["roi_trained"]`, under a `model.train_rois` budget)."""
+def instance_valid(batch: Mapping[str, Any]) -> jax.Array:
+  """`(B, R)` bool: a real box of a real (non-padding) image."""
   valid = jnp.asarray(batch["box_valid"], bool)
   if "image_valid" in batch:
     valid = valid & jnp.asarray(batch["image_valid"], bool)[:, None]
-  if outputs is not None and "roi_trained" in outputs:
-    valid = valid & outputs["roi_trained"]
   return valid
 
 
@@ -172,27 +165,6 @@ def nocs_bin_index(nocs: jax.Array, num_bins: int) -> jax.Array:
   return jnp.clip(jnp.floor(nocs * num_bins), 0, num_bins - 1).astype(jnp.int32)
 
 
-# The optional training-only classifiers' outputs (NOCS head, size head).
-CATEGORY_LOGIT_KEYS = ("category_logits", "size_category_logits")
-
-
-def category_loss(category_logits, category, valid):
-  """Softmax CE of the auxiliary classifier: `(B, R, C)` logits, `(B, R)` int ids.
-
-  Returns `(B, R)`, 0 where not `valid` (padding may hold any id). `C` must
-  cover the category list (ids are `categories.CATEGORIES` indices).
-  """
-  if category_logits.shape[-1] < categories.NUM_CATEGORIES:
-    raise ValueError(f"{category_logits.shape[-1]} category logits cannot score the "
-                     f"{categories.NUM_CATEGORIES} categories: set "
-                     f"model.nocs_head.num_categories (or size_head.num_categories) = "
-                     f"{categories.NUM_CATEGORIES}")
-  logp = jax.nn.log_softmax(category_logits.astype(jnp.float32), axis=-1)
-  ids = jnp.clip(jnp.asarray(category, jnp.int32), 0, category_logits.shape[-1] - 1)
-  ce = -jnp.take_along_axis(logp, ids[..., None], axis=-1)[..., 0]
-  return jnp.where(valid, ce, 0.0)
-
-
 def nocs_loss(nocs_logits, nocs_pred, gt_nocs, nocs_valid, valid):
   """Binned softmax CE + L1 on the decoded value, only where GT NOCS is valid.
 
@@ -223,7 +195,7 @@ def nocs_loss(nocs_logits, nocs_pred, gt_nocs, nocs_valid, valid):
 
 
 def reprojection_loss(nocs_pred, mask_logits, boxes, intrinsics, rotation, translation,
-                      size, valid, normalization="diagonal", robust_px=0.0):
+                      size, valid, normalization="diagonal"):
   """Self-supervised NOCS reprojection error (appendix C.3), in model-input pixels.
 
   Args:
@@ -236,7 +208,6 @@ def reprojection_loss(nocs_pred, mask_logits, boxes, intrinsics, rotation, trans
     size: `(B, R, 3)` GT extents (metres).
     valid: `(B, R)` bool.
     normalization: NOCS normalisation of the data (`geometry.NORMALIZATIONS`).
-    robust_px: pseudo-Huber scale in pixels; 0 = the plain distance (paper).
 
   Returns:
     `(B, R)` per-instance mean residual (pixels), `(B, R)` bool supervised
@@ -261,10 +232,6 @@ def reprojection_loss(nocs_pred, mask_logits, boxes, intrinsics, rotation, trans
   pixels = geometry.project(cam, k)  # (B, R, S*S, 2)
   target = geometry.roi_grid_centers(boxes, s).reshape(b, r, s * s, 2)
   dist = _safe_norm(pixels - target).reshape(b, r, s, s)
-  if robust_px < 0:
-    raise ValueError(f"loss.ss_robust_px must be >= 0, got {robust_px}")
-  if robust_px > 0:
-    dist = jnp.sqrt(jnp.square(dist) + robust_px ** 2) - robust_px
 
   # The predicted mask, binarised: a constant of the loss (no gradient to the mask).
   on_mask = jax.lax.stop_gradient(mask_logits) > 0
@@ -274,7 +241,7 @@ def reprojection_loss(nocs_pred, mask_logits, boxes, intrinsics, rotation, trans
 
 
 def symmetric_nocs_loss(nocs_logits, nocs_pred, gt_nocs, nocs_valid, valid, category,
-                        num_turns, w_nocs_l1):
+                        w_nocs_l1, num_turns=SYMMETRY_TURNS):
   """The NOCS loss minimised over the turns about +Z that map each GT object onto itself.
 
   A symmetric object's label is one of several equivalent ones (a bottle's heading is
@@ -291,8 +258,8 @@ def symmetric_nocs_loss(nocs_logits, nocs_pred, gt_nocs, nocs_valid, valid, cate
   Args:
     nocs_logits, nocs_pred, gt_nocs, nocs_valid, valid: as `nocs_loss`.
     category: `(B, R)` int ids (`data.categories.CATEGORIES` indices).
-    num_turns: even `K`; the candidates of a `"z"` class are `2 pi k / K`.
     w_nocs_l1: weight of the L1 in the selection score (`config.loss.w_nocs_l1`).
+    num_turns: even `K`; the candidates of a `"z"` class are `2 pi k / K`.
 
   Returns:
     dict `ce`, `l1` of `(B, R)` values at the chosen turn, `(B, R)` bool supervised,
@@ -426,10 +393,7 @@ OPTIONAL_WEIGHTS = {"solved_depth": "w_solved_depth"}
 
 
 def weighted_terms(config) -> dict[str, str]:
-  """Term name -> weight key of every weighted term `config`'s NOCSformer total has.
-
-  (The category term is left out: it exists only with a classifier head.)
-  """
+  """Term name -> weight key of every weighted term `config`'s NOCSformer total has."""
   return {**NOCSFORMER_WEIGHTS,
           **{t: w for t, w in OPTIONAL_WEIGHTS.items() if config.loss[w]}}
 
@@ -449,7 +413,7 @@ def nocsformer_losses(outputs, batch, config):
   if num_bins == 0:
     nocs_logits = None  # Continuous-regression ablation: L1 only.
   lw = config.loss
-  valid = instance_valid(batch, outputs)
+  valid = instance_valid(batch)
   f32 = jnp.float32
 
   l_mask, v_mask = mask_loss(outputs["mask_logits"], jnp.asarray(batch["mask"]),
@@ -459,7 +423,7 @@ def nocsformer_losses(outputs, batch, config):
     # One label per instance for every term: the turn its NOCS term picks.
     nocs_terms, v_nocs, best, turn = symmetric_nocs_loss(
         nocs_logits, outputs["nocs"], jnp.asarray(batch["nocs"]), batch["nocs_valid"], valid,
-        batch["category"], lw.symmetry_turns, lw.w_nocs_l1)
+        batch["category"], lw.w_nocs_l1)
     rotation = turn_rotation(rotation, best, turn)
     rotation_allo = turn_rotation(rotation_allo, best, turn)
   else:
@@ -469,7 +433,7 @@ def nocsformer_losses(outputs, batch, config):
       outputs["nocs"], outputs["mask_logits"], jnp.asarray(batch["boxes"]),
       jnp.asarray(batch["intrinsics"]), rotation,
       jnp.asarray(batch["translation"]), jnp.asarray(batch["size"]), valid,
-      normalization=config.data.nocs_normalization, robust_px=lw.ss_robust_px)
+      normalization=config.data.nocs_normalization)
   size_terms, v_size = size_loss(outputs.get("size_logits"), outputs["size"],
                                  jnp.asarray(batch["size"]), valid,
                                  tuple(config.model.size_head.log_size_range),
@@ -492,12 +456,6 @@ def nocsformer_losses(outputs, batch, config):
   terms["size"] = terms["size_ce"] + terms["size_l1"]
   terms["pnp"] = terms["rot"] + terms["centroid"]
   total = sum(lw[weight] * terms[term] for term, weight in NOCSFORMER_WEIGHTS.items())
-  classifiers = [k for k in CATEGORY_LOGIT_KEYS if k in outputs]
-  if classifiers:
-    l_cat = sum(category_loss(outputs[k], jnp.asarray(batch["category"]), valid)
-                for k in classifiers)
-    terms["category"] = _instance_mean(l_cat, valid)
-    total = total + lw.w_category * terms["category"]
   if lw.w_solved_depth:  # Off: the paper's loss, bit for bit (the term is not even built).
     _require(outputs, ("depth",), "model output")
     l_depth, v_depth = solved_depth_loss(outputs["depth"], batch["translation"], valid)

@@ -1,36 +1,34 @@
 """The paper's optimizer recipe (appendix C.4) as an optax transformation.
 
-Adam, base learning rate `config.optim.learning_rate` (1e-4), linear warmup
-over `config.optim.warmup_steps` (1000) and then *constant*: the paper names
-a warmup and 200k steps but no decay, so the paper config applies none
+Adam (b1 `ADAM_B1`, b2 `config.optim.adam_b2`), base learning rate
+`config.optim.learning_rate` (1e-4), linear warmup over
+`config.optim.warmup_steps` (1000) and then *constant*: the paper names a
+warmup and 200k steps but no decay, so the paper config applies none
 (`config.optim.decay = "none"`). Short runs (the CPU `synthetic` config) can
-anneal after the warmup: `"cosine"` or `"linear"` down to
-`config.optim.final_learning_rate_fraction` of the base rate at
-`config.total_steps`. Weight decay `config.optim.conv_weight_decay` (1e-6) on
-convolution kernels and `config.optim.dense_weight_decay` (1e-4) on dense /
-MLP / attention kernels, none on biases, norm scales, embeddings, tokens, in
-one of two senses the paper does not choose between
-(`config.optim.weight_decay_mode`):
+anneal after the warmup: `"cosine"` or `"linear"` down to 0 at
+`config.total_steps`.
 
-  * `"decoupled"` (default; AdamW): `rate * p` is added to the Adam direction
-    and scaled by the learning rate: a shrink of `lr * rate` per step (1e-8
-    per step for dense kernels at the paper's 1e-4, ~0.2 % over 200k steps);
-  * `"l2"`: `rate * p` is added to the gradient before clipping and Adam, as
-    `rate / 2 * ||p||^2` in the loss would (a Keras `kernel_regularizer`
-    `l2(rate / 2)`). Adam normalises it: where the loss gradient is small the
-    decay moves a weight by up to `lr` per step, far stronger.
+Weight decay `config.optim.conv_weight_decay` (1e-6) on convolution kernels and
+`config.optim.dense_weight_decay` (1e-4) on dense / MLP / attention kernels,
+none on biases, norm scales, embeddings, tokens. The paper does not say in which
+sense; it is decoupled (AdamW): `rate * p` is added to the Adam direction and
+scaled by the learning rate, a shrink of `lr * rate` per step (1e-8 per step for
+dense kernels at the paper's 1e-4, ~0.2 % over 200k steps). An L2 term in the
+loss would instead go through Adam, which normalises it: where the loss gradient
+is small it would move a weight by up to `lr` per step, far stronger.
 
 Global-norm clipping at `config.optim.grad_clip_norm` (10), computed over the
 trainable params only.
 
-Frozen params (regex `config.optim.frozen_params` over the '/'-joined param
-path, the DINOv2 backbone by default) go through `optax.set_to_zero()` inside
-`optax.multi_transform`: they never change and no Adam moments are allocated
-for them (the Adam state holds `MaskedNode`s in their place).
+With `config.model.backbone.frozen` (the paper), the backbone's params
+(`FROZEN_PARAMS`, a regex over the '/'-joined param path) go through
+`optax.set_to_zero()` inside `optax.multi_transform`: they never change and no
+Adam moments are allocated for them (the Adam state holds `MaskedNode`s in their
+place).
 """
 
 import re
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +42,9 @@ NO_DECAY = "no_decay"
 
 _CONV_RE = re.compile(r"conv", re.IGNORECASE)  # Conv, ConvTranspose, conv_0, ...
 _KERNEL_NAMES = ("kernel", "weight", "w")
+# The params of a frozen backbone: the models' `backbone` sub-tree.
+FROZEN_PARAMS = r"^backbone(/|$)"
+ADAM_B1 = 0.9  # The paper gives no moment decays: optax's and PyTorch's default.
 
 
 def path_to_str(path: tuple[Any, ...]) -> str:
@@ -98,7 +99,7 @@ def weight_decay_kind(path: str, ndim: int) -> str:
   return DENSE
 
 
-def param_labels(params: Any, frozen_params: str | None = r"^backbone(/|$)") -> Any:
+def param_labels(params: Any, frozen_params: str | None = FROZEN_PARAMS) -> Any:
   """Tree of labels (`FROZEN`, `CONV`, `DENSE`, `NO_DECAY`) matching `params`."""
   frozen_re = re.compile(frozen_params) if frozen_params else None
 
@@ -120,17 +121,15 @@ def learning_rate_schedule(config) -> optax.Schedule:
   Warmup: `lr(step) = base * (step + 1) / warmup` (the first update already
   moves; a schedule that is 0 at step 0 would waste it). `warmup_steps = 0`
   means no warmup. After it, with `t = (step - warmup) / (total_steps -
-  warmup)` and `f = final_learning_rate_fraction`, the factor is 1 (`none`),
-  `f + (1 - f) (1 + cos(pi t)) / 2` (`cosine`) or `1 - (1 - f) t`
-  (`linear`); so the first post-warmup step has the base rate and the last
-  one (`t < 1`) still moves.
+  warmup)`, the factor is 1 (`none`), `(1 + cos(pi t)) / 2` (`cosine`) or
+  `1 - t` (`linear`); so the first post-warmup step has the base rate and the
+  last one (`t < 1`) still moves.
   """
   base = float(config.optim.learning_rate)
   warmup = int(config.optim.warmup_steps)
   decay = str(config.optim.decay)
   if decay not in LR_DECAYS:
     raise ValueError(f"config.optim.decay={decay!r}; expected one of {LR_DECAYS}")
-  final = float(config.optim.final_learning_rate_fraction)
   # Only a decay needs the run length.
   decay_steps = 1 if decay == "none" else max(int(config.total_steps) - max(warmup, 0), 1)
 
@@ -141,20 +140,16 @@ def learning_rate_schedule(config) -> optax.Schedule:
       factor = jnp.minimum((step + 1.0) / warmup, 1.0)
     t = jnp.clip((step - max(warmup, 0)) / decay_steps, 0.0, 1.0)
     if decay == "cosine":
-      factor = factor * (final + (1.0 - final) * 0.5 * (1.0 + jnp.cos(jnp.pi * t)))
+      factor = factor * (0.5 * (1.0 + jnp.cos(jnp.pi * t)))
     elif decay == "linear":
-      factor = factor * (1.0 - (1.0 - final) * t)
+      factor = factor * (1.0 - t)
     return base * factor
 
   return schedule
 
 
-WEIGHT_DECAY_MODES = ("decoupled", "l2")
-
-
 def _decoupled_weight_decay(rates: dict[str, float]) -> optax.GradientTransformation:
-  """`u + rate(label(path)) * p`, with the rate chosen from the param's path (used on the
-  Adam direction for `"decoupled"`, on the gradient for `"l2"`).
+  """`u + rate(label(path)) * p` on the Adam direction, the rate chosen from the param's path.
 
   Works on the sub-trees `optax.multi_transform` hands its inner transforms
   (frozen leaves are `MaskedNode`s, which have no leaves and are skipped).
@@ -186,22 +181,14 @@ def make_optimizer(config) -> tuple[optax.GradientTransformation, optax.Schedule
   schedule = learning_rate_schedule(config)
   rates = {CONV: float(config.optim.conv_weight_decay),
            DENSE: float(config.optim.dense_weight_decay), NO_DECAY: 0.0}
-  mode = str(config.optim.weight_decay_mode)
-  if mode not in WEIGHT_DECAY_MODES:
-    raise ValueError(f"config.optim.weight_decay_mode={mode!r}; expected one of "
-                     f"{WEIGHT_DECAY_MODES}")
-  decay = _decoupled_weight_decay(rates)
   trainable = optax.chain(
-      *([decay] if mode == "l2" else []),
       optax.clip_by_global_norm(float(config.optim.grad_clip_norm)),
-      optax.scale_by_adam(b1=float(config.optim.adam_b1), b2=float(config.optim.adam_b2)),
-      *([decay] if mode == "decoupled" else []),
+      optax.scale_by_adam(b1=ADAM_B1, b2=float(config.optim.adam_b2)),
+      _decoupled_weight_decay(rates),
       optax.scale_by_learning_rate(schedule),
   )
   # A trainable backbone (config.model.backbone.frozen = False) freezes nothing.
-  # (Optimizer-only configs without a model section keep the frozen default.)
-  backbone_frozen = config.model.backbone.frozen if "model" in config else True
-  frozen_params = config.optim.frozen_params if backbone_frozen else None
+  frozen_params = FROZEN_PARAMS if config.model.backbone.frozen else None
 
   def labels(params):
     return jax.tree.map(lambda l: FROZEN if l == FROZEN else "trainable",
@@ -214,12 +201,3 @@ def make_optimizer(config) -> tuple[optax.GradientTransformation, optax.Schedule
 def opt_state_size(opt_state: Any) -> int:
   """Number of array elements held by an optimizer state (for checks and logs)."""
   return sum(int(jnp.size(x)) for x in jax.tree.leaves(opt_state))
-
-
-def count_params(params: Any, predicate: Callable[[str], bool] | None = None) -> int:
-  """Number of parameters, optionally only those whose path satisfies `predicate`."""
-  total = 0
-  for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
-    if predicate is None or predicate(path_to_str(path)):
-      total += int(jnp.size(leaf))
-  return total

@@ -176,11 +176,11 @@ def _state_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDic
   normalisation, and it creates no params (tests/train_test.py checks that both
   normalisations give the same state). An `auto` normalisation gets a placeholder.
   """
-  if config.model.nocs_normalization != conventions.AUTO:
+  if config.data.nocs_normalization != conventions.AUTO:
     return config
   placeholder = config.copy_and_resolve_references()
   with placeholder.unlocked():
-    placeholder.data.nocs_normalization = placeholder.model.nocs_normalization = "diagonal"
+    placeholder.data.nocs_normalization = "diagonal"
   return placeholder
 
 
@@ -197,7 +197,7 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
     # fresh state's init compiles (~10 s of mostly one core, beside the build's own start).
     state_config = _state_config(config)
     state, state_shardings = train_state_lib.create_train_state(
-        state_config, registry.build_model(state_config.model), tx, mesh)
+        state_config, registry.build_model(state_config), tx, mesh)
     build.wait()
   # Before config.json is written: the run records the convention it trains with.
   try:
@@ -227,7 +227,7 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   if jax.process_index() == 0:
     # The predictor and the eval loop rebuild the model from this file.
     checkpointing.write_text_atomic(config_file, config.to_json_best_effort(indent=2))
-  model = registry.build_model(config.model)
+  model = registry.build_model(config)
   logging.info("Parameters per part: %s", registry.param_counts(state.params))
 
   train_iter = input_pipeline.create_train_iterator(config)

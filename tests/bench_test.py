@@ -19,8 +19,7 @@ SCRIPTS = {
     "iou_3d.py": ("pairs_per_s", "reference_pairs_per_s", "ratio", "matrix", "max_abs_iou_diff"),
     "evaluator.py": ("frames_per_s", "boxes_only_frames_per_s", "frames"),
     "gpu_step.py": ("step_s", "flops", "peak_flops", "mfu", "device_kind", "memory_analysis"),
-    "data_pipeline.py": ("raw_png_decode", "pipeline_train", "pipeline_eval", "targets_numpy",
-                         "ratio"),
+    "data_pipeline.py": ("raw_png_decode", "pipeline_train", "pipeline_eval", "ratio"),
     "huge_pages.py": ("summary", "ratio", "runs", "applied"),
     "paper_compile.py": ("compile_s", "batch_per_device", "saved_residuals_per_device",
                          "memory_analysis_per_device", "train_state_bytes"),
@@ -61,8 +60,7 @@ def test_quick_run_writes_json(script, tmp_path):
     _, why_not = host_memory.huge_pages_environment_here("on", {})
     assert result["applied"] == (why_not == ""), (result["applied"], why_not)
   if script == "data_pipeline.py":  # Every row measured, even when a pass is short.
-    for row in ("raw_png_decode", "pipeline_train", "pipeline_eval", "pipeline_eval_numpy",
-                "stage_full", "stage_no_targets", "stage_no_resize", "stage_no_antialias"):
+    for row in ("raw_png_decode", "pipeline_train", "pipeline_eval", "stage_full", "stage_no_targets", "stage_no_resize", "stage_no_antialias"):
       assert result[row]["rate"] > 0 and result[row]["cpu_ms_per_item"] > 0, (row, result[row])
     assert 0 < result["ratio"] < 10
 

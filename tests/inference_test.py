@@ -37,7 +37,7 @@ def workdir(tmp_path_factory):
   from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
   config = tiny_config()
   path = tmp_path_factory.mktemp("workdir")
-  model = registry.build_model(config.model)
+  model = registry.build_model(config)
   tx, _ = optim.make_optimizer(config)
   state, _ = train_state.create_train_state(config, model, tx, sharding.make_mesh(config.mesh))
   (path / checkpointing.CONFIG_FILE).write_text(config.to_json_best_effort(indent=2))

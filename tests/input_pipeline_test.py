@@ -17,6 +17,8 @@ from nocsformer_jax import geometry
 from nocsformer_jax import input_pipeline as ip
 from nocsformer_jax.data import conventions
 
+import numpy_targets  # tests/helpers: the NumPy reference of the targets.
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
 DUMMY = REPO / "datasets" / "omninocs" / "dummy_data"
 sys.path.insert(0, str(REPO / "datasets"))
@@ -74,7 +76,7 @@ def _raw(data_dir: str, split: str = "train") -> list[dict]:
 # -- Targets against a direct per-cell computation ------------------------------
 
 
-def _direct_cell(nocs_raw, inst, oid, has_mask, d, u, v, resample):
+def _direct_cell(nocs_raw, inst, oid, has_mask, d, u, v):
   """One RoI cell, written out by hand (image point (u, v) in full-res pixels)."""
   h, w = inst.shape
   xm, ym = u / d, v / d
@@ -85,9 +87,7 @@ def _direct_cell(nocs_raw, inst, oid, has_mask, d, u, v, resample):
   mask_valid = inside and label != 65535 and has_mask
   nocs_valid = mask and nocs_raw[r, c, 3] != 0
   value = np.zeros(3)
-  if nocs_valid and resample == "nearest":
-    value = nocs_raw[r, c, :3] / 65535.0
-  elif nocs_valid:
+  if nocs_valid:
     num, den = np.zeros(3), 0.0
     for rr in (math.floor(ym - 0.5), math.floor(ym - 0.5) + 1):
       for cc in (math.floor(xm - 0.5), math.floor(xm - 0.5) + 1):
@@ -99,21 +99,26 @@ def _direct_cell(nocs_raw, inst, oid, has_mask, d, u, v, resample):
   return value, nocs_valid, float(mask), mask_valid
 
 
-@pytest.mark.parametrize("resample", ["bilinear", "nearest"])
-def test_targets_match_a_direct_computation(data_dir, resample):
-  params = ip.Params.from_config(_config(data_dir, nocs_resample=resample))
+def _tf_targets(params, **args):
+  """`compute_targets_tf` run eagerly on NumPy arguments, NumPy out."""
+  out = ip.compute_targets_tf(params=params, **{k: tf.constant(v) for k, v in args.items()})
+  return {k: v.numpy() for k, v in out.items()}
+
+
+def test_targets_match_a_direct_computation(data_dir):
+  params = ip.Params.from_config(_config(data_dir))
   s = params.roi_output_size
   sx, sy, ox, oy = 1.31, 1.27, 5, 3
   checked = 0
   for name, ex in _decoded(data_dir).items():
     objs = ex["objects"]
     n = len(objs["object_id"])
-    out = ip.compute_targets(
-        intrinsics=ex["intrinsics"], downscale=ex["nocs_image_downscale"], nocs_raw=ex["nocs"],
-        instances=ex["instances"], category=objs["category"], object_id=objs["object_id"],
-        rotation=objs["rotation"], translation=objs["translation"], size=objs["size"],
-        box2d=objs["box2d"], has_mask=objs["has_mask"], scale=(sx, sy), offset=(ox, oy),
-        visible=(200, 200), box_noise=np.zeros((n, 4)), params=params)
+    out = _tf_targets(
+        params, intrinsics=ex["intrinsics"], downscale=ex["nocs_image_downscale"],
+        nocs_raw=ex["nocs"], instances=ex["instances"], category=objs["category"],
+        object_id=objs["object_id"], rotation=objs["rotation"], translation=objs["translation"],
+        size=objs["size"], box2d=objs["box2d"], has_mask=objs["has_mask"], scale=(sx, sy),
+        offset=(ox, oy), visible=(200, 200))
     fx, fy, cx, cy = ex["intrinsics"].astype(np.float64)
     np.testing.assert_allclose(out["intrinsics"], [fx * sx, fy * sy, cx * sx - ox, cy * sy - oy],
                                rtol=1e-6)
@@ -138,7 +143,7 @@ def test_targets_match_a_direct_computation(data_dir, resample):
           v = box[1] + (i + 0.5) * (box[3] - box[1]) / s
           value, nv, mask, mv = _direct_cell(ex["nocs"], inst, int(objs["object_id"][k]),
                                              bool(objs["has_mask"][k]), d, (u + ox) / sx,
-                                             (v + oy) / sy, resample)  # ... -> image pixels.
+                                             (v + oy) / sy)  # ... -> image pixels.
           assert out["nocs_valid"][k, i, j] == nv, (name, k, i, j)
           assert out["mask"][k, i, j] == mask and out["mask_valid"][k, i, j] == mv
           np.testing.assert_allclose(out["nocs"][k, i, j], value, atol=2e-6)
@@ -168,13 +173,11 @@ def _hand_frame():
               object_id=np.array([3]), rotation=rz90[None], translation=np.array([[2.0, 0.0, 2.0]]),
               size=np.ones((1, 3)), box2d=np.array([[2.0, 4.0, 14.0, 12.0]]),
               has_mask=np.array([True]), scale=np.array([0.5, 0.5]),
-              offset=np.array([0, 0], np.int32), visible=np.array([8, 8], np.int32),
-              box_noise=np.zeros((1, 4)))
+              offset=np.array([0, 0], np.int32), visible=np.array([8, 8], np.int32))
 
 
-@pytest.mark.parametrize("impl", ["numpy", "tf"])
-def test_targets_on_a_hand_built_frame(impl):
-  # Pins, on both implementations, that unknown pixels are not mask-supervised
+def test_targets_on_a_hand_built_frame():
+  # Pins that unknown pixels are not mask-supervised
   # (mask_valid False) and that NOCS holes (valid channel 0) inside the mask
   # are not NOCS-supervised (nocs_valid False), at exactly the cells whose
   # nearest map pixel is one of those.
@@ -182,11 +185,7 @@ def test_targets_on_a_hand_built_frame(impl):
   s = params.roi_output_size
   assert s == 8
   args = _hand_frame()
-  if impl == "numpy":
-    out = ip.compute_targets(params=params, **args)
-  else:
-    out = {k: v.numpy() for k, v in ip.compute_targets_tf(
-        params=params, **{k: tf.constant(v) for k, v in args.items()}).items()}
+  out = _tf_targets(params, **args)
   # Cell centres (geometry.roi_grid_centers) of the box (2, 4, 14, 12) in image
   # pixels: u_j = 2 + 1.5 (j + .5), v_i = 4 + (i + .5); the nearest map pixel
   # is (floor(v_i / 2), floor(u_j / 2)):
@@ -218,28 +217,26 @@ def test_targets_on_a_hand_built_frame(impl):
   np.testing.assert_allclose(out["rotation"][0], args["rotation"][0])
 
 def test_degenerate_boxes_are_dropped_and_truncation_counted(data_dir):
-  params = ip.Params.from_config(_config(data_dir, max_instances=1, min_box_size=2.0))
+  params = ip.Params.from_config(_config(data_dir, max_instances=1))
   one = dict(category=[3, 4, 5], object_id=[1, 2, 3], rotation=np.tile(np.eye(3), (3, 1, 1)),
              translation=[[0, 0, 2.0], [0, 0, 2.0], [0, 0, -1.0]], size=np.ones((3, 3)),
-             box2d=[[10, 10, 13, 30], [40, 40, 44, 44], [10, 10, 30, 30]],
+             box2d=[[10, 10, 11.5, 30], [40, 40, 44, 44], [10, 10, 30, 30]],
              has_mask=[False] * 3)
-  # At scale 0.5 box 0 is 1.5 px wide (< 2): dropped; box 2 is behind the camera.
-  out = ip.compute_targets(intrinsics=[50, 50, 32, 32], downscale=1.0,
-                           nocs_raw=np.zeros((64, 64, 4), np.uint16),
-                           instances=np.zeros((64, 64), np.uint16), scale=(0.5, 0.5),
-                           offset=(0, 0), visible=(32, 32), box_noise=np.zeros((3, 4)),
-                           params=params, **one)
+  frame = dict(intrinsics=[50.0, 50, 32, 32], downscale=1.0,
+               nocs_raw=np.zeros((64, 64, 4), np.uint16),
+               instances=np.zeros((64, 64, 1), np.uint16), scale=(0.5, 0.5),
+               offset=(0, 0), visible=(32, 32))
+  # At scale 0.5 box 0 is 0.75 px wide (< MIN_BOX_SIZE, 1 px): dropped; box 2 is behind
+  # the camera.
+  assert ip.MIN_BOX_SIZE == 1.0
+  out = _tf_targets(params, **frame, **one)
   assert out["num_dropped"] == 2 and out["num_truncated"] == 0
   assert out["box_valid"].tolist() == [True] and out["object_id"][0] == 2
   assert not out["mask_valid"].any()  # has_mask False: never supervise the mask.
   # Two valid objects and max_instances = 1: one truncated.
   one["box2d"][0] = [10, 10, 20, 30]
   one["translation"][2] = [0, 0, 3.0]
-  out = ip.compute_targets(intrinsics=[50, 50, 32, 32], downscale=1.0,
-                           nocs_raw=np.zeros((64, 64, 4), np.uint16),
-                           instances=np.zeros((64, 64), np.uint16), scale=(0.5, 0.5),
-                           offset=(0, 0), visible=(32, 32), box_noise=np.zeros((3, 4)),
-                           params=params, **one)
+  out = _tf_targets(params, **frame, **one)
   assert out["num_dropped"] == 0 and out["num_truncated"] == 2
 
 
@@ -311,7 +308,7 @@ def test_scale_augmentation_keeps_boxes_centres_and_intrinsics_exact(data_dir):
 
 
 def test_frame_without_objects_flows_through(data_dir):
-  params = ip.Params.from_config(_config(data_dir, photometric_jitter=True, box_jitter=0.1))
+  params = ip.Params.from_config(_config(data_dir))
   raw = {r["frame_id"].numpy(): r for r in _raw(data_dir)}[b"kitti/train/000001"]
   for train in (True, False):
     out = tfds.as_numpy(ip.prepare_example(tf.constant(3, tf.int64), raw, params, train))
@@ -324,7 +321,7 @@ def test_frame_without_objects_flows_through(data_dir):
 
 
 def test_resume_gives_the_same_next_batch(data_dir):
-  config = _config(data_dir, photometric_jitter=True, box_jitter=0.05)
+  config = _config(data_dir)
   it = ip.create_train_iterator(config)
   seen = [next(it) for _ in range(4)]  # 8 examples: crosses the 6-example epoch.
   state = it.get_state()
@@ -342,21 +339,13 @@ def test_resume_gives_the_same_next_batch(data_dir):
   assert {"dropped_objects", "truncated_objects"} <= set(it.stats)
 
 
-def test_autotune_setting_reaches_the_datasets_and_leaves_the_stream_unchanged(data_dir):
+def test_datasets_run_deterministic_without_the_autotuner(data_dir):
+  # Without the autotuner, deleting an iterator does not wait for its thread's period.
   raw = tfds.builder("omninocs/all", data_dir=data_dir).as_dataset(
       split="train", decoders=ip.encoded_decoders())
-  batches = {}
-  for autotune in (False, True):
-    config = _config(data_dir, autotune=autotune, photometric_jitter=True)
-    params = ip.Params.from_config(config)
-    assert params.autotune is autotune
-    train = ip.train_dataset(raw, 6, params, 2)
-    evals, _ = ip.eval_dataset(raw, 6, 6, params, 2)
-    assert train.options().autotune.enabled is autotune
-    assert evals.options().autotune.enabled is autotune
-    batches[autotune] = [b["image"] for b in tfds.as_numpy(train.take(4))]
-  for off, on in zip(batches[False], batches[True]):  # Parallelism never reorders the stream.
-    np.testing.assert_array_equal(off, on)
+  params = ip.Params.from_config(_config(data_dir))
+  for ds in (ip.train_dataset(raw, 6, params, 2), ip.eval_dataset(raw, 6, 6, params, 2)[0]):
+    assert ds.options().autotune.enabled is False and ds.options().deterministic
 
 
 def _objects_per_epoch(config, epochs):
@@ -470,22 +459,17 @@ def test_make_global_keeps_values_and_host_keys(data_dir):
       np.testing.assert_array_equal(np.asarray(out[key]), batch[key])
 
 
-@pytest.mark.parametrize("resample", ["bilinear", "nearest"])
-def test_tf_and_numpy_targets_agree(data_dir, resample):
-  params = ip.Params.from_config(_config(data_dir, nocs_resample=resample, box_jitter=0.1,
-                                         max_instances=2))
-  rng = np.random.default_rng(0)
+def test_tf_targets_agree_with_the_numpy_reference(data_dir):
+  params = ip.Params.from_config(_config(data_dir, max_instances=2))
   for ex in _decoded(data_dir).values():
     objs = ex["objects"]
-    n = len(objs["object_id"])
     args = dict(intrinsics=ex["intrinsics"], downscale=ex["nocs_image_downscale"],
                 nocs_raw=ex["nocs"], instances=ex["instances"], category=objs["category"],
                 object_id=objs["object_id"], rotation=objs["rotation"],
                 translation=objs["translation"], size=objs["size"], box2d=objs["box2d"],
                 has_mask=objs["has_mask"], scale=np.array([0.83, 0.79]),
-                offset=np.array([2, 0], np.int32), visible=np.array([40, 30], np.int32),
-                box_noise=rng.normal(size=(n, 4)))
-    want = ip.compute_targets(params=params, **args)
+                offset=np.array([2, 0], np.int32), visible=np.array([40, 30], np.int32))
+    want = numpy_targets.compute_targets(params=params, **args)
     got = ip.compute_targets_tf(params=params, **{k: tf.constant(v) for k, v in args.items()})
     assert set(got) == set(want)
     for key, value in want.items():

@@ -154,12 +154,6 @@ def test_reprojection_loss_hand_computed():
   # The mask is binary: other positive logits give the same loss.
   per2, _ = _reprojection(nocs, mask_logits * 7.0, batch)
   np.testing.assert_allclose(per2, per, rtol=1e-6)
-  # Pseudo-Huber at delta = 5 px: sqrt(d^2 + 25) - 5 per cell.
-  huber, _ = _reprojection(nocs, mask_logits, batch, robust_px=5.0)
-  want = (2 * (math.sqrt(75) - 5) + (math.sqrt(50) - 5)) / 3
-  np.testing.assert_allclose(huber[0, 0], want, rtol=1e-5)
-  with pytest.raises(ValueError, match="ss_robust_px"):
-    _reprojection(nocs, mask_logits, batch, robust_px=-1.0)
 
 
 def test_reprojection_applies_rotation_and_normalization():
@@ -389,33 +383,6 @@ def test_cubeformer_depth_target_is_camera_z():
   np.testing.assert_allclose(terms["depth"], math.log(1.25) / 2, rtol=1e-6)
 
 
-def test_auxiliary_category_loss_hand_computed():
-  outputs, batch = _example()
-  config = _config()
-  c = losses.categories.NUM_CATEGORIES
-  batch["category"] = np.asarray([[2, 5, 9999]])  # Padding (instance 2) may hold any id.
-  logits = np.zeros((1, 3, c), np.float32)
-  logits[0, 1, 5] = math.log(c - 1.0)  # p(5) = (c - 1) / (2c - 2) = 1/2.
-  outputs["category_logits"] = logits
-  total0, _ = registry.compute_losses(_jnp({k: v for k, v in outputs.items()
-                                          if k != "category_logits"}), _jnp(batch), config)
-  config.loss.w_category = 0.5
-  total, terms = registry.compute_losses(_jnp(outputs), _jnp(batch), config)
-  # Instance 0: uniform, ln c. Instance 1: ln 2. Mean over the 2 valid instances.
-  want = (math.log(c) + math.log(2.0)) / 2
-  np.testing.assert_allclose(terms["category"], want, rtol=1e-5)
-  np.testing.assert_allclose(total, total0 + 0.5 * want, rtol=1e-5)
-  # The size head's classifier adds its own CE to the same term: uniform logits,
-  # ln c for each valid instance.
-  outputs["size_category_logits"] = np.zeros((1, 3, c), np.float32)
-  total2, terms2 = registry.compute_losses(_jnp(outputs), _jnp(batch), config)
-  np.testing.assert_allclose(terms2["category"], want + math.log(c), rtol=1e-5)
-  np.testing.assert_allclose(total2, total0 + 0.5 * (want + math.log(c)), rtol=1e-5)
-  with pytest.raises(ValueError, match="num_categories"):
-    losses.category_loss(jnp.zeros((1, 3, 12)), jnp.zeros((1, 3), jnp.int32),
-                         jnp.ones((1, 3), bool))
-
-
 # ----------------------------------------------------------------------------
 # Symmetric objects (loss.symmetry).
 # ----------------------------------------------------------------------------
@@ -423,7 +390,7 @@ def test_auxiliary_category_loss_hand_computed():
 _SYM_CATEGORIES = ("table", "bottle", "chair")  # "z180", "z", none.
 
 
-def _symmetric_example(turn_index, num_bins=4, turns=12):
+def _symmetric_example(turn_index, num_bins=4):
   """B=1, R=3 (a table, a bottle, a chair), S=4, on-GT outputs turned per instance.
 
   `turn_index[i]` turns instance i's predicted NOCS and rotation (0: the exact GT).
@@ -450,7 +417,7 @@ def _symmetric_example(turn_index, num_bins=4, turns=12):
       "category": np.asarray([[categories.category_index(n) for n in _SYM_CATEGORIES]],
                              np.int32),
   }
-  z = geometry.z_turns(turns).astype(np.float32)
+  z = geometry.z_turns(losses.SYMMETRY_TURNS).astype(np.float32)
   g = z[np.asarray(turn_index)][None]  # (1, R, 3, 3)
   nocs = np.asarray(geometry.turn_nocs(batch["nocs"], g[:, :, None, None]), np.float32)
   bins = np.clip(np.floor(nocs * num_bins), 0, num_bins - 1).astype(int)
@@ -466,9 +433,9 @@ def _symmetric_example(turn_index, num_bins=4, turns=12):
   return outputs, batch
 
 
-def _symmetry_config(on, turns=12):
+def _symmetry_config(on):
   config = _config(num_bins=4)
-  config.loss.symmetry, config.loss.symmetry_turns = on, turns
+  config.loss.symmetry = on
   config.loss.w_ss = 0.1
   return config
 

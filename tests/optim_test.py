@@ -12,6 +12,7 @@ import pytest
 from configs import omninocs
 from nocsformer_jax import optim
 from nocsformer_jax import train_state
+from nocsformer_jax.models import registry
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -103,18 +104,18 @@ def test_warmup_schedule_values():
 def test_decay_after_warmup(decay):
   config = _get_config()
   config.total_steps, config.optim.warmup_steps = 110, 10
-  config.optim.learning_rate, config.optim.final_learning_rate_fraction = 1e-3, 0.1
+  config.optim.learning_rate = 1e-3
   config.optim.decay = decay
   lr = optim.learning_rate_schedule(config)
   np.testing.assert_allclose(lr(4), 5e-4, rtol=1e-6)  # Warmup untouched: 1e-3 * 5 / 10.
   np.testing.assert_allclose(lr(10), 1e-3, rtol=1e-6)  # t = 0.
-  # t = 0.5 at step 60: cosine 0.1 + 0.9 * 0.5 = 0.55; linear 1 - 0.9 * 0.5 = 0.55.
-  np.testing.assert_allclose(lr(60), 5.5e-4, rtol=1e-5)
-  # t = 0.25 at step 35: cosine 0.1 + 0.9 * (1 + cos(pi / 4)) / 2; linear 1 - 0.9 / 4.
-  quarter = 0.1 + 0.9 * (1 + np.sqrt(0.5)) / 2 if decay == "cosine" else 0.775
+  # t = 0.5 at step 60: cosine (1 + cos(pi / 2)) / 2 = 0.5; linear 1 - 0.5.
+  np.testing.assert_allclose(lr(60), 5e-4, rtol=1e-5)
+  # t = 0.25 at step 35: cosine (1 + cos(pi / 4)) / 2; linear 1 - 1 / 4.
+  quarter = (1 + np.sqrt(0.5)) / 2 if decay == "cosine" else 0.75
   np.testing.assert_allclose(lr(35), 1e-3 * quarter, rtol=1e-5)
-  assert lr(109) > 1e-4  # The last step (t = 0.99) still moves.
-  np.testing.assert_allclose(lr(500), 1e-4, rtol=1e-6)  # Past the end: the final fraction.
+  assert lr(109) > 0  # The last step (t = 0.99) still moves.
+  assert float(lr(500)) == pytest.approx(0.0, abs=1e-12)  # Past the end: 0.
   values = [float(lr(s)) for s in range(10, 110)]
   assert all(a >= b for a, b in zip(values, values[1:]))
 
@@ -130,8 +131,9 @@ def test_frozen_backbone_has_no_state_and_no_update():
   params = _tiny_params()
   tx, _ = optim.make_optimizer(_get_config())
   state = train_state.initial_state(params, tx, jax.random.PRNGKey(0))
-  n_backbone = optim.count_params(params, lambda p: p.startswith("backbone/"))
-  n_trainable = optim.count_params(params) - n_backbone
+  counts = registry.param_counts(params)
+  n_backbone = counts["backbone"]
+  n_trainable = counts["total"] - n_backbone
   assert n_backbone > 0
   # Adam mu + nu for trainable params, plus two scalar step counters.
   assert optim.opt_state_size(state.opt_state) == 2 * n_trainable + 2
@@ -207,25 +209,29 @@ def test_update_requires_params():
     tx.update(params, tx.init(params))
 
 
-def test_l2_weight_decay_goes_through_adam_and_decoupled_does_not():
-  # One step from zero loss gradient on a dense kernel p (rate 0.5, lr 0.1, no warmup).
-  # Decoupled: p - lr * rate * p. L2: the gradient is rate * p, Adam's first step
-  # normalises it to sign(p) (m = g, v = g^2 after bias correction): p - lr * sign(p).
+def test_weight_decay_is_decoupled_from_adam():
+  # One step from zero loss gradient on a dense kernel p (rate 0.5, lr 0.1, no warmup):
+  # p - lr * rate * p. (An L2 term through Adam would move every entry by lr: p - lr sign(p).)
   config = _get_config()
   config.optim.learning_rate, config.optim.warmup_steps = 0.1, 0
   config.optim.dense_weight_decay = 0.5
   p = jnp.asarray([[2.0, -0.5], [0.25, -4.0]])
   params = {"Dense_0": {"kernel": p}}
   zero = {"Dense_0": {"kernel": jnp.zeros_like(p)}}
+  tx, _ = optim.make_optimizer(config)
+  updates, _ = tx.update(zero, tx.init(params), params)
+  np.testing.assert_allclose(np.asarray(p + updates["Dense_0"]["kernel"]), p - 0.1 * 0.5 * p,
+                             rtol=1e-6)
 
-  def one_step(mode):
-    config.optim.weight_decay_mode = mode
-    tx, _ = optim.make_optimizer(config)
-    updates, _ = tx.update(zero, tx.init(params), params)
-    return np.asarray(p + updates["Dense_0"]["kernel"])
 
-  np.testing.assert_allclose(one_step("decoupled"), p - 0.1 * 0.5 * p, rtol=1e-6)
-  np.testing.assert_allclose(one_step("l2"), p - 0.1 * np.sign(p), rtol=1e-5)
-  config.optim.weight_decay_mode = "adamw"
-  with pytest.raises(ValueError, match="weight_decay_mode='adamw'"):
-    optim.make_optimizer(config)
+def test_a_trainable_backbone_is_updated():
+  config = _get_config()
+  config.model.backbone.frozen = False
+  params = _tiny_params()
+  tx, _ = optim.make_optimizer(config)
+  state = train_state.initial_state(params, tx, jax.random.PRNGKey(0))
+  assert optim.opt_state_size(state.opt_state) == 2 * registry.param_counts(params)["total"] + 2
+  grads = jax.tree.map(jnp.ones_like, params)
+  new = train_state.apply_gradients(state, grads, tx)
+  assert not np.allclose(params["backbone"]["patch_embed"]["kernel"],
+                         new.params["backbone"]["patch_embed"]["kernel"])

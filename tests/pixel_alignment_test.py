@@ -2,7 +2,7 @@
 
 A release whose metadata holds OpenCV-convention intrinsics (pixel (i, j)
 centred at (j, i)) and whose maps are block-centred or `[::d]` subsamples at
-downscales 1, 2 and 4 must be read exactly: the RoI targets (NumPy and TF),
+downscales 1, 2 and 4 must be read exactly: the RoI targets,
 the maps pasted back from the RoI grid and the reprojection residual all have
 zero mean offset. The maps here are built by hand from a fronto-parallel plane
 (NOCS is then affine in the pixel coordinates, so bilinear resampling is exact
@@ -68,19 +68,18 @@ def _hand_maps(frame: release.Frame, alignment: str) -> tuple[np.ndarray, np.nda
 def _params(alignment: str) -> input_pipeline.Params:
   return input_pipeline.Params(
       image_size=W, max_instances=2, roi_output_size=S, scale_range=(1.0, 1.0),
-      photometric_jitter=False, box_jitter=0.0, min_box_size=1.0, nocs_resample="bilinear",
-      targets_impl="numpy", shuffle_buffer=1, prefetch=1, seed=0, map_alignment=alignment)
+      shuffle_buffer=1, seed=0, map_alignment=alignment)
 
 
-def _targets(frame, raw, instances, alignment, impl):
+def _targets(frame, raw, instances, alignment):
   obj = frame.objects[0]
-  fn = input_pipeline.compute_targets if impl == "numpy" else input_pipeline.compute_targets_tf
-  out = fn(intrinsics=frame.intrinsics, downscale=frame.nocs_image_downscale, nocs_raw=raw,
-           instances=instances, category=np.zeros(1, np.int32),
-           object_id=np.asarray([obj.object_id]), rotation=obj.rotation[None],
-           translation=obj.translation[None], size=obj.size[None], box2d=BOX[None],
-           has_mask=np.ones(1, bool), scale=(1.0, 1.0), offset=(0.0, 0.0),
-           visible=(float(W), float(H)), box_noise=np.zeros((1, 4)), params=_params(alignment))
+  out = input_pipeline.compute_targets_tf(
+      intrinsics=frame.intrinsics, downscale=frame.nocs_image_downscale, nocs_raw=raw,
+      instances=instances, category=np.zeros(1, np.int32),
+      object_id=np.asarray([obj.object_id]), rotation=obj.rotation[None],
+      translation=obj.translation[None], size=obj.size[None], box2d=BOX[None],
+      has_mask=np.ones(1, bool), scale=(1.0, 1.0), offset=(0.0, 0.0),
+      visible=(float(W), float(H)), params=_params(alignment))
   return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -105,11 +104,10 @@ def test_roi_targets_pasted_maps_and_reprojection_have_zero_offset(downscale, al
   frame = _frame(downscale)
   raw, instances = _hand_maps(frame, alignment)
   grid = geometry.roi_grid_centers(BOX, S)  # (S, S, 2) image pixels (scale 1, no crop).
-  for impl in ("numpy", "tf"):
-    t = _targets(frame, raw, instances, alignment, impl)
-    assert t["nocs_valid"][0].all()
-    offset = _offset_of_nocs(t["nocs"][0], grid, frame)
-    assert np.abs(offset).max() <= 1e-3, (impl, offset)
+  t = _targets(frame, raw, instances, alignment)
+  assert t["nocs_valid"][0].all()
+  offset = _offset_of_nocs(t["nocs"][0], grid, frame)
+  assert np.abs(offset).max() <= 1e-3, offset
 
   # Pasted back onto the map grid: the map pixels between the outermost RoI cell
   # centres (beyond them pasting clamps to the edge cells).
@@ -144,7 +142,7 @@ def test_reading_maps_with_the_other_rule_is_off_by_half_the_block(downscale):
   # The control: the same targets under the wrong rule are off by (d - 1) / 2 px.
   frame = _frame(downscale)
   raw, instances = _hand_maps(frame, "subsample")
-  t = _targets(frame, raw, instances, "block", "numpy")
+  t = _targets(frame, raw, instances, "block")
   offset = _offset_of_nocs(t["nocs"][0][t["nocs_valid"][0]],
                            geometry.roi_grid_centers(BOX, S)[t["nocs_valid"][0]], frame)
   np.testing.assert_allclose(offset, -(downscale - 1) / 2, atol=1e-3)
@@ -156,7 +154,7 @@ def test_intrinsics_read_unconverted_would_be_half_a_pixel_off():
   raw, instances = _hand_maps(frame, "block")
   naive = release.Frame(**{**frame.__dict__,
                            "intrinsics": geometry.intrinsics_vector(OPENCV_K)})
-  t = _targets(naive, raw, instances, "block", "numpy")
+  t = _targets(naive, raw, instances, "block")
   offset = _offset_of_nocs(t["nocs"][0], geometry.roi_grid_centers(BOX, S), naive)
   np.testing.assert_allclose(offset, [-0.5, -0.5], atol=1e-3)  # The issue's -0.5 px.
 

@@ -65,7 +65,7 @@ def test_create_sharded_init_has_the_default_compiles_bits():
   from nocsformer_jax import optim, train_state  # pylint: disable=g-import-not-at-top
   from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
   config = omninocs.get_config("tiny")
-  model = registry.build_model(config.model)
+  model = registry.build_model(config)
   tx, _ = optim.make_optimizer(config)
   init_fn = train_state._state_init_fn(config, model, tx)  # pylint: disable=protected-access
   key = jax.random.PRNGKey(config.seed)

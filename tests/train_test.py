@@ -326,7 +326,7 @@ def test_config_values_no_run_can_use_are_refused_before_the_workdir(tiny_config
   bad = tiny_config.copy_and_resolve_references()
   bad.batch_size, bad.total_steps, bad.input.image_size = 0, -1, 50
   bad.data.nocs_normalization = "unit_cube"
-  bad.loss.ss_robust_px = -1.0
+  bad.optim.learning_rate = -1.0
   with pytest.raises(config_checks.ConfigError) as raised:
     main.run(bad, str(tmp_path / "wd"), mode="train")
   message = str(raised.value)
@@ -334,30 +334,12 @@ def test_config_values_no_run_can_use_are_refused_before_the_workdir(tiny_config
   assert "config.total_steps=-1 must be an integer >= 0" in message
   assert "config.input.image_size=50 must be a positive multiple of the 14-pixel patch" in message
   assert "config.data.nocs_normalization='unit_cube' must be one of ('auto'" in message
-  assert "config.loss.ss_robust_px=-1.0 must be finite and >= 0" in message
+  assert "config.optim.learning_rate=-1.0 must be finite and >= 0" in message
   assert not (tmp_path / "wd").exists()
   result = subprocess.run(_main_command(tiny_config, tmp_path / "wd2", "--config.batch_size=-2"),
                           cwd=REPO, env=_env(), capture_output=True, text=True, timeout=120)
   assert result.returncode == 2 and "config.batch_size=-2" in result.stderr, result.stderr[-2000:]
   assert "Traceback" not in result.stderr and not (tmp_path / "wd2").exists()
-
-
-def test_train_roi_budget_values_are_checked(tiny_config):
-  bad = tiny_config.copy_and_resolve_references()
-  bad.model.train_rois.group, bad.model.train_rois.keep = bad.batch_size + 1, 3
-  with pytest.raises(config_checks.ConfigError) as raised:
-    config_checks.check_config(bad)
-  assert (f"config.model.train_rois.group={bad.batch_size + 1} must divide "
-          f"batch_size={bad.batch_size}") in str(raised.value)
-  bad.model.train_rois.group, bad.model.train_rois.keep = 1, -1
-  with pytest.raises(config_checks.ConfigError, match=r"train_rois.keep=-1 must be an integer"):
-    config_checks.check_config(bad)
-  bad.model.kind, bad.model.train_rois.keep = "cubeformer", 2
-  with pytest.raises(config_checks.ConfigError, match=r"train_rois.keep=2 needs model.kind"):
-    config_checks.check_config(bad)
-  good = tiny_config.copy_and_resolve_references()
-  good.model.train_rois.group, good.model.train_rois.keep = 1, 2
-  config_checks.check_config(good)
 
 
 @pytest.fixture(scope="module")
@@ -381,7 +363,7 @@ def test_auto_normalization_trains_with_the_datasets_own_convention(
   tiny_config.data.nocs_normalization = "auto"
   tiny_config.data.map_alignment = "auto"
   resolved = input_pipeline.with_data_conventions(tiny_config)
-  assert resolved.data.nocs_normalization == resolved.model.nocs_normalization == "diagonal"
+  assert resolved.data.nocs_normalization == "diagonal"
   assert resolved.data.map_alignment == "block"  # Downscale-1 maps: recorded "block".
   # Its per-axis twin trains (losses and the eval's localization read per-axis NOCS).
   tiny_config.data.name = "omninocs/synthetic_tiny_per_axis"
@@ -390,7 +372,7 @@ def test_auto_normalization_trains_with_the_datasets_own_convention(
   train.train(tiny_config, str(tmp_path))
   saved = json.loads((tmp_path / checkpointing.CONFIG_FILE).read_text())
   # What the predictor and later evals rebuild the model with.
-  assert saved["data"]["nocs_normalization"] == saved["model"]["nocs_normalization"] == "per_axis"
+  assert saved["data"]["nocs_normalization"] == "per_axis"
   assert saved["data"]["map_alignment"] == "block"
   assert tiny_config.data.nocs_normalization == "auto"  # The caller's config is not changed.
 
@@ -404,14 +386,14 @@ def test_the_fresh_state_does_not_depend_on_the_nocs_normalization(tiny_config):
   from nocsformer_jax.models import registry  # pylint: disable=g-import-not-at-top
   tiny_config.data.nocs_normalization = "auto"
   placeholder = train._state_config(tiny_config)
-  assert placeholder.model.nocs_normalization in ("diagonal", "per_axis")
-  assert tiny_config.model.nocs_normalization == "auto"  # The caller's config is not changed.
+  assert placeholder.data.nocs_normalization in ("diagonal", "per_axis")
+  assert tiny_config.data.nocs_normalization == "auto"  # The caller's config is not changed.
   states = []
   for normalization in ("diagonal", "per_axis"):
     config = tiny_config.copy_and_resolve_references()
-    config.data.nocs_normalization = config.model.nocs_normalization = normalization
+    config.data.nocs_normalization = normalization
     tx, _ = optim.make_optimizer(config)
-    state, _ = train_state.create_train_state(config, registry.build_model(config.model), tx,
+    state, _ = train_state.create_train_state(config, registry.build_model(config), tx,
                                               sharding.make_mesh(config.mesh))
     states.append(jax.device_get(state))
   assert jax.tree.structure(states[0]) == jax.tree.structure(states[1])

@@ -113,7 +113,7 @@ def oracle_outputs(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.nda
       and `boxes`, `intrinsics` of the model input).
     oracle: one of `ORACLES`.
     normalization, mask_threshold, min_points: the model's localization settings
-      (`config.model.nocs_normalization`, `config.model.localization`).
+      (`config.data.nocs_normalization`, `config.model.localization`).
 
   Returns:
     A copy of `outputs` with `nocs`, `mask_logits`, `size`, `rotation_allo`,

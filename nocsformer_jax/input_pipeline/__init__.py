@@ -17,10 +17,10 @@ Geometry of one example (all exact, SPEC §2 half-pixel convention):
     window at integer offset `(ox, oy)` is kept and `cx, cy` shift by
     `-ox, -oy`; otherwise the image sits at the top-left corner of the canvas
     (zero padding right/bottom, no shift);
-  * boxes map as `x -> sx x - ox`, `y -> sy y - oy`, then are (optionally)
-    jittered and clipped to the visible image region; objects whose box is
-    narrower or shorter than `config.input.min_box_size` pixels, or whose
-    centre is behind the camera, are dropped (counted in `iterator.stats`);
+  * boxes map as `x -> sx x - ox`, `y -> sy y - oy`, then are clipped to the
+    visible image region; objects whose box is narrower or shorter than
+    `targets.MIN_BOX_SIZE` (1 pixel), or whose centre is behind the camera, are
+    dropped (counted in `iterator.stats`);
   * a frame with more usable objects than `config.input.max_instances` trains
     on another subset of them every epoch (`selection_keys`: every object
     within `ceil(N / max_instances)` epochs). The eval pipeline holds
@@ -36,21 +36,13 @@ and
 
   * `mask`, `mask_valid`, the instance id and the NOCS valid flag use the
     NEAREST map pixel (the one containing the cell centre);
-  * `nocs` is, with `config.input.nocs_resample = "bilinear"` (default), the
-    bilinear interpolation of the four surrounding map pixels renormalised
-    over those that are valid NOCS of this object (so values of other objects,
-    the background or unknown pixels never leak in); `"nearest"` takes the
-    nearest pixel. Either way `nocs_valid` is the nearest pixel's validity, so
-    it agrees with `mask`.
+  * `nocs` is the bilinear interpolation of the four surrounding map pixels,
+    renormalised over those that are valid NOCS of this object (so values of
+    other objects, the background or unknown pixels never leak in);
+    `nocs_valid` is the nearest pixel's validity, so it agrees with `mask`.
 
-Targets exist twice (`targets.py`): `compute_targets` (NumPy, built on
-`nocsformer_jax.geometry`, the reference) and `compute_targets_tf` (the same maths in TF graph ops; the
-tests check the two agree on every output). `config.input.targets_impl`
-picks the one used in the tf.data map: `"tf"` (default) runs without the GIL
-and was 1.0-1.6x faster (wall clock) than `"numpy"` (`tf.numpy_function`) in
-interleaved runs on a shared 2-core CPU, with CPU time per example within
-noise (`bench/data_pipeline.py`). Decoding, photometric jitter (at source
-resolution) and resizing are TF ops.
+Decoding, resizing and the targets (`targets.compute_targets_tf`) are TF graph
+ops: the tf.data map runs without the GIL.
 
 The batch dict (what `create_train_iterator` / `create_eval_iterator` yield and
 the model, losses and eval loop consume; NumPy arrays of this process's `B`
@@ -82,8 +74,8 @@ the position, and `InputIterator.get_state()` (`{"examples": n}`, a JSON-able
 dict for Orbax) plus `set_state()` resume exactly: the rebuilt pipeline starts
 at epoch `n // N` and skips `n % N` still-encoded records (no decoding).
 
-Modules: `settings` (`Params`, read from the config), `targets` (per-object targets,
-NumPy and TF), `augmentation` (one example: augmentation, object selection,
+Modules: `settings` (`Params`, read from the config), `targets` (per-object targets),
+`augmentation` (one example: augmentation, object selection,
 `prepare_example`), `pipeline` (tf.data datasets, `InputIterator`, the factories), `prepare`
 (`ensure_dataset`, `start_dataset_build`: build the TFDS dataset when absent). The names below are the API.
 """
@@ -122,9 +114,9 @@ from nocsformer_jax.input_pipeline.settings import (
     Params,
 )
 from nocsformer_jax.input_pipeline.targets import (
+    MIN_BOX_SIZE,
     NOCS_MAX,
     UNKNOWN_ID,
-    compute_targets,
     compute_targets_tf,
     target_signature,
 )

@@ -1,4 +1,4 @@
-"""One training / eval example in TF ops: random scale, crop, photometric and box jitter, the
+"""One training / eval example in TF ops: random scale and crop (paper appendix C.1), the
 per-epoch object selection, and `prepare_example` (decode -> augment -> targets).
 
 Every random draw is a stateless function of `(config.seed, global example index)`
@@ -14,9 +14,9 @@ import tensorflow as tf
 from nocsformer_jax.input_pipeline import targets
 from nocsformer_jax.input_pipeline.settings import Params
 
-_AUG_STREAMS = 4  # Scale, crop, photometric, box jitter.
+_AUG_STREAMS = 2  # Scale, crop.
 # Offsets the seed of the object order (`selection_keys`), which is keyed by
-# frame, not by example index, so the four streams above are unchanged.
+# frame, not by example index, so the streams above are unchanged.
 _SELECTION_STREAM = 7919
 
 
@@ -54,16 +54,6 @@ def augmentation_params(index: tf.Tensor, height: tf.Tensor, width: tf.Tensor, p
           "seeds": seeds}
 
 
-def _photometric(image: tf.Tensor, seeds: tf.Tensor) -> tf.Tensor:
-  """Mild colour jitter (brightness, contrast, saturation, hue); image in [0, 1]."""
-  s = tf.random.experimental.stateless_split(seeds, num=4)
-  image = tf.image.stateless_random_brightness(image, 0.15, s[0])
-  image = tf.image.stateless_random_contrast(image, 0.8, 1.2, s[1])
-  image = tf.image.stateless_random_saturation(image, 0.8, 1.2, s[2])
-  image = tf.image.stateless_random_hue(image, 0.03, s[3])
-  return tf.clip_by_value(image, 0.0, 1.0)
-
-
 def selection_keys(frame_id: tf.Tensor, num_objects: tf.Tensor, epoch: tf.Tensor,
                    params: Params) -> tf.Tensor:
   """`(N,)` keys choosing which of a crowded frame's objects train in `epoch` (smallest first).
@@ -94,7 +84,7 @@ def prepare_example(index: tf.Tensor, example: Mapping[str, Any], params: Params
       (`selection_keys`).
     example: the TFDS features with `image`, `nocs`, `instances` still PNG bytes.
     params: pipeline settings.
-    train: augment (random scale/crop, photometric and box jitter) or not.
+    train: augment (random scale and crop) or not.
 
   Returns:
     One example of the batch dict (module docstring) plus the counters.
@@ -107,8 +97,6 @@ def prepare_example(index: tf.Tensor, example: Mapping[str, Any], params: Params
   aug = augmentation_params(index, shape[0], shape[1], params, train)
   canvas = params.image_size
   image = tf.cast(image, tf.float32) / 255.0
-  if train and params.photometric_jitter:  # Pointwise-ish: cheaper at source resolution.
-    image = _photometric(image, aug["seeds"][2])
   # Antialiasing only matters when shrinking, and costs ~4x: skip it otherwise
   # (for enlargement the antialiased and plain bilinear kernels coincide).
   shrink = tf.reduce_any(aug["size"] < shape[:2])
@@ -123,10 +111,6 @@ def prepare_example(index: tf.Tensor, example: Mapping[str, Any], params: Params
 
   objects = example["objects"]
   num_objects = tf.shape(objects["object_id"])[0]
-  if train and params.box_jitter > 0:
-    noise = tf.random.stateless_normal([num_objects, 4], aug["seeds"][3], dtype=tf.float64)
-  else:
-    noise = tf.zeros([num_objects, 4], tf.float64)
   selection = selection_keys(example["frame_id"], num_objects, epoch, params) if train else (
       tf.zeros([num_objects], tf.float64))  # Eval: the first usable objects, in file order.
   inputs = dict(
@@ -135,21 +119,9 @@ def prepare_example(index: tf.Tensor, example: Mapping[str, Any], params: Params
       object_id=objects["object_id"], rotation=objects["rotation"],
       translation=objects["translation"], size=objects["size"], box2d=objects["box2d"],
       has_mask=objects["has_mask"], scale=aug["scale"], offset=aug["offset"],
-      visible=aug["visible"], box_noise=noise, selection_keys=selection)
+      visible=aug["visible"], selection_keys=selection)
   signature = targets.target_signature(params)
-  if params.targets_impl == "tf":
-    out = targets.compute_targets_tf(params=params, **inputs)
-  else:
-    keys, names = list(signature), list(inputs)
-
-    def _numpy(*args):
-      result = targets.compute_targets(params=params, **dict(zip(names, args)))
-      return [result[key] for key in keys]
-
-    values = tf.numpy_function(_numpy, [inputs[k] for k in names],
-                               [signature[k][0] for k in keys], stateful=False,
-                               name="omninocs_targets")
-    out = dict(zip(keys, values))
+  out = targets.compute_targets_tf(params=params, **inputs)
   for key, value in out.items():
     value.set_shape(signature[key][1])
   out["image"] = model_image

@@ -20,6 +20,7 @@ from nocsformer_jax.input_pipeline.settings import Params
 # Batch entries that stay on the host (strings); everything else goes to devices.
 HOST_KEYS = ("frame_id",)
 _ENCODED = ("image", "nocs", "instances")
+_PREFETCH_BATCHES = 2  # Batches tf.data prepares ahead of the train / eval step.
 
 
 def encoded_decoders() -> dict[str, Any]:
@@ -56,14 +57,13 @@ def process_split(builder: tfds.core.DatasetBuilder, split: str, process_index: 
   return mine, builder.info.splits[mine].num_examples, max(counts)
 
 
-def _options(params: Params) -> tf.data.Options:
+def _options() -> tf.data.Options:
   options = tf.data.Options()
   options.deterministic = True
   options.experimental_optimization.map_parallelization = True
-  # Off: AUTOTUNE parallelism stays at one call per CPU core. On, the autotuner's thread
-  # makes deleting the iterator wait out its current period (up to a minute: the main
-  # job paused 0-37 s after training, configs/README.md).
-  options.autotune.enabled = params.autotune
+  # Map parallelism stays at one call per CPU core: with the autotuner on, deleting an
+  # iterator waits for the autotuner thread's current period (up to a minute).
+  options.autotune.enabled = False
   return options
 
 
@@ -91,13 +91,13 @@ def train_dataset(raw: tf.data.Dataset, num_examples: int, params: Params, batch
       i, ex, params, train=True, epoch=i // num_examples)),
               num_parallel_calls=_num_parallel(), deterministic=True)
   ds = ds.batch(batch_size, drop_remainder=True)
-  return ds.with_options(_options(params)).prefetch(params.prefetch)
+  return ds.with_options(_options()).prefetch(_PREFETCH_BATCHES)
 
 
 def _without_autograph(fn):
   """`fn` traced as written. `prepare_example` is TF ops only (no Python control flow on
-  tensors, which would fail to trace here), so AutoGraph's source conversion bought nothing
-  and cost ~3 s at a process's first trace (2026-12-22, Intel Xeon; the same batches)."""
+  tensors, which would fail to trace here), so AutoGraph's source conversion buys nothing
+  and costs seconds at a process's first trace."""
   return tf.autograph.experimental.do_not_convert(fn)
 
 
@@ -117,7 +117,7 @@ def eval_dataset(raw: tf.data.Dataset, num_examples: int, max_examples: int, par
     blank = tf.nest.map_structure(lambda s: tf.zeros(s.shape, s.dtype), ds.element_spec)
     ds = ds.concatenate(tf.data.Dataset.from_tensors(blank).repeat(pad))
   ds = ds.batch(batch_size, drop_remainder=True)
-  return ds.with_options(_options(params)).prefetch(params.prefetch), num_steps
+  return ds.with_options(_options()).prefetch(_PREFETCH_BATCHES), num_steps
 
 
 class InputIterator:
@@ -181,8 +181,8 @@ def with_data_conventions(config: ml_collections.ConfigDict,
 
   `config.data.nocs_normalization = "auto"` and `config.data.map_alignment =
   "auto"` take what the TFDS build measured and recorded; an explicit value is
-  checked against that record. `data.nocs_normalization` and
-  `model.nocs_normalization` (the localization's) hold the normalisation, and
+  checked against that record. `data.nocs_normalization` then holds the
+  normalisation (the targets', the losses' and the model's depth solve's) and
   `data.map_alignment` the alignment, so the run's `config.json` does too and the
   predictor and later evals use the same ones.
 
@@ -196,15 +196,9 @@ def with_data_conventions(config: ml_collections.ConfigDict,
       str(config.data.map_alignment),
       conventions.recorded_convention(metadata, conventions.ALIGNMENT_METADATA_KEY),
       config.data.name, conventions.ALIGNMENT_METADATA_KEY)
-  if config.model.nocs_normalization not in (conventions.AUTO, config.data.nocs_normalization):
-    raise conventions.ConventionError(
-        f"config.model.nocs_normalization={config.model.nocs_normalization!r} differs from "
-        f"config.data.nocs_normalization={config.data.nocs_normalization!r}; the model must "
-        "read NOCS as the data writes it (leave it a reference to data's)")
   resolved = config.copy_and_resolve_references()
   with resolved.unlocked():
     resolved.data.nocs_normalization = value
-    resolved.model.nocs_normalization = value
     resolved.data.map_alignment = alignment
   return resolved
 

@@ -15,15 +15,8 @@ class Params:
   max_instances: int
   roi_output_size: int
   scale_range: tuple[float, float]
-  photometric_jitter: bool
-  box_jitter: float
-  min_box_size: float
-  nocs_resample: str
-  targets_impl: str
   shuffle_buffer: int
-  prefetch: int
   seed: int
-  autotune: bool = False
   # How the release's maps sit on the image grid (geometry.MAP_ALIGNMENTS), as measured.
   map_alignment: str = "block"
 
@@ -39,13 +32,8 @@ class Params:
     if problems:
       raise config_checks.ConfigError("; ".join(problems))
     inp = config.input
-    resample, impl = inp.nocs_resample, inp.targets_impl
     lo, hi = (float(v) for v in inp.scale_range)
     return cls(image_size=int(inp.image_size), max_instances=int(inp.max_instances),
                roi_output_size=2 * int(config.model.roi_size), scale_range=(lo, hi),
-               photometric_jitter=bool(inp.photometric_jitter), box_jitter=float(inp.box_jitter),
-               min_box_size=float(inp.min_box_size), nocs_resample=resample,
-               targets_impl=impl,
-               shuffle_buffer=int(inp.shuffle_buffer), prefetch=int(inp.prefetch),
-               seed=int(config.seed), map_alignment=str(alignment),
-               autotune=bool(inp.autotune))
+               shuffle_buffer=int(inp.shuffle_buffer), seed=int(config.seed),
+               map_alignment=str(alignment))

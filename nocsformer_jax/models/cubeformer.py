@@ -39,7 +39,6 @@ class CubeHead(nn.Module):
   width: int = 512
   num_blocks: int = 4
   num_heads: int = 8
-  mlp_ratio: float = 4.0
   dropout: float = 0.0
   dtype: Any = jnp.float32
   attention_impl: Optional[str] = None
@@ -47,8 +46,8 @@ class CubeHead(nn.Module):
 
   @nn.compact
   def __call__(self, roi_features: jax.Array, train: bool) -> jax.Array:
-    x = heads.RoiTokenEncoder(self.width, self.num_blocks, self.num_heads, self.mlp_ratio,
-                              self.dropout, pooled_token=True, dtype=self.dtype,
+    x = heads.RoiTokenEncoder(self.width, self.num_blocks, self.num_heads, self.dropout,
+                              pooled_token=True, dtype=self.dtype,
                               attention_impl=self.attention_impl, remat=self.remat,
                               name="encoder")(roi_features, train)
     return nn.Dense(12, dtype=self.dtype, name="output")(x[:, 0]).astype(jnp.float32)
@@ -78,7 +77,7 @@ class Cubeformer(nn.Module):
     rois = rois.reshape(batch * num_boxes, s, s, rois.shape[-1])
     ch = cfg.cube_head
     raw = CubeHead(width=ch.width, num_blocks=ch.num_blocks, num_heads=ch.num_heads,
-                   mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout, dtype=dtype,
+                   dropout=cfg.dropout, dtype=dtype,
                    attention_impl=cfg.attention_impl, remat=cfg.remat,
                    name="cube_head")(rois, train).reshape(batch, num_boxes, 12)
     identity_6d = jnp.asarray([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], jnp.float32)

@@ -3,12 +3,9 @@
 Follows isl-org/DPT (`vit.py`, `blocks.py`) and the Hugging Face `DPTNeck`
 (`DPTReassembleStage` -> `convs` -> `DPTFeatureFusionStage`):
 
-  1. Readout (per tap, on the cls token): `ignore` drops it; `add` adds it to
-     every patch token; `project` concatenates it to every patch token and
-     applies `Dense(C) + GELU` (exact GELU, as `nn.GELU()` in PyTorch).
-     The optional tap norm (`config.model.dpt.tap_norm`) is the backbone's
-     final LayerNorm applied to the taps and their cls tokens, as DINOv2's
-     `get_intermediate_layers(norm=True)`; it lives in `vit.DinoV2(tap_norm)`.
+  1. Readout (per tap, on the cls token), DPT's `project`: the cls token is
+     concatenated to every patch token, then `Dense(C) + GELU` (exact GELU, as
+     `nn.GELU()` in PyTorch).
   2. Reassemble to 4 scales relative to the patch grid `g`: a 1x1 conv to
      `reassemble_widths[i]`, then x4 (transposed conv, kernel = stride = 4),
      x2 (transposed conv 2/2), x1 (identity), x0.5 (3x3 conv, stride 2, pad 1).
@@ -38,9 +35,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from nocsformer_jax.models import layers
-
-READOUTS = ("ignore", "add", "project")
-
 
 def _align_corners_indices(in_size: int, out_size: int):
   """Source indices and weights of a 1D `align_corners=True` linear resize.
@@ -122,12 +116,10 @@ class DPT(nn.Module):
     width: fusion width = output channels (512 in the paper).
     reassemble_widths: channels of the 4 reassembled maps (DPT ViT-B: 96, 192,
       384, 768).
-    readout: `ignore` | `add` | `project` (cls-token handling).
     dtype: compute dtype (params stay float32).
   """
   width: int = 512
   reassemble_widths: Sequence[int] = (96, 192, 384, 768)
-  readout: str = "project"
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -138,13 +130,11 @@ class DPT(nn.Module):
       taps: 4 arrays `(B, g_h, g_w, C)` (shallow to deep).
       cls_token: a sequence of 4 `(B, C)` (the cls token at each tap, as DPT
         uses; `vit.DinoV2` output `tap_cls_tokens`) or one `(B, C)` shared by
-        all taps; unused with `readout="ignore"`.
+        all taps.
 
     Returns:
       `(B, 8 g_h, 8 g_w, width)` features.
     """
-    if self.readout not in READOUTS:
-      raise ValueError(f"DPT readout must be one of {READOUTS}, got {self.readout!r}")
     if len(taps) != 4 or len(self.reassemble_widths) != 4:
       raise ValueError(f"DPT needs 4 taps and 4 reassemble widths, got {len(taps)} and "
                        f"{len(self.reassemble_widths)}")
@@ -154,13 +144,10 @@ class DPT(nn.Module):
     reassembled = []
     for i, (tap, cls, factor) in enumerate(zip(taps, cls_token, (4, 2, 1, 0.5))):
       x = tap.astype(self.dtype)
-      if self.readout == "add":
-        x = x + cls.astype(self.dtype)[:, None, None, :]
-      elif self.readout == "project":
-        cls = jnp.broadcast_to(cls.astype(self.dtype)[:, None, None, :], x.shape)
-        x = nn.Dense(tap.shape[-1], dtype=self.dtype, name=f"readout_project_{i}")(
-            jnp.concatenate([x, cls], axis=-1))
-        x = nn.gelu(x, approximate=False)
+      cls = jnp.broadcast_to(cls.astype(self.dtype)[:, None, None, :], x.shape)
+      x = nn.Dense(tap.shape[-1], dtype=self.dtype, name=f"readout_project_{i}")(
+          jnp.concatenate([x, cls], axis=-1))
+      x = nn.gelu(x, approximate=False)
       ch = self.reassemble_widths[i]
       x = nn.Conv(ch, (1, 1), dtype=self.dtype, name=f"reassemble_project_{i}")(x)
       if factor > 1:

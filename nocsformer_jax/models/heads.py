@@ -10,13 +10,13 @@ NOCS head kinds (`config.model.nocs_head.kind`, paper Table 6):
   * `transformer` (NOCSformer): Dense to `width` + learned 2D position
     embedding (initialised with the 2D sin-cos code) over the `S x S`
     tokens, `num_blocks` pre-norm self-attention blocks (attention via
-    `layers.dot_product_attention`, MLP ratio `mlp_ratio`, dropout in the
+    `layers.dot_product_attention`, MLP ratio `MLP_RATIO`, dropout in the
     MLPs), final LayerNorm, one transposed conv (kernel = stride = 2) to
     `2S x 2S`;
   * `maskrcnn`: 4 x (3x3 conv + ReLU), 2x2 stride-2 transposed conv + ReLU,
     1x1 conv (the Mask R-CNN mask head, `width` channels);
   * `hourglass`: a conv encoder-decoder with skip connections (Newell et al.;
-    the mask head family of Birodkar et al. 2021), `hourglass_depth` stride-2
+    the mask head family of Birodkar et al. 2021), `HOURGLASS_DEPTH` stride-2
     levels with residual blocks, then the same 2x upsampling + 1x1 output.
 All three jointly predict 1 mask logit + `3 * num_bins` NOCS bin logits per
 output cell; the NOCS value is the softmax-weighted average of the bin centres
@@ -34,6 +34,8 @@ from nocsformer_jax import geometry
 from nocsformer_jax.models import layers
 
 NOCS_HEAD_KINDS = ("transformer", "maskrcnn", "hourglass")
+MLP_RATIO = 4  # MLP hidden / width of every head block, as in ViT and DINOv2.
+HOURGLASS_DEPTH = 2  # Stride-2 levels of the hourglass head: 28 x 28 RoIs down to 7 x 7.
 
 _dense_init = nn.initializers.xavier_uniform()
 
@@ -107,9 +109,8 @@ class SelfAttention(nn.Module):
 
 
 class TransformerBlock(nn.Module):
-  """Pre-norm block: `x + attn(LN(x))`, `x + mlp(LN(x))`."""
+  """Pre-norm block: `x + attn(LN(x))`, `x + mlp(LN(x))` (MLP hidden `MLP_RATIO * width`)."""
   num_heads: int
-  mlp_ratio: float = 4.0
   dropout: float = 0.0
   dtype: Any = jnp.float32
   attention_impl: Optional[str] = None
@@ -119,8 +120,7 @@ class TransformerBlock(nn.Module):
     y = nn.LayerNorm(epsilon=1e-6, dtype=self.dtype, name="norm1")(x)
     x = x + SelfAttention(self.num_heads, self.dtype, self.attention_impl, name="attn")(y)
     y = nn.LayerNorm(epsilon=1e-6, dtype=self.dtype, name="norm2")(x)
-    return x + MlpBlock(int(self.mlp_ratio * x.shape[-1]), self.dropout, self.dtype,
-                        name="mlp")(y, train)
+    return x + MlpBlock(MLP_RATIO * x.shape[-1], self.dropout, self.dtype, name="mlp")(y, train)
 
 
 class RoiTokenEncoder(nn.Module):
@@ -132,7 +132,6 @@ class RoiTokenEncoder(nn.Module):
   width: int
   num_blocks: int
   num_heads: int
-  mlp_ratio: float = 4.0
   dropout: float = 0.0
   pooled_token: bool = False
   dtype: Any = jnp.float32
@@ -159,7 +158,7 @@ class RoiTokenEncoder(nn.Module):
     # static_argnums counts `self` as 0: `train` (a Python bool) is argument 2.
     block = nn.remat(TransformerBlock, static_argnums=(2,)) if self.remat else TransformerBlock
     for i in range(self.num_blocks):
-      x = block(self.num_heads, self.mlp_ratio, self.dropout, self.dtype, self.attention_impl,
+      x = block(self.num_heads, self.dropout, self.dtype, self.attention_impl,
                 name=f"block_{i}")(x, train)
     return nn.LayerNorm(epsilon=1e-6, dtype=self.dtype, name="final_norm")(x)
 
@@ -205,37 +204,27 @@ class NOCSHead(nn.Module):
     num_blocks: self-attention blocks (transformer).
     num_heads: attention heads (transformer).
     num_bins: NOCS bins per coordinate on [0, 1]; 0 = continuous regression.
-    mlp_ratio: MLP hidden / width (transformer).
     dropout: MLP dropout rate (transformer).
-    hourglass_depth: stride-2 levels (hourglass).
     dtype: compute dtype.
     attention_impl: `layers.dot_product_attention` implementation (transformer).
     remat: rematerialise the transformer blocks in the backward pass.
-    num_categories: > 0 adds `category_logits (N, num_categories)`, a linear
-      classifier on the mean of the head's last feature map: a training-only
-      auxiliary target (the head stays class-agnostic: nothing reads it at
-      inference). 0 (the paper) = none.
   """
   kind: str = "transformer"
   width: int = 512
   num_blocks: int = 10
   num_heads: int = 8
   num_bins: int = 50
-  mlp_ratio: float = 4.0
   dropout: float = 0.0
-  hourglass_depth: int = 2
   dtype: Any = jnp.float32
   attention_impl: Optional[str] = None
   remat: bool = False
-  num_categories: int = 0
 
   @nn.compact
   def __call__(self, roi_features: jax.Array, train: bool) -> dict:
     """`(N, S, S, C)` RoI features -> dict (float32):
 
-    `mask_logits (N, 2S, 2S)`, `nocs (N, 2S, 2S, 3)` in [0, 1], when
-    `num_bins > 0` `nocs_logits (N, 2S, 2S, 3, num_bins)`, and when
-    `num_categories > 0` `category_logits (N, num_categories)`.
+    `mask_logits (N, 2S, 2S)`, `nocs (N, 2S, 2S, 3)` in [0, 1], and when
+    `num_bins > 0` `nocs_logits (N, 2S, 2S, 3, num_bins)`.
     """
     if self.kind not in NOCS_HEAD_KINDS:
       raise ValueError(f"nocs_head.kind must be one of {NOCS_HEAD_KINDS}, got {self.kind!r}")
@@ -245,8 +234,8 @@ class NOCSHead(nn.Module):
     out_channels = 1 + 3 * max(self.num_bins, 1)
     x = roi_features.astype(self.dtype)
     if self.kind == "transformer":
-      x = RoiTokenEncoder(self.width, self.num_blocks, self.num_heads, self.mlp_ratio,
-                          self.dropout, dtype=self.dtype, attention_impl=self.attention_impl,
+      x = RoiTokenEncoder(self.width, self.num_blocks, self.num_heads, self.dropout,
+                          dtype=self.dtype, attention_impl=self.attention_impl,
                           remat=self.remat, name="encoder")(x, train)
       x = x.reshape(n, s, s, self.width)
     elif self.kind == "maskrcnn":
@@ -254,11 +243,7 @@ class NOCSHead(nn.Module):
         x = nn.relu(nn.Conv(self.width, (3, 3), padding=1, dtype=self.dtype, name=f"conv_{i}")(x))
     else:
       x = nn.relu(nn.Conv(self.width, (3, 3), padding=1, dtype=self.dtype, name="stem")(x))
-      x = _Hourglass(self.width, self.hourglass_depth, self.dtype, name="hourglass")(x)
-    category_logits = None
-    if self.num_categories > 0:  # Read before x is replaced by the upsampling.
-      category_logits = nn.Dense(self.num_categories, dtype=self.dtype,
-                                 name="category")(jnp.mean(x, axis=(1, 2)))
+      x = _Hourglass(self.width, HOURGLASS_DEPTH, self.dtype, name="hourglass")(x)
     if self.kind == "transformer":
       # The one final upsampling conv predicts every output channel directly.
       out = layers.PixelShuffleConvTranspose(out_channels, 2, dtype=self.dtype,
@@ -275,8 +260,6 @@ class NOCSHead(nn.Module):
       result["nocs"] = decode_bins(logits, bin_centers(self.num_bins))
     else:
       result["nocs"] = jax.nn.sigmoid(out[..., 1:])
-    if category_logits is not None:
-      result["category_logits"] = category_logits.astype(jnp.float32)
     return result
 
 
@@ -284,44 +267,34 @@ class SizeHead(nn.Module):
   """Metric 3D size from RoI tokens: blocks over [pooled token, RoI tokens],
   per-axis logits over `num_bins` log-size bins on `log_size_range` (natural
   log of metres); value = `exp(softmax-weighted bin centres)`.
-
-  `num_categories > 0` adds `size_category_logits (N, num_categories)`, a
-  linear classifier on the pooled token: a training-only auxiliary target, as
-  on `NOCSHead` (nothing reads it at inference). 0 (the paper) = none.
   """
   width: int = 512
   num_blocks: int = 2
   num_heads: int = 8
   num_bins: int = 96
   log_size_range: Sequence[float] = (-5.0, 4.0)
-  mlp_ratio: float = 4.0
   dropout: float = 0.0
   dtype: Any = jnp.float32
   attention_impl: Optional[str] = None
   remat: bool = False
-  num_categories: int = 0
 
   @nn.compact
   def __call__(self, roi_features: jax.Array, train: bool) -> dict:
     """`(N, S, S, C)` -> `{"size_logits": (N, 3, num_bins), "log_size": (N, 3), "size": (N, 3)}`
-    (float32; `size = exp(log_size)`, metres) [+ `size_category_logits (N, num_categories)`]."""
+    (float32; `size = exp(log_size)`, metres)."""
     if self.num_bins <= 0:
       raise ValueError(f"size_head.num_bins must be > 0, got {self.num_bins}")
     low, high = (float(v) for v in self.log_size_range)
     if not high > low:
       raise ValueError(f"size_head.log_size_range must be increasing, got {self.log_size_range}")
-    x = RoiTokenEncoder(self.width, self.num_blocks, self.num_heads, self.mlp_ratio, self.dropout,
+    x = RoiTokenEncoder(self.width, self.num_blocks, self.num_heads, self.dropout,
                         pooled_token=True, dtype=self.dtype, attention_impl=self.attention_impl,
                         remat=self.remat, name="encoder")(roi_features, train)
     logits = nn.Dense(3 * self.num_bins, dtype=self.dtype, kernel_init=_dense_init,
                       name="logits")(x[:, 0]).astype(jnp.float32)
     logits = logits.reshape(-1, 3, self.num_bins)
     log_size = decode_bins(logits, bin_centers(self.num_bins, low, high))
-    result = {"size_logits": logits, "log_size": log_size, "size": jnp.exp(log_size)}
-    if self.num_categories > 0:
-      result["size_category_logits"] = nn.Dense(
-          self.num_categories, dtype=self.dtype, name="category")(x[:, 0]).astype(jnp.float32)
-    return result
+    return {"size_logits": logits, "log_size": log_size, "size": jnp.exp(log_size)}
 
 
 def normalized_grid_coordinates(boxes: jax.Array, intrinsics: jax.Array, size: int) -> jax.Array:

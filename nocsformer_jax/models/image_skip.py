@@ -1,30 +1,23 @@
 """Image features for the RoI heads at their output grid (an option, off in the paper recipe).
 
-Two modes (`config.model.image_skip.mode`):
+    images (B, H, W, 3) --RoIAlign at 4S x 4S (the pixels of each box, warped)-->
+      (B * R, 4S, 4S, 3) -> 3x3 conv + ReLU -> 3x3 conv stride 2 + ReLU
+      -> (num_convs - 2) x [3x3 conv + ReLU] at 2S -> space-to-depth 2x2
+      -> (B, R, S, S, 4 * width)
 
-  image  images (B, H, W, 3) --num_convs x [3x3 conv, ReLU] at stride 1--> (B, H, W, width)
-           -> RoIAlign on the NOCS head's output grid (2S x 2S, spatial scale 1)
-           -> space-to-depth 2x2 -> (B, R, S, S, 4 * width)
-  roi    images --RoIAlign at 4S x 4S (the pixels of each box, warped)-->
-           (B * R, 4S, 4S, 3) -> 3x3 conv + ReLU -> 3x3 conv stride 2 + ReLU
-           -> (num_convs - 2) x [3x3 conv + ReLU] at 2S -> space-to-depth 2x2
-           -> (B, R, S, S, 4 * width)
-
-`roi` convolves only the boxes' pixels: at the synthetic sizes (48 RoIs of
-28 x 28 against 8 images of 168 x 168) it touches ~6x fewer pixels, so it can
-afford more width and depth for the same step time. Its filters see each box
-warped to a square (the `box_geometry` channels say what the warp hid).
+The convolutions see only the boxes' pixels, each box warped to a square (the
+`box_geometry` channels say what the warp hid), so their cost follows the boxes,
+not the image.
 
 Why: the paper's heads read a pretrained DINOv2 through the DPT neck, whose
-features already carry the object boundaries. A ViT trained from scratch on
-CPU (the `synthetic` variant) has to learn them first, and at 168 px input a
-typical synthetic object spans about three 14-px patches (median box 40 x 49
-px), below the regime the paper itself reports as weak (appendix, "less
-accurate at longer ranges"): silhouette detail finer than a patch must then
-be decoded from the patch tokens. This branch gives each cell of the head's
-output grid the local colour / edge features of its own pixels; sampling it
-on the output grid (2S, then folded into the S x S tokens) keeps the
-sub-token detail that a plain S x S RoIAlign would average away.
+features already carry the object boundaries. A ViT trained from scratch (the
+`synthetic` variant) has to learn them first, and at its small input a typical
+object spans about three 14-px patches, below the regime the paper itself
+reports as weak (appendix, "less accurate at longer ranges"): silhouette detail
+finer than a patch must then be decoded from the patch tokens. This branch gives
+each cell of the head's output grid the local colour / edge features of its own
+pixels; computing them at the output grid (2S, then folded into the S x S tokens)
+keeps the sub-token detail that a plain S x S RoIAlign would average away.
 """
 
 from typing import Any
@@ -43,14 +36,10 @@ def space_to_depth(x: jax.Array, block: int) -> jax.Array:
   return x.transpose(0, 1, 3, 2, 4, 5).reshape(n, h // block, w // block, block * block * c)
 
 
-MODES = ("image", "roi")
-
-
 class ImageSkip(nn.Module):
-  """Shallow conv features of the image, on the RoI heads' `2 * roi_size` output grid."""
+  """Shallow conv features of each box's pixels, on the RoI heads' `2 * roi_size` output grid."""
   width: int
   num_convs: int = 2
-  mode: str = "image"
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -60,22 +49,8 @@ class ImageSkip(nn.Module):
 
     Returns `(B, R, roi_size, roi_size, 4 * width)`.
     """
-    if self.mode not in MODES:
-      raise ValueError(f"image_skip.mode must be one of {MODES}, got {self.mode!r}")
-    if self.mode == "roi":
-      return self._roi_first(images, boxes, roi_size, sampling_ratio)
-    if self.num_convs < 1:
-      raise ValueError(f"image_skip.num_convs must be >= 1, got {self.num_convs}")
-    x = images.astype(self.dtype)
-    for i in range(self.num_convs):
-      x = self._conv_relu(x, i)
-    rois = roi_align_lib.roi_align(x, boxes, 2 * roi_size, 1.0, sampling_ratio, precision=None)
-    return self._fold(rois, boxes, roi_size)
-
-  def _roi_first(self, images, boxes, roi_size, sampling_ratio):
-    """`roi` mode: the convolutions run on each box's pixels, RoI-sampled at 4S first."""
     if self.num_convs < 2:
-      raise ValueError(f"image_skip.num_convs must be >= 2 in roi mode, got {self.num_convs}")
+      raise ValueError(f"image_skip.num_convs must be >= 2, got {self.num_convs}")
     side = 4 * roi_size
     x = roi_align_lib.roi_align(images.astype(self.dtype), boxes, side, 1.0, sampling_ratio,
                                 precision=None)
@@ -90,8 +65,7 @@ class ImageSkip(nn.Module):
                            dtype=self.dtype, name=f"conv_{index}")(x))
 
   def _fold(self, x, boxes, roi_size):
-    """`(B, R, 2S, 2S, width)` or `(B * R, 2S, 2S, width)` -> space-to-depth 2x2 ->
-    `(B, R, S, S, 4 * width)`."""
+    """`(B * R, 2S, 2S, width)` -> space-to-depth 2x2 -> `(B, R, S, S, 4 * width)`."""
     batch, num_boxes = boxes.shape[:2]
     x = space_to_depth(x.reshape(batch * num_boxes, 2 * roi_size, 2 * roi_size, self.width), 2)
     return x.reshape(batch, num_boxes, roi_size, roi_size, 4 * self.width)

@@ -43,15 +43,12 @@ _LOG2_E = 1.4426950408889634  # exp(x) = exp2(x log2(e)).
 
 def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, *,
                           scale: Optional[float] = None,
-                          kv_lengths: Optional[jax.Array] = None,
                           implementation: Optional[str] = None) -> jax.Array:
   """Multi-head `softmax(scale q k^T) v`, the semantics of `jax.nn.dot_product_attention`.
 
   Args:
     q: `(B, T, N, H)` queries; k, v: `(B, S, N, H)`.
     scale: logit scale (default `H ** -0.5`).
-    kv_lengths: optional `(B,)` int; keys at positions `>= kv_lengths[b]` are masked
-      (padding tokens, see `vit.DinoV2.pad_tokens_to`).
     implementation: `None` picks `"einsum"` on CPU and jax's own choice elsewhere;
       `"xla"` / `"cudnn"` go to `jax.nn.dot_product_attention` (cuDNN flash on GPU);
       `"einsum"` is the plain formulation below.
@@ -74,18 +71,14 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, *,
                      f"got {implementation!r}")
   if implementation in ("xla", "cudnn") or (implementation is None
                                             and jax.default_backend() != "cpu"):
-    return jax.nn.dot_product_attention(q, k, v, scale=scale, key_value_seq_lengths=kv_lengths,
-                                        implementation=implementation)
+    return jax.nn.dot_product_attention(q, k, v, scale=scale, implementation=implementation)
   scale = q.shape[-1] ** -0.5 if scale is None else scale
   q = jnp.swapaxes(q, 1, 2) * jnp.asarray(scale * _LOG2_E, q.dtype)  # (B, N, T, H)
   k, v = jnp.swapaxes(k, 1, 2), jnp.swapaxes(v, 1, 2)  # (B, N, S, H)
   logits = jnp.einsum("bnth,bnsh->bnts", q, k, preferred_element_type=jnp.float32)  # log2 units.
-  if kv_lengths is not None:
-    keep = jnp.arange(k.shape[2])[None, :] < kv_lengths[:, None]  # (B, S)
-    logits = jnp.where(keep[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
   # Softmax is shift-invariant, so the max needs no gradient (as in jax.nn.softmax).
   row_max = jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
-  weights = jnp.exp2(logits - row_max)  # (B, N, T, S) in [0, 1]; masked keys underflow to 0.
+  weights = jnp.exp2(logits - row_max)  # (B, N, T, S) in [0, 1].
   row_sum = jnp.sum(weights, axis=-1, keepdims=True)  # >= 1: the max contributes 1.
   out = jnp.einsum("bnts,bnsh->bnth", weights.astype(v.dtype), v,
                    preferred_element_type=jnp.float32) / row_sum

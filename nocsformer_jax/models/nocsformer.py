@@ -3,9 +3,9 @@
     images (B, H, W, 3) in [0, 1] --normalize_images--> DinoV2 (stop_gradient)
       -> 4 taps (B, H/14, W/14, C) + per-tap cls tokens
       -> DPT neck (B, 8H/14, 8W/14, dpt.width)
-      -> RoIAlign of each box (aligned, roi_size x roi_size, roi_sampling_ratio)
+      -> RoIAlign of each box (aligned, roi_size x roi_size, trunk.ROI_SAMPLING_RATIO)
       -> LayerNorm over channels (`roi_norm`, see `roi_features`)
-         [+ optional full-resolution image branch, models/image_skip.py; off in the paper recipe]
+         [+ optional image branch on the boxes' pixels, models/image_skip.py; off in the paper recipe]
          [+ optional box-geometry channels, `box_geometry_channels`; off in the paper recipe]
       -> NOCS head: mask logits + NOCS (B, R, S, S[, 3, bins]), S = 2 * roi_size
       -> size head: log-size bins + size (B, R, 3)
@@ -34,22 +34,21 @@ from nocsformer_jax.models import heads
 from nocsformer_jax.models import localization
 from nocsformer_jax.models import trunk
 
+
 def head_modules(config, dtype: Any) -> dict[str, nn.Module]:
   """`{"nocs_head", "size_head", "pnp_head"}` modules, named so."""
   nh, sh, ph = config.nocs_head, config.size_head, config.pnp_head
   return {
       "nocs_head": heads.NOCSHead(kind=nh.kind, width=nh.width, num_blocks=nh.num_blocks,
                                   num_heads=nh.num_heads, num_bins=nh.num_bins,
-                                  mlp_ratio=config.mlp_ratio, dropout=config.dropout,
-                                  hourglass_depth=nh.hourglass_depth, dtype=dtype,
+                                  dropout=config.dropout, dtype=dtype,
                                   attention_impl=config.attention_impl, remat=config.remat,
-                                  num_categories=nh.num_categories, name="nocs_head"),
+                                  name="nocs_head"),
       "size_head": heads.SizeHead(width=sh.width, num_blocks=sh.num_blocks,
                                   num_heads=sh.num_heads, num_bins=sh.num_bins,
                                   log_size_range=tuple(sh.log_size_range),
-                                  mlp_ratio=config.mlp_ratio, dropout=config.dropout,
-                                  dtype=dtype, attention_impl=config.attention_impl,
-                                  remat=config.remat, num_categories=sh.num_categories,
+                                  dropout=config.dropout, dtype=dtype,
+                                  attention_impl=config.attention_impl, remat=config.remat,
                                   name="size_head"),
       "pnp_head": heads.PnPHead(width=ph.width, num_convs=ph.num_convs,
                                 mlp_dims=tuple(ph.mlp_dims), dropout=config.dropout,
@@ -57,45 +56,12 @@ def head_modules(config, dtype: Any) -> dict[str, nn.Module]:
   }
 
 
-def select_train_rois(box_valid: jax.Array, group: int, keep: int,
-                      rng: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """Which RoIs the heads process in training: `keep` of each `group` consecutive frames.
-
-  A frame holds `R` box slots but 3.5 objects on average in the synthetic data (at most 6),
-  so at `R = 6` the heads spend ~40 % of their work on padding. A budget per group of
-  frames keeps the valid boxes first; when a group holds more than `keep`, a random subset
-  of them (drawn from `rng`, so no frame or slot is favoured). Groups of whole frames keep
-  the selection inside a data-parallel shard (`batch / group` groups).
-
-  Args:
-    box_valid: `(B, R)` bool; `B` a multiple of `group`.
-    group, keep: frames per group, RoIs the heads process per group.
-    rng: PRNG key of the random order.
-
-  Returns:
-    `(indices, source, trained)`: `(B / group * keep,)` int32 indices into the flattened
-    `B * R` RoIs; `(B * R,)` int32, each slot's row among the kept RoIs (its own where
-    selected, row 0 where not); `(B, R)` bool: the valid boxes that were selected (the
-    losses' boxes).
-  """
-  batch, num_boxes = box_valid.shape
-  if batch % group:
-    raise ValueError(f"model.train_rois.group={group} must divide the batch of {batch} frames")
-  slots = group * num_boxes
-  valid = box_valid.reshape(batch // group, slots)
-  # Valid boxes rank in [1, 2), padding in [0, 1): valid first, in a random order.
-  priority = valid.astype(jnp.float32) + jax.random.uniform(rng, valid.shape)
-  order = jnp.argsort(-priority, axis=1)[:, :keep].astype(jnp.int32)
-  indices = (order + slots * jnp.arange(batch // group, dtype=jnp.int32)[:, None]).reshape(-1)
-  rows = jnp.arange(indices.shape[0], dtype=jnp.int32)
-  source = jnp.zeros(batch * num_boxes, jnp.int32).at[indices].set(rows)
-  selected = jnp.zeros(batch * num_boxes, bool).at[indices].set(True).reshape(batch, num_boxes)
-  return indices, source, selected & box_valid
-
-
 class NOCSformer(nn.Module):
-  """NOCSformer. `config` = `config.model` (a FrozenConfigDict; see `registry.build_model`)."""
+  """NOCSformer. `config` = `config.model` (a FrozenConfigDict; see `registry.build_model`),
+  `nocs_normalization` the data's (`config.data.nocs_normalization`, resolved), which the
+  depth solve scales the predicted NOCS by."""
   config: Any
+  nocs_normalization: str
 
   @nn.compact
   def __call__(self, images: jax.Array, boxes: jax.Array, box_valid: jax.Array,
@@ -116,12 +82,7 @@ class NOCSformer(nn.Module):
         size_logits (B, R, 3, size_bins); log_size (B, R, 3); size (B, R, 3) m;
         rotation_6d_allo (B, R, 6); rotation_allo, rotation (B, R, 3, 3);
         centroid_offset (B, R, 2); centroid_2d (B, R, 2) px;
-        depth (B, R); translation (B, R, 3); pose_valid (B, R) bool;
-        category_logits (B, R, num_categories) when nocs_head.num_categories > 0;
-        size_category_logits (B, R, num_categories) when size_head.num_categories > 0;
-        roi_trained (B, R) bool in training under a `train_rois` budget: the boxes the
-        heads processed (the others hold copies of another box's outputs; the losses
-        skip them, `select_train_rois`).
+        depth (B, R); translation (B, R, 3); pose_valid (B, R) bool.
     """
     cfg = self.config
     dtype = trunk.compute_dtype(cfg)
@@ -132,21 +93,9 @@ class NOCSformer(nn.Module):
     rois = trunk.roi_features(cfg, images, boxes, intrinsics, dtype)
     s = cfg.roi_size
     rois = rois.reshape(batch * num_boxes, s, s, rois.shape[-1])
-    budget = cfg.train_rois
-    trained = None
-    if train and budget.keep and budget.keep < budget.group * num_boxes:
-      indices, source, trained = select_train_rois(box_valid, budget.group, budget.keep,
-                                                   self.make_rng("dropout"))
-      # Each slot reads its own head outputs when selected, another selected RoI's when
-      # not: every output stays a finite head output, and the losses skip those slots.
-      select = lambda x: x[indices]
-      unflat = lambda x: x[source].reshape(batch, num_boxes, *x.shape[1:])
-    else:
-      select = lambda x: x
-      unflat = lambda x: x.reshape(batch, num_boxes, *x.shape[1:])
+    unflat = lambda x: x.reshape(batch, num_boxes, *x.shape[1:])
 
     head = head_modules(cfg, dtype)
-    rois = select(rois)
     nocs_out = head["nocs_head"](rois, train)
     size_out = head["size_head"](rois, train)
     out = {k: unflat(v) for k, v in {**nocs_out, **size_out}.items()}
@@ -155,11 +104,8 @@ class NOCSformer(nn.Module):
     grid = out["nocs"].shape[2]
     mask_prob = jax.nn.sigmoid(out["mask_logits"])
     coords = heads.normalized_grid_coordinates(boxes, intrinsics, grid)
-    pnp_in = jnp.concatenate([out["nocs"], mask_prob[..., None]], axis=-1)
-    if cfg.pnp_head.stop_gradient:
-      pnp_in = jax.lax.stop_gradient(pnp_in)
-    pnp_in = jnp.concatenate([pnp_in, coords], axis=-1).reshape(batch * num_boxes, grid, grid, 6)
-    pnp_out = head["pnp_head"](select(pnp_in), train)
+    pnp_in = jnp.concatenate([out["nocs"], mask_prob[..., None], coords], axis=-1)
+    pnp_out = head["pnp_head"](pnp_in.reshape(batch * num_boxes, grid, grid, 6), train)
     out.update({k: unflat(v) for k, v in pnp_out.items()})
     out.update(trunk.decode_pose(out["rotation_6d_allo"], out["centroid_offset"], boxes, intrinsics))
 
@@ -169,23 +115,19 @@ class NOCSformer(nn.Module):
         (mask_prob > cfg.localization.mask_threshold).astype(jnp.float32))
     pixels = geometry.roi_grid_centers(boxes, grid)
     n = grid * grid
-    # Without the size's gradient, a depth loss (loss.w_solved_depth) trains only what
-    # places the box along its ray (NOCS spread, rotation, centroid), not the size.
-    size = out["size"] if cfg.localization.size_gradient else jax.lax.stop_gradient(out["size"])
-    # Without the pose's gradient it trains neither the PnP head's rotation nor its centroid.
+    # Without the pose's gradient, a depth loss (loss.w_solved_depth) trains neither the PnP
+    # head's rotation nor its centroid, only the NOCS spread and the size.
     rotation, centroid_2d = out["rotation"], out["centroid_2d"]
     if not cfg.localization.pose_gradient:
       rotation, centroid_2d = jax.lax.stop_gradient((rotation, centroid_2d))
     loc = localization.solve_depth(
         out["nocs"].reshape(batch, num_boxes, n, 3), weights.reshape(batch, num_boxes, n),
-        pixels.reshape(batch, num_boxes, n, 2), size, rotation,
+        pixels.reshape(batch, num_boxes, n, 2), out["size"], rotation,
         centroid_2d, jnp.broadcast_to(intrinsics[:, None], (batch, num_boxes, 4)), boxes,
-        normalization=cfg.nocs_normalization, min_points=cfg.localization.min_points)
+        normalization=self.nocs_normalization, min_points=cfg.localization.min_points)
     out["depth"] = loc["depth"]
     out["translation"] = loc["translation"]
     out["pose_valid"] = loc["pose_valid"] & box_valid
-    if trained is not None:
-      out["roi_trained"] = trained
     return out
 
 

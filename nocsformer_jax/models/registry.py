@@ -1,8 +1,8 @@
 """The model registry: `config.model.kind` -> its Flax module and its training loss.
 
-    MODELS["nocsformer"] = ModelKind(NOCSformer, losses.nocsformer_losses)
+    MODELS["nocsformer"] = ModelKind(build_nocsformer, losses.nocsformer_losses)
 
-`build_model(config.model)` and `compute_losses(outputs, batch, config)` are the only
+`build_model(config)` and `compute_losses(outputs, batch, config)` are the only
 places a kind is dispatched; a third model (or a head ablation) is one module and one
 entry here. The rest are kind-independent helpers (init, input specs, parameter counts).
 """
@@ -26,15 +26,30 @@ LossFn = Callable[[Mapping[str, jax.Array], Mapping[str, Any], Any],
 
 @dataclasses.dataclass(frozen=True)
 class ModelKind:
-  """module: built as `module(frozen config.model)`; loss: `(outputs, batch, config) ->
-  (total, terms)`."""
-  module: type[nn.Module]
+  """build: `(config) -> module`; loss: `(outputs, batch, config) -> (total, terms)`."""
+  build: Callable[[Any], nn.Module]
   loss: LossFn
 
 
+def _frozen_model_config(config) -> ml_collections.FrozenConfigDict:
+  """`config.model`, frozen: modules hash their attributes."""
+  return ml_collections.FrozenConfigDict(config.model)
+
+
+def build_nocsformer(config) -> nocsformer.NOCSformer:
+  """NOCSformer of `config.model`; its depth solve reads the data's NOCS normalisation."""
+  return nocsformer.NOCSformer(_frozen_model_config(config),
+                               nocs_normalization=str(config.data.nocs_normalization))
+
+
+def build_cubeformer(config) -> cubeformer.Cubeformer:
+  """Cubeformer of `config.model` (it regresses the box: no NOCS convention to read)."""
+  return cubeformer.Cubeformer(_frozen_model_config(config))
+
+
 MODELS: dict[str, ModelKind] = {
-    "nocsformer": ModelKind(nocsformer.NOCSformer, losses.nocsformer_losses),
-    "cubeformer": ModelKind(cubeformer.Cubeformer, losses.cubeformer_losses),
+    "nocsformer": ModelKind(build_nocsformer, losses.nocsformer_losses),
+    "cubeformer": ModelKind(build_cubeformer, losses.cubeformer_losses),
 }
 
 
@@ -44,10 +59,10 @@ def model_kind(kind: str) -> ModelKind:
   return MODELS[kind]
 
 
-def build_model(model_config: ml_collections.ConfigDict) -> nn.Module:
-  """`config.model` -> the module of its `kind` (the config frozen: modules hash it)."""
-  frozen = ml_collections.FrozenConfigDict(model_config)
-  return model_kind(frozen.kind).module(frozen)
+def build_model(config: ml_collections.ConfigDict) -> nn.Module:
+  """The module of `config.model.kind`, built from `config.model` (and, for NOCSformer,
+  `config.data.nocs_normalization`, which must be resolved: not "auto")."""
+  return model_kind(config.model.kind).build(config)
 
 
 def compute_losses(outputs: Mapping[str, jax.Array], batch: Mapping[str, Any],

@@ -25,6 +25,8 @@ from nocsformer_jax.models import roi_align as roi_align_lib
 from nocsformer_jax.models import vit
 
 ACCELERATOR_BACKENDS = ("gpu", "cuda", "rocm", "tpu")
+# RoIAlign samples per bin side (aligned): Mask R-CNN's and detectron2's fixed choice.
+ROI_SAMPLING_RATIO = 2
 
 
 def compute_dtype(config) -> Any:
@@ -60,20 +62,16 @@ def backbone_module(config, dtype: Any) -> vit.DinoV2:
   """The DINOv2 backbone `config` (= `config.model`) describes, named `backbone`."""
   return vit.DinoV2(variant=config.backbone.variant,
                     tap_blocks=tuple(config.backbone.tap_blocks),
-                    tap_norm=bool(config.dpt.tap_norm), frozen=bool(config.backbone.frozen),
-                    dtype=dtype,
+                    frozen=bool(config.backbone.frozen), dtype=dtype,
                     embed_dim=config.backbone.embed_dim, depth=config.backbone.depth,
                     num_heads=config.backbone.num_heads, mlp_dim=config.backbone.mlp_dim,
-                    layer_scale_init=config.backbone.layer_scale_init,
-                    attention_impl=config.attention_impl,
-                    pad_tokens_to=config.backbone.pad_tokens_to, remat=config.remat,
-                    name="backbone")
+                    attention_impl=config.attention_impl, remat=config.remat, name="backbone")
 
 
 def dpt_module(config, dtype: Any) -> dpt_lib.DPT:
   """The DPT neck, named `dpt`."""
   return dpt_lib.DPT(width=config.dpt.width, reassemble_widths=tuple(config.dpt.reassemble_widths),
-                     readout=config.dpt.readout, dtype=dtype, name="dpt")
+                     dtype=dtype, name="dpt")
 
 
 def image_skip_module(config, dtype: Any) -> image_skip_lib.ImageSkip | None:
@@ -81,8 +79,8 @@ def image_skip_module(config, dtype: Any) -> image_skip_lib.ImageSkip | None:
   if not config.image_skip.width:
     return None
   return image_skip_lib.ImageSkip(width=config.image_skip.width,
-                                  num_convs=config.image_skip.num_convs,
-                                  mode=config.image_skip.mode, dtype=dtype, name="image_skip")
+                                  num_convs=config.image_skip.num_convs, dtype=dtype,
+                                  name="image_skip")
 
 
 BOX_GEOMETRY_CHANNELS = 5
@@ -132,7 +130,7 @@ def roi_features(config, images: jax.Array, boxes: jax.Array, intrinsics: jax.Ar
   # Both axes scale by 8 / 14 (the neck output is exactly 8x the patch grid).
   spatial_scale = fused.shape[1] / height
   rois = roi_align_lib.roi_align(fused, boxes, config.roi_size, spatial_scale,
-                                 int(config.roi_sampling_ratio), precision=None)
+                                 ROI_SAMPLING_RATIO, precision=None)
   # Why a LayerNorm here (the paper does not say how the heads read the neck):
   # the DPT neck has no normalisation and every head reads its input through
   # pre-norm blocks, so the heads are nearly invariant to the neck's scale while
@@ -147,7 +145,7 @@ def roi_features(config, images: jax.Array, boxes: jax.Array, intrinsics: jax.Ar
   if skip_branch is not None:
     # Optional full-resolution branch (models/image_skip.py says why); its own
     # LayerNorm so neither part's scale can swamp the other's.
-    skip = skip_branch(normalized, boxes, config.roi_size, int(config.roi_sampling_ratio))
+    skip = skip_branch(normalized, boxes, config.roi_size, ROI_SAMPLING_RATIO)
     skip = nn.LayerNorm(epsilon=1e-6, dtype=dtype, name="image_skip_norm")(skip)
     rois = jnp.concatenate([rois, skip.astype(rois.dtype)], axis=-1)
   if config.box_geometry:

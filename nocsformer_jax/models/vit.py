@@ -174,14 +174,17 @@ def _layer_norm(dtype, name):
 _dense_init = nn.initializers.truncated_normal(0.02)
 
 
+# Initial LayerScale gamma of the official models (pretrained weights replace it).
+LAYER_SCALE_INIT = 1e-5
+
+
 class LayerScale(nn.Module):
-  """Per-channel scale `x * gamma` (official `LayerScale`, init 1e-5)."""
-  init_value: float = 1e-5
+  """Per-channel scale `x * gamma` (official `LayerScale`, init `LAYER_SCALE_INIT`)."""
   dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x):
-    gamma = self.param("gamma", nn.initializers.constant(self.init_value), (x.shape[-1],))
+    gamma = self.param("gamma", nn.initializers.constant(LAYER_SCALE_INIT), (x.shape[-1],))
     return x * gamma.astype(self.dtype)
 
 
@@ -192,14 +195,14 @@ class Attention(nn.Module):
   attention_impl: Optional[str] = None
 
   @nn.compact
-  def __call__(self, x, kv_lengths=None):
+  def __call__(self, x):
     batch, tokens, dim = x.shape
     head_dim = dim // self.num_heads
     qkv = nn.Dense(3 * dim, dtype=self.dtype, kernel_init=_dense_init, name="qkv")(x)
     # Official layout: qkv.reshape(B, N, 3, heads, head_dim).
     qkv = qkv.reshape(batch, tokens, 3, self.num_heads, head_dim)
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-    out = layers.dot_product_attention(q, k, v, scale=head_dim**-0.5, kv_lengths=kv_lengths,
+    out = layers.dot_product_attention(q, k, v, scale=head_dim**-0.5,
                                        implementation=self.attention_impl)
     out = out.reshape(batch, tokens, dim)
     return nn.Dense(dim, dtype=self.dtype, kernel_init=_dense_init, name="proj")(out)
@@ -238,18 +241,17 @@ class Block(nn.Module):
   ffn_layer: str = "mlp"
   dtype: Any = jnp.float32
   attention_impl: Optional[str] = None
-  layer_scale_init: float = 1e-5
 
   @nn.compact
-  def __call__(self, x, kv_lengths=None):
+  def __call__(self, x):
     y = _layer_norm(self.dtype, "norm1")(x)
     y = Attention(self.num_heads, dtype=self.dtype, attention_impl=self.attention_impl,
-                  name="attn")(y, kv_lengths)
-    x = x + LayerScale(self.layer_scale_init, dtype=self.dtype, name="ls1")(y)
+                  name="attn")(y)
+    x = x + LayerScale(dtype=self.dtype, name="ls1")(y)
     y = _layer_norm(self.dtype, "norm2")(x)
     ffn = Mlp if self.ffn_layer == "mlp" else SwiGLUFFN
     y = ffn(self.mlp_dim, dtype=self.dtype, name="mlp")(y)
-    return x + LayerScale(self.layer_scale_init, dtype=self.dtype, name="ls2")(y)
+    return x + LayerScale(dtype=self.dtype, name="ls2")(y)
 
 
 class DinoV2(nn.Module):
@@ -261,36 +263,28 @@ class DinoV2(nn.Module):
     tap_blocks: 1-based indices of the blocks whose outputs are returned (block k = output of the
       k-th transformer block); the official `get_intermediate_layers(x, n=[2, 5, 8, 11])` takes
       0-based indices, so (3, 6, 9, 12) here = [2, 5, 8, 11] there (DPT / Depth-Anything ViT-B).
-    tap_norm: apply the final LayerNorm to the taps (official `get_intermediate_layers(...,
-      norm=True)`, what Depth-Anything/DPT use). `cls_token` always gets the final norm.
-      `tap_cls_tokens` are the per-tap cls tokens (same norm), for DPT readout add/project.
+      The taps are the blocks' raw outputs (official `get_intermediate_layers(..., norm=False)`);
+      `cls_token` gets the final norm. `tap_cls_tokens` are the per-tap cls tokens, for the DPT
+      readout.
     frozen: wrap every output in `jax.lax.stop_gradient` (no backbone gradients are computed).
     dtype: compute dtype of matmuls and norms (e.g. bfloat16; outputs then bfloat16); params,
       the residual stream and the position interpolation stay float32.
     attention_impl: `layers.dot_product_attention` implementation (None = einsum on CPU,
       jax's choice elsewhere | "einsum" | "xla" | "cudnn").
-    pad_tokens_to: if > 1, pad the token count (1 + gh*gw) up to a multiple of this (8/128 suit
-      flash kernels); padded keys are masked via `key_value_seq_lengths`, padded rows dropped.
-    layer_scale_init: initial LayerScale gamma (official 1e-5; converted weights replace it).
-      A backbone trained from scratch wants ~1: at 1e-5 every block starts as the identity and
-      Adam needs hundreds of steps to grow gamma, so the taps stay the patch embedding.
     remat: recompute each block's activations in the backward pass (`nn.remat`; only matters
       when the backbone is trained).
   """
   variant: str = "vitb14"
   tap_blocks: Sequence[int] = (3, 6, 9, 12)
-  tap_norm: bool = True
   frozen: bool = True
   dtype: Any = jnp.float32
   attention_impl: Optional[str] = None
-  pad_tokens_to: int = 0
   embed_dim: Optional[int] = None
   depth: Optional[int] = None
   num_heads: Optional[int] = None
   mlp_dim: Optional[int] = None
   ffn_layer: Optional[str] = None
   native_grid: int = NATIVE_GRID
-  layer_scale_init: float = 1e-5
   remat: bool = False
 
   def arch(self) -> dict:
@@ -328,26 +322,16 @@ class DinoV2(nn.Module):
     x = jnp.concatenate([jnp.broadcast_to(cls.astype(x.dtype), (batch, 1, dim)), x], axis=1)
     x = x + interpolate_pos_embed(pos, grid_h, grid_w, self.native_grid)
 
-    tokens = x.shape[1]
-    kv_lengths = None
-    if self.pad_tokens_to > 1:
-      padded = -(-tokens // self.pad_tokens_to) * self.pad_tokens_to
-      x = jnp.pad(x, ((0, 0), (0, padded - tokens), (0, 0)))
-      kv_lengths = jnp.full((batch,), tokens, jnp.int32)
-
-    final_norm = _layer_norm(self.dtype, "norm")
     tap_outputs, tap_cls = [], []
     block = nn.remat(Block) if self.remat else Block
     for i in range(depth):  # All blocks: cls_token is the last block's.
       x = block(arch["num_heads"], arch["mlp_dim"], arch["ffn_layer"], dtype=self.dtype,
-                attention_impl=self.attention_impl, layer_scale_init=self.layer_scale_init,
-                name=f"blocks_{i}")(x, kv_lengths)
+                attention_impl=self.attention_impl, name=f"blocks_{i}")(x)
       if i + 1 in taps:
-        y = final_norm(x) if self.tap_norm else x
-        y = y[:, :tokens].astype(self.dtype)
+        y = x.astype(self.dtype)
         tap_cls.append(y[:, 0])
         tap_outputs.append(y[:, 1:].reshape(batch, grid_h, grid_w, dim))
-    cls_out = final_norm(x[:, :1])[:, 0]  # LayerNorm is per token.
+    cls_out = _layer_norm(self.dtype, "norm")(x[:, :1])[:, 0]  # LayerNorm is per token.
     # Keep the requested tap order (tap_blocks may be unsorted).
     order = {b: k for k, b in enumerate(sorted(set(taps)))}
     out = {
@@ -374,25 +358,6 @@ def resolve_arch(variant: str, **overrides) -> dict:
   if arch["embed_dim"] % arch["num_heads"]:
     raise ValueError(f"embed_dim {arch['embed_dim']} not divisible by num_heads {arch['num_heads']}.")
   return arch
-
-
-def dinov2_param_count(variant: str = "vitb14", **overrides) -> dict:
-  """Parameter counts per part via `jax.eval_shape` (no memory). Returns
-  {"patch_embed", "cls_token", "pos_embed", "blocks", "norm", "total"} -> int."""
-  model = DinoV2(variant=variant, tap_blocks=(1,), **overrides)
-  shapes = jax.eval_shape(model.init, jax.random.PRNGKey(0),
-                          jax.ShapeDtypeStruct((1, PATCH_SIZE, PATCH_SIZE, 3), jnp.float32))
-  params = shapes["params"]
-  size = lambda tree: sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(tree))
-  counts = {
-      "patch_embed": size(params["patch_embed"]),
-      "cls_token": size(params["cls_token"]),
-      "pos_embed": size(params["pos_embed"]),
-      "blocks": sum(size(v) for k, v in params.items() if k.startswith("blocks_")),
-      "norm": size(params["norm"]),
-  }
-  counts["total"] = size(params)
-  return counts
 
 
 # --------------------------------------------------------------------------------------------
@@ -470,8 +435,8 @@ def _expected_shapes(config: dict) -> dict:
 def load_dinov2(path, **module_overrides) -> tuple[DinoV2, dict]:
   """(module, variables) of a converted checkpoint directory.
 
-  `module_overrides` set non-architecture fields (tap_blocks, tap_norm, frozen, dtype,
-  attention_impl, pad_tokens_to). `module.apply(variables, normalize_images(images01))`.
+  `module_overrides` set non-architecture fields (tap_blocks, frozen, dtype, attention_impl,
+  remat). `module.apply(variables, normalize_images(images01))`.
   """
   config = read_dinov2_config(path)
   arch_fields = set(module_kwargs_from_config(config))

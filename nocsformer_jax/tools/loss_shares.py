@@ -91,7 +91,7 @@ def main(argv):
     model, params, step = inference.restore_params(run_config, _WORKDIR.value, _STEP.value)
     where = f"{_WORKDIR.value} step {step}"
   else:
-    model = registry.build_model(config.model)
+    model = registry.build_model(config)
     params = train_state.init_params(config, model, jax.random.PRNGKey(_SEED.value))
     where = f"init (seed {_SEED.value})"
   iterator = input_pipeline.create_train_iterator(config)

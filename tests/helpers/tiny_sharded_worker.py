@@ -47,9 +47,8 @@ def config(multihost=False):
   c.multihost = multihost
   c.optim = ml_collections.ConfigDict(dict(
       learning_rate=1e-2, warmup_steps=0, conv_weight_decay=1e-6, dense_weight_decay=1e-4,
-      grad_clip_norm=10.0, frozen_params=r"^backbone(/|$)", adam_b1=0.9,
-      adam_b2=0.999, decay="none", final_learning_rate_fraction=0.0,
-      weight_decay_mode="decoupled"))
+      grad_clip_norm=10.0, adam_b2=0.999, decay="none"))
+  c.model = ml_collections.ConfigDict({"backbone": {"frozen": True}})  # `backbone` gets no update.
   return c
 
 

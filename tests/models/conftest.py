@@ -22,11 +22,12 @@ get_config = omninocs.get_config
 
 
 def _tiny_model_config(kind="nocsformer"):
-  """Paper structure at toy sizes: a 2-block 16-wide backbone tapped twice per block
-  (4 taps, as DPT needs), 28 px input (2x2 patches)."""
-  c = get_config("synthetic").model
+  """The `synthetic` config with the paper's structure at toy sizes: a 2-block 16-wide
+  backbone tapped twice per block (4 taps, as DPT needs), 28 px input (2x2 patches)."""
+  config = get_config("synthetic")
+  config.data.nocs_normalization = "diagonal"  # No dataset here to resolve "auto" from.
+  c = config.model
   c.kind = kind
-  c.nocs_normalization = "diagonal"  # No dataset here to resolve "auto" from.
   c.backbone.variant = "vits14"  # overridden below (MLP FFN)
   c.backbone.embed_dim, c.backbone.depth, c.backbone.num_heads, c.backbone.mlp_dim = 16, 2, 2, 32
   c.backbone.tap_blocks = (1, 1, 2, 2)
@@ -40,7 +41,7 @@ def _tiny_model_config(kind="nocsformer"):
   c.pnp_head.width, c.pnp_head.mlp_dims = 8, (16,)
   c.dropout = 0.0  # train=True == eval here (dropout itself is tested in heads_test)
   c.localization.min_points = 1
-  return c
+  return config
 
 
 def _tiny_inputs():
@@ -70,7 +71,7 @@ def run_fast_fixture():
 
 @pytest.fixture(name="tiny_model_config", scope="session")
 def tiny_model_config_fixture():
-  """`tiny_model_config(kind="nocsformer")` -> a fresh tiny `config.model`."""
+  """`tiny_model_config(kind="nocsformer")` -> a fresh config with a tiny `config.model`."""
   return _tiny_model_config
 
 

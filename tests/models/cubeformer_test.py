@@ -33,5 +33,5 @@ def test_cubeformer_dispatch_and_outputs(tiny_model_config, tiny_inputs, run_fas
   np.testing.assert_array_equal(out["pose_valid"], inputs["box_valid"])
   with pytest.raises(ValueError, match="kind"):
     cfg = tiny_model_config()
-    cfg.kind = "detr"
+    cfg.model.kind = "detr"
     registry.build_model(cfg)

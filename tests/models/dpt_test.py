@@ -1,4 +1,4 @@
-"""DPT neck: align_corners resize against PyTorch, output shapes (8x), readouts."""
+"""DPT neck: align_corners resize against PyTorch, output shapes (8x), the project readout."""
 
 import jax
 import jax.numpy as jnp
@@ -40,13 +40,13 @@ def test_resize_x2_hand_values():
   np.testing.assert_allclose(np.asarray(got).ravel(), [0.0, 1.0, 2.0, 3.0], atol=1e-6)
 
 
-@pytest.mark.parametrize("readout,grid", [("project", (4, 4)), ("add", (3, 5)), ("ignore", (2, 2))])
-def test_output_is_8x_patch_grid(readout, grid, run_fast):
+@pytest.mark.parametrize("grid", [(4, 4), (3, 5), (2, 2)])
+def test_output_is_8x_patch_grid(grid, run_fast):
   batch, channels, width = 2, 16, 8
   rng = np.random.default_rng(0)
   taps = [jnp.asarray(rng.normal(size=(batch, *grid, channels)), jnp.float32) for _ in range(4)]
   cls = [jnp.asarray(rng.normal(size=(batch, channels)), jnp.float32) for _ in range(4)]
-  model = dpt.DPT(width=width, reassemble_widths=(4, 8, 12, 16), readout=readout)
+  model = dpt.DPT(width=width, reassemble_widths=(4, 8, 12, 16))
 
   def run(taps, cls):
     variables = model.init(jax.random.key(0), taps, cls)
@@ -57,14 +57,13 @@ def test_output_is_8x_patch_grid(readout, grid, run_fast):
   assert out.shape == (batch, 8 * grid[0], 8 * grid[1], width)
   assert bool(jnp.all(jnp.isfinite(out)))
   params = variables["params"]
-  assert ("readout_project_0" in params) == (readout == "project")
+  assert params["readout_project_0"]["kernel"].shape == (2 * channels, channels)
   # Reassemble resamplers: x4 / x2 transposed convs, identity, strided conv.
   assert params["reassemble_resize_0"]["kernel"].shape == (4, 4, 4, 4)
   assert params["reassemble_resize_1"]["kernel"].shape == (2, 2, 8, 8)
   assert "reassemble_resize_2" not in params
   assert params["reassemble_resize_3"]["kernel"].shape == (3, 3, 16, 16)
-  # The cls token matters unless ignored.
-  assert bool(jnp.any(out2 != out)) == (readout != "ignore")
+  assert bool(jnp.any(out2 != out))  # The readout reads the cls token.
 
 
 def test_bf16_compute_keeps_fp32_params():
@@ -74,9 +73,3 @@ def test_bf16_compute_keeps_fp32_params():
   assert all(p.dtype == jnp.float32 for p in jax.tree.leaves(variables))
   out = jax.eval_shape(model.apply, variables, taps, jnp.ones((1, 8)))
   assert out.dtype == jnp.bfloat16 and out.shape == (1, 16, 16, 8)
-
-
-def test_bad_readout_raises():
-  with pytest.raises(ValueError, match="readout"):
-    dpt.DPT(width=4, readout="mean").init(jax.random.key(0), [jnp.ones((1, 2, 2, 4))] * 4,
-                                            jnp.ones((1, 4)))

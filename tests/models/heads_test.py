@@ -35,8 +35,7 @@ def _init_apply(head, x):
 @pytest.mark.parametrize("kind", ["transformer", "maskrcnn", "hourglass"])
 def test_nocs_head_shapes_and_decoding(kind, run_fast):
   x = _features()
-  head = heads.NOCSHead(kind=kind, width=8, num_blocks=1, num_heads=2, num_bins=5,
-                        hourglass_depth=2)
+  head = heads.NOCSHead(kind=kind, width=8, num_blocks=1, num_heads=2, num_bins=5)
   variables, out = run_fast(lambda x: _init_apply(head, x), x)
   assert out["mask_logits"].shape == (3, 8, 8)
   assert out["nocs_logits"].shape == (3, 8, 8, 3, 5)
@@ -159,34 +158,3 @@ def test_remat_changes_neither_outputs_nor_gradients(head_cls):
   np.testing.assert_allclose(got, want, rtol=1e-6)
   for g, w in zip(jax.tree.leaves(got_grad), jax.tree.leaves(want_grad)):
     np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
-
-
-def test_auxiliary_category_logits_only_when_asked(run_fast):
-  x = _features(n=3, s=4, c=6)
-  head = heads.NOCSHead(width=8, num_blocks=1, num_heads=2, num_bins=3, num_categories=5)
-  params, out = _init_apply(head, x)
-  assert out["category_logits"].shape == (3, 5) and out["category_logits"].dtype == jnp.float32
-  assert "category" in params["params"]
-  # The classifier reads the features the NOCS / mask outputs are decoded from,
-  # so its loss reaches the encoder.
-  def loss(p):
-    return jnp.sum(head.apply(p, x, train=False)["category_logits"][:, 0])
-  grads = jax.grad(loss)(params)
-  assert float(jnp.abs(jax.tree.leaves(grads["params"]["encoder"])[0]).sum()) > 0
-  params0, out0 = _init_apply(heads.NOCSHead(width=8, num_blocks=1, num_heads=2, num_bins=3), x)
-  assert "category_logits" not in out0 and "category" not in params0["params"]
-
-
-def test_size_head_category_logits_read_the_pooled_token(run_fast):
-  x = _features(n=3, s=4, c=6)
-  head = heads.SizeHead(width=8, num_blocks=1, num_heads=2, num_bins=5, num_categories=7)
-  params, out = _init_apply(head, x)
-  assert out["size_category_logits"].shape == (3, 7)
-  # The token the size logits are read from: its classifier's loss reaches the
-  # pooled embedding and the encoder, and leaves the size logits' layer alone.
-  grads = jax.grad(lambda p: jnp.sum(head.apply(p, x, train=False)["size_category_logits"]))(
-      params)["params"]
-  assert float(jnp.abs(grads["encoder"]["pooled_embed"]).sum()) > 0
-  assert float(jnp.abs(grads["logits"]["kernel"]).sum()) == 0
-  params0, out0 = _init_apply(heads.SizeHead(width=8, num_blocks=1, num_heads=2, num_bins=5), x)
-  assert "size_category_logits" not in out0 and "category" not in params0["params"]

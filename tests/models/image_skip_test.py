@@ -1,4 +1,4 @@
-"""Optional full-resolution image branch: sampling grid, folding, and model wiring."""
+"""Optional image branch on the boxes' pixels: sampling grid, folding, and model wiring."""
 
 import jax
 import jax.numpy as jnp
@@ -46,54 +46,34 @@ def test_space_to_depth_matches_an_explicit_loop():
         np.testing.assert_array_equal(out[n, i, j], want)
 
 
-def test_tokens_hold_the_image_at_the_heads_output_grid():
-  """With an identity conv, token (a, b) holds the image sampled at the centres of output
-  cells (2a + di, 2b + dj) of `geometry.roi_grid_centers(box, 2S)` (sampling ratio 1)."""
-  rng = np.random.default_rng(0)
-  image = rng.uniform(0.0, 1.0, (1, 20, 24, 3)).astype(np.float32)
-  boxes = np.asarray([[[2.3, 3.1, 17.8, 15.2], [0.0, 0.0, 24.0, 20.0]]], np.float32)
-  s, width = 3, 3
-  module = image_skip.ImageSkip(width=width, num_convs=1)
-  kernel = np.zeros((3, 3, 3, width), np.float32)
-  kernel[1, 1] = np.eye(3)  # Centre tap only: conv = identity; ReLU keeps [0, 1] values.
-  params = {"conv_0": {"kernel": jnp.asarray(kernel), "bias": jnp.zeros((width,))}}
-  out = np.asarray(module.apply({"params": params}, jnp.asarray(image), jnp.asarray(boxes), s, 1))
-  assert out.shape == (1, 2, s, s, 4 * width)
-  _assert_tokens_hold_samples(out[0], image[0], geometry.roi_grid_centers(boxes[0], 2 * s), 1)
-
-
 def test_model_concatenates_the_branch_only_when_enabled(tiny_model_config, tiny_inputs):
   config = tiny_model_config()
-  config.box_geometry = False  # Its channels are counted in nocsformer_test.
-  config.image_skip.width = 0
+  config.model.box_geometry = False  # Its channels are counted in nocsformer_test.
+  config.model.image_skip.width = 0
   params = registry.build_model(config).init(jax.random.key(0), **tiny_inputs,
-                                               train=False)["params"]
+                                             train=False)["params"]
   assert "image_skip" not in params and "image_skip_norm" not in params
   head_in = params["nocs_head"]["encoder"]["input_proj"]["kernel"].shape[0]
-  assert head_in == config.dpt.width
-  config.image_skip.width, config.image_skip.num_convs = 4, 2
+  assert head_in == config.model.dpt.width
+  config.model.image_skip.width, config.model.image_skip.num_convs = 4, 3
   params = registry.build_model(config).init(jax.random.key(0), **tiny_inputs,
-                                               train=False)["params"]
-  assert set(params["image_skip"]) == {"conv_0", "conv_1"}
-  assert params["image_skip_norm"]["scale"].shape == (16,)
-  assert params["nocs_head"]["encoder"]["input_proj"]["kernel"].shape[0] == config.dpt.width + 16
-  config.image_skip.mode, config.image_skip.num_convs = "roi", 3
-  params = registry.build_model(config).init(jax.random.key(0), **tiny_inputs,
-                                               train=False)["params"]
+                                             train=False)["params"]
   assert {k: v["kernel"].shape for k, v in params["image_skip"].items()} == {
       "conv_0": (3, 3, 3, 4), "conv_1": (3, 3, 4, 4), "conv_2": (3, 3, 4, 4)}
-  assert params["nocs_head"]["encoder"]["input_proj"]["kernel"].shape[0] == config.dpt.width + 16
+  assert params["image_skip_norm"]["scale"].shape == (16,)
+  head_in = params["nocs_head"]["encoder"]["input_proj"]["kernel"].shape[0]
+  assert head_in == config.model.dpt.width + 16
 
 
-def test_roi_mode_convolves_the_box_pixels_sampled_at_four_times_roi_size():
-  """`roi` mode with identity convs (centre taps): conv_1 (stride 2) keeps the even samples
+def test_branch_convolves_the_box_pixels_sampled_at_four_times_roi_size():
+  """With identity convs (centre taps): conv_1 (stride 2) keeps the even samples
   of the 4S grid, so token (a, b), sub-cell (di, dj) holds the image at the centre of cell
   (2 (2a + di), 2 (2b + dj)) of `geometry.roi_grid_centers(box, 4S)` (sampling ratio 1)."""
   rng = np.random.default_rng(1)
   image = rng.uniform(0.0, 1.0, (1, 20, 24, 3)).astype(np.float32)
   boxes = np.asarray([[[2.3, 3.1, 17.8, 15.2], [0.0, 0.0, 24.0, 20.0]]], np.float32)
   s, width = 2, 3
-  module = image_skip.ImageSkip(width=width, num_convs=3, mode="roi")
+  module = image_skip.ImageSkip(width=width, num_convs=3)
   identity = np.zeros((3, 3, 3, width), np.float32)
   identity[1, 1] = np.eye(3)
   params = {f"conv_{i}": {"kernel": jnp.asarray(identity), "bias": jnp.zeros((width,))}
@@ -103,9 +83,7 @@ def test_roi_mode_convolves_the_box_pixels_sampled_at_four_times_roi_size():
   _assert_tokens_hold_samples(out[0], image[0], geometry.roi_grid_centers(boxes[0], 4 * s), 2)
 
 
-def test_roi_mode_rejects_too_few_convs_and_unknown_modes():
+def test_branch_rejects_too_few_convs():
   image, boxes = jnp.zeros((1, 8, 8, 3)), jnp.asarray([[[0.0, 0.0, 8.0, 8.0]]])
   with pytest.raises(ValueError, match="num_convs must be >= 2"):
-    image_skip.ImageSkip(width=2, num_convs=1, mode="roi").init(jax.random.key(0), image, boxes, 2, 1)
-  with pytest.raises(ValueError, match="mode must be one of"):
-    image_skip.ImageSkip(width=2, mode="crop").init(jax.random.key(0), image, boxes, 2, 1)
+    image_skip.ImageSkip(width=2, num_convs=1).init(jax.random.key(0), image, boxes, 2, 1)

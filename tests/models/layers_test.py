@@ -38,43 +38,30 @@ def _qkv(dtype=jnp.float32, tokens=(7, 9)):
   return tuple(jax.random.normal(k, shape, dtype) for k, shape in zip(keys, shapes))
 
 
-def _reference_attention(q, k, v, scale, kv_lengths=None):
-  """Independent NumPy float64 softmax(scale q k^T) v over the unmasked keys."""
+def _reference_attention(q, k, v, scale):
+  """Independent NumPy float64 softmax(scale q k^T) v."""
   q, k, v = (np.asarray(a, np.float64) for a in (q, k, v))
   logits = np.einsum("btnh,bsnh->bnts", q, k) * scale
-  if kv_lengths is not None:
-    keep = np.arange(k.shape[1])[None, :] < np.asarray(kv_lengths)[:, None]
-    logits = np.where(keep[:, None, None, :], logits, -np.inf)
   probs = np.exp(logits - logits.max(-1, keepdims=True))
   probs /= probs.sum(-1, keepdims=True)
   return np.einsum("bnts,bsnh->btnh", probs, v)
 
 
 @pytest.mark.parametrize("implementation", [None, "einsum", "xla"])
-@pytest.mark.parametrize("masked", [False, True])
-def test_attention_matches_softmax_reference(implementation, masked):
+def test_attention_matches_softmax_reference(implementation):
   q, k, v = _qkv()
-  kv_lengths = jnp.asarray([9, 4], jnp.int32) if masked else None
   with jax.default_matmul_precision("highest"):
-    got = layers.dot_product_attention(q, k, v, scale=0.3, kv_lengths=kv_lengths,
-                                       implementation=implementation)
+    got = layers.dot_product_attention(q, k, v, scale=0.3, implementation=implementation)
   assert got.shape == q.shape and got.dtype == q.dtype
-  np.testing.assert_allclose(got, _reference_attention(q, k, v, 0.3, kv_lengths),
-                             rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(got, _reference_attention(q, k, v, 0.3), rtol=1e-5, atol=1e-6)
 
 
-def test_attention_default_scale_and_masked_keys_do_not_matter():
+def test_attention_default_scale():
   q, k, v = _qkv()
   with jax.default_matmul_precision("highest"):
     got = layers.dot_product_attention(q, k, v, implementation="einsum")
-    np.testing.assert_allclose(got, _reference_attention(q, k, v, 8 ** -0.5), rtol=1e-5,
-                               atol=1e-6)
-    # Keys past kv_lengths may hold anything (padding): the output must not change.
-    lengths = jnp.asarray([5, 5], jnp.int32)
-    a = layers.dot_product_attention(q, k, v, kv_lengths=lengths, implementation="einsum")
-    b = layers.dot_product_attention(q, k.at[:, 5:].set(1e4), v.at[:, 5:].set(-1e4),
-                                     kv_lengths=lengths, implementation="einsum")
-  np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+  np.testing.assert_allclose(got, _reference_attention(q, k, v, 8 ** -0.5), rtol=1e-5,
+                             atol=1e-6)
 
 
 def test_attention_bfloat16_keeps_dtype_and_float32_softmax():

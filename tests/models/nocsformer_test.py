@@ -10,6 +10,7 @@ from nocsformer_jax.models import localization
 from nocsformer_jax.models import nocsformer
 from nocsformer_jax.models import registry
 from nocsformer_jax.models import trunk
+from nocsformer_jax.models import vit
 
 
 def _l1_norms(grads):
@@ -75,7 +76,7 @@ def test_pose_decoding_is_consistent(tiny, tiny_model_config):
   # The translation lies on the centroid ray at the returned depth.
   np.testing.assert_allclose(out["translation"][0], out["depth"][0][:, None] * ray, rtol=1e-5)
   # And it is the closed-form solution for the head's NOCS / mask / size.
-  cfg = tiny_model_config()
+  cfg = tiny_model_config().model
   weights = (jax.nn.sigmoid(out["mask_logits"][0]) > cfg.localization.mask_threshold)
   loc = localization.solve_depth(
       out["nocs"][0].reshape(3, -1, 3), weights.reshape(3, -1).astype(jnp.float32),
@@ -114,7 +115,7 @@ def test_paper_config_parameter_counts(get_config):
   """eval_shape of the paper model (B/14 at 896, DPT 512, 10 NOCS blocks): counts per part."""
   config = get_config()
   config.data.nocs_normalization = "diagonal"  # "auto" needs a dataset; the counts do not.
-  model = registry.build_model(config.model)
+  model = registry.build_model(config)
   spec = registry.model_inputs_spec(1, config.input.image_size, 1)
   shapes = jax.eval_shape(lambda x: model.init(jax.random.key(0), **x, train=False), spec)
   counts = registry.param_counts(shapes["params"])
@@ -133,7 +134,7 @@ def test_paper_config_parameter_counts(get_config):
 
 def test_bf16_compute_keeps_fp32_params_and_outputs(tiny_model_config):
   cfg = tiny_model_config()
-  cfg.dtype = "bfloat16"
+  cfg.model.dtype = "bfloat16"
   model = registry.build_model(cfg)
   spec = registry.model_inputs_spec(2, 28, 3)
   variables = jax.eval_shape(lambda x: model.init(jax.random.key(0), **x), spec)
@@ -147,17 +148,15 @@ def test_bf16_compute_keeps_fp32_params_and_outputs(tiny_model_config):
 
 
 def test_backbone_reads_its_config_keys(tiny_model_config, tiny_inputs):
-  """layer_scale_init reaches the backbone (every gamma starts at it), pad_tokens_to and remat
-  run through it, and an unknown attention_impl is rejected (it was silently dropped before)."""
+  """remat runs through the backbone, every LayerScale starts at DINOv2's gamma, and an
+  unknown attention_impl is rejected."""
   config = tiny_model_config()
-  config.backbone.layer_scale_init = 0.5
-  config.backbone.pad_tokens_to = 8  # 1 + 2 x 2 tokens -> 8.
-  config.remat = True
+  config.model.remat = True
   model = registry.build_model(config)
   params = model.init(jax.random.key(0), **tiny_inputs, train=False)["params"]
   gammas = [params["backbone"][f"blocks_{i}"][ls]["gamma"] for i in range(2) for ls in ("ls1", "ls2")]
-  assert all(np.all(np.asarray(g) == 0.5) for g in gammas)
-  config.attention_impl = "flash"  # Not an implementation.
+  assert all(np.all(np.asarray(g) == np.float32(vit.LAYER_SCALE_INIT)) for g in gammas)
+  config.model.attention_impl = "flash"  # Not an implementation.
   with pytest.raises(ValueError, match="attention implementation"):
     registry.build_model(config).init(jax.random.key(0), **tiny_inputs, train=False)
 
@@ -184,10 +183,10 @@ def test_model_appends_box_geometry_only_when_enabled(tiny_model_config, tiny_in
   depend on the intrinsics (same pixels, same RoI features). On: 5 more input channels,
   and a different focal length changes those outputs through the geometry channels."""
   config = tiny_model_config()
-  width = config.dpt.width + 4 * config.image_skip.width
+  width = config.model.dpt.width + 4 * config.model.image_skip.width
   other_focal = dict(tiny_inputs, intrinsics=tiny_inputs["intrinsics"] * jnp.asarray([2.0, 2.0, 1, 1]))
   for enabled, channels in ((False, width), (True, width + trunk.BOX_GEOMETRY_CHANNELS)):
-    config.box_geometry = enabled
+    config.model.box_geometry = enabled
     model = registry.build_model(config)
     params = model.init(jax.random.key(0), **tiny_inputs, train=False)["params"]
     assert params["nocs_head"]["encoder"]["input_proj"]["kernel"].shape[0] == channels
@@ -204,20 +203,17 @@ def test_model_appends_box_geometry_only_when_enabled(tiny_model_config, tiny_in
       assert change < 1e-6
 
 
-@pytest.mark.parametrize("switch, stopped_head", [("size_gradient", "size_head"),
-                                                   ("pose_gradient", "pnp_head")])
-def test_depth_gradient_switches_stop_only_their_head(tiny_model_config, tiny_inputs,
-                                                      run_fast, switch, stopped_head):
-  """`localization.size_gradient` / `pose_gradient = False`: the same depth, but a loss
-  on it trains none of the size head / PnP head and the other heads as before."""
+def test_pose_gradient_switch_stops_only_the_pnp_head(tiny_model_config, tiny_inputs,
+                                                      run_fast):
+  """`localization.pose_gradient = False`: the same depth, but a loss on it trains none of
+  the PnP head, and the size head as before."""
   norms, depths = {}, {}
   variables = None
   for enabled in (True, False):
     cfg = tiny_model_config()
-    cfg.localization.size_gradient = cfg.localization.pose_gradient = True
-    cfg.localization[switch] = enabled
+    cfg.model.localization.pose_gradient = enabled
     model = registry.build_model(cfg)
-    if variables is None:  # The switches leave the params alone: both models share them.
+    if variables is None:  # The switch leaves the params alone: both models share them.
       variables = run_fast(lambda rng, m=model: registry.init_variables(m, rng, 1, 28, 1),
                            jax.random.key(0))
 
@@ -229,64 +225,8 @@ def test_depth_gradient_switches_stop_only_their_head(tiny_model_config, tiny_in
         jax.value_and_grad(depth_loss, has_aux=True), variables["params"], tiny_inputs)
     norms[enabled] = _l1_norms(grads)
   np.testing.assert_allclose(depths[True], depths[False], rtol=1e-6)  # (fusion: last bits)
-  assert norms[True][stopped_head] > 0 and norms[False][stopped_head] == 0.0
-  for head in {"nocs_head", "size_head", "pnp_head"} - {stopped_head}:
-    assert norms[False][head] > 0
-    # The pose's path also carries NOCS-head gradient (through the PnP input).
-    if not (switch == "pose_gradient" and head == "nocs_head"):
-      np.testing.assert_allclose(norms[False][head], norms[True][head], rtol=1e-5)
-
-
-def test_select_train_rois_keeps_valid_boxes_within_each_group():
-  valid = np.zeros((4, 6), bool)
-  valid[0, :5] = valid[1, :6] = True  # Group 0 (frames 0-1): 11 valid boxes.
-  valid[2, :2] = valid[3, [1, 4]] = True  # Group 1 (frames 2-3): 4 valid boxes.
-  picks = []
-  for seed in range(3):
-    indices, source, trained = nocsformer.select_train_rois(jnp.asarray(valid), 2, 8,
-                                                            jax.random.key(seed))
-    indices, source, trained = np.asarray(indices), np.asarray(source), np.asarray(trained)
-    assert indices.shape == (16,) and len(set(indices.tolist())) == 16
-    np.testing.assert_array_equal(source[indices], np.arange(16))  # Each kept slot's row.
-    assert np.all(indices[:8] < 12) and np.all(indices[8:] >= 12)  # Inside its group.
-    flat = valid.reshape(-1)
-    assert flat[indices[:8]].all()  # Crowded group: 8 of its 11 valid boxes, no padding.
-    assert set(np.flatnonzero(flat[12:]) + 12) <= set(indices[8:].tolist())  # All 4 kept.
-    assert trained.sum() == 8 + 4 and not np.any(trained & ~valid)
-    picks.append(frozenset(indices[:8].tolist()))
-  assert len(set(picks)) > 1  # A random subset, not the first slots.
-  again, _, _ = nocsformer.select_train_rois(jnp.asarray(valid), 2, 8, jax.random.key(0))
-  assert frozenset(np.asarray(again)[:8].tolist()) == picks[0]  # Same key, same subset.
-  with pytest.raises(ValueError, match="must divide the batch"):
-    nocsformer.select_train_rois(jnp.asarray(valid), 3, 8, jax.random.key(0))
-
-
-def test_train_roi_budget_gives_the_selected_boxes_their_own_outputs(tiny_model_config,
-                                                                    tiny_inputs, run_fast):
-  """Under `train_rois` the heads see fewer RoIs; a selected box's outputs are those of
-  the full model (dropout is 0 here), the others are marked for the losses to skip."""
-  full_cfg = tiny_model_config()
-  budget_cfg = tiny_model_config()
-  budget_cfg.train_rois.group, budget_cfg.train_rois.keep = 2, 3  # 4 valid boxes of 6.
-  outs, models = {}, {}
-  for name, cfg in (("full", full_cfg), ("budget", budget_cfg)):
-    model = models[name] = registry.build_model(cfg)
-    variables = run_fast(lambda rng, m=model: registry.init_variables(m, rng, 1, 28, 1),
-                         jax.random.key(0))
-    outs[name] = run_fast(
-        lambda p, x, m=model: m.apply({"params": p}, **x, train=True,
-                                      rngs={"dropout": jax.random.key(1)}),
-        variables["params"], tiny_inputs)
-  full, budget = outs["full"], outs["budget"]
-  assert "roi_trained" not in full
-  trained = np.asarray(budget["roi_trained"])
-  assert trained.sum() == 3 and not np.any(trained & ~np.asarray(tiny_inputs["box_valid"]))
-  for key in ("mask_logits", "nocs", "size", "rotation", "centroid_2d", "depth"):
-    assert budget[key].shape == full[key].shape, key
-    assert bool(jnp.all(jnp.isfinite(budget[key]))), key
-    np.testing.assert_allclose(np.asarray(budget[key])[trained], np.asarray(full[key])[trained],
-                               rtol=1e-4, atol=1e-5, err_msg=key)
-  # Evaluation runs every box whatever the budget (the loop's last params: the budget's).
-  evaluated = run_fast(lambda p, x: models["budget"].apply({"params": p}, **x, train=False),
-                       variables["params"], tiny_inputs)
-  assert "roi_trained" not in evaluated
+  assert norms[True]["pnp_head"] > 0 and norms[False]["pnp_head"] == 0.0
+  # The NOCS head keeps its direct path (the NOCS in the solve); its path through the
+  # PnP input is cut, so only its presence is checked.
+  assert norms[False]["nocs_head"] > 0
+  np.testing.assert_allclose(norms[False]["size_head"], norms[True]["size_head"], rtol=1e-5)

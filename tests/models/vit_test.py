@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from nocsformer_jax.models import registry
 from nocsformer_jax.models import vit
 from nocsformer_jax.tools import convert_dinov2
 
@@ -107,7 +108,8 @@ def hf_state_to_official(model):
 
 
 def hf_reference(model, images_nhwc, taps=TAPS):
-  """(taps [(B, gh, gw, C)], cls (B, C)) of the torch model; taps get the final LayerNorm."""
+  """(taps [(B, gh, gw, C)], tap cls tokens [(B, C)], cls (B, C)) of the torch model: the taps
+  are the blocks' raw outputs, the cls token gets the final LayerNorm."""
   captured = {}
   hooks = [model.encoder.layer[t - 1].register_forward_hook(
       lambda mod, args, out, t=t: captured.__setitem__(t, out[0] if isinstance(out, tuple) else out))
@@ -117,9 +119,9 @@ def hf_reference(model, images_nhwc, taps=TAPS):
       pixels = torch.from_numpy(np.ascontiguousarray(images_nhwc.transpose(0, 3, 1, 2)))
       out = model(pixel_values=pixels)
       b, h, w, _ = images_nhwc.shape
-      tap_arrays = [model.layernorm(captured[t])[:, 1:].reshape(b, h // 14, w // 14, -1).numpy()
-                    for t in taps]
-      return tap_arrays, out.last_hidden_state[:, 0].numpy()
+      tap_arrays = [captured[t][:, 1:].reshape(b, h // 14, w // 14, -1).numpy() for t in taps]
+      tap_cls = [captured[t][:, 0].numpy() for t in taps]
+      return tap_arrays, tap_cls, out.last_hidden_state[:, 0].numpy()
   finally:
     for hook in hooks:
       hook.remove()
@@ -143,24 +145,23 @@ def test_parity_with_transformers(converted, height, width):
   model, module, variables = converted
   rng = np.random.default_rng(height * 1000 + width)
   images = rng.normal(size=(2, height, width, 3)).astype(np.float32)
-  ref_taps, ref_cls = hf_reference(model, images)
+  ref_taps, ref_tap_cls, ref_cls = hf_reference(model, images)
   with jax.default_matmul_precision("highest"):
     out = jax.jit(module.apply)(variables, jnp.asarray(images))
   assert len(out["taps"]) == 4
   diffs = []
   for got, ref in zip(out["taps"], ref_taps):
     assert got.shape == (2, height // 14, width // 14, 96)
-    np.testing.assert_allclose(np.asarray(got), ref, atol=1e-4, rtol=1e-4)
-    diffs.append(float(np.max(np.abs(np.asarray(got) - ref))))
+    # Raw block outputs grow with depth (no final norm): a tolerance relative to their scale.
+    scale = float(np.max(np.abs(ref)))
+    np.testing.assert_allclose(np.asarray(got), ref, atol=1e-4 * scale, rtol=1e-4)
+    diffs.append(float(np.max(np.abs(np.asarray(got) - ref))) / scale)
+  for got, ref in zip(out["tap_cls_tokens"], ref_tap_cls):
+    np.testing.assert_allclose(np.asarray(got), ref, atol=1e-4 * float(np.max(np.abs(ref))),
+                               rtol=1e-4)
   np.testing.assert_allclose(np.asarray(out["cls_token"]), ref_cls, atol=1e-4, rtol=1e-4)
   diffs.append(float(np.max(np.abs(np.asarray(out["cls_token"]) - ref_cls))))
-  print(f"{height}x{width}: max |diff| taps {diffs[:4]}, cls {diffs[4]:.2e}")
-  # Taps 12 and cls both come from the last block after the final norm, in two
-  # XLA fusions (all tokens vs the first): their reductions and rsqrt differ
-  # by CPU (8- vs 16-wide, AVX-512's own rsqrt). |x| reaches ~6, where a
-  # float32 ulp is 4.8e-7 (1 ulp seen on AVX2): allow ~4 ulp.
-  np.testing.assert_allclose(np.asarray(out["tap_cls_tokens"][3]), np.asarray(out["cls_token"]),
-                             atol=2e-6)
+  print(f"{height}x{width}: max |diff| / max |tap| {diffs[:4]}, cls {diffs[4]:.2e}")
 
 
 def test_swiglu_parity(tmp_path):
@@ -172,11 +173,12 @@ def test_swiglu_parity(tmp_path):
   convert_dinov2.convert_dinov2(tmp_path / "swiglu.pth", tmp_path / "out", num_heads=2)
   module, variables = vit.load_dinov2(tmp_path / "out", tap_blocks=(1, 3))
   images = np.random.default_rng(0).normal(size=(1, 182, 238, 3)).astype(np.float32)
-  ref_taps, ref_cls = hf_reference(model, images, taps=(1, 3))
+  ref_taps, _, ref_cls = hf_reference(model, images, taps=(1, 3))
   with jax.default_matmul_precision("highest"):
     out = jax.jit(module.apply)(variables, jnp.asarray(images))
   for got, ref in zip(out["taps"], ref_taps):
-    np.testing.assert_allclose(np.asarray(got), ref, atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(got), ref, atol=1e-4 * float(np.max(np.abs(ref))),
+                               rtol=1e-4)
   np.testing.assert_allclose(np.asarray(out["cls_token"]), ref_cls, atol=1e-4, rtol=1e-4)
 
 
@@ -236,14 +238,21 @@ def test_hf_default_interpolation_differs_from_official():
   assert float(np.max(np.abs(np.asarray(resized) - by_scale.numpy()))) > 1e-3
 
 
+def _param_counts(variant):
+  """`registry.param_counts` of a DINOv2 variant's params, via `jax.eval_shape` (no memory)."""
+  image = jax.ShapeDtypeStruct((1, vit.PATCH_SIZE, vit.PATCH_SIZE, 3), jnp.float32)
+  shapes = jax.eval_shape(vit.DinoV2(variant=variant, tap_blocks=(1,)).init,
+                          jax.random.PRNGKey(0), image)
+  return registry.param_counts(shapes["params"])
+
+
 def test_vitb14_param_count():
-  counts = vit.dinov2_param_count("vitb14")
-  print("vitb14 parameter counts:", counts)
+  counts = _param_counts("vitb14")
   # Official ViT-B/14 without the (unused) mask token: 86,579,712.
   assert counts["total"] == 86_579_712
   assert counts["pos_embed"] == 1370 * 768 and counts["patch_embed"] == 14 * 14 * 3 * 768 + 768
-  assert sum(v for k, v in counts.items() if k != "total") == counts["total"]
-  assert abs(vit.dinov2_param_count("vitg14")["total"] - 1.1365e9) < 1e6
+  assert counts["blocks_0"] == 7_089_408 and counts["norm"] == 2 * 768
+  assert abs(_param_counts("vitg14")["total"] - 1.1365e9) < 1e6
 
 
 def _tiny(**kw):
@@ -251,20 +260,23 @@ def _tiny(**kw):
                     ffn_layer="mlp", tap_blocks=(4, 2), **kw)
 
 
-def test_padding_bf16_frozen_and_tap_order():
+def test_bf16_frozen_and_tap_order():
   images = jnp.asarray(np.random.default_rng(0).normal(size=(2, 28, 42, 3)), jnp.float32)
   model = _tiny()
   variables = model.init(jax.random.PRNGKey(0), images)
+  # At the initial gamma (1e-5) every block is about the identity: at 1 the taps differ.
+  variables = jax.tree_util.tree_map_with_path(
+      lambda path, v: v * 1e5 if "gamma" in jax.tree_util.keystr(path) else v, variables)
   with jax.default_matmul_precision("highest"):
     ref = model.apply(variables, images)
-    padded = _tiny(pad_tokens_to=8).apply(variables, images)  # 7 tokens -> 8.
-    un_normed = _tiny(tap_norm=False).apply(variables, images)
-  for a, b in zip(ref["taps"], padded["taps"]):
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
-  # tap_blocks=(4, 2): the first tap is the last block, so it equals the normed final tokens.
-  np.testing.assert_allclose(np.asarray(ref["tap_cls_tokens"][0]), np.asarray(ref["cls_token"]),
-                             atol=1e-6)
-  assert not np.allclose(np.asarray(un_normed["taps"][0]), np.asarray(ref["taps"][0]), atol=1e-2)
+  # tap_blocks=(4, 2): the first tap is the last block, whose cls token, final-normed, is
+  # `cls_token` (NumPy LayerNorm, eps 1e-6, with the model's `norm` params).
+  x = np.asarray(ref["tap_cls_tokens"][0], np.float64)
+  norm = variables["params"]["norm"]
+  want = ((x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + 1e-6)
+          * np.asarray(norm["scale"]) + np.asarray(norm["bias"]))
+  np.testing.assert_allclose(np.asarray(ref["cls_token"]), want, atol=1e-5)
+  assert not np.allclose(np.asarray(ref["taps"][0]), np.asarray(ref["taps"][1]), atol=1e-2)
   bf16 = _tiny(dtype=jnp.bfloat16).apply(variables, images)
   assert bf16["taps"][0].dtype == jnp.bfloat16
   np.testing.assert_allclose(np.asarray(bf16["cls_token"], np.float32),
@@ -293,12 +305,14 @@ def test_bad_inputs():
 
 def test_layer_scale_init_and_remat():
   images = jnp.asarray(np.random.default_rng(1).normal(size=(1, 28, 28, 3)), jnp.float32)
-  variables = _tiny(layer_scale_init=1.0).init(jax.random.PRNGKey(0), images)
+  variables = _tiny().init(jax.random.PRNGKey(0), images)
   gammas = [v for k, v in flax.traverse_util.flatten_dict(variables["params"], sep="/").items()
             if k.endswith("gamma")]
-  assert len(gammas) == 8 and all(np.all(np.asarray(g) == 1.0) for g in gammas)
-  default = _tiny().init(jax.random.PRNGKey(0), images)
-  assert float(default["params"]["blocks_0"]["ls1"]["gamma"][0]) == pytest.approx(1e-5)
+  assert len(gammas) == 8 and all(np.all(np.asarray(g) == np.float32(1e-5)) for g in gammas)
+  # From scratch at gamma 1e-5 every block starts as the identity; the test wants gradients
+  # through the blocks, so it scales them up.
+  variables = jax.tree_util.tree_map_with_path(
+      lambda path, v: v * 1e5 if "gamma" in jax.tree_util.keystr(path) else v, variables)
 
   def loss(model, v):
     return jnp.sum(jnp.sin(model.apply(v, images)["taps"][0]))

@@ -128,8 +128,9 @@ def test_hf_safetensors_end_to_end(tmp_path):
     out = jax.jit(module.apply)(variables, jnp.asarray(images))
   np.testing.assert_allclose(np.asarray(out["cls_token"]), ref.last_hidden_state[:, 0].numpy(),
                              atol=1e-4, rtol=1e-4)
+  # The taps are the blocks' raw outputs (hidden_states[k]: after block k, before the norm).
   np.testing.assert_allclose(np.asarray(out["taps"][2]).reshape(1, -1, HIDDEN),
-                             ref.last_hidden_state[:, 1:].numpy(), atol=1e-4, rtol=1e-4)
+                             ref.hidden_states[3][:, 1:].numpy(), atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("variant", sorted(vit.VIT_VARIANTS))

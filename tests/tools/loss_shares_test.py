@@ -17,7 +17,7 @@ def test_term_values_and_gradients_match_the_total(tiny_config):
   with config.unlocked():
     config.loss.w_ss = 0.5
     config.loss.w_size = 0.0
-  model = registry.build_model(config.model)
+  model = registry.build_model(config)
   params = train_state.init_params(config, model, jax.random.PRNGKey(0))
   batch = {k: jnp.asarray(v) for k, v in next(input_pipeline.create_train_iterator(config)).items()
            if np.asarray(v).dtype.kind in "biuf"}
@@ -32,7 +32,7 @@ def test_term_values_and_gradients_match_the_total(tiny_config):
     return registry.compute_losses(outputs, batch, config)
 
   total, terms = jax.jit(total_and_terms)(params)
-  # The weighted values add up to the total (no category classifier in `tiny`).
+  # The weighted values add up to the total.
   np.testing.assert_allclose(sum(v[0] for v in shares.values()), total, rtol=1e-5)
   np.testing.assert_allclose(shares["ss"][0], 0.5 * terms["ss"], rtol=1e-5)
   # A zero weight pulls on nothing; the size head is not the NOCS head.
