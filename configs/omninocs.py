@@ -10,6 +10,9 @@ devices, 200k steps, Adam 1e-4). Variants, selected as
   synthetic_long  `synthetic` trained 7000 steps, a checkpoint every 500 scored with the
               oracle attribution (run --mode=eval alongside).
   cubeformer  the paper's Cubeformer baseline (direct box regression).
+  ablation_hourglass  the paper's Table 6: an hourglass conv NOCS head.
+  ablation_maskrcnn   the paper's Table 6: the Mask R-CNN conv NOCS head.
+  ablation_regression the paper's Table 6: continuous NOCS regression instead of bins.
   tiny        `synthetic` shrunk to a 56 px input and 16-wide layers: the
               same code paths in about a second per step (tests).
 
@@ -318,11 +321,32 @@ def _cubeformer(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   return config
 
 
+def _ablation_hourglass(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """Paper Table 6: the hourglass conv NOCS head (Birodkar et al.) in place of the transformer."""
+  config.model.nocs_head.kind = "hourglass"
+  return config
+
+
+def _ablation_maskrcnn(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """Paper Table 6: the Mask R-CNN conv NOCS head in place of the transformer."""
+  config.model.nocs_head.kind = "maskrcnn"
+  return config
+
+
+def _ablation_regression(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """Paper Table 6 "w/o discretized prediction": NOCS regressed through a sigmoid, L1 only."""
+  config.model.nocs_head.num_bins = 0
+  return config
+
+
 # `--config=configs/omninocs.py:NAME`: each variant is a function of the paper config.
 VARIANTS = {
     "synthetic": _synthetic,
     "synthetic_sparse": lambda config: _synthetic_sparse(_synthetic(config)),
     "synthetic_long": lambda config: _synthetic_long(_synthetic(config)),
     "cubeformer": _cubeformer,
+    "ablation_hourglass": _ablation_hourglass,
+    "ablation_maskrcnn": _ablation_maskrcnn,
+    "ablation_regression": _ablation_regression,
     "tiny": lambda config: _tiny(_synthetic(config)),
 }

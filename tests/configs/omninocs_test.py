@@ -167,7 +167,15 @@ def test_every_variant_passes_the_config_check(name):
   config_checks.check_config(config)
 
 
-def test_cubeformer_is_the_paper_recipe_with_another_model():
+def test_the_ablations_are_the_paper_recipe_with_another_nocs_head():
+  # Table 6: the Hourglass and Mask R-CNN heads, and regression instead of bins.
+  for name, (field, value) in {"ablation_hourglass": ("kind", "hourglass"),
+                               "ablation_maskrcnn": ("kind", "maskrcnn"),
+                               "ablation_regression": ("num_bins", 0)}.items():
+    variant, paper = load(name).to_dict(), load().to_dict()
+    assert variant["model"]["nocs_head"].pop(field) == value, name
+    paper["model"]["nocs_head"].pop(field)
+    assert variant == paper, name
   cubeformer, paper = load("cubeformer").to_dict(), load().to_dict()
   assert cubeformer["model"].pop("kind") == "cubeformer"
   paper["model"].pop("kind")
