@@ -86,10 +86,10 @@ def make_evaluators(config: ml_collections.ConfigDict, *, split: str,
   evaluators: list[common.Evaluator] = [metrics_eval.MetricsEvaluator(scoring)]
   if baseline_sums is not None:
     evaluators.append(baselines_eval.BaselinesEvaluator(
-        scoring, baseline_sums, normalization=config.model.nocs_normalization))
+        scoring, baseline_sums, normalization=config.data.nocs_normalization))
   if config.eval.attribution:
     evaluators.append(attribution.AttributionEvaluator(
-        scoring, normalization=config.model.nocs_normalization,
+        scoring, normalization=config.data.nocs_normalization,
         min_points=localization.min_points))
   if visualization_dir is not None and config.eval.num_visualizations:
     evaluators.append(visualizations.VisualizationEvaluator(
@@ -153,7 +153,7 @@ def restore_model(config: ml_collections.ConfigDict, workdir: Any, step: int | N
   the params are restored (`checkpointing.restore_params`).
   """
   step = checkpointing.saved_step(workdir, step)
-  model = registry.build_model(config.model)
+  model = registry.build_model(config)
   abstract, shardings = train_state.abstract_params(config, model, mesh)
   params, step = checkpointing.restore_params(workdir, abstract, step)
   return model, params, shardings, step

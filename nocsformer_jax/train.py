@@ -196,7 +196,7 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   except conventions.ConventionError as e:
     raise config_checks.SetupError(str(e)) from None
   tx, schedule = optim.make_optimizer(config)
-  model = registry.build_model(config.model)
+  model = registry.build_model(config)
   state, state_shardings = train_state_lib.create_train_state(config, model, tx, mesh)
   workdir.mkdir(parents=True, exist_ok=True)  # Only once the run can start: nothing is left.
   logging.info("NOCS normalisation: %s; map pixel alignment: %s",

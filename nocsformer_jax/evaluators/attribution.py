@@ -117,7 +117,7 @@ def oracle_outputs(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.nda
       and `boxes`, `intrinsics` of the model input).
     oracle: one of `ORACLES`.
     normalization, mask_threshold, min_points: the model's localization settings
-      (`config.model.nocs_normalization`, `config.model.localization`).
+      (`config.data.nocs_normalization`, `config.model.localization`).
 
   Returns:
     A copy of `outputs` with `nocs`, `mask_logits`, `size`, `rotation_allo`,
@@ -252,7 +252,7 @@ class AttributionEvaluator:
   """The model and each oracle of `ORACLES`, scored alike; `result()` is their `table`.
 
   `normalization`, `min_points`: the model's localization settings
-  (`config.model.nocs_normalization`, `config.model.localization.min_points`).
+  (`config.data.nocs_normalization`, `config.model.localization.min_points`).
   """
 
   def __init__(self, scoring: common.Scoring, *, normalization: str, min_points: int):

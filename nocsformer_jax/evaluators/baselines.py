@@ -40,7 +40,7 @@ def _baseline_settings(config: ml_collections.ConfigDict) -> str:
                      "frames": config.eval.baseline_frames, "grid": 2 * config.model.roi_size,
                      "image_size": config.input.image_size,
                      "max_instances": config.input.max_instances,
-                     "normalization": config.model.nocs_normalization,
+                     "normalization": config.data.nocs_normalization,
                      "batch_size": config.eval.batch_size}, sort_keys=True)
 
 
@@ -81,7 +81,7 @@ class BaselinesEvaluator:
 
   `sums`: the training split's per-category sums (`BaselineStats.sums`), or a future of
   them (fitted beside the model's first batches; waited for at the first batch).
-  `normalization`: the model's NOCS normalisation (`config.model.nocs_normalization`).
+  `normalization`: the model's NOCS normalisation (`config.data.nocs_normalization`).
   """
 
   def __init__(self, scoring: common.Scoring, sums: Sums | concurrent.futures.Future, *,

@@ -102,7 +102,7 @@ def main(argv, defined: types.SimpleNamespace) -> int:
     model, params, step = inference.restore_params(run_config, args.workdir, args.step)
     where = f"{args.workdir} step {step}"
   else:
-    model = registry.build_model(config.model)
+    model = registry.build_model(config)
     params = train_state.init_params(config, model, jax.random.PRNGKey(args.seed))
     where = f"init (seed {args.seed})"
   iterator = input_pipeline.create_train_iterator(config)
