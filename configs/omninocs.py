@@ -5,7 +5,7 @@ devices, 200k steps, Adam 1e-4). Variants, selected as
 `--config=configs/omninocs.py:ARG`:
 
   synthetic   CPU-sized end-to-end run on the embedded synthetic scenes
-              (a small ViT trained from scratch, small heads, 1000 steps of batch 4).
+              (a small ViT trained from scratch, small heads, 2000 steps of batch 4).
   synthetic_sparse  `synthetic` trained on LiDAR-sparse NOCS, scored on dense val.
   synthetic_long  `synthetic` trained 7000 steps, a checkpoint every 500 scored with the
               oracle attribution (run --mode=eval alongside).
@@ -187,9 +187,11 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   heads cannot use, so this variant trains a small ViT (4 blocks, width 192, the DINOv2
   code path) with everything else.
   """
-  # CPU-sized: at equal compute, more updates of a smaller batch score better.
+  # CPU-sized: at equal compute, more updates of a smaller batch score better. 2000 steps:
+  # the shortest run that beats every baseline it prints on NOCS mAE_sym, mask IoU, AP@25 and
+  # mATE (1500 passes the mask IoU by less than seeds differ; configs/README.md).
   config.batch_size = 4
-  config.total_steps = 1000
+  config.total_steps = 2000
   config.ckpt_steps = 200
   config.log_train_steps = 10
   # The version pins the build (1.4.0: symmetric objects' labels turned by a random symmetry).
