@@ -3,6 +3,7 @@
 import json
 import pathlib
 
+import command_lines  # tests/helpers (conftest.py puts it on the path)
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
@@ -85,11 +86,10 @@ def test_the_eval_predicts_every_box_and_equals_predict_plus_benchmark(
   (tmp_path / "boxes.json").write_text(json.dumps(boxes))
   (tmp_path / "cameras.json").write_text(json.dumps(cameras))
   out = tmp_path / "predict"
-  assert predict.main([
-      f"--checkpoint={workdir}", "--step=2", f"--image={source / 'images' / 'synthetic' / 'val'}",
+  assert command_lines.run(
+      predict, f"--checkpoint={workdir}", "--step=2", f"--image={source / 'images' / 'synthetic' / 'val'}",
       f"--boxes={tmp_path / 'boxes.json'}", f"--intrinsics={tmp_path / 'cameras.json'}",
-      f"--out={out}", "--subset=synthetic", "--split=val", "--name_prefix=synthetic/val/",
-      "--host_malloc=off"]) == 0
+      f"--out={out}", "--subset=synthetic", "--split=val", "--name_prefix=synthetic/val/") == 0
   by_predict = benchmark.evaluate_folders(out / "release", gt_root, split="val").finalize()
   assert by_predict["num_frames"] == 4
   _assert_same_metrics(by_predict, metrics, 1e-3)

@@ -240,16 +240,16 @@ def test_a_dataset_build_prints_one_line_and_reports_its_error(tmp_path, capfd):
   # terminal, and the build does not stall on an unread pipe.
   script = (f"import pathlib, sys; sys.stdout.write('d' * 100_000); sys.stderr.write('x' * "
             f"2_000_000); pathlib.Path({str(marker)!r}).write_text('{{}}')")
-  prepare._run_build("demo", [sys.executable, "-c", script], marker.exists, str(tmp_path), "b")
+  prepare._run_build("demo", [sys.executable, "-c", script], marker.exists, str(tmp_path))
   assert marker.exists()
   out, err = capfd.readouterr()
   assert "xxx" not in err and "ddd" not in out
   with pytest.raises(config_checks.SetupError, match=r"did not prepare demo"):
-    prepare._run_build("demo", [sys.executable, "-c", "pass"], lambda: False, "d", "b")
+    prepare._run_build("demo", [sys.executable, "-c", "pass"], lambda: False, "d")
   failing = [sys.executable, "-c", "raise ValueError('no frames')"]
   with pytest.raises(config_checks.SetupError, match=r"building demo failed .*exited 1\): "
                      r"ValueError: no frames; its log: ") as failed:
-    prepare._run_build("demo", failing, lambda: False, "d", "b")
+    prepare._run_build("demo", failing, lambda: False, "d")
   log = pathlib.Path(str(failed.value).rsplit("its log: ", 1)[1])
   assert "Traceback" in log.read_text()  # The build's own log is kept for a failed build.
   log.unlink()

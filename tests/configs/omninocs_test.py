@@ -198,7 +198,8 @@ def test_synthetic_sparse_differs_from_synthetic_only_in_its_data():
 
 def test_synthetic_long_is_synthetic_with_a_longer_budget():
   long, short = load("synthetic_long").to_dict(), load("synthetic").to_dict()
-  assert long["total_steps"] > 5 * short["total_steps"]
+  compute = lambda c: c["batch_size"] * c["total_steps"]  # Images seen.
+  assert compute(long) > 5 * compute(short)
   assert long["keep_checkpoints"] * long["ckpt_steps"] >= long["total_steps"]  # All scored.
   assert long["eval"].pop("attribution") and not short["eval"].pop("attribution")
   for key in ("batch_size", "total_steps", "ckpt_steps", "keep_checkpoints", "log_train_steps"):
