@@ -254,7 +254,7 @@ def _synthetic_sparse(config: ml_collections.ConfigDict) -> ml_collections.Confi
 
 
 def _synthetic_long(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  """`synthetic`'s model and recipe with 14x the steps: the curve of what compute buys.
+  """`synthetic`'s model and recipe at 7x the images seen: the curve of what compute buys.
 
   The same model, so the difference to the main job is the budget alone. The cosine
   schedule spans the whole run; every checkpoint is kept and scored (with the oracle

@@ -2,9 +2,8 @@
 
 A spawned child re-imports its parent's main module before its first task (so that
 objects defined there unpickle). Under `tfds build` that module is TFDS's CLI, which
-imports TensorFlow and Apache Beam: 9-19 s of CPU in every worker before the first frame
-(py-spy of the synthetic build, 2026-12-22, Intel Xeon, 2 cores, the second figure with
-the test suite alongside). The build's tasks are functions of importable modules and need
+imports TensorFlow and Apache Beam: seconds of CPU in every worker before its first
+frame. The build's tasks are functions of importable modules and need
 nothing of `__main__`, so the workers here start without it.
 
 "spawn", not "fork": the parent (the CLI, a test, the main job) may hold TensorFlow or JAX

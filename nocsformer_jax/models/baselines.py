@@ -44,8 +44,8 @@ BASELINES = {
 def _add_by_category(total: np.ndarray, categories: np.ndarray, values: np.ndarray) -> None:
   """`total[c] += sum of values[categories == c]` in place (`total (C, ...)`, `values (V, ...)`).
 
-  What `np.add.at(total, categories, values)` does, a few times faster: it loops over
-  the elements (~40 % of the baselines' fit over the 2000 train frames of `synthetic`, py-spy).
+  What `np.add.at(total, categories, values)` does, a few times faster: `add.at` loops over
+  the elements in Python-level scalar steps; this adds one slice per category.
   """
   for category in np.unique(categories):
     # In float64, as np.add.at adds into the float64 totals (the values are float32).
