@@ -93,9 +93,11 @@ class Checkpointer:
   """
 
   def __init__(self, workdir: str | os.PathLike, *, save_every: int = 1, keep: int | None = 3,
-               async_save: bool = True, subdir: str = "checkpoints", read_only: bool = False):
+               async_save: bool = True, subdir: str = "checkpoints", read_only: bool = False,
+               item_handlers: Mapping[str, Any] | None = None):
     """`read_only=True` (eval loop, predictor): never writes or cleans up, so a
-    training job saving into the same workdir is not disturbed."""
+    training job saving into the same workdir is not disturbed. `item_handlers`: Orbax's,
+    per item, where a reader restores with other args than the training loop saves with."""
     self.directory = workdir_path(workdir) / subdir
     self.save_every = int(save_every)
     self._read_only = read_only
@@ -110,8 +112,10 @@ class Checkpointer:
         cleanup_tmp_directories=not read_only,
         enable_async_checkpointing=async_save,
     )
-    self.manager = ocp.CheckpointManager(self.directory, options=options,
-                                         item_names=(STATE, INPUT))
+    self.manager = ocp.CheckpointManager(
+        self.directory, options=options,
+        **({"item_handlers": dict(item_handlers)} if item_handlers else
+           {"item_names": (STATE, INPUT)}))
 
   def _remove_interrupted_saves(self) -> None:
     """Deletes the temporary dirs of saves that were killed mid-write.
@@ -256,7 +260,10 @@ class _ParamsReader(Checkpointer):
   """A read-only `Checkpointer` that restores the `params` of a saved state, nothing else."""
 
   def __init__(self, workdir: str | os.PathLike):
-    super().__init__(workdir, save_every=0, keep=None, read_only=True)
+    # Both items' handlers named: the input position stays on disk without Orbax warning
+    # that it found an item it cannot restore.
+    super().__init__(workdir, save_every=0, keep=None, read_only=True, item_handlers={
+        STATE: ocp.PyTreeCheckpointHandler(), INPUT: ocp.JsonCheckpointHandler()})
 
   def saved_step(self, step: int | None) -> int:
     steps = self.all_steps()

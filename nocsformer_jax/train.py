@@ -140,6 +140,10 @@ def _mean_metrics(history: list[tuple[int, dict]]) -> dict[str, float]:
 
 # -- Loop ------------------------------------------------------------------------
 
+# The terminal's progress line at most this often (and at the last step): a run's terminal
+# stays readable at any step rate; metrics.jsonl and TensorBoard keep every logged step.
+PROGRESS_INTERVAL_SECS = 30.0
+
 
 def _train_loop(config, state, state_shardings, model, tx, schedule, mesh, train_iter, ckpt,
                 writer, jsonl, start_step: int) -> dict[str, float]:
@@ -151,6 +155,7 @@ def _train_loop(config, state, state_shardings, model, tx, schedule, mesh, train
   # (step, time) of this process's first log: the ETA's rate is measured from there, after
   # the step's compile.
   first_log = None
+  last_progress = -float("inf")
   for step in range(start_step + 1, config.total_steps + 1):
     batch = next(train_iter)
     global_batch = sharding.make_global_batch(batch, mesh)
@@ -174,8 +179,10 @@ def _train_loop(config, state, state_shardings, model, tx, schedule, mesh, train
         first_log = (step, now)
       elif step > first_log[0]:
         eta = (config.total_steps - step) * (now - first_log[1]) / (step - first_log[0])
-      logging.info(terminal.progress_line(step, config.total_steps, scalars["train/loss"],
-                                          scalars["steps_per_sec"], eta))
+      if now - last_progress >= PROGRESS_INTERVAL_SECS or step == config.total_steps:
+        logging.info(terminal.progress_line(step, config.total_steps, scalars["train/loss"],
+                                            scalars["steps_per_sec"], eta))
+        last_progress = now
       last = scalars
       history, window_start, window_steps = [], time.time(), 0
     ckpt.save(step, state, train_iter.get_state(), force=step == config.total_steps)

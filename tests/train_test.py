@@ -142,8 +142,8 @@ def test_sigkill_and_restart_ends_like_an_uninterrupted_run(tiny_config, tmp_pat
   # The same command again resumes by itself from the last checkpoint.
   resumed = subprocess.run(_main_command(tiny_config, killed, *flags), cwd=REPO, env=_env(),
                            check=True, capture_output=True, text=True, timeout=300)
-  # The terminal: a progress line per logged step, and INFO lines from the library only
-  # (absl's prefix names the file: none of Orbax's, TFDS's, clu's or JAX's).
+  # The terminal: a progress line (at most every 30 s, and the last step), and INFO lines
+  # from the library only (absl's prefix names the file: none of Orbax's, TFDS's, clu's or JAX's).
   assert re.search(r"step 6/6  loss \d+\.\d{4}  \d+\.\d\d steps/s  ETA 0s",
                    resumed.stderr), resumed.stderr[-3000:]
   library_files = {p.name for p in (REPO / "nocsformer_jax").rglob("*.py")}
