@@ -86,7 +86,8 @@ def test_the_installed_package_builds_the_synthetic_dataset_outside_the_checkout
   assert pathlib.Path(out["configs"], "omninocs.py").is_file()
   assert out["tiny_name"].startswith("omninocs/synthetic")  # The installed config reads.
   assert "--imports=nocsformer_jax.tfds.omninocs.omninocs_dataset_builder" in out["how"]
-  assert not any(str(REPO) in part for part in out["command"])
+  # Nothing of the checkout but the interpreter (a venv may live inside the checkout).
+  assert not any(str(REPO) in part for part in out["command"][1:])
   version, = [p.name for p in (data_dir / "omninocs" / "synthetic_pkg").iterdir()]
   builder = tfds.builder_from_directory(str(data_dir / "omninocs" / "synthetic_pkg" / version))
   assert {k: v.num_examples for k, v in builder.info.splits.items()} == {"train": 2, "val": 1}
