@@ -265,16 +265,6 @@ class _ParamsReader(Checkpointer):
     super().__init__(workdir, save_every=0, keep=None, read_only=True, item_handlers={
         STATE: ocp.PyTreeCheckpointHandler(), INPUT: ocp.JsonCheckpointHandler()})
 
-  def saved_step(self, step: int | None) -> int:
-    steps = self.all_steps()
-    if not steps:
-      raise MissingCheckpointError(f"no checkpoint in {self.directory}")
-    step = steps[-1] if step is None else int(step)
-    if step not in steps:
-      raise MissingCheckpointError(f"no checkpoint for step {step} in {self.directory} "
-                                   f"(saved steps: {steps})")
-    return step
-
   def restore_params(self, abstract_params: Any, step: int) -> Any:
     target = {"params": jax.tree.map(_abstract, abstract_params)}
     try:
@@ -306,11 +296,15 @@ def saved_step(workdir: str | os.PathLike, step: int | None = None) -> int:
     MissingCheckpointError: no checkpoint in `workdir`, or not `step` (the message names
       the saved steps).
   """
-  reader = _ParamsReader(workdir)
-  try:
-    return reader.saved_step(step)
-  finally:
-    reader.close()
+  steps = saved_steps(workdir)
+  directory = workdir_path(workdir) / "checkpoints"
+  if not steps:
+    raise MissingCheckpointError(f"no checkpoint in {directory}")
+  step = steps[-1] if step is None else int(step)
+  if step not in steps:
+    raise MissingCheckpointError(f"no checkpoint for step {step} in {directory} "
+                                 f"(saved steps: {steps})")
+  return step
 
 
 def restore_params(workdir: str | os.PathLike, abstract_params: Any,
@@ -333,9 +327,9 @@ def restore_params(workdir: str | os.PathLike, abstract_params: Any,
     MissingCheckpointError: no checkpoint in `workdir` (or no `step`).
     CheckpointError: the step cannot be restored (corrupt, or another model's params).
   """
+  step = saved_step(workdir, step)
   reader = _ParamsReader(workdir)
   try:
-    step = reader.saved_step(step)
     return reader.restore_params(abstract_params, step), step
   finally:
     reader.close()
