@@ -100,6 +100,14 @@ def no_arguments(argv: Sequence[str]) -> None:
     raise app.UsageError(f"unexpected arguments {list(argv[1:])}; the program takes flags only")
 
 
+def one_argument(argv: Sequence[str], usage: str) -> str:
+  """The one argument left in `argv` after the flags; else `app.UsageError("give one USAGE")`
+  (e.g. `usage="WORKDIR: the run's --workdir"`)."""
+  if len(argv) != 2:
+    raise app.UsageError(f"give one {usage}")
+  return argv[1]
+
+
 def _parse_program_flags(argv: Sequence[str]) -> list[str]:
   argv = parse_flags(argv, flags.FLAGS)
   if flags.FLAGS["verbosity"].using_default_value:

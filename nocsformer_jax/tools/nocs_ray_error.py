@@ -14,7 +14,6 @@ ray: what the loss can and cannot fix (README "Sparse NOCS").
 import sys
 import types
 
-from absl import app
 from absl import flags
 import numpy as np
 
@@ -58,9 +57,7 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNam
 
 
 def main(argv, defined: types.SimpleNamespace) -> int:
-  if len(argv) != 2:
-    raise app.UsageError("give one WORKDIR: the run's --workdir")
-  workdir, args = argv[1], cli.values(defined)
+  workdir, args = cli.one_argument(argv, "WORKDIR: the run's --workdir"), cli.values(defined)
   import jax  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import inference  # pylint: disable=g-import-not-at-top
   from nocsformer_jax import input_pipeline  # pylint: disable=g-import-not-at-top

@@ -28,7 +28,6 @@ import sys
 import types
 from typing import Any
 
-from absl import app
 from absl import flags
 import numpy as np
 
@@ -264,10 +263,9 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNam
 
 
 def main(argv, defined: types.SimpleNamespace) -> int:
-  if len(argv) != 2:
-    raise app.UsageError("give one WORKDIR: the run's --workdir")
+  workdir = cli.one_argument(argv, "WORKDIR: the run's --workdir")
   try:
-    for path in plot_run(argv[1], defined.out.value, max(1, defined.smooth.value)):
+    for path in plot_run(workdir, defined.out.value, max(1, defined.smooth.value)):
       print(path)
   except PlotError as e:
     print(f"error: {e}", file=sys.stderr)

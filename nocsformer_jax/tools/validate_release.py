@@ -15,7 +15,6 @@ status 1 when any entry is bad, 0 otherwise (2 for command-line errors).
 
 import types
 
-from absl import app
 from absl import flags
 
 from nocsformer_jax import cli
@@ -38,11 +37,10 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNam
 
 
 def main(argv, defined: types.SimpleNamespace) -> int:
-  if len(argv) != 2:
-    raise app.UsageError("give one ROOT: the release root holding "
-                         "<subset>_<split>_metadata.json files")
+  root = cli.one_argument(argv, "ROOT: the release root holding "
+                                "<subset>_<split>_metadata.json files")
   args = cli.values(defined)
-  report = validation.validate_release(argv[1], subset=args.subset, split=args.split,
+  report = validation.validate_release(root, subset=args.subset, split=args.split,
                                        check_maps=not args.no_maps, images_root=args.images)
   print(report.format(max_problems=args.max_problems))
   return 0 if report.ok else 1
