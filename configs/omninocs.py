@@ -37,14 +37,18 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
   # -- Data ---------------------------------------------------------------
   config.data = ml_collections.ConfigDict()
-  config.data.name = "omninocs/all"  # TFDS name/config.
+  # Paper §5: every subset but NOCS-Real275, held out for the zero-shot protocol nocs_real275.
+  config.data.name = "omninocs/all_but_nocsreal275"  # TFDS name/config.
   config.data.data_dir = ml_collections.config_dict.placeholder(str)  # None: TFDS's default.
   config.data.train_split = "train"  # The eval split is config.eval.split.
-  # SPEC §2 "diagonal" | "per_axis", or "auto" (measured by the build); targets, losses, depth.
+  # SPEC §2 "diagonal" | "per_axis", or "auto": each subset's, as the build measured it.
   config.data.nocs_normalization = "auto"
   # How the maps sit on the image grid, "block" | "subsample" (geometry.cameras), or "auto":
-  # what the TFDS build measured (the same at nocs_image_downscale 1).
+  # each subset's, as the TFDS build measured it (the same at nocs_image_downscale 1).
   config.data.map_alignment = "auto"
+  # Named subsets' conventions ("waymo:per_axis,nocsreal275:diagonal:block"); the others
+  # take the two fields above. A run lists every subset here (data.conventions).
+  config.data.subset_conventions = ""
   # Absent dataset: build it with `tfds build` (only `synthetic` needs no manual data).
   config.data.build_if_missing = True
   config.data.manual_dir = ml_collections.config_dict.placeholder(str)  # tfds --manual_dir.
@@ -184,8 +188,8 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.total_steps = 2000
   config.ckpt_steps = 200
   config.log_train_steps = 10
-  # The version pins the build (1.4.0: symmetric objects' labels turned by a random symmetry).
-  config.data.name = "omninocs/synthetic:1.4.0"
+  # The version pins the build (symmetric objects' labels turned by a random symmetry).
+  config.data.name = "omninocs/synthetic:1.5.0"
   config.input.image_size = 154  # 11 x 11 patches: 168 px scores the same at a dearer step.
   config.input.max_instances = 6
   config.input.shuffle_buffer = 256
@@ -220,7 +224,7 @@ def _synthetic(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   config.loss.w_mask = 3.0  # The mask L2 is the smallest term; at 1 it gets little of the trunk.
   config.loss.w_nocs_l1 = 3.0  # The metric is the L1 error, but the CE term outweighs it.
   config.loss.w_ss = 0.1  # ~1/4 of the NOCS term's gradient on the NOCS head at this size.
-  config.loss.symmetry = True  # 1.4.0 labels symmetric objects with an arbitrary heading.
+  config.loss.symmetry = True  # The data labels symmetric objects with an arbitrary heading.
   # The depth, not a head, limits the 3D boxes (the oracle attribution): this term trains it.
   config.loss.w_solved_depth = 1.0
   # From scratch, the gradient through a solve on poor NOCS outweighs the rotation's own term.
@@ -238,7 +242,7 @@ def _synthetic_sparse(config: ml_collections.ConfigDict) -> ml_collections.Confi
   The KITTI / nuScenes / Waymo case: NOCS ground truth on a few % of an object's
   pixels, masks dense. What the reprojection loss is for.
   """
-  config.data.name = "omninocs/synthetic_sparse:1.4.0"
+  config.data.name = "omninocs/synthetic_sparse:1.5.0"
   return config
 
 

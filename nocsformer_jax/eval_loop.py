@@ -86,7 +86,7 @@ def make_evaluators(config: ml_collections.ConfigDict, *, split: str,
   """
   localization = config.model.localization
   scoring = common.Scoring(eval_config(config), localization.mask_threshold,
-                           config.data.map_alignment, split)
+                           config.data.map_alignment, split, config.data.nocs_normalization)
   evaluators: list[common.Evaluator] = [metrics_eval.MetricsEvaluator(scoring)]
   if baseline_sums is not None:
     evaluators.append(baselines_eval.BaselinesEvaluator(
@@ -98,7 +98,8 @@ def make_evaluators(config: ml_collections.ConfigDict, *, split: str,
   if visualization_dir is not None and config.eval.num_visualizations:
     evaluators.append(visualizations.VisualizationEvaluator(
         visualization_dir, config.eval.num_visualizations,
-        mask_threshold=localization.mask_threshold))
+        mask_threshold=localization.mask_threshold,
+        normalization=config.data.nocs_normalization))
   if predictions_dir is not None:
     if jax.process_count() > 1:  # Each process writes a release folder of its own frames.
       predictions_dir = predictions_dir / f"process_{jax.process_index()}"

@@ -268,7 +268,7 @@ def symmetric_nocs_loss(nocs_logits, nocs_pred, gt_nocs, nocs_valid, valid, cate
   """
   turns = geometry.z_turns(num_turns)
   allowed_table = jnp.asarray(categories.symmetry_turn_mask(num_turns))
-  ids = jnp.clip(jnp.asarray(category, jnp.int32), 0, categories.NUM_CATEGORIES - 1)
+  ids = jnp.clip(jnp.asarray(category, jnp.int32), 0, categories.OTHER_ID)
   allowed = jnp.take(allowed_table, ids, axis=0)  # (B, R, K)
   plain, supervised = nocs_loss(nocs_logits, nocs_pred, gt_nocs, nocs_valid, valid)
   gt = gt_nocs.astype(jnp.float32)

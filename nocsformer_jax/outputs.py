@@ -24,8 +24,8 @@ def mask_probability(mask_logits: np.ndarray) -> np.ndarray:
 
 def frame_predictions(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.ndarray],
                       example: Mapping[str, Any], index: int, *, mask_threshold: float,
-                      map_downscale: float | None = None, map_alignment: str = "block"
-                      ) -> tuple[list, np.ndarray, np.ndarray]:
+                      map_downscale: float | None = None, map_alignment: str = "block",
+                      normalization: str = "diagonal") -> tuple[list, np.ndarray, np.ndarray]:
   """One example's predictions as release objects and maps at NOCS resolution.
 
   Args:
@@ -38,7 +38,11 @@ def frame_predictions(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.
     map_downscale: image / map resolution of the output maps (default: the
       frame's `nocs_image_downscale`).
     map_alignment: how the output maps sit on the image grid (the dataset's
-      `config.data.map_alignment`, so predictions land on the GT's pixels).
+      `config.data.map_alignment`, so predictions land on the GT's pixels); the
+      example's own (`batch["map_subsample"]`) where the batch has it.
+    normalization: the NOCS normalisation of `outputs["nocs"]` (the run's,
+      `config.data.nocs_normalization`); the maps are written in the example's
+      (`batch["nocs_per_axis"]`, converted with the predicted size), as its GT.
 
   Returns:
     `(objects, nocs (h, w, 3), instances (h, w) uint16)`.
@@ -53,6 +57,10 @@ def frame_predictions(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.
   h, w = (example["nocs"].shape[:2] if map_downscale is None
           else (int(round(height / downscale)), int(round(width / downscale))))
   objects, boxes = [], []
+  # Names from the example's text (any name: the batch ids do not tell names the
+  # category table does not know apart).
+  names = dict(zip((int(i) for i in example["objects"]["object_id"]),
+                   (categories.stored_name(c) for c in example["objects"]["category"])))
   mask_prob = mask_probability(outputs["mask_logits"][index])
   slots = np.nonzero(batch["box_valid"][index])[0]
   for r in slots:
@@ -60,13 +68,21 @@ def frame_predictions(outputs: Mapping[str, np.ndarray], batch: Mapping[str, np.
     boxes.append(box)
     objects.append(release.ObjectAnnotation(
         object_id=int(batch["object_id"][index, r]),
-        category=categories.CATEGORIES[int(batch["category"][index, r])],
+        category=names[int(batch["object_id"][index, r])],
         rotation=np.asarray(outputs["rotation"][index, r], np.float64),
         translation=np.asarray(outputs["translation"][index, r], np.float64),
         size=np.asarray(outputs["size"][index, r], np.float64),
         score=float(mask_prob[r].mean()), box2d=box))
+  nocs = np.asarray(outputs["nocs"][index][slots])
+  if "nocs_per_axis" in batch:
+    data = "per_axis" if bool(batch["nocs_per_axis"][index]) else "diagonal"
+    nocs = geometry.convert_nocs(nocs.reshape(len(slots), -1, 3),
+                                 np.asarray(outputs["size"][index][slots], np.float64),
+                                 normalization, data).reshape(nocs.shape)
+  if "map_subsample" in batch:
+    map_alignment = "subsample" if bool(batch["map_subsample"][index]) else "block"
   nocs_map, instances = geometry.paste_instances(
-      mask_prob[slots], outputs["nocs"][index][slots], boxes,
+      mask_prob[slots], nocs, boxes,
       [o.object_id for o in objects], h, w, downscale, mask_threshold, map_alignment)
   return objects, nocs_map, instances
 

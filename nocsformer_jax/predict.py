@@ -34,10 +34,10 @@ given. A box reaching past the border is clipped to the image (with a
 warning); a box with NaN/Inf, `x2 <= x1` or `y2 <= y1`, or less than one
 pixel of overlap with the image is an error.
 
-Categories: the box file's category when it is in the vocabulary
-(`data.categories`, aliases accepted); otherwise (missing, unknown, or only a
-numeric COCO `category_id`) `--default_category` (`DEFAULT_CATEGORY`,
-"box": the vocabulary has no generic class; the model is class-agnostic, the
+Categories: the box file's category, any name (`data.categories.category_name`: the
+category table's spelling of a known name or alias, else the name normalised);
+without one (missing, empty, or only a numeric COCO `category_id`)
+`--default_category` (`DEFAULT_CATEGORY`, "box"; the model is class-agnostic, the
 category only labels the output). The original string is kept in the summary.
 
 Outputs in `--out`:
@@ -375,9 +375,10 @@ def read_depth(value: str, image: pathlib.Path, single: bool, shape: tuple[int, 
 
 
 def _category(query: BoxQuery, default: str) -> tuple[str, bool]:
-  """(vocabulary name, whether the box file's category was used)."""
-  if query.category is not None and categories.is_known(query.category):
-    return categories.canonical_category(query.category), True
+  """(category name, whether the box file's category was used); any non-empty name is
+  kept (`categories.category_name`)."""
+  if query.category is not None and categories.category_name(query.category):
+    return categories.category_name(query.category), True
   return default, False
 
 
@@ -435,7 +436,7 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNam
           "whose frames are named so.", **fv),
       default_category=flags.DEFINE_string(
           "default_category", DEFAULT_CATEGORY,
-          "Vocabulary category for boxes without a known category.", **fv))
+          "Category of the boxes the box file gives none.", **fv))
   flags.mark_flags_as_required(["checkpoint", "image", "boxes", "out"], **fv)
   return defined
 
@@ -453,10 +454,9 @@ def run(args: types.SimpleNamespace) -> dict:
     subset = release.canonical_subset(args.subset)
   except release.ReleaseError as e:
     raise PredictError(f"--subset: {e}") from None
-  if not categories.is_known(args.default_category):
-    raise PredictError(f"--default_category {args.default_category!r} is not in the "
-                       f"vocabulary (nocsformer_jax.data.categories)")
-  default_category = categories.canonical_category(args.default_category)
+  default_category = categories.category_name(args.default_category)
+  if not default_category:
+    raise PredictError(f"--default_category {args.default_category!r} is empty")
   if not math.isfinite(args.fov_degrees) or not 0 < args.fov_degrees < 180:
     raise PredictError(f"--fov_degrees {args.fov_degrees} must be in (0, 180)")
   if not math.isfinite(args.depth_scale) or args.depth_scale <= 0:
@@ -520,8 +520,7 @@ def run(args: types.SimpleNamespace) -> dict:
     for q, p, object_id in zip(queries_here, preds, ids):
       category, from_file = _category(q, default_category)
       if q.category is not None and not from_file:
-        _warn(f"{q.where}: category {q.category!r} is not in the vocabulary; using "
-              f"{default_category!r}")
+        _warn(f"{q.where}: empty category {q.category!r}; using {default_category!r}")
       objects.append(release.ObjectAnnotation(
           object_id=object_id, category=category, rotation=p.rotation,
           translation=p.translation, size=p.size, score=p.score, box2d=p.box2d))

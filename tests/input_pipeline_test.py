@@ -1,6 +1,7 @@
 """Tests of nocsformer_jax.input_pipeline on the builder's dummy data (tiny, CPU)."""
 
 import collections
+import dataclasses
 import importlib.util
 import math
 import pathlib
@@ -16,6 +17,7 @@ from configs import omninocs
 from nocsformer_jax import config_checks
 from nocsformer_jax import geometry
 from nocsformer_jax import input_pipeline as ip
+from nocsformer_jax.data import categories
 from nocsformer_jax.data import conventions
 from nocsformer_jax.tfds.omninocs import omninocs_dataset_builder
 
@@ -52,6 +54,7 @@ def _config(data_dir: str, **input_overrides) -> ml_collections.ConfigDict:
     config.input[key] = value
   # What the build measures in the dummy release (test_dummy_release_conventions_resolve).
   config.data.map_alignment = "block"
+  config.data.nocs_normalization = "diagonal"
   return config
 
 
@@ -61,6 +64,7 @@ def test_dummy_release_conventions_resolve(data_dir):
   resolved = ip.with_data_conventions(config)
   # kitti: block-centred maps at downscale 2; synthetic: downscale 1.
   assert (resolved.data.nocs_normalization, resolved.data.map_alignment) == ("diagonal", "block")
+  assert resolved.data.subset_conventions == "kitti:diagonal:block,synthetic:diagonal:block"
 
 
 def _decoded(data_dir: str, split: str = "train") -> dict[bytes, dict]:
@@ -115,7 +119,8 @@ def test_targets_match_a_direct_computation(data_dir):
     n = len(objs["object_id"])
     out = _tf_targets(
         params, intrinsics=ex["intrinsics"], downscale=ex["nocs_image_downscale"],
-        nocs_raw=ex["nocs"], instances=ex["instances"], category=objs["category"],
+        nocs_raw=ex["nocs"], instances=ex["instances"],
+        category=[categories.category_id(c.decode()) for c in objs["category"]],
         object_id=objs["object_id"], rotation=objs["rotation"], translation=objs["translation"],
         size=objs["size"], box2d=objs["box2d"], has_mask=objs["has_mask"], scale=(sx, sy),
         offset=(ox, oy), visible=(200, 200))
@@ -452,19 +457,27 @@ def test_tf_targets_agree_with_the_numpy_reference(data_dir):
   for ex in _decoded(data_dir).values():
     objs = ex["objects"]
     args = dict(intrinsics=ex["intrinsics"], downscale=ex["nocs_image_downscale"],
-                nocs_raw=ex["nocs"], instances=ex["instances"], category=objs["category"],
+                nocs_raw=ex["nocs"], instances=ex["instances"],
+                category=[categories.category_id(c.decode()) for c in objs["category"]],
                 object_id=objs["object_id"], rotation=objs["rotation"],
                 translation=objs["translation"], size=objs["size"], box2d=objs["box2d"],
                 has_mask=objs["has_mask"], scale=np.array([0.83, 0.79]),
                 offset=np.array([2, 0], np.int32), visible=np.array([40, 30], np.int32))
-    want = numpy_targets.compute_targets(params=params, **args)
-    got = ip.compute_targets_tf(params=params, **{k: tf.constant(v) for k, v in args.items()})
-    assert set(got) == set(want)
-    for key, value in want.items():
-      if value.dtype == bool or np.issubdtype(value.dtype, np.integer):
-        np.testing.assert_array_equal(got[key].numpy(), value, err_msg=key)
-      else:
-        np.testing.assert_allclose(got[key].numpy(), value, atol=1e-5, err_msg=key)
+    # The run's conventions, and a subset of other conventions (NOCS converted to the run's).
+    listed = dataclasses.replace(params, subset_conventions=(
+        (ex["subset"].decode(), "per_axis", "subsample"), ("other", "diagonal", "block")))
+    for run, subset, data in ((params, None, {}),
+                              (listed, ex["subset"], {"data_normalization": "per_axis",
+                                                      "data_alignment": "subsample"})):
+      want = numpy_targets.compute_targets(params=run, **args, **data)
+      got = ip.compute_targets_tf(params=run, subset=subset,
+                                  **{k: tf.constant(v) for k, v in args.items()})
+      assert set(got) == set(want)
+      for key, value in want.items():
+        if value.dtype == bool or np.issubdtype(value.dtype, np.integer):
+          np.testing.assert_array_equal(got[key].numpy(), value, err_msg=key)
+        else:
+          np.testing.assert_allclose(got[key].numpy(), value, atol=1e-5, err_msg=key)
 
 
 def test_eval_holds_every_box_of_the_largest_frame(data_dir):
@@ -503,3 +516,11 @@ def test_an_absent_dataset_is_built_by_the_builder_installed_with_the_package(tm
   config.data.name = "omninocs/synthetic"
   with pytest.raises(config_checks.SetupError, match=r"--config=synthetic`"):
     ip.ensure_dataset(config)
+
+
+def test_category_ids_of_stored_names():
+  names = tf.constant(["car", "traffic cone", "space ship", "shoe", ""])
+  expected = [categories.category_id(n) for n in ("car", "traffic cone", "space ship", "shoe")]
+  from nocsformer_jax.input_pipeline import targets  # pylint: disable=g-import-not-at-top
+  got = targets.category_ids(names).numpy().tolist()
+  assert got[:4] == expected and got[2] == got[4] == categories.OTHER_ID

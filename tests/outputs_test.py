@@ -14,7 +14,8 @@ def _one_box_frame(logit: float):
   """A 16 x 16 frame seen by the model at half resolution, one box, one object."""
   example = {"intrinsics": np.asarray([100.0, 100.0, 8.0, 8.0]),
              "image": np.zeros((16, 16, 3), np.uint8), "nocs_image_downscale": 1.0,
-             "nocs": np.zeros((16, 16, 4), np.uint16)}
+             "nocs": np.zeros((16, 16, 4), np.uint16),
+             "objects": {"object_id": np.asarray([7]), "category": np.asarray([b"mug"])}}
   batch = {"intrinsics": np.asarray([[50.0, 50.0, 4.0, 4.0]], np.float32),
            "boxes": np.asarray([[[2.0, 2.0, 6.0, 6.0], [0.0, 0.0, 1.0, 1.0]]], np.float32),
            "box_valid": np.asarray([[True, False]]), "object_id": np.asarray([[7, 0]]),

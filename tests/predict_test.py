@@ -116,7 +116,7 @@ def test_cli_end_to_end_on_real_photographs(workdir, tmp_path):
   boxes = _write(tmp_path / "boxes.json", [
       {"bbox": [120, 30, 200, 240], "image_id": 1, "category": "chair", "score": 0.8},
       {"bbox": [-10, 100, 130, 190], "image_id": 1},  # Reaches past the border: clipped.
-      {"bbox": [150, 20, 200, 230], "image_id": "astronaut", "category": "zebra"},
+      {"bbox": [150, 20, 200, 230], "image_id": "astronaut", "category": "Zebra"},
   ])
   depth = tmp_path / "depth"
   depth.mkdir()
@@ -127,9 +127,9 @@ def test_cli_end_to_end_on_real_photographs(workdir, tmp_path):
   result = _run("nocsformer_jax.predict", f"--checkpoint={workdir[0]}", f"--image={folder}",
                 f"--boxes={boxes}", f"--out={out}", "--pose_solver=umeyama", f"--depth={depth}")
   assert result.returncode == 0, result.stderr[-3000:]
-  # The assumed camera is printed; clipping and the unknown category are warned about.
+  # The assumed camera is printed; clipping is warned about; a name no table knows is kept.
   assert "assuming a horizontal field of view of 60 degrees" in result.stdout
-  assert "clipped" in result.stderr and "'zebra' is not in the vocabulary" in result.stderr
+  assert "clipped" in result.stderr and "Zebra" not in result.stderr
 
   summary = json.loads((out / "summary.json").read_text())
   assert summary["step"] == STEP and summary["pose_solver"] == "umeyama"
@@ -140,8 +140,8 @@ def test_cli_end_to_end_on_real_photographs(workdir, tmp_path):
   by_name = {im["omninocs_name"]: im for im in summary["images"]}
   assert sorted(by_name) == ["000001", "astronaut"]
   assert [o["category"] for o in by_name["000001"]["objects"]] == ["chair", "box"]
-  assert [o["category"] for o in by_name["astronaut"]["objects"]] == ["box"]
-  assert by_name["astronaut"]["objects"][0]["input_category"] == "zebra"
+  assert [o["category"] for o in by_name["astronaut"]["objects"]] == ["zebra"]
+  assert by_name["astronaut"]["objects"][0]["input_category"] == "Zebra"
   np.testing.assert_allclose(by_name["000001"]["objects"][1]["box2d"], [0, 100, 120, 290])
   # Reported as given, in the OpenCV convention: the image centre is ((W - 1) / 2, (H - 1) / 2).
   np.testing.assert_allclose(by_name["000001"]["intrinsics"],

@@ -197,8 +197,7 @@ def test_examples_match_the_release(tmp_path):
     for k, obj in enumerate(frame.objects):
       objs = ex["objects"]
       assert objs["object_id"][k] == obj.object_id
-      assert categories.CATEGORIES[objs["category"][k]] == categories.canonical_category(
-          obj.category)
+      assert objs["category"][k].decode() == categories.category_name(obj.category)
       np.testing.assert_allclose(objs["rotation"][k], obj.rotation, atol=1e-6)
       rows, cols = np.nonzero(inst == obj.object_id)
       assert objs["has_mask"][k] == (rows.size > 0)

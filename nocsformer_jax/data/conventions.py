@@ -40,6 +40,7 @@ import dataclasses
 from typing import Any, Mapping
 
 from nocsformer_jax import geometry
+from nocsformer_jax.data import categories
 from nocsformer_jax.data import validation
 
 AUTO = "auto"
@@ -50,6 +51,8 @@ ALIGNMENT_CHOICES = (AUTO,) + tuple(geometry.MAP_ALIGNMENTS)
 # Not a convention but another fact of the data the build records: {split: the most objects
 # of a frame}, the eval's box count (`input_pipeline.eval_max_instances`).
 MAX_OBJECTS_METADATA_KEY = "max_objects_per_frame"
+# Another: the category names of the data with their object counts (`categories_record`).
+CATEGORIES_METADATA_KEY = "categories"
 _SHOWN_FRAMES = 5  # Example frames of each kind kept in the record and in messages.
 
 
@@ -118,6 +121,20 @@ def dataset_record(tallies: Mapping[str, Any]) -> dict[str, Any]:
   return {"convention": overall, "subsets": subsets}
 
 
+def categories_record(names: Mapping[str, Mapping[str, int]]) -> dict[str, Any]:
+  """The category record of a prepared dataset from `{subset: {stored name: objects}}`.
+
+  `{"names": {name: objects}, "unknown": {name: objects} (names the category table
+  does not know), "subsets": {subset: {name: objects}}}`, names sorted.
+  """
+  total = collections.Counter()
+  for counts in names.values():
+    total.update(counts)
+  return {"names": dict(sorted(total.items())),
+          "unknown": {n: c for n, c in sorted(total.items()) if not categories.is_known(n)},
+          "subsets": {s: dict(sorted(c.items())) for s, c in sorted(names.items())}}
+
+
 def recorded_convention(metadata: Mapping[str, Any] | None,
                         key: str = METADATA_KEY) -> dict[str, Any] | None:
   """The `key` record of a prepared dataset's `info.metadata`, None if absent."""
@@ -178,3 +195,105 @@ def resolve(requested: str, record: Mapping[str, Any] | None, dataset: str,
         f"maps were measured {recorded!r} by its build ({votes}); use "
         f"--config.data.{field}={AUTO} (or {recorded})")
   return requested
+
+
+@dataclasses.dataclass(frozen=True)
+class SubsetConventions:
+  """What one subset's maps mean: its NOCS normalisation and its map alignment."""
+  nocs_normalization: str
+  map_alignment: str
+
+
+def parse_subset_conventions(text: str) -> dict[str, tuple[str | None, str | None]]:
+  """`config.data.subset_conventions` -> `{subset: (normalisation or None, alignment or None)}`.
+
+  The text is comma-separated `subset:value[:value]` entries, each value a NOCS
+  normalisation or a map alignment (`nocsreal275:diagonal`, `waymo:per_axis:block`);
+  "" names none.
+
+  Raises:
+    ConventionError: an entry that is not of that form.
+  """
+  out: dict[str, tuple[str | None, str | None]] = {}
+  for entry in (e.strip() for e in str(text).split(",")):
+    if not entry:
+      continue
+    subset, *values = (v.strip() for v in entry.split(":"))
+    norms = [v for v in values if v in geometry.NORMALIZATIONS]
+    aligns = [v for v in values if v in geometry.MAP_ALIGNMENTS]
+    if (not subset or not values or len(norms) > 1 or len(aligns) > 1
+        or len(norms) + len(aligns) != len(values)):
+      raise ConventionError(
+          f"config.data.subset_conventions entry {entry!r}: expected subset:value[:value] "
+          f"with a value of {geometry.NORMALIZATIONS} and/or of {geometry.MAP_ALIGNMENTS}")
+    out[subset] = (norms[0] if norms else None, aligns[0] if aligns else None)
+  return out
+
+
+def format_subset_conventions(subsets: Mapping[str, SubsetConventions]) -> str:
+  """The resolved `config.data.subset_conventions`: every subset, both values, sorted."""
+  return ",".join(f"{name}:{c.nocs_normalization}:{c.map_alignment}"
+                  for name, c in sorted(subsets.items()))
+
+
+def _subset_value(requested: str, override: str | None, record: Mapping[str, Any] | None,
+                  subset: str, dataset: str, field: str) -> str:
+  """One subset's value: its override, else `requested` checked against its record."""
+  if override is not None:
+    return override
+  subset_record = (record or {}).get("subsets", {}).get(subset)
+  sub = None if subset_record is None else {"convention": subset_record.get("convention"),
+                                            "subsets": {subset: subset_record}}
+  try:
+    return resolve(requested, sub, f"{dataset} (subset {subset!r})", field)
+  except ConventionError as e:
+    raise ConventionError(f"{e}; or name the subset in --config.data.subset_conventions="
+                          f"{subset}:<value>") from None
+
+
+def resolve_subsets(normalization: str, alignment: str, overrides: str,
+                    normalization_record: Mapping[str, Any] | None,
+                    alignment_record: Mapping[str, Any] | None,
+                    dataset: str) -> tuple[str, str, dict[str, SubsetConventions]]:
+  """The conventions of a run over a dataset whose subsets may differ.
+
+  Each subset takes its override (`config.data.subset_conventions`), else the
+  run's `config.data.nocs_normalization` / `map_alignment` checked against the
+  subset's record (`resolve`: `auto` takes the record). The run's own values, in
+  which the model predicts NOCS (`nocs_normalization`) and the predictor writes
+  maps (`map_alignment`): an explicit request, else the value every subset shares,
+  else `"diagonal"` (paper eq. 1) and `"block"`. Examples of a subset of another
+  normalisation have their NOCS targets converted to the run's
+  (`geometry.convert_nocs`) and their predictions converted back for scoring.
+
+  Returns:
+    `(normalization, alignment, {subset: SubsetConventions})` over the subsets of
+    the records.
+
+  Raises:
+    ConventionError: an override of a subset the dataset does not have, or a subset
+      with no usable value (see `resolve`).
+  """
+  named = parse_subset_conventions(overrides)
+  subsets = sorted(set((normalization_record or {}).get("subsets", {}))
+                   | set((alignment_record or {}).get("subsets", {})))
+  unknown = sorted(set(named) - set(subsets))
+  if unknown:
+    raise ConventionError(f"config.data.subset_conventions names {unknown}, which dataset "
+                          f"{dataset} does not have (its subsets: {subsets})")
+  if not subsets:  # No record at all: the dataset-level rule says why.
+    return (resolve(normalization, normalization_record, dataset),
+            resolve(alignment, alignment_record, dataset, ALIGNMENT_METADATA_KEY), {})
+  out = {s: SubsetConventions(
+      _subset_value(normalization, named.get(s, (None, None))[0], normalization_record, s,
+                    dataset, METADATA_KEY),
+      _subset_value(alignment, named.get(s, (None, None))[1], alignment_record, s, dataset,
+                    ALIGNMENT_METADATA_KEY)) for s in subsets}
+
+  def run_value(requested, values, default):
+    if requested != AUTO:
+      return requested
+    return values.pop() if len(values) == 1 else default
+
+  return (run_value(normalization, {c.nocs_normalization for c in out.values()}, "diagonal"),
+          run_value(alignment, {c.map_alignment for c in out.values()}, "block"), out)

@@ -297,10 +297,10 @@ def prepare_frame(root: Any, frame: release.Frame, depth: np.ndarray,
   offsets = OrientationOffsets() if offsets is None else offsets
   objects = []
   for obj in frame.objects:
-    try:
-      category = categories.canonical_category(obj.category)
-    except categories.UnknownCategoryError as e:
-      raise release.ReleaseError(f"frame {frame.omninocs_name!r}: {e}") from None
+    category = categories.category_name(obj.category)
+    if not category:
+      raise release.ReleaseError(f"frame {frame.omninocs_name!r}: object {obj.object_id} has "
+                                 f"an empty category name {obj.category!r}")
     objects.append(dataclasses.replace(offsets.apply(obj, frame.subset, frame.omninocs_name),
                                        category=category))
   depth = np.asarray(depth)

@@ -12,7 +12,8 @@ bad entry never hides the others. Checks, per frame:
   * objects: rotation orthonormal with det +1 (`geometry.rotation_error`),
     translation finite, size finite and > 0, object_id in 1..65534 (0 is the
     background and 65535 the unknown label of the instance map) and unique in
-    the frame, category in the vocabulary (`data.categories`), score / box2d
+    the frame, a non-empty category name (any name: one the category table of
+    `data.categories` does not know is listed, not a problem), score / box2d
     finite when present;
   * maps (unless `check_maps=False`): both PNGs exist and decode as 16-bit
     (NOCS with 4 channels, instances with 1), both have the same size, every
@@ -143,6 +144,9 @@ class ValidationReport:
   num_objects: int = 0
   frames_per_file: dict[str, int] = dataclasses.field(default_factory=dict)
   categories: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+  # The same names per subset, as the TFDS build records them (`conventions.categories_record`).
+  subset_categories: dict[str, collections.Counter] = dataclasses.field(
+      default_factory=lambda: collections.defaultdict(collections.Counter))
   convention_votes: collections.Counter = dataclasses.field(default_factory=collections.Counter)
   # The same votes per subset: the TFDS build records one convention per subset.
   subset_convention_votes: dict[str, collections.Counter] = dataclasses.field(
@@ -181,9 +185,13 @@ class ValidationReport:
       more = " ..." if len(self.objects_without_pixels) > 5 else ""
       lines.append(f"  without a pixel in the instance map (kept as box labels, no mask "
                    f"or NOCS targets): {len(self.objects_without_pixels)} ({shown}{more})")
-    lines.append(f"categories: {len(self.categories)}")
-    for name, count in sorted(self.categories.items(), key=lambda kv: (-kv[1], kv[0])):
-      lines.append(f"  {name}: {count}")
+    unknown = sorted(n for n in self.categories if not categories.is_known(n))
+    lines.append(f"categories: {len(self.categories)} ({len(unknown)} not in the category "
+                 "table, kept with symmetry 'none': marked *)")
+    for subset, names in sorted(self.subset_categories.items()):
+      lines.append(f"  {subset}: " + ", ".join(
+          f"{name}{'*' if name in unknown else ''} {count}"
+          for name, count in sorted(names.items(), key=lambda kv: (-kv[1], kv[0]))))
     votes = ", ".join(f"{k} {v}" for k, v in sorted(self.convention_votes.items())) or "no objects with NOCS"
     lines.append(f"NOCS convention detected: {self.convention} ({votes})")
     for subset, subset_votes in sorted(self.subset_convention_votes.items()):
@@ -318,8 +326,8 @@ def check_frame_metadata(frame: release.Frame) -> list[str]:
     if not 0 < obj.object_id < release.UNKNOWN_ID:
       out.append(f"{tag}: object_id must be in 1..{release.UNKNOWN_ID - 1} "
                  f"(0 = background, {release.UNKNOWN_ID} = unknown)")
-    if not categories.is_known(obj.category):
-      out.append(f"{tag}: unknown category {obj.category!r}")
+    if not categories.normalize_name(obj.category):
+      out.append(f"{tag}: empty category name {obj.category!r}")
     err = geometry.rotation_error(obj.rotation)
     if err is not None:
       out.append(f"{tag}: {err}")
@@ -556,8 +564,9 @@ def validate_release(root: Any, subset: str | None = None, split: str | None = N
       report.num_objects += len(frame.objects)
       report.num_frames_without_objects += not frame.objects
       for obj in frame.objects:
-        report.categories[categories.canonical_category(obj.category)
-                          if categories.is_known(obj.category) else obj.category] += 1
+        name = categories.category_name(obj.category)
+        report.categories[name] += 1
+        report.subset_categories[file_subset][name] += 1
       problems, maps = check_frame(root, frame, check_maps)
       map_hw = None
       if maps is not None:

@@ -6,26 +6,25 @@ outdoor (11) lists and each source dataset's categories (`cubercnn/data/builtin.
 `get_omni3d_categories`). Omni3D's "bicycle" is in both lists; "camera" and "cereal box"
 (Objectron only) in neither.
 
-`OMNI3D_TO_VOCABULARY` names each Omni3D category in the vocabulary of
-`nocsformer_jax.data.categories` (None: the vocabulary has no such class, so it never has
-data and the Omni3D means that list it are NaN, see `evaluation.omni3d`). A vocabulary
-class that is not an Omni3D category is not scored by the Omni3D protocol.
+`OMNI3D_TO_VOCABULARY` names each Omni3D category in the table of
+`nocsformer_jax.data.categories` (every one is there; Omni3D's "shoes" is its "shoe"). A
+category that is not an Omni3D category is not scored by the Omni3D protocol.
 """
 
 from nocsformer_jax.data import categories as categories_lib
 
-# Omni3D name -> vocabulary name (None: not in the vocabulary). Order: Base_Omni3D.yaml.
-OMNI3D_TO_VOCABULARY: dict[str, str | None] = {
+# Omni3D name -> the category table's name. Order: Base_Omni3D.yaml.
+OMNI3D_TO_VOCABULARY: dict[str, str] = {
     "chair": "chair", "table": "table", "cabinet": "cabinet", "car": "car", "lamp": "lamp",
     "books": "books", "sofa": "sofa", "pedestrian": "pedestrian", "picture": "picture",
     "window": "window", "pillow": "pillow", "truck": "truck", "door": "door",
     "blinds": "blinds", "sink": "sink", "shelves": "shelves", "television": "television",
     "shoes": "shoe", "cup": "cup", "bottle": "bottle", "bookcase": "bookcase",
-    "laptop": "laptop", "desk": "desk", "cereal box": None, "floor mat": None,
-    "traffic cone": None, "mirror": "mirror", "barrier": None, "counter": "counter",
-    "camera": "camera", "bicycle": "bicycle", "toilet": "toilet", "bus": None, "bed": "bed",
-    "refrigerator": "refrigerator", "trailer": None, "box": "box", "oven": "oven",
-    "clothes": "clothes", "van": "van", "towel": "towel", "motorcycle": None,
+    "laptop": "laptop", "desk": "desk", "cereal box": "cereal box", "floor mat": "floor mat",
+    "traffic cone": "traffic cone", "mirror": "mirror", "barrier": "barrier", "counter": "counter",
+    "camera": "camera", "bicycle": "bicycle", "toilet": "toilet", "bus": "bus", "bed": "bed",
+    "refrigerator": "refrigerator", "trailer": "trailer", "box": "box", "oven": "oven",
+    "clothes": "clothes", "van": "van", "towel": "towel", "motorcycle": "motorcycle",
     "night stand": "night stand", "stove": "stove", "machine": "machine",
     "stationery": "stationery", "bathtub": "bathtub", "cyclist": "cyclist",
     "curtain": "curtain", "bin": "bin",
@@ -75,12 +74,12 @@ _HYPERSIM_TEST = _HYPERSIM - {"toilet"}
 OMNI3D_SUBSETS: tuple[str, ...] = ("sunrgbd", "hypersim", "ARKitScenes", "Objectron", "kitti",
                                    "nuscenes")
 
-_FROM_VOCABULARY = {v: k for k, v in OMNI3D_TO_VOCABULARY.items() if v is not None}
+_FROM_VOCABULARY = {v: k for k, v in OMNI3D_TO_VOCABULARY.items()}
 assert len(OMNI3D_CATEGORIES) == 50 and len(OMNI3D_INDOOR) == 38 and len(OMNI3D_OUTDOOR) == 11
 assert OMNI3D_INDOOR | OMNI3D_OUTDOOR <= set(OMNI3D_CATEGORIES)
 assert all(s <= set(OMNI3D_CATEGORIES) for s in OMNI3D_SUBSET_CATEGORIES.values())
-assert all(v is None or categories_lib.is_known(v) for v in OMNI3D_TO_VOCABULARY.values())
-assert len(_FROM_VOCABULARY) == sum(v is not None for v in OMNI3D_TO_VOCABULARY.values())
+assert all(categories_lib.is_known(v) for v in OMNI3D_TO_VOCABULARY.values())
+assert len(_FROM_VOCABULARY) == len(OMNI3D_TO_VOCABULARY)
 
 
 def omni3d_name(category: str) -> str | None:

@@ -87,12 +87,12 @@ def symmetry_turns(rotation_pred: np.ndarray, rotation_gt: np.ndarray,
   Args:
     rotation_pred, rotation_gt: `(..., 3, 3)` (allocentric or egocentric alike:
       the relative rotation `A` is the same).
-    category: `(...)` int ids (`data.categories.CATEGORIES` indices).
+    category: `(...)` int batch ids (`data.categories.category_id`; `OTHER_ID`: "none").
   """
   a = np.einsum("...ji,...jk->...ik", np.asarray(rotation_gt, np.float64),
                 np.asarray(rotation_pred, np.float64))
-  kinds = np.asarray([c.symmetry for c in categories.CATEGORY_TABLE])
-  kind = kinds[np.clip(np.asarray(category, np.int64), 0, categories.NUM_CATEGORIES - 1)]
+  kinds = np.asarray([c.symmetry for c in categories.CATEGORY_TABLE] + ["none"])
+  kind = kinds[np.clip(np.asarray(category, np.int64), 0, categories.OTHER_ID)]
   theta = np.arctan2(a[..., 0, 1] - a[..., 1, 0], a[..., 0, 0] + a[..., 1, 1])
   c, s = np.cos(theta), np.sin(theta)
   half = a[..., 0, 0] + a[..., 1, 1] < 0

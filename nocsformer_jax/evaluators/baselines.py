@@ -27,6 +27,9 @@ from nocsformer_jax.models import baselines as baselines_lib
 Sums = Mapping[str, np.ndarray]
 # The fitted sums in the workdir, with the settings they were fitted with.
 CACHE_FILE = "baseline_sums.npz"
+# One statistics row per batch id: each category of the table, and one (`OTHER_ID`) that
+# pools every category the table does not know.
+NUM_IDS = categories.NUM_CATEGORIES + 1
 # The end-of-eval table: (heading, metric key). The error columns are lower-is-better.
 TABLE_COLUMNS = (("NOCS mAE", "nocs_mae"), ("mAE sym", "nocs_mae_sym"),
                  ("mask IoU", "mask_iou"), ("3D IoU", "iou3d_mean"), ("AP@25", "ap3d@25"),
@@ -41,7 +44,7 @@ def _baseline_settings(config: ml_collections.ConfigDict) -> str:
                      "image_size": config.input.image_size,
                      "max_instances": config.input.max_instances,
                      "normalization": config.data.nocs_normalization,
-                     "batch_size": config.eval.batch_size}, sort_keys=True)
+                     "batch_size": config.eval.batch_size, "ids": NUM_IDS}, sort_keys=True)
 
 
 def fit_sums(config: ml_collections.ConfigDict, workdir: Any) -> dict[str, np.ndarray]:
@@ -66,7 +69,7 @@ def fit_sums(config: ml_collections.ConfigDict, workdir: Any) -> dict[str, np.nd
                                            max_instances=config.input.max_instances)
   steps = min(it.num_steps, max(1, config.eval.baseline_frames // it.batch_size))
   sums = baselines_lib.BaselineStats.sums((next(it) for _ in range(steps)),
-                                          categories.NUM_CATEGORIES, 2 * config.model.roi_size)
+                                          NUM_IDS, 2 * config.model.roi_size)
   if jax.process_count() > 1:
     sums = {k: np.asarray(multihost_utils.process_allgather(v)).sum(0) for k, v in sums.items()}
   if jax.process_index() == 0:

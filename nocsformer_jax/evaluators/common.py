@@ -61,20 +61,24 @@ class Scoring:
   eval_config: the benchmark's settings (a protocol's, or every category);
   mask_threshold: a cell is the object's above this probability
   (`config.model.localization.mask_threshold`, as in the model's depth solve);
-  map_alignment: how the maps sit on the image grid (`config.data.map_alignment`);
-  split: the split scored (Omni3D's category lists depend on it).
+  map_alignment: how the maps sit on the image grid (`config.data.map_alignment`; an
+  example's own where the batch says, `outputs.frame_predictions`);
+  split: the split scored (Omni3D's category lists depend on it);
+  normalization: the NOCS normalisation the model predicts in
+  (`config.data.nocs_normalization`).
   """
   eval_config: evaluator.EvalConfig
   mask_threshold: float
   map_alignment: str
   split: str = "val"
+  normalization: str = "diagonal"
 
 
 def gt_frame(example: Mapping[str, Any]) -> tuple[list, evaluator.FrameMaps]:
   """Ground-truth objects and maps of a raw TFDS example."""
   obj = example["objects"]
   objects = [release.ObjectAnnotation(
-      object_id=int(obj["object_id"][k]), category=categories.CATEGORIES[int(obj["category"][k])],
+      object_id=int(obj["object_id"][k]), category=categories.stored_name(obj["category"][k]),
       rotation=np.asarray(obj["rotation"][k], np.float64),
       translation=np.asarray(obj["translation"][k], np.float64),
       size=np.asarray(obj["size"][k], np.float64)) for k in range(len(obj["object_id"]))]
@@ -132,7 +136,7 @@ class FrameScorer:
     for frame in frames:
       objects, nocs, instances = outputs_lib.frame_predictions(
           outputs, batch, frame.example, frame.index, mask_threshold=self.scoring.mask_threshold,
-          map_alignment=self.scoring.map_alignment)
+          map_alignment=self.scoring.map_alignment, normalization=self.scoring.normalization)
       example = frame.example
       camera = omni3d.Camera(np.asarray(example["intrinsics"], np.float64),
                              tuple(example["image"].shape[:2]))

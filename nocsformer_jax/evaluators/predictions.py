@@ -29,7 +29,7 @@ class PredictionWriter:
       example = frame.example
       objects, nocs, instances = outputs_lib.frame_predictions(
           outputs, batch, example, frame.index, mask_threshold=self._scoring.mask_threshold,
-          map_alignment=self._scoring.map_alignment)
+          map_alignment=self._scoring.map_alignment, normalization=self._scoring.normalization)
       written = release.Frame(
           image_name=example["image_name"].decode(), omninocs_name=frame.frame_id,
           nocs_image_downscale=float(example["nocs_image_downscale"]),

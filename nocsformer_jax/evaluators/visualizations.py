@@ -22,10 +22,11 @@ class VisualizationEvaluator:
   """
 
   def __init__(self, directory: pathlib.Path | None, num_figures: int, *,
-               mask_threshold: float):
+               mask_threshold: float, normalization: str = "diagonal"):
     self._directory = directory
     self._num_figures = num_figures
     self._mask_threshold = mask_threshold
+    self._normalization = normalization  # The model's NOCS (drawn in the GT's).
     self._written = 0
 
   def update(self, batch: Mapping[str, np.ndarray], outputs: Mapping[str, np.ndarray],
@@ -34,7 +35,7 @@ class VisualizationEvaluator:
       if self._directory is None or self._written >= self._num_figures:
         return
       write_figure(self._directory / f"{self._written:03d}.png", outputs, batch, frame,
-                   self._mask_threshold)
+                   self._mask_threshold, self._normalization)
       self._written += 1
 
   def result(self) -> dict[str, Any]:
@@ -43,13 +44,14 @@ class VisualizationEvaluator:
 
 def write_figure(path: pathlib.Path, outputs: Mapping[str, np.ndarray],
                  batch: Mapping[str, np.ndarray], frame: common.EvalFrame,
-                 mask_threshold: float) -> None:
+                 mask_threshold: float, normalization: str = "diagonal") -> None:
   """The comparison figure of one frame, at the image's resolution, as a PNG."""
   example = frame.example
   image = example["image"]
   intrinsics = np.asarray(example["intrinsics"], np.float64)
   objects, nocs, instances = outputs_lib.frame_predictions(
-      outputs, batch, example, frame.index, mask_threshold=mask_threshold, map_downscale=1.0)
+      outputs, batch, example, frame.index, mask_threshold=mask_threshold, map_downscale=1.0,
+      normalization=normalization)
   gt_nocs, gt_valid = release.nocs_from_raw(example["nocs"])
   scale = image.shape[0] // gt_nocs.shape[0]
   gt_nocs = visualization.upscale(gt_nocs, scale)[:image.shape[0], :image.shape[1]]

@@ -31,6 +31,7 @@ from nocsformer_jax.geometry.cameras import scale_intrinsics
 from nocsformer_jax.geometry.cameras import unproject
 from nocsformer_jax.geometry.nocs import NORMALIZATIONS
 from nocsformer_jax.geometry.nocs import camera_from_nocs
+from nocsformer_jax.geometry.nocs import convert_nocs
 from nocsformer_jax.geometry.nocs import nocs_from_camera
 from nocsformer_jax.geometry.nocs import nocs_scale
 from nocsformer_jax.geometry.nocs import object_from_nocs

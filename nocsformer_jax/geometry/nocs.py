@@ -28,6 +28,28 @@ def nocs_scale(size: Any, normalization: str = "diagonal"):
   raise ValueError(f"unknown NOCS normalization {normalization!r}; expected one of {NORMALIZATIONS}")
 
 
+def convert_nocs(nocs: Any, size: Any, source: str, target: str):
+  """NOCS of one normalisation as the other's, for the same box.
+
+  `(nocs - 0.5) * nocs_scale(size, source) / nocs_scale(size, target) + 0.5`, and
+  `nocs` itself when `source == target` (bit for bit).
+
+  Args:
+    nocs: `(..., N, 3)` (or `(..., 3)` with `size` of the same leading shape).
+    size: `(..., 3)` box extents.
+    source, target: `"diagonal"` or `"per_axis"`.
+  """
+  xp = array_namespace(nocs)
+  nocs = xp.asarray(nocs)
+  if source == target:
+    nocs_scale(size, source)  # Checks the name.
+    return nocs
+  ratio = nocs_scale(size, source) / nocs_scale(size, target)  # (..., 3)
+  if nocs.ndim > xp.asarray(size).ndim:
+    ratio = ratio[..., None, :]
+  return (nocs - 0.5) * ratio + 0.5
+
+
 def nocs_from_camera(points: Any, rotation: Any, translation: Any, size: Any,
                      normalization: str = "diagonal"):
   """Camera-frame points -> NOCS.

@@ -52,9 +52,12 @@ examples, made global by the caller; `R = config.input.max_instances`,
     image          (B, H, W, 3) float32 in [0, 1], H = W = image_size (padding = 0)
     intrinsics     (B, 4) float32 [fx, fy, cx, cy] of the model input
     image_valid    (B,) bool, False for the examples that pad the last eval batch
+    nocs_per_axis  (B,) bool: the example's subset has per-axis NOCS maps (the
+                   targets `nocs` are in the run's `config.data.nocs_normalization`)
+    map_subsample  (B,) bool: the example's maps are "subsample"-aligned
     boxes          (B, R, 4) float32 query boxes x1, y1, x2, y2, model-input pixels
     box_valid      (B, R) bool, False for padded instances
-    category       (B, R) int32 index into `data.categories`
+    category       (B, R) int32 `data.categories.category_id` (OTHER_ID: not in the table)
     object_id      (B, R) int32 release object id
     nocs           (B, R, S, S, 3) float32 GT NOCS in [0, 1] on the RoI grid
     nocs_valid     (B, R, S, S) bool: the cell's pixel is valid NOCS of this object

@@ -115,11 +115,12 @@ def prepare_example(index: tf.Tensor, example: Mapping[str, Any], params: Params
       tf.zeros([num_objects], tf.float64))  # Eval: the first usable objects, in file order.
   inputs = dict(
       intrinsics=example["intrinsics"], downscale=example["nocs_image_downscale"],
-      nocs_raw=nocs_raw, instances=instances, category=objects["category"],
+      nocs_raw=nocs_raw, instances=instances,
+      category=targets.category_ids(objects["category"]),
       object_id=objects["object_id"], rotation=objects["rotation"],
       translation=objects["translation"], size=objects["size"], box2d=objects["box2d"],
       has_mask=objects["has_mask"], scale=aug["scale"], offset=aug["offset"],
-      visible=aug["visible"], selection_keys=selection)
+      visible=aug["visible"], selection_keys=selection, subset=example["subset"])
   signature = targets.target_signature(params)
   out = targets.compute_targets_tf(params=params, **inputs)
   for key, value in out.items():

@@ -179,27 +179,29 @@ def with_data_conventions(config: ml_collections.ConfigDict,
                           data_dir: str | None = None) -> ml_collections.ConfigDict:
   """A copy of `config` with the prepared dataset's conventions (`data.conventions`).
 
-  `config.data.nocs_normalization = "auto"` and `config.data.map_alignment =
-  "auto"` take what the TFDS build measured and recorded; an explicit value is
-  checked against that record. `data.nocs_normalization` then holds the
-  normalisation (the targets', the losses' and the model's depth solve's) and
-  `data.map_alignment` the alignment, so the run's `config.json` does too and the
-  predictor and later evals use the same ones.
+  Each subset's NOCS normalisation and map alignment are its record's (`"auto"`),
+  the config's explicit value (checked against the record) or its entry in
+  `config.data.subset_conventions` (`conventions.resolve_subsets`). The copy's
+  `data.subset_conventions` lists every subset (the pipeline reads it per example),
+  `data.nocs_normalization` the run's own normalisation (the model's NOCS, the
+  losses', the depth solve's) and `data.map_alignment` the run's alignment (the
+  predictor's maps); the run's `config.json` holds them, so the predictor and later
+  evals use the same ones.
 
   Raises:
     conventions.ConventionError: no usable record for `auto`, or a contradiction.
   """
   metadata = dataset_builder(config, data_dir).info.metadata
-  record = conventions.recorded_convention(metadata)
-  value = conventions.resolve(str(config.data.nocs_normalization), record, config.data.name)
-  alignment = conventions.resolve(
-      str(config.data.map_alignment),
+  normalization, alignment, subsets = conventions.resolve_subsets(
+      str(config.data.nocs_normalization), str(config.data.map_alignment),
+      str(config.data.subset_conventions), conventions.recorded_convention(metadata),
       conventions.recorded_convention(metadata, conventions.ALIGNMENT_METADATA_KEY),
-      config.data.name, conventions.ALIGNMENT_METADATA_KEY)
+      config.data.name)
   resolved = config.copy_and_resolve_references()
   with resolved.unlocked():
-    resolved.data.nocs_normalization = value
+    resolved.data.nocs_normalization = normalization
     resolved.data.map_alignment = alignment
+    resolved.data.subset_conventions = conventions.format_subset_conventions(subsets)
   return resolved
 
 

@@ -6,6 +6,7 @@ import ml_collections
 
 from nocsformer_jax import config_checks
 from nocsformer_jax import geometry
+from nocsformer_jax.data import conventions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -17,8 +18,13 @@ class Params:
   scale_range: tuple[float, float]
   shuffle_buffer: int
   seed: int
-  # How the release's maps sit on the image grid (geometry.MAP_ALIGNMENTS), as measured.
+  # How the release's maps sit on the image grid (geometry.MAP_ALIGNMENTS), as measured:
+  # the run's, for examples of a subset not in `subset_conventions`.
   map_alignment: str = "block"
+  # The NOCS normalisation of the targets (the run's: the model predicts in it).
+  nocs_normalization: str = "diagonal"
+  # `(subset, its NOCS normalisation, its map alignment)`: what each subset's maps mean.
+  subset_conventions: tuple[tuple[str, str, str], ...] = ()
 
   @classmethod
   def from_config(cls, config: ml_collections.ConfigDict) -> "Params":
@@ -29,6 +35,16 @@ class Params:
       problems.append(f"config.data.map_alignment={alignment!r} must be one of "
                       f"{geometry.MAP_ALIGNMENTS} here ('auto' is resolved from the dataset "
                       "by with_data_conventions first)")
+    normalization = config.data.nocs_normalization
+    if normalization not in geometry.NORMALIZATIONS:
+      problems.append(f"config.data.nocs_normalization={normalization!r} must be one of "
+                      f"{geometry.NORMALIZATIONS} here ('auto' is resolved from the dataset "
+                      "by with_data_conventions first)")
+    subsets = {}
+    try:
+      subsets = conventions.parse_subset_conventions(config.data.subset_conventions)
+    except conventions.ConventionError as e:
+      problems.append(str(e))
     if problems:
       raise config_checks.ConfigError("; ".join(problems))
     inp = config.input
@@ -36,4 +52,7 @@ class Params:
     return cls(image_size=int(inp.image_size), max_instances=int(inp.max_instances),
                roi_output_size=2 * int(config.model.roi_size), scale_range=(lo, hi),
                shuffle_buffer=int(inp.shuffle_buffer), seed=int(config.seed),
-               map_alignment=str(alignment))
+               map_alignment=str(alignment), nocs_normalization=str(normalization),
+               subset_conventions=tuple(
+                   (name, norm or str(normalization), align or str(alignment))
+                   for name, (norm, align) in sorted(subsets.items())))

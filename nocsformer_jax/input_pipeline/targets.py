@@ -8,6 +8,7 @@ a NumPy reference built on `geometry` and against targets written out by hand.
 import tensorflow as tf
 
 from nocsformer_jax import geometry
+from nocsformer_jax.data import categories
 
 from nocsformer_jax.input_pipeline.settings import Params
 
@@ -37,7 +38,35 @@ def target_signature(params: Params) -> dict[str, tuple[tf.DType, tuple[int, ...
       "centroid_2d": (tf.float32, (r, 2)),
       "num_dropped": (tf.int32, ()),
       "num_truncated": (tf.int32, ()),
+      "nocs_per_axis": (tf.bool, ()),
+      "map_subsample": (tf.bool, ()),
   }
+
+
+def subset_conventions_tf(subset, params: Params) -> tuple[tf.Tensor, tf.Tensor]:
+  """`(per_axis, subsample)` bool scalars: the example's NOCS normalisation and map
+  alignment (`params.subset_conventions`; the run's for a subset not listed or None)."""
+  per_axis = tf.constant(params.nocs_normalization == "per_axis")
+  subsample = tf.constant(params.map_alignment == "subsample")
+  if subset is None or not params.subset_conventions:
+    return per_axis, subsample
+  names, norms, aligns = zip(*params.subset_conventions)
+  same = tf.equal(tf.reshape(subset, []), tf.constant(names))
+  listed = tf.reduce_any(same)
+  return (tf.where(listed, tf.reduce_any(same & tf.constant([v == "per_axis" for v in norms])),
+                   per_axis),
+          tf.where(listed, tf.reduce_any(same & tf.constant([v == "subsample" for v in aligns])),
+                   subsample))
+
+
+def category_ids(names: tf.Tensor) -> tf.Tensor:
+  """`(N,)` stored category names (tf.string) -> `(N,)` int32 batch ids: the index in
+  `data.categories.CATEGORIES`, `categories.OTHER_ID` for a name the table does not know."""
+  table = tf.constant(categories.CATEGORIES)
+  same = tf.equal(tf.reshape(names, [-1, 1]), table[None, :])
+  return tf.where(tf.reduce_any(same, axis=1),
+                  tf.cast(tf.argmax(tf.cast(same, tf.int32), axis=1), tf.int32),
+                  tf.constant(categories.OTHER_ID, tf.int32))
 
 
 def _tf_ray_rotation(ray: tf.Tensor) -> tf.Tensor:
@@ -53,7 +82,7 @@ def _tf_ray_rotation(ray: tf.Tensor) -> tf.Tensor:
 
 def compute_targets_tf(*, intrinsics, downscale, nocs_raw, instances, category, object_id,
                        rotation, translation, size, box2d, has_mask, scale, offset, visible,
-                       params: Params, selection_keys=None) -> dict[str, tf.Tensor]:
+                       params: Params, selection_keys=None, subset=None) -> dict[str, tf.Tensor]:
   """Per-object targets of one augmented example, padded to `max_instances` (TF tensors).
 
   The conventions it spells out in TF (RoI grid, pixel centres, map downscale,
@@ -74,13 +103,19 @@ def compute_targets_tf(*, intrinsics, downscale, nocs_raw, instances, category, 
       the first in file order), in file order. Training passes
       `augmentation.selection_keys(frame_id, N, epoch)`, so each epoch trains on
       another subset.
+    subset: the example's subset name (tf.string scalar), whose conventions
+      (`subset_conventions_tf`) say where its maps sit on the image and how its
+      NOCS are normalised; the NOCS targets are in the run's normalisation
+      (`params.nocs_normalization`, converted as `geometry.convert_nocs`).
 
   Returns:
     Dict with the per-object entries of the batch dict (package docstring) for one
-    example, `intrinsics (4,)` of the model input, and the counters
-    `num_dropped`, `num_truncated` (int32 scalars).
+    example, `intrinsics (4,)` of the model input, the counters `num_dropped`,
+    `num_truncated` (int32 scalars) and the example's conventions `nocs_per_axis`,
+    `map_subsample` (bool scalars).
   """
   f64 = tf.float64
+  data_per_axis, subsample = subset_conventions_tf(subset, params)
   r_max, s = params.max_instances, params.roi_output_size
   scale = tf.cast(scale, f64)
   off = tf.cast(offset, f64)
@@ -118,7 +153,7 @@ def compute_targets_tf(*, intrinsics, downscale, nocs_raw, instances, category, 
   v = box[:, 1:2] + steps[None] * (box[:, 3:4] - box[:, 1:2])
   d = tf.cast(downscale, f64)
   # geometry.map_pixel_shift, spelled in TF (d is a tensor here).
-  shift = 0.5 - 0.5 / d if params.map_alignment == "subsample" else tf.zeros([], f64)
+  shift = tf.where(subsample, 0.5 - 0.5 / d, tf.zeros([], f64))
   xm = tf.broadcast_to(((u + ox) / sx / d + shift)[:, None, :], [m, s, s])
   ym = tf.broadcast_to(((v + oy) / sy / d + shift)[:, :, None], [m, s, s])
   inst_map = tf.reshape(instances, tf.shape(instances)[:2])
@@ -152,6 +187,14 @@ def compute_targets_tf(*, intrinsics, downscale, nocs_raw, instances, category, 
     num += wk[..., None] * tf.cast(raw_k[..., :3], f64)
     den += wk
   nocs = tf.cast(num / tf.maximum(den, 1e-12)[..., None] / NOCS_MAX, tf.float32)
+  # The data's normalisation -> the run's (geometry.convert_nocs, spelled in TF).
+  obj_size = tf.gather(tf.reshape(tf.cast(size, f64), [n, 3]), kept)
+  diagonal = tf.broadcast_to(tf.norm(obj_size, axis=-1, keepdims=True), tf.shape(obj_size))
+  run_scale = obj_size if params.nocs_normalization == "per_axis" else diagonal
+  ratio = tf.cast(tf.where(data_per_axis, obj_size, diagonal) / run_scale, tf.float32)
+  converted = (nocs - 0.5) * ratio[:, None, None, :] + 0.5
+  run_per_axis = params.nocs_normalization == "per_axis"
+  nocs = tf.where(tf.equal(data_per_axis, run_per_axis), nocs, converted)
   nocs = tf.where(nocs_valid[..., None], nocs, 0.0)
   mask_valid = inside & (inst != UNKNOWN_ID) & mask_ok[:, None, None]
 
@@ -172,11 +215,13 @@ def compute_targets_tf(*, intrinsics, downscale, nocs_raw, instances, category, 
       "nocs_valid": padded(nocs_valid, tf.bool),
       "mask": padded(belongs, tf.float32),
       "mask_valid": padded(mask_valid, tf.bool),
-      "size": padded(tf.gather(tf.reshape(tf.cast(size, f64), [n, 3]), kept), tf.float32),
+      "size": padded(obj_size, tf.float32),
       "rotation": padded(rot, tf.float32, eye),
       "rotation_allo": padded(rot_allo, tf.float32, eye),
       "translation": padded(t, tf.float32),
       "centroid_2d": padded(centroid, tf.float32),
       "num_dropped": tf.cast(n - num_good, tf.int32),
       "num_truncated": tf.cast(tf.maximum(num_good - r_max, 0), tf.int32),
+      "nocs_per_axis": data_per_axis,
+      "map_subsample": subsample,
   }

@@ -28,6 +28,22 @@ def test_unknown_category_error():
   assert not categories.is_known("spaceship")
 
 
+def test_any_name_is_kept_with_one_other_id():
+  assert categories.category_name("Space_Ship") == "space ship"
+  assert categories.category_id("Space_Ship") == categories.OTHER_ID == categories.NUM_CATEGORIES
+  assert categories.symmetry("space ship") == "none"
+  assert categories.category_name("Shoes") == "shoe"  # Omni3D's spelling.
+  assert categories.category_id("Traffic_Cone") == categories.CATEGORIES.index("traffic cone")
+  assert categories.stored_name(b"traffic cone") == "traffic cone"
+
+
+def test_table_covers_omni3d():
+  from nocsformer_jax.evaluation import omni3d_categories  # pylint: disable=g-import-not-at-top
+  assert all(categories.is_known(c) for c in omni3d_categories.OMNI3D_CATEGORIES)
+  # nuscenes-devkit scores a barrier's heading modulo 180 degrees; a cone has none.
+  assert categories.symmetry("barrier") == "z180" and categories.symmetry("traffic cone") == "z"
+
+
 def test_symmetry_flags():
   for name in ("bottle", "can", "bowl", "cup"):
     assert categories.is_z_symmetric(name) and not categories.is_z180_symmetric(name)
@@ -43,14 +59,15 @@ def test_synthetic_categories_in_vocabulary():
 
 def test_symmetry_turn_mask():
   mask = categories.symmetry_turn_mask(12)
-  assert mask.shape == (categories.NUM_CATEGORIES, 12)
+  assert mask.shape == (categories.NUM_CATEGORIES + 1, 12)
+  assert mask[categories.OTHER_ID].tolist() == [True] + [False] * 11  # Unknown: "none".
   assert mask[categories.category_index("bottle")].all()  # "z": every turn.
   table = mask[categories.category_index("table")]  # "z180": the label and the half turn.
   assert table[0] and table[6] and table.sum() == 2
   chair = mask[categories.category_index("chair")]  # Asymmetric: the label only.
   assert chair[0] and chair.sum() == 1
   kinds = [categories.symmetry(n) for n in categories.CATEGORIES]
-  assert mask.sum(axis=1).tolist() == [{"none": 1, "z180": 2, "z": 12}[k] for k in kinds]
+  assert mask[:categories.OTHER_ID].sum(axis=1).tolist() == [{"none": 1, "z180": 2, "z": 12}[k] for k in kinds]
   for bad in (0, 3, 1):
     with pytest.raises(ValueError, match="even"):
       categories.symmetry_turn_mask(bad)

@@ -196,10 +196,12 @@ def test_prepare_frame_applies_offsets_before_nocs(tmp_path):
   np.testing.assert_array_equal(got[0, 1, 0], _q(1 / 3))  # Front face at NOCS X = 0.5 - 1/6.
 
 
-def test_prepare_frame_unknown_category_names_frame(tmp_path):
-  frame = release.Frame("i.png", "k/2", 1.0, INTR, [_box(category="spaceship")], subset="kitti")
-  with pytest.raises(release.ReleaseError, match="frame 'k/2'.*spaceship"):
-    nocs_prep.prepare_frame(tmp_path, frame, _depth())
+def test_prepare_frame_keeps_any_category_name(tmp_path):
+  frame = release.Frame("i.png", "k/2", 1.0, INTR, [_box(category="Space_Ship")], subset="kitti")
+  assert nocs_prep.prepare_frame(tmp_path, frame, _depth()).objects[0].category == "space ship"
+  frame.objects[0].category = " "
+  with pytest.raises(release.ReleaseError, match="frame 'k/2'.*empty category"):
+    nocs_prep.prepare_frame(tmp_path / "empty", frame, _depth())
 
 
 @pytest.mark.parametrize("box, message", [

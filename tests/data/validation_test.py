@@ -105,7 +105,7 @@ def _duplicate(frame):
     (lambda f: f.objects[0].size.__setitem__(1, np.inf), "size .* NaN or Inf"),
     (lambda f: f.objects[0].size.__setitem__(2, 0.0), r"size .* must be > 0"),
     (_duplicate, "duplicate object_id"),
-    (lambda f: setattr(f.objects[0], "category", "spaceship"), "unknown category 'spaceship'"),
+    (lambda f: setattr(f.objects[0], "category", " _ "), "empty category name"),
     (lambda f: setattr(f.objects[0], "object_id", 7), r"object ids \[5\] not in the metadata"),
     (lambda f: setattr(f, "image_size", (32, 48)), "does not match image_size 32x48"),
     (lambda f: setattr(f, "image_name", "../../etc/x.png"), "image_name: .*escapes"),

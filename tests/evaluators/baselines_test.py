@@ -40,7 +40,7 @@ def test_the_evaluator_scores_every_baseline_once_its_sums_arrive(tiny_config):
   grid = 2 * tiny_config.model.roi_size
   train = input_pipeline.create_eval_iterator(tiny_config, split="train",
                                               max_instances=tiny_config.input.max_instances)
-  sums = baselines_lib.BaselineStats.sums(iter([next(train)]), categories.NUM_CATEGORIES, grid)
+  sums = baselines_lib.BaselineStats.sums(iter([next(train)]), baselines.NUM_IDS, grid)
   scoring = common.Scoring(evaluator.EvalConfig(),
                            tiny_config.model.localization.mask_threshold,
                            tiny_config.data.map_alignment)

@@ -55,7 +55,8 @@ def _sample_maps(grid_uv: np.ndarray, object_ids: np.ndarray, has_mask: np.ndarr
 
 def compute_targets(*, intrinsics, downscale, nocs_raw, instances, category, object_id, rotation,
                     translation, size, box2d, has_mask, scale, offset, visible,
-                    params, selection_keys=None) -> dict[str, np.ndarray]:
+                    params, selection_keys=None, data_normalization=None,
+                    data_alignment=None) -> dict[str, np.ndarray]:
   """`targets.compute_targets_tf` in NumPy on `geometry`, for one augmented example.
 
   Args:
@@ -68,6 +69,8 @@ def compute_targets(*, intrinsics, downscale, nocs_raw, instances, category, obj
     scale: `(sx, sy)` resize factors; offset: `(ox, oy)` crop offset in
       resized pixels; visible: `(vw, vh)` extent of the image on the canvas.
     params: pipeline settings.
+    data_normalization, data_alignment: the example's conventions (None: the run's,
+      `params`); the NOCS targets are in `params.nocs_normalization`.
     selection_keys: `(N,)` floats, or None (= zeros). When more than
       `max_instances` objects are usable, those with the smallest keys are
       kept (ties and None: the first in file order), in file order. Training
@@ -80,6 +83,8 @@ def compute_targets(*, intrinsics, downscale, nocs_raw, instances, category, obj
     `num_dropped`, `num_truncated` (int32 scalars).
   """
   r_max, s = params.max_instances, params.roi_output_size
+  data_normalization = data_normalization or params.nocs_normalization
+  data_alignment = data_alignment or params.map_alignment
   sx, sy = (float(v) for v in scale)
   ox, oy = (float(v) for v in offset)
   vw, vh = (float(v) for v in visible)
@@ -117,6 +122,8 @@ def compute_targets(*, intrinsics, downscale, nocs_raw, instances, category, obj
       "centroid_2d": np.zeros((r_max, 2), np.float32),
       "num_dropped": np.int32(num_dropped),
       "num_truncated": np.int32(num_truncated),
+      "nocs_per_axis": np.bool_(data_normalization == "per_axis"),
+      "map_subsample": np.bool_(data_alignment == "subsample"),
   }
   if m == 0:
     return out
@@ -134,7 +141,12 @@ def compute_targets(*, intrinsics, downscale, nocs_raw, instances, category, obj
   grid_image = (grid + [ox, oy]) / [sx, sy]  # -> full-res image pixels.
   sampled = _sample_maps(grid_image, ids, np.asarray(has_mask, bool).reshape(n)[kept],
                          np.asarray(nocs_raw), instances, float(downscale),
-                         params.map_alignment)
+                         data_alignment)
+  # The data's NOCS in the run's normalisation.
+  converted = geometry.convert_nocs(sampled["nocs"].reshape(m, s * s, 3), out["size"][:m],
+                                    data_normalization, params.nocs_normalization)
+  sampled["nocs"] = np.where(sampled["nocs_valid"][..., None],
+                             converted.reshape(m, s, s, 3), 0.0)
   for key, value in sampled.items():
     out[key][:m] = value
   return out

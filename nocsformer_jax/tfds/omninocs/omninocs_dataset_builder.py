@@ -46,6 +46,7 @@ datasets by name and `data_dir`, and build them with the `tfds` command line
 (`input_pipeline.prepare`).
 """
 
+import collections
 import contextlib
 import dataclasses
 import json
@@ -68,7 +69,7 @@ from nocsformer_jax.data import worker_pool
 
 _LOG = logging.getLogger("omninocs")
 
-DATASET_VERSION = "1.4.0"
+DATASET_VERSION = "1.5.0"
 
 # The `synthetic` config: frames per split and (H, W); 2000 train frames because fewer
 # overfit, 96 val frames for ~28 objects per category, square because the model input is.
@@ -117,6 +118,8 @@ class OmniNocsConfig(tfds.core.BuilderConfig):
   Attributes:
     subsets: canonical subset names to read from the manual release; empty =
       every subset found there.
+    exclude_subsets: canonical subset names left out (`all_but_nocsreal275`: the
+      paper's training data, NOCS-Real275 held out for zero-shot evaluation).
     synthetic: generate the synthetic scenes in-process instead of reading a
       manual release.
     synthetic_frames: frames per split for `synthetic`.
@@ -133,6 +136,7 @@ class OmniNocsConfig(tfds.core.BuilderConfig):
       and checked on a process per core (at most 8); smaller ones in this process.
   """
   subsets: tuple[str, ...] = ()
+  exclude_subsets: tuple[str, ...] = ()
   synthetic: bool = False
   synthetic_frames: dict[str, int] = dataclasses.field(
       default_factory=lambda: dict(SYNTHETIC_FRAMES))
@@ -147,6 +151,7 @@ class OmniNocsConfig(tfds.core.BuilderConfig):
   def __post_init__(self):
     # JSON configs (`tfds build --config='{...}'`) give lists: normalise.
     self.subsets = tuple(release.canonical_subset(s) for s in self.subsets)
+    self.exclude_subsets = tuple(release.canonical_subset(s) for s in self.exclude_subsets)
     self.synthetic_image_size = tuple(int(v) for v in self.synthetic_image_size)
     self.synthetic_frames = {str(k): int(v) for k, v in dict(self.synthetic_frames).items()}
     self.synthetic_lidar_splits = tuple(str(v) for v in self.synthetic_lidar_splits)
@@ -167,6 +172,10 @@ def _configs() -> list[OmniNocsConfig]:
                         description=f"The {name} subset of the OmniNOCS release (manual data).")
          for name in release.SUBSETS if name != "synthetic"]
   out.append(OmniNocsConfig(name="all", description="Every subset of the manual release."))
+  out.append(OmniNocsConfig(
+      name="all_but_nocsreal275", exclude_subsets=("NOCSreal275",),
+      description=("Every subset of the manual release but NOCS-Real275: the paper's "
+                   "training data (NOCS-Real275 is its zero-shot benchmark).")))
   out.append(OmniNocsConfig(
       name="synthetic", synthetic=True,
       description="Procedural ray-cast scenes generated in-process (no download)."))
@@ -199,7 +208,9 @@ def _features() -> tfds.features.FeaturesDict:
                                        encoding_format="png",
                                        doc="object_id, 0 background, 65535 unknown."),
       "objects": tfds.features.Sequence({
-          "category": tfds.features.ClassLabel(names=list(categories.CATEGORIES)),
+          "category": tfds.features.Text(
+              doc="The category table's spelling of a known name (data.categories), "
+                  "else the normalised name as the release gives it."),
           "object_id": tfds.features.Scalar(dtype=np.int32),
           "rotation": tfds.features.Tensor(shape=(3, 3), dtype=np.float32),
           "translation": tfds.features.Tensor(shape=(3,), dtype=np.float32),
@@ -289,7 +300,7 @@ def process_frame(entry: dict, subset: str, split: str, release_root: str,
     if box is None:
       box = projected_box(obj.rotation, obj.translation, obj.size, frame.intrinsics, image_hw)
     objects.append({
-        "category": categories.canonical_category(obj.category),
+        "category": categories.category_name(obj.category),
         "object_id": int(obj.object_id),
         "rotation": obj.rotation.astype(np.float32),
         "translation": obj.translation.astype(np.float32),
@@ -339,7 +350,7 @@ def _entry_name(entry: Any, fallback: str) -> str:
 
 _EVIDENCE = "evidence"  # Tag of the Beam side output that the dataset records are made of.
 _RECORD_KEYS = (conventions.METADATA_KEY, conventions.ALIGNMENT_METADATA_KEY,
-                conventions.MAX_OBJECTS_METADATA_KEY)
+                conventions.MAX_OBJECTS_METADATA_KEY, conventions.CATEGORIES_METADATA_KEY)
 
 
 class FrameEvidence(NamedTuple):
@@ -352,6 +363,7 @@ class FrameEvidence(NamedTuple):
   convention_votes: list[str]
   alignment: tuple[float, float, int] | None  # validation.AlignmentOffset as a tuple.
   num_objects: int
+  categories: tuple[str, ...] = ()  # The stored category name of each object.
 
 
 def _evidence(split: str, index: int, subset: str, example: dict,
@@ -359,14 +371,16 @@ def _evidence(split: str, index: int, subset: str, example: dict,
   return FrameEvidence(split, index, subset, example["frame_id"],
                        float(example["nocs_image_downscale"]), list(maps.convention_votes),
                        None if maps.alignment is None else tuple(maps.alignment),
-                       len(example["objects"]))
+                       len(example["objects"]),
+                       tuple(o["category"] for o in example["objects"]))
 
 
 def data_records(evidence: Iterable[FrameEvidence], name: str, strict: bool) -> dict[str, Any]:
   """The dataset facts the build records in `info.metadata`, from its frames' evidence.
 
   `conventions.METADATA_KEY` (NOCS normalisation), `ALIGNMENT_METADATA_KEY` (map
-  pixel alignment), both per subset, and `MAX_OBJECTS_METADATA_KEY` per split.
+  pixel alignment), `CATEGORIES_METADATA_KEY` (the category names and their object
+  counts), per subset, and `MAX_OBJECTS_METADATA_KEY` per split.
   The same function serves the local build and the Beam build (there over the
   gathered side output), so both record the same.
 
@@ -374,7 +388,9 @@ def data_records(evidence: Iterable[FrameEvidence], name: str, strict: bool) -> 
     BadFrame: with `strict`, a subset that mixes conventions or fits no alignment.
   """
   tallies, alignments, most = {}, {}, {}
+  names: dict[str, collections.Counter] = {}
   for e in sorted(evidence, key=lambda e: (e.split, e.index)):
+    names.setdefault(e.subset, collections.Counter()).update(e.categories)
     tallies.setdefault(e.subset, conventions.ConventionTally(e.subset)).add_frame(
         e.frame_id, e.convention_votes)
     alignments.setdefault(e.subset, conventions.AlignmentTally(e.subset)).add_frame(
@@ -394,6 +410,10 @@ def data_records(evidence: Iterable[FrameEvidence], name: str, strict: bool) -> 
       _LOG.warning("%s: %s; recorded as %r (runs need an explicit config.data.%s)", name,
                    problem, tally.convention, key)
   records[conventions.MAX_OBJECTS_METADATA_KEY] = dict(sorted(most.items()))
+  records[conventions.CATEGORIES_METADATA_KEY] = conventions.categories_record(names)
+  for name, count in records[conventions.CATEGORIES_METADATA_KEY]["unknown"].items():
+    _LOG.warning("%s: category %r (%d object(s)) is not in the category table "
+                 "(nocsformer_jax.data.categories): kept, symmetry 'none'", name, count)
   summary = ", ".join(f"{subset}: {t.convention} {dict(t.object_votes)}"
                       for subset, t in sorted(tallies.items()))
   _LOG.info("%s: NOCS normalisation measured per subset: %s", name,
@@ -447,6 +467,10 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                 "frame of a bottle, bowl or can is turned about +Z by a uniform angle, that "
                 "of a table, box or books by 0 or 180 degrees, so the label's heading is "
                 "arbitrary; images, depth and every other label are those of 1.3.0."),
+      "1.5.0": ("objects' `category` is text (the category table's spelling, or any other "
+                "name as given: no frame is dropped for its category) and the build records "
+                "the names per subset with their counts (metadata 'categories'). Synthetic "
+                "images, maps and labels are those of 1.4.0."),
   }
   BUILDER_CONFIGS = _configs()
   builder_config_cls = OmniNocsConfig
@@ -518,7 +542,7 @@ class Builder(tfds.core.GeneratorBasedBuilder):
       root, images = self._manual_source(dl_manager)
       subsets = config.subsets or None
     files = [f for f in release.metadata_files(root)
-             if subsets is None or f[0] in subsets]
+             if (subsets is None or f[0] in subsets) and f[0] not in config.exclude_subsets]
     by_split: dict[str, list] = {}
     for subset, split, path in files:
       if split not in release.SPLITS:
