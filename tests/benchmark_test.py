@@ -111,11 +111,11 @@ def test_evaluate_folders_errors(folders, tmp_path):
   acc = benchmark.evaluate_folders(pred, gt, config=benchmark.evaluator.EvalConfig(
       evaluate_nocs=False))
   assert acc.finalize()["ap3d@50"] == pytest.approx(1.0)
-  # Unknown category and an extra prediction frame.
+  # A prediction of another category than its GT box's, and an extra prediction frame.
   original = frames[1].objects[0].category
   frames[1].objects[0] = dataclasses.replace(frames[1].objects[0], category="unicorn")
   release.write_metadata(pred, "synthetic", "test", frames)
-  with pytest.raises(release.ReleaseError, match=r"'synthetic/001'.*unknown category 'unicorn'"):
+  with pytest.raises(release.ReleaseError, match=r"'synthetic/001'.*category 'unicorn'"):
     benchmark.evaluate_folders(pred, gt, config=benchmark.evaluator.EvalConfig(
         evaluate_nocs=False))
   frames[1].objects[0] = dataclasses.replace(frames[1].objects[0], category=original)

@@ -79,8 +79,7 @@ class EvalConfig:
 
 
 def _canonical_names(names) -> set[str]:
-  return {categories_lib.canonical_category(c) if categories_lib.is_known(c) else c
-          for c in names}
+  return {categories_lib.category_name(c) for c in names}
 
 
 @dataclasses.dataclass
@@ -106,10 +105,11 @@ class FrameMaps:
 
 def validate_objects(objects: Sequence[ObjectAnnotation], frame_name: str, *,
                      predictions: bool, require_score: bool = False) -> list[ObjectAnnotation]:
-  """Checked copies with canonical category names.
+  """Checked copies with the stored category names (`categories.category_name`: the
+  table's spelling, or any other name normalised).
 
   Raises:
-    ReleaseError: naming the frame and object: unknown category, invalid
+    ReleaseError: naming the frame and object: an empty category, invalid
       rotation (`geometry.rotation_error`), non-finite translation, size not
       finite and positive (non-negative for predictions: a zero extent scores as a
       zero-volume box), duplicate object_id, missing / non-finite score.
@@ -122,9 +122,8 @@ def validate_objects(objects: Sequence[ObjectAnnotation], frame_name: str, *,
     if obj.object_id in seen:
       raise ReleaseError(f"{where}: duplicate object_id")
     seen.add(obj.object_id)
-    if not categories_lib.is_known(obj.category):
-      raise ReleaseError(f"{where}: unknown category {obj.category!r} (not in the vocabulary of "
-                         "nocsformer_jax.data.categories)")
+    if not categories_lib.category_name(obj.category):
+      raise ReleaseError(f"{where}: empty category {obj.category!r}")
     err = geometry.rotation_error(obj.rotation)
     if err is not None:
       raise ReleaseError(f"{where}: invalid rotation: {err}")
@@ -145,7 +144,7 @@ def validate_objects(objects: Sequence[ObjectAnnotation], frame_name: str, *,
       if score is not None and not math.isfinite(score):
         raise ReleaseError(f"{where}: score {score!r} is not finite")
     out.append(dataclasses.replace(
-        obj, category=categories_lib.canonical_category(obj.category),
+        obj, category=categories_lib.category_name(obj.category),
         rotation=np.asarray(obj.rotation, np.float64), translation=t, size=s,
         score=(1.0 if score is None else float(score)) if predictions else score))
   return out

@@ -83,4 +83,4 @@ class SymmetryTable:
 
 
 def _canonical(name: str) -> str:
-  return categories_lib.canonical_category(name) if categories_lib.is_known(name) else name
+  return categories_lib.category_name(name)

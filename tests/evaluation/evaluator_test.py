@@ -125,8 +125,8 @@ def test_validation_errors_name_the_frame(scenes):
   with pytest.raises(ReleaseError, match=r"frame 'frame_0'.*object 2.*invalid rotation"):
     evaluator.evaluate_frame(gt, bad, frame_name=name)
   bad = list(pred)
-  bad[0] = dataclasses.replace(bad[0], category="spaceship")
-  with pytest.raises(ReleaseError, match=r"frame 'frame_0'.*unknown category 'spaceship'"):
+  bad[0] = dataclasses.replace(bad[0], category=" _ ")
+  with pytest.raises(ReleaseError, match=r"frame 'frame_0'.*empty category"):
     evaluator.evaluate_frame(gt, bad, frame_name=name)
   bad = list(pred)
   bad[0] = dataclasses.replace(bad[0], category="chair")  # GT 1 is a car.

@@ -411,9 +411,10 @@ def data_records(evidence: Iterable[FrameEvidence], name: str, strict: bool) -> 
                    problem, tally.convention, key)
   records[conventions.MAX_OBJECTS_METADATA_KEY] = dict(sorted(most.items()))
   records[conventions.CATEGORIES_METADATA_KEY] = conventions.categories_record(names)
-  for name, count in records[conventions.CATEGORIES_METADATA_KEY]["unknown"].items():
+  for category, count in records[conventions.CATEGORIES_METADATA_KEY]["unknown"].items():
     _LOG.warning("%s: category %r (%d object(s)) is not in the category table "
-                 "(nocsformer_jax.data.categories): kept, symmetry 'none'", name, count)
+                 "(nocsformer_jax.data.categories): kept, symmetry 'none'", name, category,
+                 count)
   summary = ", ".join(f"{subset}: {t.convention} {dict(t.object_votes)}"
                       for subset, t in sorted(tallies.items()))
   _LOG.info("%s: NOCS normalisation measured per subset: %s", name,
