@@ -11,7 +11,9 @@ the frame (missing frames, unknown categories, invalid rotations, missing
 scores, map sizes that differ from the GT's). Memory does not grow with the
 number of frames: one metadata file and one frame's maps are held at a time,
 metrics accumulate as per-category sums and counts; only the AP lists (one
-`(score, tp)` per prediction) grow, which AP needs.
+`(score, tp)` per prediction) grow, which AP needs, and under
+`--protocol=nuscenes_localization` one `(score, errors)` per prediction, which
+nuScenes' true-positive errors need.
 
 Metric definitions and keys: SPEC §5 and `nocsformer_jax.evaluation`.
 `ap3d_legacy@*` reproduce the original NOCS code's 3D IoU (with its min/max

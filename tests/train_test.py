@@ -30,8 +30,9 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 SPEC_KEYS = ("nocs_mae", "nocs_psnr", "mask_iou", "skipped", "ap3d@25", "ap3d@50",
              "ap3d_legacy@25", "ap3d_legacy@50", "iou3d_mean", "mATE", "mATE_3d", "mASE", "mAOE",
-             "gravity_acc@1", "gravity_acc@5", "gravity_acc@90", "heading_acc@5",
-             "heading_acc@10", "heading_acc@90", "per_category")
+             "mATE_all_pairs", "mASE_all_pairs", "mAOE_all_pairs", "gravity_acc@1",
+             "gravity_acc@5", "gravity_acc@90", "heading_acc@5", "heading_acc@10",
+             "heading_acc@90", "per_category")
 LOSS_TERMS = ("train/mask", "train/nocs", "train/nocs_ce", "train/nocs_l1", "train/ss",
               "train/size", "train/rot", "train/centroid", "train/pnp")
 

@@ -4,7 +4,8 @@ Imports only `nocsformer_jax.geometry` and `nocsformer_jax.data` (SPEC §8):
 scoring predictions never builds or loads a model.
 
   nocs_metrics         NOCS mAE / PSNR, mask IoU
-  box_metrics          pairing, AP (exact and legacy NOCS IoU), mATE/mASE/mAOE
+  box_metrics          pairing, AP (exact and legacy NOCS IoU), mATE/mASE/mAOE (per pair,
+                       and nuScenes' true-positive errors as nuscenes-devkit computes them)
   orientation_metrics  gravity / heading axis accuracies
   symmetry             the symmetric-category table
   omni3d               Omni3D's AP3D, as omni3d's evaluator computes it

@@ -1,4 +1,5 @@
-"""3D box metrics: pairing, AP on exact and legacy 3D IoU, mATE/mASE/mAOE.
+"""3D box metrics: pairing, AP on exact and legacy 3D IoU, mATE/mASE/mAOE
+(per-pair means, and nuScenes' true-positive errors as nuscenes-devkit computes them).
 
 Pairing (SPEC §5). A prediction that carries the `object_id` of a GT object
 of its frame is paired with it (query mode: NOCSformer is prompted with GT
@@ -6,9 +7,10 @@ boxes). The remaining predictions are matched to the remaining GT objects of
 the same category, per frame, greedily: predictions in decreasing score, each
 takes the unmatched GT with the highest IoU strictly above the AP threshold
 (detection mode; this is the matching of the original NOCS evaluation). AP
-uses the matching at each threshold; the error metrics (`iou3d_mean`, `mATE`,
-`mASE`, `mAOE`) and the orientation accuracies use the query pairs plus the
-detection matches at tau = 0.25.
+uses the matching at each threshold; the per-pair error metrics (`iou3d_mean`,
+`mATE_all_pairs`, `mATE_3d`, `mASE_all_pairs`, `mAOE_all_pairs`) and the
+orientation accuracies use the query pairs plus the detection matches at
+tau = 0.25.
 
 AP is VOC all-point AP per category (precision made monotone from the right,
 summed over recall steps, the padding of the NOCS code: recall 0 -> 1,
@@ -45,17 +47,41 @@ category marked Z-symmetric (`symmetry.SymmetryTable`), about the object +Z
 (OmniNOCS up) axis, for both IoUs, `symmetric_iou_steps` of them (0 = off).
 NOCS' `handle_visibility` does not exist in OmniNOCS.
 
-mATE = centre distance (metres): in 3D, or with `ground_plane=True` (the
-nuScenes protocol; nuscenes-devkit's `center_distance` is the xy distance in
-its gravity-aligned frames) on the ground plane: the component of the offset
+Per-pair errors, each a mean over the pairs of a category, then over categories:
+`mATE_all_pairs` = centre distance (metres): in 3D, or with `ground_plane=True`
+(the nuScenes protocol; nuscenes-devkit's `center_distance` is the xy distance
+in its gravity-aligned frames) on the ground plane: the component of the offset
 along the GT box's up axis (+Z, gravity for upright objects; frames carry no
 gravity vector) removed. `mATE_3d` is always the 3D distance.
-mASE = 1 - IoU of the two sizes after aligning centres and orientations
-= 1 - prod(min(s_a, s_b)) / (prod(s_a) + prod(s_b) - prod(min)).
-mAOE = yaw error: the angle, about the GT object's gravity (+Z) axis, between
-the GT +X axis and the predicted +X axis projected onto the GT's horizontal
-plane (SPEC §2), in [0, pi]; folded to [0, pi/2] (period pi) for categories
-marked 180-degree symmetric; Z-symmetric categories are left out.
+`mASE_all_pairs` = 1 - IoU of the two sizes after aligning centres and
+orientations = 1 - prod(min(s_a, s_b)) / (prod(s_a) + prod(s_b) - prod(min)).
+`mAOE_all_pairs` = yaw error: the angle, about the GT object's gravity (+Z)
+axis, between the GT +X axis and the predicted +X axis projected onto the GT's
+horizontal plane (SPEC §2), in [0, pi]; folded to [0, pi/2] (period pi) for
+categories marked 180-degree symmetric; Z-symmetric categories are left out.
+
+`mATE`, `mASE`, `mAOE`: with `nuscenes_tp` (the `nuscenes_localization`
+protocol, the numbers of the paper's Table 4) nuScenes' own true-positive errors,
+as nuscenes-devkit computes them (`nuscenes/eval/detection/algo.py`: `accumulate`
+at `dist_th_tp` = 2 m and `calc_tp`; `evaluate.py`; `detection_cvpr_2019.json`):
+per category, every prediction is matched, in decreasing score (ties: the later
+prediction first, the devkit's order), to the nearest still unmatched GT box of
+its category and frame by ground-plane centre distance, a match if that is
+below 2 m (object ids are not used). Over the matches in decreasing score, each
+error's cumulative mean (`cummean`) is taken as a function of the score,
+resampled at the scores where the recall curve crosses the 101 recall points
+0, 0.01, ..., 1, and averaged over the recall points above `min_recall` = 0.1 up
+to the highest recall reached; a category whose recall never passes 0.1 (no
+match within 2 m included) gets error 1. The errors are those above with
+nuScenes' class rules instead of the symmetry table: ATE on the ground plane,
+yaw period pi for `barrier` only, no orientation error for `traffic cone`
+(names compared with `categories.normalize_name`). Then the mean over the
+evaluated categories that have GT (the devkit averages over its fixed 10-class
+list, where an absent class would count as error 1). Not reproduced: the
+devkit's filtering of boxes beyond each class's range from the ego vehicle or
+without LiDAR/radar points (the release's boxes are scored as given), and the
+velocity / attribute errors. Without `nuscenes_tp`, `mATE`, `mASE`, `mAOE` are
+the per-pair means (SPEC §5), equal to the `*_all_pairs` keys.
 """
 
 import dataclasses
@@ -65,12 +91,19 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from nocsformer_jax import geometry
+from nocsformer_jax.data import categories as categories_lib
 from nocsformer_jax.evaluation.sums import CategorySums
 from nocsformer_jax.evaluation.symmetry import SymmetryTable
 
 AP_THRESHOLDS: dict[str, float] = {"25": 0.25, "50": 0.5}
 MATCH_THRESHOLD = 0.25  # Detection-mode matches used by the error metrics.
-ERROR_METRICS = ("iou3d_mean", "mATE", "mATE_3d", "mASE", "mAOE")
+ERROR_METRICS = ("iou3d_mean", "mATE_all_pairs", "mATE_3d", "mASE_all_pairs", "mAOE_all_pairs")
+# The plain keys: nuScenes' true-positive errors with `nuscenes_tp`, else these per-pair means.
+TP_METRICS = {"mATE": "mATE_all_pairs", "mASE": "mASE_all_pairs", "mAOE": "mAOE_all_pairs"}
+# nuscenes-devkit's detection_cvpr_2019 configuration and DetectionMetricData.nelem.
+NUSCENES_DIST_TH_TP = 2.0
+NUSCENES_MIN_RECALL = 0.1
+NUSCENES_RECALL_POINTS = 101
 IOU_KINDS = ("ap3d", "ap3d_legacy")
 SYMMETRIC_IOU_STEPS = 20
 
@@ -315,6 +348,114 @@ def match_frame(gt_objects: Sequence, pred_objects: Sequence, symmetry: Symmetry
   return FrameMatches(pairs, pair_iou, records, num_gt)
 
 
+# -- nuScenes true-positive errors ------------------------------------------------
+
+
+def nuscenes_yaw_period(category: str) -> float:
+  """nuscenes-devkit's yaw period: pi for `barrier`, 2 pi otherwise."""
+  return math.pi if categories_lib.normalize_name(category) == "barrier" else 2 * math.pi
+
+
+def nuscenes_has_orientation(category: str) -> bool:
+  """False for `traffic cone`, whose orientation error nuscenes-devkit does not compute."""
+  return categories_lib.normalize_name(category) != "traffic cone"
+
+
+def nuscenes_match_frame(gt_objects: Sequence, pred_objects: Sequence,
+                         dist_th: float = NUSCENES_DIST_TH_TP
+                         ) -> list[tuple[str, float, tuple[float, float, float] | None]]:
+  """nuscenes-devkit's `accumulate` matching on one frame (module docstring).
+
+  Args:
+    gt_objects: `ObjectAnnotation`s.
+    pred_objects: `ObjectAnnotation`s (`score` None counts as 1.0).
+    dist_th: a match needs a ground-plane centre distance strictly below it.
+
+  Returns:
+    Per prediction, in input order: `(category, score, errors)`, `errors` the
+    `(ATE, 1 - scale IoU, yaw error)` of its match, or None when unmatched.
+  """
+  scores = [1.0 if p.score is None else float(p.score) for p in pred_objects]
+  out: list = [None] * len(pred_objects)
+  by_category: dict[str, list[int]] = {}
+  for i, p in enumerate(pred_objects):
+    by_category.setdefault(p.category, []).append(i)
+  for category, pred_idx in by_category.items():
+    gt_idx = [j for j, g in enumerate(gt_objects) if g.category == category]
+    taken = set()
+    # The devkit's `sorted((score, index))[::-1]`: decreasing score, then decreasing index.
+    for i in sorted(pred_idx, key=lambda i: (scores[i], i), reverse=True):
+      p = pred_objects[i]
+      best, best_dist = None, math.inf
+      for j in gt_idx:
+        if j not in taken:
+          g = gt_objects[j]
+          dist = centre_distance(p.translation, g.translation, g.rotation, ground_plane=True)
+          if dist < best_dist:
+            best, best_dist = j, dist
+      errors = None
+      if best_dist < dist_th:
+        taken.add(best)
+        g = gt_objects[best]
+        errors = (best_dist, 1.0 - size_iou(p.size, g.size),
+                  yaw_error(p.rotation, g.rotation, nuscenes_yaw_period(category)))
+      out[i] = (category, scores[i], errors)
+  return out
+
+
+def _cummean(x: np.ndarray) -> np.ndarray:
+  """nuscenes-devkit's `cummean` (`nuscenes/eval/common/utils.py`): NaN-aware; all NaN -> 1."""
+  if np.isnan(x).all():
+    return np.ones(len(x))
+  sums = np.nancumsum(x.astype(float))
+  counts = np.cumsum(~np.isnan(x))
+  return np.divide(sums, counts, out=np.zeros_like(sums), where=counts != 0)
+
+
+def nuscenes_tp_errors(scores: Sequence[float], errors: Sequence, num_gt: int,
+                       min_recall: float = NUSCENES_MIN_RECALL) -> np.ndarray | None:
+  """One class's true-positive errors as nuscenes-devkit's `accumulate` + `calc_tp`.
+
+  Args:
+    scores: `(P,)` every prediction's score, in accumulation order (the devkit's
+      list order: it breaks score ties by taking the later prediction first).
+    errors: `(P, K)` the errors of each prediction's match; a row of NaN (or
+      None) for an unmatched prediction (`(0, K)` when P = 0).
+    num_gt: the class's GT boxes.
+    min_recall: recall points at or below it are left out.
+
+  Returns:
+    `(K,)` errors; all 1 when the recall never passes `min_recall` (no match
+    included); None without GT.
+  """
+  if num_gt <= 0:
+    return None
+  scores = np.asarray(scores, np.float64).reshape(-1)
+  num = scores.size
+  errors = np.asarray(errors, np.float64)
+  if errors.ndim != 2:
+    errors = errors.reshape(num, -1) if num else errors.reshape(0, 1)
+  matched = ~np.isnan(errors).all(axis=1)
+  if not matched.any():
+    return np.ones(errors.shape[1])  # DetectionMetricData.no_predictions() -> calc_tp 1.
+  order = np.lexsort((np.arange(num), scores))[::-1]
+  scores, matched, errors = scores[order], matched[order], errors[order]
+  recall = np.cumsum(matched).astype(float) / float(num_gt)
+  recall_points = np.linspace(0, 1, NUSCENES_RECALL_POINTS)
+  conf = np.interp(recall_points, recall, scores, right=0)
+  match_conf = scores[matched]
+  first = round(100 * min_recall) + 1  # calc_tp: the error at min_recall excluded.
+  nonzero = np.nonzero(conf)[0]  # DetectionMetricData.max_recall_ind.
+  last = nonzero[-1] if len(nonzero) else 0
+  if last < first:
+    return np.ones(errors.shape[1])
+  out = np.empty(errors.shape[1])
+  for k in range(errors.shape[1]):
+    curve = np.interp(conf[::-1], match_conf[::-1], _cummean(errors[matched, k])[::-1])[::-1]
+    out[k] = float(np.mean(curve[first:last + 1]))
+  return out
+
+
 # -- Accumulator ------------------------------------------------------------------
 
 
@@ -322,16 +463,24 @@ def match_frame(gt_objects: Sequence, pred_objects: Sequence, symmetry: Symmetry
 class BoxAccumulator:
   """Mergeable box-metric state.
 
-  sums: per-category sums/counts of the error metrics and `num_gt`.
-  ap_records: AP key -> category -> list of `(score, true_positive)`
-    (merged by concatenation; the only state that grows with the data).
+  sums: per-category sums/counts of the per-pair error metrics and `num_gt`.
+  ap_records: AP key -> category -> list of `(score, true_positive)`.
+  tp_records: category -> list of `(score, errors)` per prediction, `errors`
+    its nuScenes match's `(ATE, 1 - scale IoU, yaw error)` or None (filled
+    with `nuscenes_tp` only).
+  The lists are merged by concatenation (self first) and are the only state
+  that grows with the data; the nuScenes errors depend on their order only
+  through predictions of equal score.
   """
   sums: CategorySums = dataclasses.field(default_factory=CategorySums)
   ap_records: dict[str, dict[str, list[tuple[float, bool]]]] = dataclasses.field(
       default_factory=dict)
+  tp_records: dict[str, list[tuple[float, tuple[float, float, float] | None]]] = (
+      dataclasses.field(default_factory=dict))
 
   def add_frame(self, gt_objects: Sequence, pred_objects: Sequence, matches: FrameMatches,
-                symmetry: SymmetryTable, ate_ground_plane: bool = False) -> None:
+                symmetry: SymmetryTable, ate_ground_plane: bool = False,
+                nuscenes_tp: bool = False) -> None:
     for category, n in matches.num_gt.items():
       self.sums.add("num_gt", category, 0.0, n)
     for key, recs in matches.ap_records.items():
@@ -342,29 +491,53 @@ class BoxAccumulator:
       g, p = gt_objects[gi], pred_objects[pi]
       c = g.category
       self.sums.add("iou3d_mean", c, value)
-      self.sums.add("mATE", c, centre_distance(p.translation, g.translation, g.rotation,
-                                               ground_plane=ate_ground_plane))
+      self.sums.add("mATE_all_pairs", c, centre_distance(
+          p.translation, g.translation, g.rotation, ground_plane=ate_ground_plane))
       self.sums.add("mATE_3d", c, centre_distance(p.translation, g.translation, g.rotation))
-      self.sums.add("mASE", c, 1.0 - size_iou(p.size, g.size))
+      self.sums.add("mASE_all_pairs", c, 1.0 - size_iou(p.size, g.size))
       if not symmetry.is_z_symmetric(c):
         period = math.pi if symmetry.is_z180_symmetric(c) else 2 * math.pi
-        self.sums.add("mAOE", c, yaw_error(p.rotation, g.rotation, period))
+        self.sums.add("mAOE_all_pairs", c, yaw_error(p.rotation, g.rotation, period))
+    if nuscenes_tp:
+      for category, score, errors in nuscenes_match_frame(gt_objects, pred_objects):
+        self.tp_records.setdefault(category, []).append(
+            (score, None if errors is None else tuple(float(e) for e in errors)))
 
-  def merge(self, other: "BoxAccumulator") -> "BoxAccumulator":
-    out = BoxAccumulator(self.sums.merge(other.sums), {})
-    for state in (self, other):
-      for key, cats in state.ap_records.items():
-        dest = out.ap_records.setdefault(key, {})
-        for category, recs in cats.items():
-          dest.setdefault(category, []).extend(recs)
-    return out
-
-  def update(self, other: "BoxAccumulator") -> None:
-    self.sums.update(other.sums)
+  def _extend(self, other: "BoxAccumulator") -> None:
     for key, cats in other.ap_records.items():
       dest = self.ap_records.setdefault(key, {})
       for category, recs in cats.items():
         dest.setdefault(category, []).extend(recs)
+    for category, recs in other.tp_records.items():
+      self.tp_records.setdefault(category, []).extend(recs)
+
+  def merge(self, other: "BoxAccumulator") -> "BoxAccumulator":
+    out = BoxAccumulator(self.sums.merge(other.sums), {}, {})
+    out._extend(self)  # pylint: disable=protected-access
+    out._extend(other)  # pylint: disable=protected-access
+    return out
+
+  def update(self, other: "BoxAccumulator") -> None:
+    self.sums.update(other.sums)
+    self._extend(other)
+
+  def category_tp_errors(self) -> dict[str, dict[str, float]]:
+    """Per category with GT: nuScenes' `mATE`, `mASE`, `mAOE` (not for `traffic cone`)."""
+    out = {}
+    for category, n in self.sums.counts.get("num_gt", {}).items():
+      recs = self.tp_records.get(category, [])
+      errors = np.full((len(recs), 3), np.nan)
+      for i, (_, e) in enumerate(recs):
+        if e is not None:
+          errors[i] = e
+      values = nuscenes_tp_errors([s for s, _ in recs], errors, int(n))
+      if values is None:
+        continue
+      row = {"mATE": float(values[0]), "mASE": float(values[1])}
+      if nuscenes_has_orientation(category):
+        row["mAOE"] = float(values[2])
+      out[category] = row
+    return out
 
   def category_ap(self, key: str) -> dict[str, float]:
     """Per-category AP of `key` for categories with GT."""
@@ -379,8 +552,12 @@ class BoxAccumulator:
     return out
 
   def finalize(self, categories: Iterable[str] | None = None,
-               thresholds: dict[str, float] = AP_THRESHOLDS) -> dict:
-    """AP and error metrics (means of per-category values) + `per_category`."""
+               thresholds: dict[str, float] = AP_THRESHOLDS, nuscenes_tp: bool = False) -> dict:
+    """AP and error metrics (means of per-category values) + `per_category`.
+
+    `mATE`, `mASE`, `mAOE`: nuScenes' true-positive errors with `nuscenes_tp`, else the
+    per-pair means (module docstring).
+    """
     cats = None if categories is None else set(categories)
 
     def keep(c):
@@ -397,6 +574,19 @@ class BoxAccumulator:
       for c, v in self.sums.category_means(key).items():
         if keep(c):
           per.setdefault(c, {})[key] = v
+    if nuscenes_tp:
+      tp = {c: row for c, row in self.category_tp_errors().items() if keep(c)}
+      for key in TP_METRICS:
+        values = [row[key] for row in tp.values() if key in row]
+        out[key] = math.fsum(values) / len(values) if values else None
+      for c, row in tp.items():
+        per.setdefault(c, {}).update(row)
+    else:
+      for key, source in TP_METRICS.items():
+        out[key] = out[source]
+        for row in per.values():
+          if source in row:
+            row[key] = row[source]
     num_gt = self.sums.counts.get("num_gt", {})
     num_pred = {}
     for c, recs in self.ap_records.get(ap_keys(thresholds)[0], {}).items():

@@ -12,7 +12,8 @@ predictions) call:
 Across hosts, each host fills its own accumulator; `merge(a, b)` (or
 `MetricsAccumulator.from_state_dict(config, state)` after a gather of
 `state_dict()`) combines them exactly from sums and counts (AP keeps one
-`(score, true_positive)` per prediction, merged by concatenation).
+`(score, true_positive)` per prediction, nuScenes' true-positive errors one
+`(score, errors)`, merged by concatenation).
 """
 
 import dataclasses
@@ -49,8 +50,11 @@ class EvalConfig:
   evaluate_nocs: compute the NOCS/mask metrics when maps are given.
   mask_iou_excluded: classes without GT mask annotations (their instance maps hold
     other pixels, e.g. projected LiDAR): no `mask_iou` for them, NOCS metrics still.
-  ate_ground_plane: `mATE` on the ground plane (the nuScenes protocol), else in
-    3D; `mATE_3d` is the 3D distance either way.
+  ate_ground_plane: `mATE_all_pairs` on the ground plane (the nuScenes protocol),
+    else in 3D; `mATE_3d` is the 3D distance either way.
+  nuscenes_tp: `mATE`, `mASE`, `mAOE` are nuScenes' true-positive errors as
+    nuscenes-devkit computes them (2 m centre-distance matching, cumulative means
+    over recall above 0.1; `box_metrics`), else the per-pair means (`*_all_pairs`).
   omni3d: also Omni3D's AP3D (`evaluation.omni3d`, the `omni3d` key); frames then need
     their subset, split and camera.
   """
@@ -63,6 +67,7 @@ class EvalConfig:
   evaluate_nocs: bool = True
   mask_iou_excluded: tuple[str, ...] = ()
   ate_ground_plane: bool = False
+  nuscenes_tp: bool = False
   omni3d: bool = False
 
   @property
@@ -226,7 +231,8 @@ class MetricsAccumulator:
               for p in pred]
     matches = box_metrics.match_frame(gt, pred, config.symmetry, config.thresholds,
                                       config.symmetric_iou_steps)
-    self.boxes.add_frame(gt, pred, matches, config.symmetry, config.ate_ground_plane)
+    self.boxes.add_frame(gt, pred, matches, config.symmetry, config.ate_ground_plane,
+                         config.nuscenes_tp)
     self.orientation.add_frame(gt, pred, matches.pairs, config.symmetry)
     if (gt_maps is None) != (pred_maps is None):
       raise ReleaseError(f"frame {frame_name!r}: maps given for only one of ground truth and "
@@ -273,6 +279,8 @@ class MetricsAccumulator:
         "orientation": self.orientation.sums.state_dict(),
         "ap_records": {k: {c: [[float(s), bool(t)] for s, t in r] for c, r in v.items()}
                        for k, v in self.boxes.ap_records.items()},
+        "tp_records": {c: [[float(s), None if e is None else list(e)] for s, e in r]
+                       for c, r in self.boxes.tp_records.items()},
         "omni3d": self.omni3d.state_dict(),
     }
 
@@ -285,6 +293,9 @@ class MetricsAccumulator:
     acc.orientation.sums = CategorySums.from_state_dict(state["orientation"])
     acc.boxes.ap_records = {k: {c: [(float(s), bool(t)) for s, t in r] for c, r in v.items()}
                             for k, v in state["ap_records"].items()}
+    acc.boxes.tp_records = {c: [(float(s), None if e is None else tuple(float(x) for x in e))
+                                for s, e in r]
+                            for c, r in state.get("tp_records", {}).items()}
     if "omni3d" in state:
       acc.omni3d = omni3d_lib.Omni3DAccumulator.from_state_dict(state["omni3d"])
     return acc
@@ -297,7 +308,8 @@ class MetricsAccumulator:
     `config.omni3d`, `omni3d`: Omni3D's AP3D (`Omni3DAccumulator.finalize`).
     """
     cats = self.config.category_set()
-    parts = (self.nocs.finalize(cats), self.boxes.finalize(cats, self.config.thresholds),
+    parts = (self.nocs.finalize(cats),
+             self.boxes.finalize(cats, self.config.thresholds, self.config.nuscenes_tp),
              self.orientation.finalize(cats))
     out, per = {}, {}
     for part in parts:

@@ -44,7 +44,10 @@ _KITTI_VAL_SPLIT = "test"
 
 NOCS_KEYS = ("nocs_mae", "nocs_psnr", "mask_iou")
 AP_KEYS = ("ap3d@25", "ap3d@50", "ap3d_legacy@25", "ap3d_legacy@50")
-LOCALIZATION_KEYS = ("mATE", "mAOE", "mASE", "iou3d_mean", "mATE_3d")
+# mATE / mAOE / mASE: nuScenes' own true-positive errors (nuscenes-devkit); the
+# `*_all_pairs` keys: the per-pair means (box_metrics).
+LOCALIZATION_KEYS = ("mATE", "mAOE", "mASE", "iou3d_mean", "mATE_all_pairs", "mAOE_all_pairs",
+                     "mASE_all_pairs", "mATE_3d")
 OMNI3D_KEYS = ("omni3d",)  # AP3D, AP3D@15/25/50, AP3D_in / _out, per_subset, ...
 ORIENTATION_KEYS = ("gravity_acc@1", "gravity_acc@5", "gravity_acc@90",
                     "heading_acc@5", "heading_acc@10", "heading_acc@90")
@@ -60,13 +63,15 @@ class Protocol:
   metrics: tuple[str, ...]  # The keys the paper reports for it.
   yaw_only: bool = False
   mask_iou_excluded: tuple[str, ...] = ()  # Classes without GT masks in the split.
-  ate_ground_plane: bool = False  # mATE as nuScenes measures it (mATE_3d stays 3D).
+  ate_ground_plane: bool = False  # mATE_all_pairs on the ground plane (mATE_3d stays 3D).
+  nuscenes_tp: bool = False  # mATE / mASE / mAOE as nuscenes-devkit computes them.
   omni3d: bool = False  # Also Omni3D's AP3D (evaluation.omni3d).
 
   def eval_config(self, **overrides) -> evaluator.EvalConfig:
     kwargs = dict(categories=self.categories, yaw_only=self.yaw_only,
                   mask_iou_excluded=self.mask_iou_excluded,
-                  ate_ground_plane=self.ate_ground_plane, omni3d=self.omni3d)
+                  ate_ground_plane=self.ate_ground_plane, nuscenes_tp=self.nuscenes_tp,
+                  omni3d=self.omni3d)
     kwargs.update(overrides)
     return evaluator.EvalConfig(**kwargs)
 
@@ -94,11 +99,13 @@ PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (
     Protocol(
         name="nuscenes_localization",
         description="nuScenes true-positive localization metrics (Table 4), as "
-                    "nuscenes-devkit defines them: mATE on the ground plane, mASE 1 - IoU "
-                    "of aligned boxes, mAOE the yaw difference; IoU and orientation error "
-                    "use only the predicted yaw.",
+                    "nuscenes-devkit computes them: predictions matched within 2 m of "
+                    "ground-plane centre distance, cumulative means over recall above 0.1, "
+                    "per class then mean; mATE on the ground plane, mASE 1 - IoU of aligned "
+                    "boxes, mAOE the yaw difference. IoU and orientation error use only the "
+                    "predicted yaw; *_all_pairs are the means over every pair.",
         subsets=("nuscenes",), split="test", categories=None,
-        metrics=LOCALIZATION_KEYS, yaw_only=True, ate_ground_plane=True),
+        metrics=LOCALIZATION_KEYS, yaw_only=True, ate_ground_plane=True, nuscenes_tp=True),
     Protocol(
         name="omni3d",
         description="Omni3D's AP3D as omni3d's evaluator computes it (3D IoU 0.05:0.05:0.50, "

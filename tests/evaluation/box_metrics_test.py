@@ -388,9 +388,10 @@ def test_maoe_folds_180_symmetric_and_leaves_out_z_symmetric_classes():
   assert out["mAOE"] == pytest.approx(math.radians(20), abs=1e-12)
 
 
-# nuscenes-devkit 1.1.11 (nuscenes/eval/common/utils.py) does not install cleanly here
-# (matplotlib < 3.6, Shapely < 2, opencv-python), so its three true-positive errors are
-# spelled out from its definitions, in its gravity-aligned frame (z up, yaw about z):
+# nuscenes-devkit (nuscenes/eval/common/utils.py) does not install beside this library (it
+# pins numpy < 2), so its three true-positive errors are spelled out from its definitions,
+# in its gravity-aligned frame (z up, yaw about z; nuscenes_tp_test.py has the whole
+# accumulate / calc_tp):
 #   center_distance = ||t_pred[:2] - t_gt[:2]||;
 #   yaw_diff = |angle_diff(yaw_gt, yaw_pred, 2 pi)|, the wrapped difference in [0, pi];
 #   scale_iou = prod(min(wlh)) / (prod(wlh_gt) + prod(wlh_pred) - prod(min(wlh))).
@@ -447,5 +448,7 @@ def test_the_nuscenes_protocol_scores_mate_on_the_ground_plane():
     acc.add_frame(gt, pred)
     out[name] = acc.finalize()
   assert out["generic"]["mATE"] == pytest.approx(0.5) == out["generic"]["mATE_3d"]
-  assert out["nuscenes"]["mATE"] == pytest.approx(0.4)
+  assert out["generic"]["mATE_all_pairs"] == out["generic"]["mATE"]
+  assert out["nuscenes"]["mATE_all_pairs"] == pytest.approx(0.4)
+  assert out["nuscenes"]["mATE"] == pytest.approx(0.4)  # nuScenes' TP error of one match.
   assert out["nuscenes"]["mATE_3d"] == pytest.approx(0.5)

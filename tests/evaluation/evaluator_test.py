@@ -12,8 +12,9 @@ from nocsformer_jax.evaluation import evaluator
 
 TOP_KEYS = ("nocs_mae", "nocs_psnr", "mask_iou", "skipped", "ap3d@25", "ap3d@50",
             "ap3d_legacy@25", "ap3d_legacy@50", "iou3d_mean", "mATE", "mATE_3d", "mASE", "mAOE",
-            "gravity_acc@1", "gravity_acc@5", "gravity_acc@90", "heading_acc@5",
-            "heading_acc@10", "heading_acc@90", "per_category")
+            "mATE_all_pairs", "mASE_all_pairs", "mAOE_all_pairs", "gravity_acc@1",
+            "gravity_acc@5", "gravity_acc@90", "heading_acc@5", "heading_acc@10",
+            "heading_acc@90", "per_category")
 
 
 def _frames(scenes, num_frames=6, seed=0):
@@ -56,7 +57,7 @@ def test_oracle(scenes):
   assert out["skipped"] == 0
   for key in ("ap3d@25", "ap3d@50", "ap3d_legacy@25", "ap3d_legacy@50", "iou3d_mean"):
     assert out[key] == pytest.approx(1.0), key
-  for key in ("mATE", "mASE", "mAOE"):
+  for key in ("mATE", "mASE", "mAOE", "mATE_all_pairs", "mASE_all_pairs", "mAOE_all_pairs"):
     assert out[key] == pytest.approx(0.0, abs=1e-7), key
   for key in ("gravity_acc@1", "gravity_acc@5", "gravity_acc@90", "heading_acc@5",
               "heading_acc@10", "heading_acc@90"):

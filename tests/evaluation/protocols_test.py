@@ -28,6 +28,8 @@ def test_protocols_are_consistent():
   # NOCS-Real275 is held out of the 75-class protocol.
   assert "NOCSreal275" not in protocols.get_protocol("omninocs75").subsets
   assert protocols.get_protocol("nuscenes_localization").eval_config().yaw_only
+  assert protocols.get_protocol("nuscenes_localization").eval_config().nuscenes_tp
+  assert not protocols.get_protocol("omninocs75").eval_config().nuscenes_tp
   assert protocols.get_protocol("omni3d").eval_config().omni3d
   assert not protocols.get_protocol("omninocs75").eval_config().omni3d
   assert (protocols.get_protocol("omninocs75").eval_config().mask_iou_excluded ==
