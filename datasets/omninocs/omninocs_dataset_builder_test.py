@@ -76,7 +76,8 @@ def _prepare(config, data_dir, manual_dir=DUMMY):
 
 def test_configs_cover_every_subset():
   names = {c.name for c in ob.Builder.BUILDER_CONFIGS}
-  assert names == set(release.SUBSETS) | {"all", "synthetic_sparse"}
+  assert names == set(release.SUBSETS) | {"all", "all_but_nocsreal275", "synthetic_sparse"}
+  assert ob.Builder.builder_configs["all_but_nocsreal275"].exclude_subsets == ("NOCSreal275",)
   synthetic = ob.Builder.builder_configs["synthetic"]
   assert synthetic.synthetic and not ob.Builder.builder_configs["kitti"].synthetic
   sparse = ob.Builder.builder_configs["synthetic_sparse"]

@@ -25,6 +25,94 @@ VARIANTS = sorted(omninocs.VARIANTS)
 _FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
+# The paper recipe, field by field (`test_every_paper_recipe_field_is_pinned`).
+PAPER_RECIPE = {
+    'batch_size': 128,
+    'ckpt_steps': 5000,
+    'data.build_if_missing': True,
+    'data.data_dir': None,
+    'data.manual_dir': None,
+    'data.map_alignment': 'auto',
+    'data.name': 'omninocs/all_but_nocsreal275',
+    'data.nocs_normalization': 'auto',
+    'data.subset_conventions': '',
+    'data.train_split': 'train',
+    'eval.attribution': False,
+    'eval.baseline_frames': 512,
+    'eval.baselines': True,
+    'eval.batch_size': 16,
+    'eval.max_instances': 0,
+    'eval.num_visualizations': 4,
+    'eval.poll_secs': 10.0,
+    'eval.protocol': None,
+    'eval.split': 'val',
+    'eval.timeout_secs': 3600.0,
+    'eval.write_predictions': False,
+    'input.image_size': 896,
+    'input.max_instances': 16,
+    'input.scale_range': (0.5, 1.5),
+    'input.shuffle_buffer': 2000,
+    'keep_checkpoints': 3,
+    'log_train_steps': 50,
+    'loss.size_l1': 'relative',
+    'loss.symmetry': False,
+    'loss.w_mask': 1.0,
+    'loss.w_nocs': 1.0,
+    'loss.w_nocs_l1': 1.0,
+    'loss.w_pnp': 1.0,
+    'loss.w_size': 1.0,
+    'loss.w_solved_depth': 0.0,
+    'loss.w_ss': 0.02,
+    'mesh': (('data', -1),),
+    'model.attention_impl': None,
+    'model.backbone.frozen': True,
+    'model.backbone.init_from': None,
+    'model.backbone.tap_blocks': (3, 6, 9, 12),
+    'model.backbone.variant': 'vitb14',
+    'model.box_geometry': False,
+    'model.dpt.reassemble_widths': (96, 192, 384, 768),
+    'model.dpt.width': 512,
+    'model.dropout': 0.2,
+    'model.dtype': 'auto',
+    'model.head_attention_heads': 8,
+    'model.image_skip.width': 0,
+    'model.kind': 'nocsformer',
+    'model.localization.mask_threshold': 0.5,
+    'model.localization.min_points': 4,
+    'model.localization.pose_gradient': True,
+    'model.nocs_head.kind': 'transformer',
+    'model.nocs_head.num_bins': 50,
+    'model.nocs_head.num_blocks': 10,
+    'model.nocs_head.width': 512,
+    'model.pnp_head.mlp_dims': (1024, 256),
+    'model.pnp_head.width': 128,
+    'model.remat': True,
+    'model.roi_size': 28,
+    'model.size_head.log_size_range': (-5.0, 4.0),
+    'model.size_head.num_bins': 96,
+    'model.size_head.num_blocks': 2,
+    'model.size_head.width': 512,
+    'multihost': False,
+    'optim.adam_b2': 0.999,
+    'optim.conv_weight_decay': 1e-06,
+    'optim.decay': 'none',
+    'optim.dense_weight_decay': 0.0001,
+    'optim.grad_clip_norm': 10.0,
+    'optim.learning_rate': 0.0001,
+    'optim.warmup_steps': 1000,
+    'partition_rules': (),
+    'seed': 0,
+    'total_steps': 200000,
+}
+
+
+def _leaf(config, dotted):
+  """The value of a dotted leaf (lists as tuples)."""
+  for key in dotted.split("."):
+    config = config[key]
+  return tuple(config) if isinstance(config, list) else config
+
+
 def _leaves(config, prefix=""):
   """Dotted names of every leaf field."""
   out = []
@@ -66,8 +154,20 @@ def test_paper_recipe():
   for weight in ("w_size", "w_mask", "w_nocs", "w_ss", "w_pnp"):
     assert config.loss[weight] > 0, weight
   assert config.loss.w_nocs_l1 == 1.0 and config.loss.size_l1 == "relative"
-  # SPEC §2: the NOCS convention is the data's, measured by the TFDS build.
-  assert config.data.nocs_normalization == "auto"
+  # SPEC §2: the NOCS convention is each subset's, measured by the TFDS build.
+  assert config.data.nocs_normalization == config.data.map_alignment == "auto"
+  assert config.data.subset_conventions == ""
+  # §5: "holding out images from the NOCS-Real275 dataset" (its zero-shot protocol).
+  assert config.data.name == "omninocs/all_but_nocsreal275"
+  assert config.data.train_split == "train" and config.eval.split == "val"
+
+
+def test_every_paper_recipe_field_is_pinned():
+  """Every leaf of the paper config, pinned: a change of the recipe is a change of this
+  table (the values the paper gives are checked with their sources above)."""
+  got = {k: _leaf(load(), k) for k in _leaves(load())}
+  assert got == PAPER_RECIPE, {k: got.get(k) for k in set(got) | set(PAPER_RECIPE)
+                               if got.get(k) != PAPER_RECIPE.get(k)}
 
 
 def test_what_the_paper_does_not_have_is_off_in_the_paper_recipe():
@@ -185,14 +285,14 @@ def test_the_ablations_are_the_paper_recipe_with_another_nocs_head():
 
 def test_synthetic_variant_is_small_and_on_synthetic_data():
   config = load("synthetic")
-  assert config.data.name == "omninocs/synthetic:1.4.0"
+  assert config.data.name == "omninocs/synthetic:1.5.0"
   assert not config.model.backbone.frozen  # No pretrained weights offline: it trains its ViT.
   assert config.model.backbone.variant in vit.SCRATCH_VARIANTS and config.input.image_size < 896
 
 
 def test_synthetic_sparse_differs_from_synthetic_only_in_its_data():
   sparse, dense = load("synthetic_sparse").to_dict(), load("synthetic").to_dict()
-  assert sparse["data"].pop("name") == "omninocs/synthetic_sparse:1.4.0"
+  assert sparse["data"].pop("name") == "omninocs/synthetic_sparse:1.5.0"
   dense["data"].pop("name")
   assert sparse == dense
 
