@@ -209,6 +209,7 @@ class ImportedFrame:
   frame: release.Frame
   nocs_raw: np.ndarray  # (H, W, 4) uint16.
   instances: np.ndarray  # (H, W) uint16.
+  boxes2d: list[np.ndarray]  # (4,) KITTI 2D box (OpenCV pixel coordinates) per object.
   skipped: list[str]  # KITTI types of the labels left out (DontCare, Misc, ...).
   num_points: int  # LiDAR points that landed on a pixel of the image.
 
@@ -223,7 +224,7 @@ def import_frame(calibration: Calibration, labels: list[Label], velodyne: np.nda
   """
   k2, offset = calibration.camera2()
   intrinsics = geometry.intrinsics_from_opencv(k2)
-  objects, skipped, unknown_boxes = [], [], []
+  objects, boxes2d, skipped, unknown_boxes = [], [], [], []
   for label in labels:
     if label.category is None:
       skipped.append(label.type)
@@ -233,6 +234,7 @@ def import_frame(calibration: Calibration, labels: list[Label], velodyne: np.nda
     objects.append(release.ObjectAnnotation(
         object_id=len(objects) + 1, category=label.category, rotation=rotation,
         translation=translation, size=size))
+    boxes2d.append(np.asarray(label.bbox, np.float64))
   frame = release.Frame(image_name=image_name, omninocs_name=omninocs_name,
                         nocs_image_downscale=1.0, intrinsics=intrinsics, objects=objects,
                         subset=SUBSET, split=split, image_size=tuple(int(v) for v in image_hw))
@@ -247,5 +249,5 @@ def import_frame(calibration: Calibration, labels: list[Label], velodyne: np.nda
     part = instances[window]
     part[part == release.BACKGROUND_ID] = release.UNKNOWN_ID
     instances[window] = part
-  return ImportedFrame(frame=frame, nocs_raw=nocs_raw, instances=instances, skipped=skipped,
-                       num_points=int(np.count_nonzero(depth)))
+  return ImportedFrame(frame=frame, nocs_raw=nocs_raw, instances=instances, boxes2d=boxes2d,
+                       skipped=skipped, num_points=int(np.count_nonzero(depth)))

@@ -2,7 +2,7 @@ r"""Imports KITTI object-detection frames as an OmniNOCS release (NOCS from the 
 
   python -m nocsformer_jax.tools.import_kitti KITTI_DIR OUT [--frames=000000,000008]
       [--nocs_normalization=per_axis|diagonal] [--split=train] [--image_prefix=training]
-      [--symlink_images]
+      [--symlink_images] [--overlays]
 
 KITTI_DIR holds the KITTI object format, `image_2/<id>.png`, `calib/<id>.txt`,
 `label_2/<id>.txt` and `velodyne/<id>.bin` (or is the KITTI object root with these
@@ -13,6 +13,11 @@ under `training/`, `--image_prefix`). Every frame with a label file is imported 
   OUT/omninocs/kitti/<split>/<id>_nocs.png          NOCS, full resolution, LiDAR-sparse
   OUT/omninocs/kitti/<split>/<id>_instances.png     instances at the same points
   OUT/images/kitti/<image_prefix>/image_2/<id>.png  the image (copied, or a symlink)
+  OUT/boxes/<split>/<id>.json                       the labelled 2D boxes, in the box file
+                                                    format of `nocsformer_jax.predict`
+  OUT/overlays/<split>/<id>.png                     with --overlays: the image with the 3D
+                                                    boxes (front face magenta, axes X red,
+                                                    Y green, Z blue) and the NOCS points
 
 `image_name` is `<image_prefix>/image_2/<id>.png`, so linking the KITTI object root as
 `<manual_dir>/images/kitti` serves the same release. Boxes are converted to the
@@ -22,9 +27,18 @@ returns inside each box, nearest return per pixel (`nocsformer_jax.data.kitti` g
 the details). Car, Van, Truck, Pedestrian, Person_sitting, Cyclist and Tram become car,
 van, truck, pedestrian, person, cyclist and tram; DontCare, Misc and other types are
 skipped and counted in the summary printed at the end.
+
+The box files list `{"box2d", "category", "object_id"}` per imported object: KITTI's 2D box
+in the library's box convention (the whole image is `(0, 0, W, H)`): KITTI's boxes give
+the first and last pixel column and row they cover (those of truncated objects end at
+`W - 1`, `H - 1`), so `(x1, y1, x2 + 1, y2 + 1)`, clipped to the image; with the object's
+release id, so `predict --boxes=OUT/boxes/<split>/<id>.json --subset=kitti
+--split=<split> --name_prefix=kitti/<split>/` writes predictions `benchmark` pairs with
+the release's objects.
 """
 
 import collections
+import json
 import os
 import pathlib
 import shutil
@@ -33,16 +47,20 @@ import types
 
 from absl import app
 from absl import flags
+import cv2
 import numpy as np
 
 from nocsformer_jax import cli
 from nocsformer_jax import geometry
+from nocsformer_jax import visualization
 from nocsformer_jax.data import kitti
 from nocsformer_jax.data import release
 from nocsformer_jax.data import validation
 
 RELEASE_DIR = "omninocs"
 IMAGES_DIR = "images"
+BOXES_DIR = "boxes"
+OVERLAYS_DIR = "overlays"
 
 
 def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNamespace:
@@ -61,7 +79,10 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> types.SimpleNam
           "image_name is <image_prefix>/image_2/<id>.png.", flag_values=flag_values),
       symlink_images=flags.DEFINE_bool("symlink_images", False, "Link the images into "
                                        "OUT/images instead of copying them.",
-                                       flag_values=flag_values))
+                                       flag_values=flag_values),
+      overlays=flags.DEFINE_bool("overlays", False, "Also draw each frame's boxes and NOCS "
+                                 "points into OUT/overlays/<split>/<id>.png.",
+                                 flag_values=flag_values))
 
 
 def frame_folder(kitti_dir: pathlib.Path, image_prefix: str) -> pathlib.Path:
@@ -81,9 +102,49 @@ def image_size(path: pathlib.Path) -> tuple[int, int]:
     return im.height, im.width
 
 
+def read_rgb(path: pathlib.Path) -> np.ndarray:
+  """`(H, W, 3)` uint8 RGB of an image (palette and grey PNGs converted)."""
+  from PIL import Image  # pylint: disable=g-import-not-at-top
+  with Image.open(path) as im:
+    return np.asarray(im.convert("RGB"), np.uint8)
+
+
+def overlay(image_rgb: np.ndarray, result: kitti.ImportedFrame, point_radius: int = 2
+            ) -> np.ndarray:
+  """The image with the frame's 3D boxes, object axes and NOCS points (coloured by NOCS)."""
+  frame = result.frame
+  out = np.ascontiguousarray((0.75 * np.asarray(image_rgb, np.float64)).astype(np.uint8))
+  for obj in frame.objects:
+    out = visualization.draw_box(out, obj.rotation, obj.translation, obj.size,
+                                 frame.intrinsics, thickness=2)
+    out = visualization.draw_axes(out, obj.rotation, obj.translation,
+                                  0.5 * float(np.min(obj.size)), frame.intrinsics)
+  nocs, valid = release.nocs_from_raw(result.nocs_raw)
+  rows, cols = np.nonzero(valid)
+  for i, j, color in zip(rows, cols, visualization.nocs_to_rgb(nocs[rows, cols])):
+    cv2.circle(out, (int(j), int(i)), point_radius, tuple(int(c) for c in color), -1)
+  for obj in frame.objects:
+    pixels = int(np.count_nonzero(valid & (result.instances == obj.object_id)))
+    u, v = geometry.project(obj.translation[None], frame.intrinsics)[0]
+    visualization.put_label(out, f"{obj.object_id} {obj.category} ({pixels})",
+                            (int(u) - 30, int(v) - 10))
+  return out
+
+
+def write_boxes(path: pathlib.Path, result: kitti.ImportedFrame) -> None:
+  """The frame's labelled 2D boxes as a `predict --boxes` file (module doc)."""
+  h, w = result.frame.image_size
+  limit = np.array([w, h, w, h], np.float64)
+  boxes = [{"box2d": np.clip(box + [0., 0., 1., 1.], 0, limit).tolist(),
+            "category": obj.category, "object_id": obj.object_id}
+           for obj, box in zip(result.frame.objects, result.boxes2d)]
+  path.parent.mkdir(parents=True, exist_ok=True)
+  path.write_text(json.dumps(boxes, indent=1) + "\n")
+
+
 def import_release(kitti_dir, out, frame_ids=None, *, normalization: str = "per_axis",
                    split: str = "train", image_prefix: str = "training",
-                   symlink_images: bool = False) -> dict:
+                   symlink_images: bool = False, overlays: bool = False) -> dict:
   """Imports the frames (module doc); returns the summary `main` prints.
 
   Returns:
@@ -118,6 +179,11 @@ def import_release(kitti_dir, out, frame_ids=None, *, normalization: str = "per_
       os.symlink(image.resolve(), target)
     else:
       shutil.copyfile(image, target)
+    write_boxes(out / BOXES_DIR / split / f"{frame_id}.json", result)
+    if overlays:
+      path = out / OVERLAYS_DIR / split / f"{frame_id}.png"
+      path.parent.mkdir(parents=True, exist_ok=True)
+      visualization.write_png(path, overlay(read_rgb(image), result))
     imported.append(result)
     skipped.update(result.skipped)
   metadata = release.write_metadata(root, kitti.SUBSET, split, [r.frame for r in imported])
@@ -156,7 +222,7 @@ def main(argv, defined: types.SimpleNamespace) -> int:
   try:
     result = import_release(argv[1], argv[2], frames, normalization=args.nocs_normalization,
                             split=args.split, image_prefix=args.image_prefix,
-                            symlink_images=args.symlink_images)
+                            symlink_images=args.symlink_images, overlays=args.overlays)
   except (release.ReleaseError, OSError) as e:
     print(f"import_kitti: error: {e}", file=sys.stderr)
     return 1
