@@ -77,6 +77,7 @@ PROGRAMS = {
     "nocsformer_jax.tools.plot_run": "--smooth",
     "nocsformer_jax.tools.validate_release": "--max_problems",
     "nocsformer_jax.tools.prepare_nocs": "--manifest",
+    "nocsformer_jax.tools.import_kitti": "--nocs_normalization",
     "nocsformer_jax.tools.nocs_ray_error": "--data_dir",
     "nocsformer_jax.tools.loss_shares": "--batches",
     "nocsformer_jax.tools.convert_dinov2": "--num_heads",
