@@ -14,7 +14,6 @@ from nocsformer_jax import input_pipeline
 from nocsformer_jax import optim
 from nocsformer_jax import predict
 from nocsformer_jax import train
-from nocsformer_jax.data import categories
 from nocsformer_jax.data import release
 from nocsformer_jax.data import validation
 from nocsformer_jax.evaluation import protocols
@@ -96,7 +95,7 @@ def test_the_eval_predicts_every_box_and_equals_predict_plus_benchmark(
     stem = pathlib.PurePosixPath(name).name
     # The GT ids: the benchmark pairs a query's prediction with its box, as in the eval.
     boxes[stem] = [{"box2d": b.tolist(), "object_id": int(i),
-                    "category": categories.CATEGORIES[int(c)]}
+                    "category": c.decode()}
                    for b, i, c in zip(ex["objects"]["box2d"], ex["objects"]["object_id"],
                                       ex["objects"]["category"])]
     cameras[stem] = dict(zip(("fx", "fy", "cx", "cy"),
