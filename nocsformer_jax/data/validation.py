@@ -50,6 +50,20 @@ offset from the block centres `(d (j + 0.5), d (i + 0.5))`. A frame's mean
 offset votes `"block"` (0) or `"subsample"` (`-(d - 1) / 2`) within
 `ALIGNMENT_TOLERANCE_PX`, else `"other"` (`alignment_from_offset`);
 `AlignmentTally` keeps them per subset and downscale (`data.conventions`).
+
+Instance masks: an object's instance-map pixels are its mask annotation only when
+they cover it densely. A LiDAR-derived instance map (the projected scan points)
+holds isolated points or one-pixel scan lines. `object_mask_fill` measures each
+object: `fill` (its pixels over the map-pixel area of its projected 3D box,
+`projected_box`), `thin` (the share of its pixels that lack a 4-neighbour of the
+object vertically or horizontally: a point, or on a one-pixel-thin line) and
+`largest_piece` (the share in its largest 8-connected piece). It is point-like
+when `thin >= POINT_LIKE_MIN_THIN` and `largest_piece <= POINT_LIKE_MAX_PIECE`:
+many thin pieces. A dense mask is one thick piece or a few; a one-pixel sliver of
+an occluded object is thin but one piece. The TFDS build gives objects that are
+point-like or without pixels `has_mask = False`; `MaskTally` counts them per
+subset for the build's record and the validator's report. `fill` is recorded,
+not decided on: occluded dense objects fill under 1 % of their box.
 """
 
 import collections
@@ -59,6 +73,7 @@ import math
 import pathlib
 from typing import Any, Iterable, NamedTuple
 
+import cv2
 import numpy as np
 
 from nocsformer_jax import geometry
@@ -75,6 +90,17 @@ _MAJORITY = 0.9
 # splatted to the nearest pixel scatter +-d/2 per point and average out over a frame.
 ALIGNMENT_TOLERANCE_PX = 0.2
 _SHOWN_ALIGNMENT_FRAMES = 5
+# Point-like instance maps (`object_mask_fill`). Simulated LiDAR scans as instance maps
+# (`synthetic.LidarPattern`, 2.5-12 map px between lines) measure thin = 1.000 on every
+# object; dense synthetic objects reach 0.8 only as slivers (2 of 7639 at 192x192).
+POINT_LIKE_MIN_THIN = 0.8
+# Scans fall apart into points or lines (99 % of objects <= 0.33-0.74 in one piece); a thin
+# dense sliver stays one piece (>= 0.739 of the standard synthetic build's thin objects).
+POINT_LIKE_MAX_PIECE = 0.5
+# Near plane (metres) a 3D box is clipped to before projecting it (`projected_box`).
+NEAR_PLANE = 1e-2
+_SHOWN_MASK_OBJECTS = 5
+MASK_KINDS = ("mask", "point_like", "absent")  # `MaskFill.kind`.
 
 
 class AlignmentOffset(NamedTuple):
@@ -124,6 +150,147 @@ def object_alignment_offset(nocs: np.ndarray, rows: np.ndarray, cols: np.ndarray
                          int(front.sum()))
 
 
+def projected_box(rotation: np.ndarray, translation: np.ndarray, size: np.ndarray,
+                  intrinsics: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+  """2D extent of the projected 3D box, clipped to the image; `(4,)` x1, y1, x2, y2.
+
+  The box's edges are clipped to the plane `Z = NEAR_PLANE` first, so a box that
+  reaches behind the camera projects correctly. A box entirely behind the
+  camera or outside the image gives a degenerate (zero-area) box.
+  """
+  corners = geometry.box_corners(rotation, translation, size)
+  points = [c for c in corners if c[2] >= NEAR_PLANE]
+  for a, b in geometry.BOX_EDGES:
+    za, zb = corners[a, 2], corners[b, 2]
+    if (za - NEAR_PLANE) * (zb - NEAR_PLANE) < 0:
+      t = (NEAR_PLANE - za) / (zb - za)
+      points.append(corners[a] + t * (corners[b] - corners[a]))
+  h, w = image_hw
+  if not points:
+    return np.zeros(4, np.float32)
+  uv = geometry.project(np.stack(points), intrinsics)
+  x1, y1 = np.clip(uv.min(0), 0, [w, h])
+  x2, y2 = np.clip(uv.max(0), 0, [w, h])
+  return np.asarray([x1, y1, max(x1, x2), max(y1, y2)], np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class MaskFill:
+  """How one object's instance-map pixels fill it (`object_mask_fill`).
+
+  pixels: its instance-map pixels; box_pixels: the area of its projected 3D box
+  on the map grid (map pixels, clipped to the map); thin: the share of its
+  pixels with no pixel of the object above or below, or none left or right
+  (4-neighbours); largest_piece: the share in its largest 8-connected piece
+  (0 without pixels).
+  """
+  pixels: int
+  box_pixels: float
+  thin: float
+  largest_piece: float
+
+  @property
+  def fill(self) -> float | None:
+    """pixels / box_pixels; None when the projected box has no area."""
+    return self.pixels / self.box_pixels if self.box_pixels > 0 else None
+
+  @property
+  def absent(self) -> bool:
+    return self.pixels == 0
+
+  @property
+  def point_like(self) -> bool:
+    """Isolated points or one-pixel lines in several pieces (a LiDAR projection)."""
+    return (not self.absent and self.thin >= POINT_LIKE_MIN_THIN
+            and self.largest_piece <= POINT_LIKE_MAX_PIECE)
+
+  @property
+  def has_mask(self) -> bool:
+    """The pixels are a mask annotation: present and not point-like."""
+    return not self.absent and not self.point_like
+
+  @property
+  def kind(self) -> str:
+    """One of `MASK_KINDS`."""
+    return "absent" if self.absent else "point_like" if self.point_like else "mask"
+
+
+def object_mask_fill(pixels: np.ndarray, obj: release.ObjectAnnotation, intrinsics: np.ndarray,
+                     downscale: float) -> MaskFill:
+  """Measures how an object's instance-map pixels fill it (the module doc).
+
+  Args:
+    pixels: `(h, w)` bool, the object's pixels of the instance map
+      (`instances == obj.object_id`).
+    obj: the object (its 3D box gives `box_pixels`).
+    intrinsics: `(4,)` full-resolution intrinsics (the library's convention).
+    downscale: the frame's `nocs_image_downscale`.
+  """
+  pixels = np.asarray(pixels, bool)
+  h, w = pixels.shape
+  d = float(downscale)
+  box = projected_box(obj.rotation, obj.translation, obj.size, intrinsics, (h * d, w * d)) / d
+  box_pixels = float((box[2] - box[0]) * (box[3] - box[1]))
+  rows = np.flatnonzero(pixels.any(axis=1))
+  if rows.size == 0:
+    return MaskFill(0, box_pixels, 0.0, 0.0)
+  cols = np.flatnonzero(pixels.any(axis=0))
+  crop = np.pad(pixels[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1], 1)
+  centre = crop[1:-1, 1:-1]
+  vertical = crop[:-2, 1:-1] | crop[2:, 1:-1]
+  horizontal = crop[1:-1, :-2] | crop[1:-1, 2:]
+  n = int(centre.sum())
+  thin = int((centre & ~(vertical & horizontal)).sum()) / n
+  _, _, stats, _ = cv2.connectedComponentsWithStats(centre.astype(np.uint8), connectivity=8)
+  largest = int(stats[1:, cv2.CC_STAT_AREA].max()) / n
+  return MaskFill(n, box_pixels, thin, largest)
+
+
+@dataclasses.dataclass
+class MaskTally:
+  """The instance masks of one subset: objects per `MaskFill.kind`, fills, examples."""
+  subset: str
+  counts: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+  fills: list[float] = dataclasses.field(default_factory=list)
+  example_objects: dict[str, list[str]] = dataclasses.field(
+      default_factory=lambda: collections.defaultdict(list))
+
+  def add_object(self, name: str, kind: str, fill: float | None) -> None:
+    """Adds one object (`name` e.g. `"<omninocs_name>#<object_id>"`): its kind and fill."""
+    self.counts[kind] += 1
+    if kind != "absent" and fill is not None:
+      self.fills.append(float(fill))
+    if kind != "mask" and len(self.example_objects[kind]) < _SHOWN_MASK_OBJECTS:
+      self.example_objects[kind].append(name)
+
+  @property
+  def median_fill(self) -> float | None:
+    """Median fill of the objects with pixels (None: none)."""
+    return float(np.median(self.fills)) if self.fills else None
+
+  def record(self) -> dict[str, Any]:
+    """JSON-able summary: objects, with_mask, point_like, absent, median_fill, examples."""
+    return {"objects": int(sum(self.counts.values())), "with_mask": int(self.counts["mask"]),
+            "point_like": int(self.counts["point_like"]), "absent": int(self.counts["absent"]),
+            "median_fill": self.median_fill,
+            "example_objects": {k: list(v) for k, v in sorted(self.example_objects.items())}}
+
+  def summary(self) -> str:
+    """One line: the counts and the median fill."""
+    fill = "-" if self.median_fill is None else f"{self.median_fill:.3f}"
+    return (f"{sum(self.counts.values())} objects: {self.counts['mask']} with a mask, "
+            f"{self.counts['point_like']} point-like, {self.counts['absent']} without pixels; "
+            f"median fill {fill}")
+
+
+def masks_record(tallies: dict[str, MaskTally]) -> dict[str, Any]:
+  """The dataset's mask record: totals over the subsets and one `MaskTally.record` each."""
+  subsets = {name: tally.record() for name, tally in sorted(tallies.items())}
+  totals = {k: int(sum(r[k] for r in subsets.values()))
+            for k in ("objects", "with_mask", "point_like", "absent")}
+  return {**totals, "subsets": subsets}
+
+
 @dataclasses.dataclass
 class Problem:
   where: str  # Frame omninocs_name, or metadata file name.
@@ -151,6 +318,8 @@ class ValidationReport:
   subset_alignment: dict[str, "AlignmentTally"] = dataclasses.field(default_factory=dict)
   # "<omninocs_name>#<object_id>" of objects with no pixel in their instance map (allowed).
   objects_without_pixels: list[str] = dataclasses.field(default_factory=list)
+  # Instance masks per subset (`MaskTally`), as the build records them.
+  subset_masks: dict[str, MaskTally] = dataclasses.field(default_factory=dict)
   num_images_checked: int = 0  # Frames whose source image was looked for (`images_root`).
   problems: list[Problem] = dataclasses.field(default_factory=list)
 
@@ -181,6 +350,14 @@ class ValidationReport:
       more = " ..." if len(self.objects_without_pixels) > 5 else ""
       lines.append(f"  without a pixel in the instance map (kept as box labels, no mask "
                    f"or NOCS targets): {len(self.objects_without_pixels)} ({shown}{more})")
+    if self.subset_masks:
+      lines.append("instance masks per subset (point-like: isolated points or one-pixel lines, "
+                   "e.g. projected LiDAR; the TFDS build gives point-like objects and those "
+                   "without pixels has_mask=False; fill: pixels / projected 3D box):")
+    for subset, tally in sorted(self.subset_masks.items()):
+      shown = "; ".join(f"{kind}: {', '.join(names)}"
+                        for kind, names in sorted(tally.example_objects.items()))
+      lines.append(f"  {subset}: {tally.summary()}" + (f" (e.g. {shown})" if shown else ""))
     lines.append(f"categories: {len(self.categories)}")
     for name, count in sorted(self.categories.items(), key=lambda kv: (-kv[1], kv[0])):
       lines.append(f"  {name}: {count}")
@@ -418,13 +595,17 @@ class MapCheck(NamedTuple):
   map_hw: tuple[int, int] | None
   # Map-alignment evidence of the objects that voted on the convention (None: none did).
   alignment: AlignmentOffset | None = None
+  # `object_mask_fill` of each object, in `frame.objects` order (empty: maps not compared).
+  mask_fills: tuple[MaskFill, ...] = ()
 
 
 def check_frame_maps(root: Any, frame: release.Frame) -> MapCheck:
-  """Problems, NOCS convention votes and objects without a pixel of one frame's maps.
+  """Problems, NOCS convention votes, objects without a pixel and mask fills of one
+  frame's maps.
 
-  An object without pixels is allowed (a box label, e.g. fully occluded: the
-  TFDS build keeps it with `has_mask = False`), so it is counted, not a problem.
+  An object without pixels, or with point-like ones, is allowed (a box label, e.g.
+  fully occluded, or a LiDAR projection: the TFDS build keeps it with
+  `has_mask = False`), so it is counted, not a problem.
   """
   try:
     raw = release.read_nocs_raw(root, frame)
@@ -455,10 +636,11 @@ def check_frame_maps(root: Any, frame: release.Frame) -> MapCheck:
     if unknown:
       problems.append(f"instances map has object ids {unknown[:10]} not in the metadata")
     nocs, valid = release.nocs_from_raw(raw)
-    offsets = []
+    offsets, fills = [], []
     for obj in frame.objects:
       pixels = inst == obj.object_id
-      if not pixels.any():
+      fills.append(object_mask_fill(pixels, obj, frame.intrinsics, frame.nocs_image_downscale))
+      if fills[-1].absent:
         empty.append(obj.object_id)
       rows, cols = np.nonzero(valid & pixels)
       vote = object_convention_vote(nocs[rows, cols], obj.size)
@@ -468,7 +650,8 @@ def check_frame_maps(root: Any, frame: release.Frame) -> MapCheck:
             nocs[rows, cols], rows, cols, obj, frame.intrinsics, frame.nocs_image_downscale,
             vote))
     total = AlignmentOffset(*(sum(o[i] for o in offsets) for i in range(3)))
-    return MapCheck(problems, votes, empty, map_hw, total if total.pixels else None)
+    return MapCheck(problems, votes, empty, map_hw, total if total.pixels else None,
+                    tuple(fills))
   return MapCheck(problems, votes, empty, map_hw)
 
 
@@ -569,6 +752,9 @@ def validate_release(root: Any, subset: str | None = None, split: str | None = N
             frame.omninocs_name, frame.nocs_image_downscale, maps.alignment)
         report.objects_without_pixels += [f"{frame.omninocs_name}#{i}"
                                           for i in maps.ids_without_pixels]
+        masks = report.subset_masks.setdefault(file_subset, MaskTally(file_subset))
+        for obj, fill in zip(frame.objects, maps.mask_fills):
+          masks.add_object(f"{frame.omninocs_name}#{obj.object_id}", fill.kind, fill.fill)
       if images_root is not None and not any(p.startswith("image_name:") for p in problems):
         problems += check_frame_image(images_root, frame, map_hw)
         report.num_images_checked += 1

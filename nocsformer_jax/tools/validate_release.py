@@ -6,7 +6,10 @@ r"""Validates an OmniNOCS release-format folder and prints a report.
 Prints frames, objects, categories, the NOCS convention the data matches
 ("diagonal" or "per_axis", see `nocsformer_jax.data.validation`), the map pixel
 alignment per subset and downscale (mean offset of the NOCS points from the
-block centres, in pixels: block 0, subsample -(d - 1) / 2), and every bad
+block centres, in pixels: block 0, subsample -(d - 1) / 2), the instance masks
+per subset (objects with a mask, point-like as projected LiDAR, without pixels;
+the median fill of their projected 3D boxes: what the TFDS build records and
+turns into `has_mask`, `data.validation.object_mask_fill`), and every bad
 entry as `BAD <frame omninocs_name>: <what is wrong>`. With `--images=DIR` (the
 TFDS build's `<manual_dir>/images`, holding `<subset>/<image_name>`) it also
 decodes every source image, as the build will, and checks its size. Exit

@@ -1,5 +1,6 @@
 """Release validation: every bad entry is reported with its frame; convention detection."""
 
+import collections
 import json
 
 import numpy as np
@@ -8,6 +9,8 @@ import pytest
 from nocsformer_jax import geometry
 from nocsformer_jax.data import release
 from nocsformer_jax.data import validation
+
+import point_maps  # tests/helpers: instance maps that are points.
 
 
 def _box_frame(name, object_id=5, normalization="diagonal", image_size=(16, 24), downscale=1.0,
@@ -237,3 +240,91 @@ def test_a_map_that_misfits_image_size_is_reported_by_the_map_check_only(tmp_pat
   assert len(messages) == 2, messages
   assert messages[0].startswith("NOCS map size 8x12 does not match image_size 16x24")
   assert messages[1].startswith("instances map size 8x12 does not match image_size 16x24")
+
+
+# -- Instance masks: dense, point-like, absent -----------------------------------------
+
+
+def _fill(pixels, frame):
+  return validation.object_mask_fill(pixels, frame.objects[0], frame.intrinsics,
+                                     frame.nocs_image_downscale)
+
+
+def test_object_mask_fill_hand_values():
+  frame, _, inst = _box_frame("f/a")  # The front face: 8 x 8 pixels, the projected box's.
+  face = inst == 5
+  dense = _fill(face, frame)
+  assert (dense.pixels, dense.box_pixels, dense.fill) == (64, pytest.approx(64.0),
+                                                          pytest.approx(1.0))
+  assert (dense.thin, dense.largest_piece, dense.kind, dense.has_mask) == (0.0, 1.0, "mask", True)
+  # Points: every 5th pixel (4 isolated points); scan lines: every 2nd row of the face.
+  points = _fill(point_maps.every_nth_pixel(face, 5), frame)
+  assert (points.pixels, points.thin, points.largest_piece) == (4, 1.0, 0.25)
+  assert points.fill == pytest.approx(4 / 64) and points.point_like and not points.has_mask
+  lines = face.copy()
+  lines[np.arange(16) % 2 != 0] = False
+  scan = _fill(lines, frame)
+  assert (scan.pixels, scan.thin, scan.largest_piece, scan.kind) == (32, 1.0, 0.25, "point_like")
+  # A one-pixel sliver (an occluded object's edge) is thin but one piece: a mask.
+  sliver = np.zeros_like(face)
+  sliver[4:12, 8] = True
+  assert _fill(sliver, frame).thin == 1.0 and _fill(sliver, frame).has_mask
+  # Two thick pieces (an occluder across the face): a mask.
+  split = face.copy()
+  split[:, 11:13] = False
+  assert _fill(split, frame).largest_piece == 0.5 and _fill(split, frame).has_mask
+  absent = _fill(np.zeros_like(face), frame)
+  assert (absent.pixels, absent.kind, absent.has_mask, absent.fill) == (0, "absent", False, 0.0)
+  # Map pixels at downscale 2: the box's area in map pixels.
+  frame2, _, inst2 = _box_frame("f/b", downscale=2.0)
+  assert _fill(inst2 == 5, frame2).box_pixels == pytest.approx(16.0)
+
+
+def test_point_like_and_absent_objects_are_counted_per_subset(tmp_path):
+  frame, raw, inst = _box_frame("k/points")
+  sparse = np.where(point_maps.every_nth_pixel(inst == 5, 5), inst, 0).astype(np.uint16)
+  hidden = release.ObjectAnnotation(9, "box", frame.objects[0].rotation,
+                                    frame.objects[0].translation, frame.objects[0].size)
+  frame.objects.append(hidden)  # No pixel of the map.
+  _write(tmp_path, [(frame, raw, sparse), _box_frame("k/dense", object_id=3)], subset="kitti")
+  _write(tmp_path, [_box_frame("h/a")], subset="hypersim")
+  report = validation.validate_release(tmp_path)
+  assert report.ok, report.format()
+  records = {s: t.record() for s, t in report.subset_masks.items()}
+  assert records["kitti"] == {
+      "objects": 3, "with_mask": 1, "point_like": 1, "absent": 1,
+      "median_fill": pytest.approx((4 / 64 + 1.0) / 2),
+      "example_objects": {"absent": ["k/points#9"], "point_like": ["k/points#5"]}}
+  assert records["hypersim"]["with_mask"] == 1 and records["hypersim"]["point_like"] == 0
+  record = validation.masks_record(report.subset_masks)
+  assert (record["objects"], record["with_mask"], record["point_like"], record["absent"]) == (
+      4, 2, 1, 1)
+  text = report.format()
+  assert ("  kitti: 3 objects: 1 with a mask, 1 point-like, 1 without pixels; median fill "
+          "0.531 (e.g. absent: k/points#9; point_like: k/points#5)") in text
+  assert "  hypersim: 1 objects: 1 with a mask, 0 point-like, 0 without pixels" in text
+
+
+def test_the_synthetic_generator_keeps_every_mask_and_its_lidar_points_are_point_like():
+  # The standard `synthetic` config's frames (its size, seed, generator): every object is
+  # a mask. The same scenes with the instance map cut to the LiDAR returns: point-like.
+  from nocsformer_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+  from nocsformer_jax.data.synthetic import release_writer  # pylint: disable=g-import-not-at-top
+  kinds, lidar_kinds = collections.Counter(), collections.Counter()
+  for index in range(48):
+    rng = release_writer.frame_rng(0, "val", index)
+    dense = synthetic.render_frame(rng, (192, 192))
+    for obj in dense["objects"]:
+      fill = validation.object_mask_fill(dense["instances"] == obj.object_id, obj,
+                                         dense["intrinsics"], 1.0)
+      kinds[fill.kind] += 1
+    rng = release_writer.frame_rng(0, "val", index)
+    sparse = synthetic.render_frame(rng, (192, 192), lidar=synthetic.LidarPattern())
+    points = np.where(sparse["nocs_raw"][..., 3] > 0, sparse["instances"], 0)
+    for obj in sparse["objects"]:
+      fill = validation.object_mask_fill(points == obj.object_id, obj, sparse["intrinsics"], 1.0)
+      lidar_kinds[fill.kind if fill.pixels > 1 else f"{fill.kind} ({fill.pixels} px)"] += 1
+  assert set(kinds) == {"mask"} and kinds["mask"] > 150, kinds
+  # One point is one piece, as a dense sliver is: it keeps its mask (or is absent).
+  assert set(lidar_kinds) <= {"point_like", "mask (1 px)", "absent (0 px)"}, lidar_kinds
+  assert lidar_kinds["point_like"] > 0.95 * sum(lidar_kinds.values()), lidar_kinds
