@@ -4,6 +4,7 @@ folder's entry; `dummy_data/` (see make_dummy_data.py) is the manual_dir.
 Run: `pytest datasets/omninocs -x -q`.
 """
 
+import collections
 import dataclasses
 import json
 import logging
@@ -30,6 +31,9 @@ from nocsformer_jax.tfds.omninocs import omninocs_dataset_builder as ob
 
 from . import make_dummy_data
 from . import omninocs_dataset_builder as folder_entry
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "tests" / "helpers"))
+import point_maps  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 HERE = pathlib.Path(__file__).resolve().parent
 DUMMY = HERE / "dummy_data"
@@ -201,7 +205,7 @@ def test_examples_match_the_release(tmp_path):
           obj.category)
       np.testing.assert_allclose(objs["rotation"][k], obj.rotation, atol=1e-6)
       rows, cols = np.nonzero(inst == obj.object_id)
-      assert objs["has_mask"][k] == (rows.size > 0)
+      assert objs["has_mask"][k] == (rows.size > 0)  # Dense masks: none is point-like.
       if rows.size:  # Map pixel (i, j) covers image [d j, d (j + 1)).
         expected = [d * cols.min(), d * rows.min(), d * (cols.max() + 1), d * (rows.max() + 1)]
         np.testing.assert_allclose(objs["box2d"][k], expected)
@@ -228,8 +232,66 @@ def test_objects_without_mask_pixels_are_kept_and_counted(tmp_path, caplog):
   total = sum(len(ex["objects"]["object_id"]) for ex in examples.values())
   warnings = [r.getMessage() for r in caplog.records if "no pixels" in r.getMessage()]
   assert len(warnings) == 1, warnings
-  assert f"{unmasked} of {total} object(s)" in warnings[0]
-  assert f"{first['omninocs_name']}#4321" in warnings[0]
+  assert f"{unmasked} of {total} object(s) have no mask" in warnings[0]
+  assert f"{unmasked} with no pixels in their instance map, 0 point-like" in warnings[0]
+  assert f"{first['omninocs_name']}#4321 (absent)" in warnings[0]
+  record = builder.info.metadata[conventions.MASKS_METADATA_KEY]
+  assert record["subsets"]["kitti"]["absent"] == unmasked == 1
+  assert record["subsets"]["kitti"]["example_objects"] == {
+      "absent": [f"{first['omninocs_name']}#4321"]}
+
+
+def test_lidar_point_instance_maps_get_no_mask_and_are_recorded(tmp_path, caplog):
+  # Instance maps that are the projected LiDAR points (what a LiDAR importer writes): no
+  # mask, the projected 3D box, counted in the records.
+  manual = tmp_path / "manual"
+  root = point_maps.lidar_instance_release(manual, {"train": 4, "val": 2}, (64, 80))
+  with caplog.at_level(logging.INFO, logger=ob._LOG.name):  # pylint: disable=protected-access
+    builder = _prepare(ob.OmniNocsConfig(name="lidar_points", subsets=("synthetic",)),
+                       tmp_path / "data", manual_dir=manual)
+  kinds = collections.Counter()
+  for split in ("train", "val"):
+    frames = {f.omninocs_name: f for f in release.read_frames(root, "synthetic", split)}
+    for ex in tfds.as_numpy(builder.as_dataset(split=split)):
+      frame, objs = frames[ex["frame_id"].decode()], ex["objects"]
+      inst = ex["instances"][..., 0]
+      for k, obj in enumerate(frame.objects):
+        fill = validation.object_mask_fill(inst == obj.object_id, obj, frame.intrinsics, 1.0)
+        kinds[fill.kind] += 1
+        assert objs["has_mask"][k] == fill.has_mask
+        if not fill.has_mask:
+          np.testing.assert_allclose(objs["box2d"][k], ob.projected_box(
+              obj.rotation, obj.translation, obj.size, frame.intrinsics, (64, 80)), rtol=1e-6)
+  with_pixels = kinds["point_like"] + kinds["mask"]
+  assert kinds["point_like"] >= 0.9 * with_pixels and kinds["point_like"] > 10, kinds
+  reread = tfds.builder("omninocs/lidar_points", data_dir=str(tmp_path / "data"))
+  record = dict(reread.info.metadata.items())[conventions.MASKS_METADATA_KEY]
+  subset = record["subsets"]["synthetic"]
+  assert (subset["point_like"], subset["with_mask"], subset["absent"]) == (
+      kinds["point_like"], kinds["mask"], kinds["absent"])
+  assert subset["objects"] == record["objects"] == sum(kinds.values())
+  assert subset["median_fill"] < 0.05  # Dense synthetic objects: ~0.5.
+  assert len(subset["example_objects"]["point_like"]) == 5
+  messages = [r.getMessage() for r in caplog.records]
+  assert any("instance masks measured per subset" in m and
+             f"{kinds['point_like']} point-like" in m for m in messages), messages
+  assert any("point-like:" in m and "(point_like)" in m for m in messages), messages
+
+
+def test_dense_synthetic_masks_are_all_kept_and_recorded(tmp_path):
+  config = ob.OmniNocsConfig(name="synthetic_masks", synthetic=True,
+                             synthetic_frames={"train": 6, "val": 2})
+  builder = ob.Builder(config=config, data_dir=str(tmp_path))
+  builder.download_and_prepare()
+  objects = 0
+  for split in ("train", "val"):
+    for ex in tfds.as_numpy(builder.as_dataset(split=split)):
+      assert ex["objects"]["has_mask"].all()
+      objects += len(ex["objects"]["has_mask"])
+  record = builder.info.metadata[conventions.MASKS_METADATA_KEY]
+  assert record["subsets"]["synthetic"]["with_mask"] == record["with_mask"] == objects > 10
+  assert record["point_like"] == record["absent"] == 0
+  assert 0.3 < record["subsets"]["synthetic"]["median_fill"] < 0.8
 
 
 def test_validate_release_with_images_names_the_frames_the_build_skips():
@@ -273,7 +335,7 @@ def test_frames_read_on_worker_processes_give_the_same_dataset(tmp_path, monkeyp
       for key, value in ex["objects"].items():
         np.testing.assert_array_equal(got[frame_id]["objects"][key], value, err_msg=key)
   keys = (conventions.METADATA_KEY, conventions.ALIGNMENT_METADATA_KEY,
-          conventions.MAX_OBJECTS_METADATA_KEY)
+          conventions.MAX_OBJECTS_METADATA_KEY, conventions.MASKS_METADATA_KEY)
   assert ({k: parallel.info.metadata[k] for k in keys}
           == {k: serial.info.metadata[k] for k in keys})
 
@@ -362,9 +424,11 @@ def test_beam_direct_runner_matches_local(tmp_path):
     metadata = dict(tfds.builder(name, data_dir=str(data_dir)).info.metadata.items())
     return {k: metadata[k] for k in (conventions.METADATA_KEY,
                                      conventions.ALIGNMENT_METADATA_KEY,
-                                     conventions.MAX_OBJECTS_METADATA_KEY)}
+                                     conventions.MAX_OBJECTS_METADATA_KEY,
+                                     conventions.MASKS_METADATA_KEY)}
   beam_records = records("omninocs/kitti_beam", tmp_path / "beam")
   assert beam_records == records("omninocs/kitti", tmp_path / "local")
+  assert beam_records[conventions.MASKS_METADATA_KEY]["with_mask"] > 0
   assert beam_records[conventions.METADATA_KEY]["convention"] == "diagonal"
   assert beam_records[conventions.ALIGNMENT_METADATA_KEY]["convention"] == "block"  # d = 2.
 

@@ -50,6 +50,9 @@ ALIGNMENT_CHOICES = (AUTO,) + tuple(geometry.MAP_ALIGNMENTS)
 # Not a convention but another fact of the data the build records: {split: the most objects
 # of a frame}, the eval's box count (`input_pipeline.eval_max_instances`).
 MAX_OBJECTS_METADATA_KEY = "max_objects_per_frame"
+# Another: the instance masks per subset, objects with a mask, point-like or without pixels
+# and the median fill (`validation.masks_record`; `has_mask` of each object is the build's).
+MASKS_METADATA_KEY = "masks"
 _SHOWN_FRAMES = 5  # Example frames of each kind kept in the record and in messages.
 
 

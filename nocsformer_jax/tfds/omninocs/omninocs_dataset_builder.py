@@ -32,7 +32,15 @@ whose maps fit no alignment rule) is named in the log and recorded `"mixed"`
 (`"other"`); with `strict=True` it aborts the build. The Beam build records the
 same (`data_records` over a side output of every frame's evidence). The build
 also records the most objects of a frame per split (`max_objects_per_frame`, the
-eval's box count). Intrinsics in the metadata files are in the OpenCV convention
+eval's box count) and the instance masks per subset (`masks`).
+
+Instance masks: each object's instance-map pixels are measured
+(`validation.object_mask_fill`); an object without pixels, or whose pixels are
+point-like (isolated points or one-pixel scan lines: a LiDAR projection, not a
+mask), gets `has_mask = False` (no mask loss; its NOCS are still targets) and the
+projected 3D box as `box2d`. The `masks` record counts, per subset, the objects
+with a mask, point-like and without pixels, and their median fill of the
+projected box. Intrinsics in the metadata files are in the OpenCV convention
 and are converted once, by `data.release` (SPEC §2).
 
 Large subsets: with `use_beam=True` in the config (a custom config needs a
@@ -78,10 +86,6 @@ SYNTHETIC_SEED = 0
 # Below this many frames a split is read in the build's process: a worker's start costs
 # more than its frames take (OmniNocsConfig.parallel_min_frames).
 PARALLEL_MIN_FRAMES = 64
-
-# Near plane (metres) used to clip a 3D box before projecting it, so boxes that
-# reach behind the camera still give a correct 2D extent.
-_NEAR = 1e-2
 
 # What `tfds build` prints as the dataset's description (the long text is
 # datasets/omninocs/README.md in the repository).
@@ -214,28 +218,8 @@ def _features() -> tfds.features.FeaturesDict:
 # -- Per-frame processing (module level so Beam can pickle it) ---------------
 
 
-def projected_box(rotation: np.ndarray, translation: np.ndarray, size: np.ndarray,
-                  intrinsics: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
-  """2D extent of the projected 3D box, clipped to the image; `(4,)` x1, y1, x2, y2.
-
-  The box's edges are clipped to the plane `Z = _NEAR` first, so a box that
-  reaches behind the camera projects correctly. A box entirely behind the
-  camera or outside the image gives a degenerate (zero-area) box.
-  """
-  corners = geometry.box_corners(rotation, translation, size)
-  points = [c for c in corners if c[2] >= _NEAR]
-  for a, b in geometry.BOX_EDGES:
-    za, zb = corners[a, 2], corners[b, 2]
-    if (za - _NEAR) * (zb - _NEAR) < 0:
-      t = (_NEAR - za) / (zb - za)
-      points.append(corners[a] + t * (corners[b] - corners[a]))
-  h, w = image_hw
-  if not points:
-    return np.zeros(4, np.float32)
-  uv = geometry.project(np.stack(points), intrinsics)
-  x1, y1 = np.clip(uv.min(0), 0, [w, h])
-  x2, y2 = np.clip(uv.max(0), 0, [w, h])
-  return np.asarray([x1, y1, max(x1, x2), max(y1, y2)], np.float32)
+# The one definition, shared with the mask measurement (`validation.object_mask_fill`).
+projected_box = validation.projected_box
 
 
 def mask_box(instances: np.ndarray, object_id: int, downscale: float,
@@ -283,9 +267,11 @@ def process_frame(entry: dict, subset: str, split: str, release_root: str,
     raise BadFrame(f"frame {name!r} ({str(image_path)!r}): " + "; ".join(problems))
   d = frame.nocs_image_downscale
   objects = []
-  for obj in frame.objects:
-    box = mask_box(instances, obj.object_id, d, image_hw)
-    has_mask = box is not None
+  for obj, fill in zip(frame.objects, maps.mask_fills, strict=True):
+    # Point-like pixels (LiDAR points) or none: no mask, and the projected 3D box, as the
+    # points' extent falls short of the object's by up to a scan line.
+    has_mask = fill.has_mask
+    box = mask_box(instances, obj.object_id, d, image_hw) if has_mask else None
     if box is None:
       box = projected_box(obj.rotation, obj.translation, obj.size, frame.intrinsics, image_hw)
     objects.append({
@@ -339,7 +325,7 @@ def _entry_name(entry: Any, fallback: str) -> str:
 
 _EVIDENCE = "evidence"  # Tag of the Beam side output that the dataset records are made of.
 _RECORD_KEYS = (conventions.METADATA_KEY, conventions.ALIGNMENT_METADATA_KEY,
-                conventions.MAX_OBJECTS_METADATA_KEY)
+                conventions.MAX_OBJECTS_METADATA_KEY, conventions.MASKS_METADATA_KEY)
 
 
 class FrameEvidence(NamedTuple):
@@ -352,6 +338,8 @@ class FrameEvidence(NamedTuple):
   convention_votes: list[str]
   alignment: tuple[float, float, int] | None  # validation.AlignmentOffset as a tuple.
   num_objects: int
+  # (object_id, validation.MaskFill.kind, fill) per object: the mask record.
+  masks: tuple[tuple[int, str, float | None], ...] = ()
 
 
 def _evidence(split: str, index: int, subset: str, example: dict,
@@ -359,22 +347,29 @@ def _evidence(split: str, index: int, subset: str, example: dict,
   return FrameEvidence(split, index, subset, example["frame_id"],
                        float(example["nocs_image_downscale"]), list(maps.convention_votes),
                        None if maps.alignment is None else tuple(maps.alignment),
-                       len(example["objects"]))
+                       len(example["objects"]),
+                       tuple((int(o["object_id"]), f.kind, f.fill)
+                             for o, f in zip(example["objects"], maps.mask_fills)))
 
 
 def data_records(evidence: Iterable[FrameEvidence], name: str, strict: bool) -> dict[str, Any]:
   """The dataset facts the build records in `info.metadata`, from its frames' evidence.
 
   `conventions.METADATA_KEY` (NOCS normalisation), `ALIGNMENT_METADATA_KEY` (map
-  pixel alignment), both per subset, and `MAX_OBJECTS_METADATA_KEY` per split.
+  pixel alignment), `MASKS_METADATA_KEY` (instance masks: objects with a mask,
+  point-like, without pixels, median fill), per subset, and
+  `MAX_OBJECTS_METADATA_KEY` per split.
   The same function serves the local build and the Beam build (there over the
   gathered side output), so both record the same.
 
   Raises:
     BadFrame: with `strict`, a subset that mixes conventions or fits no alignment.
   """
-  tallies, alignments, most = {}, {}, {}
+  tallies, alignments, most, masks = {}, {}, {}, {}
   for e in sorted(evidence, key=lambda e: (e.split, e.index)):
+    mask_tally = masks.setdefault(e.subset, validation.MaskTally(e.subset))
+    for object_id, kind, fill in e.masks:
+      mask_tally.add_object(f"{e.frame_id}#{object_id}", kind, fill)
     tallies.setdefault(e.subset, conventions.ConventionTally(e.subset)).add_frame(
         e.frame_id, e.convention_votes)
     alignments.setdefault(e.subset, conventions.AlignmentTally(e.subset)).add_frame(
@@ -394,6 +389,7 @@ def data_records(evidence: Iterable[FrameEvidence], name: str, strict: bool) -> 
       _LOG.warning("%s: %s; recorded as %r (runs need an explicit config.data.%s)", name,
                    problem, tally.convention, key)
   records[conventions.MAX_OBJECTS_METADATA_KEY] = dict(sorted(most.items()))
+  records[conventions.MASKS_METADATA_KEY] = validation.masks_record(masks)
   summary = ", ".join(f"{subset}: {t.convention} {dict(t.object_votes)}"
                       for subset, t in sorted(tallies.items()))
   _LOG.info("%s: NOCS normalisation measured per subset: %s", name,
@@ -405,6 +401,10 @@ def data_records(evidence: Iterable[FrameEvidence], name: str, strict: bool) -> 
       for subset, t in sorted(alignments.items()))
   _LOG.info("%s: map pixel alignment measured per subset: %s", name,
             summary or "no objects with NOCS")
+  _LOG.info("%s: instance masks measured per subset (point-like and without pixels: "
+            "has_mask=False): %s", name,
+            ", ".join(f"{subset}: {t.summary()}" for subset, t in sorted(masks.items()))
+            or "no frames")
   return records
 
 
@@ -471,7 +471,7 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         supervised_keys=None,
         homepage="https://omninocs.github.io",
         disable_shuffling=False,
-        # conventions.METADATA_KEY and ALIGNMENT_METADATA_KEY, set by the build.
+        # _RECORD_KEYS (conventions.METADATA_KEY, ...), set by the build.
         metadata=(tfds.core.BeamMetadataDict() if self.builder_config.use_beam
                   else tfds.core.MetadataDict()),
     )
@@ -602,7 +602,7 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                       split: str) -> Iterator[tuple[str, dict]]:
     config = self.builder_config
     bad, seen = [], set()
-    objects, unmasked = 0, []  # Unmasked: (frame, object_id), no pixels in the instance map.
+    objects, unmasked = 0, []  # Unmasked: (frame, object_id, MaskFill.kind), has_mask False.
     # Closed on the way out, also when a strict build stops: its pool shuts down then.
     with contextlib.closing(self._processed_frames(entries, release_root, images_root,
                                                    split)) as processed:
@@ -618,8 +618,8 @@ class Builder(tfds.core.GeneratorBasedBuilder):
           seen.add(key)
           self._evidence.append(_evidence(split, index, subset, example, maps))
           objects += len(example["objects"])
-          unmasked += [(example["frame_id"], o["object_id"]) for o in example["objects"]
-                       if not o["has_mask"]]
+          unmasked += [(example["frame_id"], o["object_id"], f.kind)
+                       for o, f in zip(example["objects"], maps.mask_fills) if not o["has_mask"]]
           yield key, example
         except (BadFrame, release.ReleaseError) as e:
           if config.strict:
@@ -633,11 +633,13 @@ class Builder(tfds.core.GeneratorBasedBuilder):
       _LOG.info("%s/%s: %d frames, none bad", config.name, split, len(entries))
     # Over every split written so far (the last split's records are the dataset's).
     self.info.metadata.update(data_records(self._evidence, config.name, config.strict))
-    if unmasked:  # Kept (has_mask=False, box2d from the projected 3D box): no NOCS/mask loss.
-      shown = ", ".join(f"{f}#{i}" for f, i in unmasked[:10])
-      _LOG.warning("%s/%s: %d of %d object(s) have no pixels in their instance map "
-                   "(has_mask=False; box2d is the projected 3D box): %s%s", config.name, split,
-                   len(unmasked), objects, shown, ", ..." if len(unmasked) > 10 else "")
+    if unmasked:  # Kept, box2d the projected 3D box: no mask loss (NOCS loss on the points).
+      absent = sum(kind == "absent" for _, _, kind in unmasked)
+      shown = ", ".join(f"{f}#{i} ({kind})" for f, i, kind in unmasked[:10])
+      _LOG.warning("%s/%s: %d of %d object(s) have no mask (has_mask=False; box2d is the "
+                   "projected 3D box): %d with no pixels in their instance map, %d point-like: "
+                   "%s%s", config.name, split, len(unmasked), objects, absent,
+                   len(unmasked) - absent, shown, ", ..." if len(unmasked) > 10 else "")
 
 
 def synthetic_layout(out: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path]:
