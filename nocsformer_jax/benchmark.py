@@ -8,10 +8,12 @@ per object (and may carry `box2d`). Frames are matched by `omninocs_name`
 within the same `<subset>_<split>` metadata file; every GT frame needs a
 prediction. Predictions are validated as they stream in, with errors naming
 the frame (missing frames, unknown categories, invalid rotations, missing
-scores, map sizes that differ from the GT's). Memory does not grow with the
-number of frames: one metadata file and one frame's maps are held at a time,
-metrics accumulate as per-category sums and counts; only the AP lists (one
-`(score, tp)` per prediction) grow, which AP needs.
+scores, map sizes that differ from the GT's). A GT object whose instance pixels
+are point-like (projected LiDAR) or absent gets no mask IoU, as its TFDS example
+gets `has_mask = False` (`data.validation.object_mask_fill`); its NOCS are still
+scored. Memory does not grow with the number of frames: one metadata file and
+one frame's maps are held at a time, metrics accumulate as per-category sums and
+counts; only the AP lists (one `(score, tp)` per prediction) grow, which AP needs.
 
 Metric definitions and keys: SPEC §5 and `nocsformer_jax.evaluation`.
 `ap3d_legacy@*` reproduce the original NOCS code's 3D IoU (with its min/max
@@ -34,6 +36,7 @@ import numpy as np
 
 from nocsformer_jax import cli
 from nocsformer_jax.data import release
+from nocsformer_jax.data import validation
 from nocsformer_jax.evaluation import evaluator
 from nocsformer_jax.evaluation import omni3d
 from nocsformer_jax.evaluation import protocols
@@ -73,14 +76,22 @@ TABLE_COLUMNS = ("num_gt", "nocs_mae", "nocs_psnr", "nocs_mae_sym", "mask_iou", 
                  "heading_acc@10")
 
 
-def _read_maps(root: Any, frame: release.Frame, has_masks: bool) -> evaluator.FrameMaps:
+def _read_maps(root: Any, frame: release.Frame, has_masks: bool,
+               measure_masks: bool = False) -> evaluator.FrameMaps:
+  """The frame's maps; with `measure_masks` (the GT), its objects whose instance pixels
+  are no mask (point-like or absent, as the TFDS build decides `has_mask`:
+  `validation.object_mask_fill`) are left out of the mask IoU."""
   nocs, valid = release.read_nocs(root, frame)
   instances = release.read_instances(root, frame)
   if instances.shape != nocs.shape[:2]:
     raise release.ReleaseError(
         f"frame {frame.omninocs_name!r}: instances map {instances.shape} and NOCS map "
         f"{nocs.shape[:2]} differ in size (under {str(root)!r})")
-  return evaluator.FrameMaps(nocs, valid, instances, has_masks)
+  no_masks = frozenset(
+      obj.object_id for obj in (frame.objects if measure_masks else ())
+      if not validation.object_mask_fill(instances == obj.object_id, obj, frame.intrinsics,
+                                         frame.nocs_image_downscale).has_mask)
+  return evaluator.FrameMaps(nocs, valid, instances, has_masks, no_masks)
 
 
 def _camera(root: Any, frame: release.Frame, maps: evaluator.FrameMaps | None) -> omni3d.Camera:
@@ -147,7 +158,8 @@ def evaluate_folders(predictions: Any, ground_truth: Any, *, subset: str | None 
             f"frame {name!r}: missing from the predictions ({str(pred_path)!r})")
       gt_maps = pred_maps = None
       if config.evaluate_nocs:
-        gt_maps = _read_maps(ground_truth, gt_frame, file_subset not in no_masks)
+        gt_maps = _read_maps(ground_truth, gt_frame, file_subset not in no_masks,
+                             measure_masks=True)
         pred_maps = _read_maps(predictions, pred_frame, True)
       camera = _camera(ground_truth, gt_frame, gt_maps) if config.omni3d else None
       acc.add_frame(gt_frame.objects, pred_frame.objects, gt_maps, pred_maps, frame_name=name,

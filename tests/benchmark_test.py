@@ -13,6 +13,8 @@ from nocsformer_jax import geometry
 from nocsformer_jax.data import release
 from nocsformer_jax.evaluation import protocols
 
+import point_maps  # tests/helpers: instance maps that are points.
+
 _CATS = ("car", "chair", "bottle", "mug")
 
 
@@ -127,6 +129,22 @@ def test_evaluate_folders_errors(folders, tmp_path):
   benchmark.evaluate_folders(pred, gt, config=config, allow_extra_predictions=True)
   with pytest.raises(release.ReleaseError, match="no metadata file"):
     benchmark.evaluate_folders(pred, gt, split="val")
+
+
+def test_gt_objects_with_point_like_pixels_get_no_mask_iou(folders):
+  # A GT instance map that holds points for one object (projected LiDAR): measured as the
+  # TFDS build measures it, left out of the mask IoU; its NOCS still scored.
+  gt, pred = folders
+  frames = release.read_metadata(gt / "synthetic_test_metadata.json")
+  inst = release.read_instances(gt, frames[0])
+  obj = frames[0].objects[0]
+  inst[(inst == obj.object_id) & ~point_maps.every_nth_pixel(inst == obj.object_id, 2)] = 0
+  release.write_frame_maps(gt, frames[0], release.read_nocs_raw(gt, frames[0]), inst)
+  out = benchmark.evaluate_folders(pred, gt).finalize()
+  assert out["mask_iou"] == 1.0 and out["nocs_mae"] == 0.0 and out["skipped"] == 0
+  rows = out["per_category"].values()
+  assert sum(r["num_mask_instances"] for r in rows) == out["num_gt"] - 1
+  assert sum(r["num_nocs_instances"] for r in rows) == out["num_gt"]
 
 
 def test_format_table_lists_categories():

@@ -93,11 +93,16 @@ class FrameMaps:
     predictions the ids of the predicted objects).
   has_masks: whether the GT masks are annotations (mask IoU is only computed
     for frames with GT masks).
+  no_mask_ids: GT object ids whose instance pixels are not a mask annotation
+    (`has_mask` false: point-like, e.g. projected LiDAR, or absent;
+    `data.validation.object_mask_fill`): no mask IoU for them, the frame's other
+    objects are scored; their NOCS metrics still use those pixels.
   """
   nocs: np.ndarray | None
   valid: np.ndarray | None
   instances: np.ndarray
   has_masks: bool = True
+  no_mask_ids: frozenset[int] = frozenset()
 
   @property
   def shape(self) -> tuple[int, int]:
@@ -240,6 +245,7 @@ class MetricsAccumulator:
           gt_maps.nocs, gt_maps.valid, gt_maps.instances, pred_maps.nocs, pred_maps.instances,
           [(g.object_id, paired.get(gi), g.category) for gi, g in enumerate(gt)],
           has_gt_mask=gt_maps.has_masks, no_mask_categories=config.mask_iou_excluded_set(),
+          no_mask_ids=gt_maps.no_mask_ids,
           symmetry=config.symmetry, symmetric_steps=config.symmetric_nocs_steps)
     self.num_frames += 1
     return matches

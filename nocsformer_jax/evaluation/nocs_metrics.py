@@ -22,7 +22,7 @@ category, then over categories (`NocsAccumulator.finalize`).
 """
 
 import dataclasses
-from typing import Iterable
+from typing import Collection, Iterable
 
 import numpy as np
 
@@ -132,7 +132,8 @@ class NocsAccumulator:
                 pairs: Iterable[tuple[int, int | None, str]], has_gt_mask: bool = True,
                 no_mask_categories: frozenset[str] = frozenset(),
                 symmetry: SymmetryTable | None = None,
-                symmetric_steps: int = SYMMETRIC_NOCS_STEPS) -> None:
+                symmetric_steps: int = SYMMETRIC_NOCS_STEPS,
+                no_mask_ids: Collection[int] = frozenset()) -> None:
     """All instances of one frame.
 
     Args:
@@ -145,6 +146,8 @@ class NocsAccumulator:
         in any frame, e.g. `protocols.CLASSES_WITHOUT_TEST_MASKS`).
       symmetry: the symmetric-category table of the `_sym` errors (default: the
         vocabulary's marks); `symmetric_steps` turns of a "z" class.
+      no_mask_ids: GT object ids without a GT mask annotation in this frame (no mask
+        IoU for them; e.g. `has_mask` false).
     """
     symmetry = symmetry or SymmetryTable.from_vocabulary()
     gt_instances = np.asarray(gt_instances)
@@ -154,7 +157,8 @@ class NocsAccumulator:
       pred_mask = (pred_instances == pred_id) if pred_id is not None else np.zeros_like(known)
       result = instance_nocs_metrics(gt_nocs, gt_valid, gt_instances == gt_id, pred_nocs,
                                      pred_mask, known,
-                                     has_gt_mask and category not in no_mask_categories,
+                                     (has_gt_mask and category not in no_mask_categories
+                                      and gt_id not in no_mask_ids),
                                      symmetry.turns(category, symmetric_steps))
       self.add(category, result, evaluate_nocs=pred_nocs is not None)
 

@@ -71,7 +71,8 @@ class Scoring:
 
 
 def gt_frame(example: Mapping[str, Any]) -> tuple[list, evaluator.FrameMaps]:
-  """Ground-truth objects and maps of a raw TFDS example."""
+  """Ground-truth objects and maps of a raw TFDS example (`has_mask` false: the object's
+  id in `FrameMaps.no_mask_ids`)."""
   obj = example["objects"]
   objects = [release.ObjectAnnotation(
       object_id=int(obj["object_id"][k]), category=categories.CATEGORIES[int(obj["category"][k])],
@@ -79,8 +80,10 @@ def gt_frame(example: Mapping[str, Any]) -> tuple[list, evaluator.FrameMaps]:
       translation=np.asarray(obj["translation"][k], np.float64),
       size=np.asarray(obj["size"][k], np.float64)) for k in range(len(obj["object_id"]))]
   nocs, valid = release.nocs_from_raw(example["nocs"])
-  has_masks = bool(np.all(obj["has_mask"])) if len(obj["has_mask"]) else True
-  return objects, evaluator.FrameMaps(nocs, valid, example["instances"][..., 0], has_masks)
+  # Per object: one without a GT mask (point-like or absent) gets no mask IoU.
+  no_masks = frozenset(int(i) for i, m in zip(obj["object_id"], obj["has_mask"]) if not m)
+  return objects, evaluator.FrameMaps(nocs, valid, example["instances"][..., 0],
+                                      no_mask_ids=no_masks)
 
 
 def eval_frame(example: Mapping[str, Any], index: int) -> EvalFrame:

@@ -241,3 +241,25 @@ def test_yaw_only_protocol_scores_the_predicted_yaw():
   assert out["gravity_acc@1"] == 100.0
   assert out["heading_acc@10"] == 0.0 and out["heading_acc@90"] == 100.0
   assert out["iou3d_mean"] < 0.99  # The 30 deg yaw error still costs IoU.
+
+
+def test_objects_without_a_gt_mask_get_no_mask_iou_the_others_are_scored(scenes):
+  # Per object (`FrameMaps.no_mask_ids`, the examples' has_mask false): the object with
+  # point-like GT pixels is left out of the mask IoU, its NOCS still scored; the frame's
+  # other objects keep their mask IoU.
+  (name, gt, maps), = _frames(scenes, 1)
+  gt = [dataclasses.replace(o, category="chair") for o in gt]  # One category: one mean.
+  points = gt[0].object_id
+  pred_inst = maps.instances.copy()
+  pred_inst[maps.instances == points] = 0
+  rows, cols = np.nonzero(maps.instances == points)
+  pred_inst[rows[::2], cols[::2]] = points  # Its prediction covers half of its GT pixels.
+  pmaps = evaluator.FrameMaps(maps.nocs.copy(), None, pred_inst)
+  pred = scenes.as_prediction(gt)
+  plain = evaluator.evaluate_frame(gt, pred, maps, pmaps, frame_name=name).finalize()
+  assert plain["mask_iou"] < 1.0
+  masked = dataclasses.replace(maps, no_mask_ids=frozenset({points}))
+  out = evaluator.evaluate_frame(gt, pred, masked, pmaps, frame_name=name).finalize()
+  row = out["per_category"]["chair"]
+  assert out["mask_iou"] == 1.0 and row["num_mask_instances"] == len(gt) - 1
+  assert row["num_nocs_instances"] == len(gt) and out["nocs_mae"] == 0.0
