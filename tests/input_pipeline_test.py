@@ -20,6 +20,7 @@ from nocsformer_jax.data import conventions
 from nocsformer_jax.tfds.omninocs import omninocs_dataset_builder
 
 import numpy_targets  # tests/helpers: the NumPy reference of the targets.
+import point_maps  # tests/helpers: instance maps that are points.
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 DUMMY = REPO / "datasets" / "omninocs" / "dummy_data"
@@ -215,6 +216,38 @@ def test_targets_on_a_hand_built_frame():
   np.testing.assert_allclose(out["rotation_allo"][0], [[0, -h, -h], [1, 0, 0], [0, -h, h]],
                              atol=1e-6)
   np.testing.assert_allclose(out["rotation"][0], args["rotation"][0])
+
+def test_point_like_instance_maps_train_nocs_and_no_mask(tmp_path):
+  # Instance maps that are LiDAR points: the build gives those objects has_mask False, so
+  # their mask is never supervised, while their NOCS on the points stay targets.
+  manual = tmp_path / "manual"
+  point_maps.lidar_instance_release(manual, {"train": 3}, (64, 80))
+  builder = omninocs_dataset_builder.Builder(
+      config=omninocs_dataset_builder.OmniNocsConfig(name="lidar_points",
+                                                     subsets=("synthetic",)),
+      data_dir=str(tmp_path / "data"))
+  builder.download_and_prepare(
+      download_config=tfds.download.DownloadConfig(manual_dir=str(manual)))
+  params = ip.Params.from_config(_config("unused", max_instances=8))
+  point_like = nocs_cells = 0
+  for ex in tfds.as_numpy(builder.as_dataset(split="train")):
+    objs = ex["objects"]
+    out = _tf_targets(
+        params, intrinsics=ex["intrinsics"], downscale=ex["nocs_image_downscale"],
+        nocs_raw=ex["nocs"], instances=ex["instances"], category=objs["category"],
+        object_id=objs["object_id"], rotation=objs["rotation"], translation=objs["translation"],
+        size=objs["size"], box2d=objs["box2d"], has_mask=objs["has_mask"], scale=(0.8, 0.8),
+        offset=(0, 0), visible=(64, 51))
+    for k in np.nonzero(out["box_valid"])[0]:
+      has_mask = objs["has_mask"][list(objs["object_id"]).index(out["object_id"][k])]
+      if has_mask:
+        continue
+      point_like += 1
+      assert not out["mask_valid"][k].any()
+      np.testing.assert_array_equal(out["nocs_valid"][k], out["mask"][k] > 0)  # On points.
+      nocs_cells += int(out["nocs_valid"][k].sum())
+  assert point_like >= 5 and nocs_cells > 0
+
 
 def test_degenerate_boxes_are_dropped_and_truncation_counted(data_dir):
   params = ip.Params.from_config(_config(data_dir, max_instances=1))
