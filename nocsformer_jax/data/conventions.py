@@ -53,6 +53,9 @@ ALIGNMENT_CHOICES = (AUTO,) + tuple(geometry.MAP_ALIGNMENTS)
 MAX_OBJECTS_METADATA_KEY = "max_objects_per_frame"
 # Another: the category names of the data with their object counts (`categories_record`).
 CATEGORIES_METADATA_KEY = "categories"
+# Another: the instance masks per subset, objects with a mask, point-like or without pixels
+# and the median fill (`validation.masks_record`; `has_mask` of each object is the build's).
+MASKS_METADATA_KEY = "masks"
 _SHOWN_FRAMES = 5  # Example frames of each kind kept in the record and in messages.
 
 
