@@ -239,7 +239,8 @@ def test_point_like_instance_maps_train_nocs_and_no_mask(tmp_path):
     objs = ex["objects"]
     out = _tf_targets(
         params, intrinsics=ex["intrinsics"], downscale=ex["nocs_image_downscale"],
-        nocs_raw=ex["nocs"], instances=ex["instances"], category=objs["category"],
+        nocs_raw=ex["nocs"], instances=ex["instances"],
+        category=[categories.category_id(c.decode()) for c in objs["category"]],
         object_id=objs["object_id"], rotation=objs["rotation"], translation=objs["translation"],
         size=objs["size"], box2d=objs["box2d"], has_mask=objs["has_mask"], scale=(0.8, 0.8),
         offset=(0, 0), visible=(64, 51))
