@@ -521,3 +521,21 @@ def test_a_subset_of_mixed_conventions_is_refused_naming_frames_of_both(tmp_path
   assert record["convention"] == "mixed"
   with pytest.raises(conventions.ConventionError, match="'mixed'"):
     conventions.resolve("auto", record, "omninocs/mixed")
+
+
+def test_all_but_nocsreal275_holds_out_nocsreal275(tmp_path):
+  manual = tmp_path / "manual"
+  shutil.copytree(DUMMY, manual)
+  # The synthetic frames once more, as NOCS-Real275 (same maps, its own image folder).
+  shutil.copy(manual / "omninocs" / "synthetic_train_metadata.json",
+              manual / "omninocs" / "NOCSreal275_train_metadata.json")
+  shutil.copytree(manual / "images" / "synthetic", manual / "images" / "NOCSreal275")
+  counts = {}
+  for config in ("all", "all_but_nocsreal275"):
+    builder = _prepare(config, tmp_path / config, manual_dir=manual)
+    subsets = collections.Counter(
+        ex["subset"].decode() for ex in tfds.as_numpy(builder.as_dataset(split="train")))
+    counts[config] = dict(subsets)
+  expected = {k: v for k, v in make_dummy_data.EXPECTED.items() if k != "all"}
+  assert counts["all_but_nocsreal275"] == {s: n["train"] for s, n in expected.items()}
+  assert counts["all"] == {**counts["all_but_nocsreal275"], "NOCSreal275": 3}

@@ -328,3 +328,16 @@ def test_the_synthetic_generator_keeps_every_mask_and_its_lidar_points_are_point
   # One point is one piece, as a dense sliver is: it keeps its mask (or is absent).
   assert set(lidar_kinds) <= {"point_like", "mask (1 px)", "absent (0 px)"}, lidar_kinds
   assert lidar_kinds["point_like"] > 0.95 * sum(lidar_kinds.values()), lidar_kinds
+
+
+def test_report_lists_each_subsets_names_and_marks_those_no_table_knows(tmp_path):
+  _write(tmp_path, [_box_frame("k/a", category="Traffic_Cone"),
+                    _box_frame("k/b", category="Space Ship")], subset="nuscenes")
+  _write(tmp_path, [_box_frame("w/a", category="shoes")], subset="waymo")
+  report = validation.validate_release(tmp_path)
+  assert report.ok, report.format()  # A name no table knows is not a problem.
+  assert report.subset_categories == {"nuscenes": {"traffic cone": 1, "space ship": 1},
+                                      "waymo": {"shoe": 1}}
+  text = report.format()
+  assert "categories: 3 (1 not in the category table" in text
+  assert "  nuscenes: space ship* 1, traffic cone 1" in text and "  waymo: shoe 1" in text

@@ -270,6 +270,7 @@ def test_validator_measures_what_was_written(imported):
   tally = report.subset_alignment["kitti"]
   assert tally.convention == "block"
   assert max(abs(v) for v in tally.mean_offset(1.0)) < 0.05, tally.mean_offset(1.0)
+  assert report.subset_masks["kitti"].summary().startswith("7 objects: 0 with a mask, 7 point-like")
 
 
 def test_tfds_build_of_the_import_drops_no_frame(imported, tmp_path, caplog):
@@ -286,6 +287,10 @@ def test_tfds_build_of_the_import_drops_no_frame(imported, tmp_path, caplog):
   examples = list(tfds.as_numpy(builder.as_dataset("train")))
   assert sorted(len(ex["objects"]["object_id"]) for ex in examples) == [1, 6]
   assert conventions.recorded_convention(builder.info.metadata)["convention"] == normalization
+  # LiDAR points are no mask: every object is kept with has_mask False (its NOCS train).
+  assert not any(ex["objects"]["has_mask"].any() for ex in examples)
+  masks = dict(builder.info.metadata.items())[conventions.MASKS_METADATA_KEY]["subsets"]["kitti"]
+  assert (masks["objects"], masks["with_mask"], masks["point_like"]) == (7, 0, 7)
 
 
 def test_cli(tmp_path, capsys):
