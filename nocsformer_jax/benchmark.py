@@ -7,7 +7,7 @@ Both folders are in the release format (SPEC §3); predictions add `score`
 per object (and may carry `box2d`). Frames are matched by `omninocs_name`
 within the same `<subset>_<split>` metadata file; every GT frame needs a
 prediction. Predictions are validated as they stream in, with errors naming
-the frame (missing frames, unknown categories, invalid rotations, missing
+the frame (missing frames, empty categories, invalid rotations, missing
 scores, map sizes that differ from the GT's). A GT object whose instance pixels
 are point-like (projected LiDAR) or absent gets no mask IoU, as its TFDS example
 gets `has_mask = False` (`data.validation.object_mask_fill`); its NOCS are still

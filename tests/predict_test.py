@@ -256,7 +256,7 @@ def test_cli_bad_inputs_exit_nonzero_naming_the_problem(workdir, tmp_path, capsy
       (dict(pose_solver="umeyama"), "needs --depth"),
       (dict(depth=tmp_path / "d.npy", pose_solver="umeyama"), "d.npy' does not exist"),
       (dict(subset="mydata"), "unknown subset 'mydata'"),
-      (dict(default_category=" "), "--default_category .* is empty"),
+      (dict(default_category=" "), "--default_category ' ' is empty"),
       (dict(depth=_write_bytes(tmp_path / "corrupt.npy", b"\x93NUMPY garbage"),
             pose_solver="umeyama"), "corrupt.npy' is not a readable .npy array"),
       (dict(depth=_save_npy(tmp_path / "names.npy", np.array([["a"] * 451] * 300)),

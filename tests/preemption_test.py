@@ -12,6 +12,7 @@ import random
 import signal
 import subprocess
 import sys
+import tempfile
 
 import jax
 import numpy as np
@@ -138,7 +139,9 @@ def test_a_failed_checkpoint_write_names_it_and_keeps_the_earlier_ones(tmp_path,
 
 def _two_processes(tiny_config, workdir, signals=(None, None), heartbeat_timeout=None):
   """Starts `main --mode=train` as 2 processes joined by jax.distributed (one CPU device
-  each); `signals[i]`: `(SIGNAL, n)` for process i (tests/helpers/signal_at_step.py)."""
+  each); `signals[i]`: `(SIGNAL, n)` for process i (tests/helpers/signal_at_step.py).
+  Each process's stderr goes to a file beside the workdir (a pipe nobody reads would
+  stall a process that logs more than its buffer)."""
   from launch import local_multiprocess  # pylint: disable=g-import-not-at-top
   port = local_multiprocess.free_port()
   flags = [f"--config={REPO}/configs/omninocs.py:tiny", f"--workdir={workdir}", "--mode=train",
@@ -148,6 +151,8 @@ def _two_processes(tiny_config, workdir, signals=(None, None), heartbeat_timeout
            f"--config.total_steps={tiny_config.total_steps}",
            f"--config.ckpt_steps={tiny_config.ckpt_steps}",
            f"--config.log_train_steps={tiny_config.log_train_steps}"]
+  workdir = pathlib.Path(workdir)
+  workdir.parent.mkdir(parents=True, exist_ok=True)
   procs = []
   for i, sig in enumerate(signals):
     env = local_multiprocess.child_env(i, 2, 1, port, init_timeout=60,
@@ -155,8 +160,12 @@ def _two_processes(tiny_config, workdir, signals=(None, None), heartbeat_timeout
     env.update(TF_CPP_MIN_LOG_LEVEL="3", PYTHONPATH=str(REPO))
     command = ([sys.executable, str(SIGNAL_AT_STEP), sig[0], str(sig[1])] if sig else
                [sys.executable, "-m", "nocsformer_jax.main"])
-    procs.append(subprocess.Popen(command + flags, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.PIPE, text=True))
+    with tempfile.NamedTemporaryFile("w", dir=workdir.parent, prefix=f"{workdir.name}.p{i}.",
+                                     suffix=".err", delete=False) as err:
+      proc = subprocess.Popen(command + flags, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                              stderr=err)
+    proc.log = pathlib.Path(err.name)
+    procs.append(proc)
   return procs
 
 
@@ -165,14 +174,44 @@ def _finish(procs, timeout=900):
   results = []
   try:
     for proc in procs:
-      _, err = proc.communicate(timeout=timeout)
-      results.append((proc.returncode, err))
+      proc.wait(timeout=timeout)
+      results.append((proc.returncode, proc.log.read_text(errors="replace")))
   finally:
     for proc in procs:
       if proc.poll() is None:
         proc.kill()
         proc.wait()
   return results
+
+
+def _tails(results, chars=3000):
+  return [f"exit {status}: ...{err[-chars:]}" for status, err in results]
+
+
+@pytest.mark.slow
+def test_a_notice_to_one_of_two_processes_stops_both_at_one_step(tiny_config, tmp_path):
+  config = _config(tiny_config)
+  config.total_steps = 8
+  straight, workdir = tmp_path / "straight", tmp_path / "stopped"
+  results = _finish(_two_processes(config, straight))
+  assert [status for status, _ in results] == [0, 0], _tails(results)
+  # A notice (SIGTERM) to process 1 only, at its 3rd step: both stop after the same step,
+  # save it, say so in one line and exit 75.
+  results = _finish(_two_processes(config, workdir, signals=(None, ("TERM", 3))))
+  assert [status for status, _ in results] == [preemption.PREEMPTED_EXIT_STATUS] * 2, \
+      _tails(results)
+  lines = [[line for line in err.splitlines() if "preempted at step" in line]
+           for _, err in results]
+  assert [len(found) for found in lines] == [1, 1], _tails(results)
+  stopped = {int(found[0].split("preempted at step ")[1].split(",")[0]) for found in lines}
+  assert len(stopped) == 1, lines
+  stopped = stopped.pop()
+  assert 3 <= stopped < config.total_steps
+  assert checkpointing.saved_steps(workdir)[-1] == stopped
+  # The same command again ends as the uninterrupted run.
+  results = _finish(_two_processes(config, workdir))
+  assert [status for status, _ in results] == [0, 0], _tails(results)
+  _assert_same_run(config, straight, workdir)
 
 
 @pytest.mark.slow
@@ -185,6 +224,6 @@ def test_a_process_that_dies_ends_the_other_within_the_heartbeat_timeout(tiny_co
   results = _finish(_two_processes(config, workdir, signals=(None, ("KILL", 5)),
                                    heartbeat_timeout=5))
   assert results[1][0] == -signal.SIGKILL
-  assert results[0][0] not in (0, preemption.PREEMPTED_EXIT_STATUS), results[0][1][-3000:]
-  assert "another task died" in results[0][1], results[0][1][-3000:]
+  assert results[0][0] not in (0, preemption.PREEMPTED_EXIT_STATUS), _tails(results)
+  assert "another task died" in results[0][1], _tails(results)
   assert (checkpointing.saved_steps(workdir) or [0])[-1] < config.total_steps

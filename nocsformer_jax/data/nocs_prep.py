@@ -289,7 +289,7 @@ def prepare_frame(root: Any, frame: release.Frame, depth: np.ndarray,
   defaults to the depth size.
 
   Raises:
-    release.ReleaseError: naming the frame, for an unknown category, a depth map of the
+    release.ReleaseError: naming the frame, for an empty category, a depth map of the
       wrong size, or metadata that breaks the release rules
       (`validation.check_frame_metadata`: NaN/Inf, non-orthonormal rotation, size <= 0,
       object_id out of range, ...); nothing is written then.
