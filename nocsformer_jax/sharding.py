@@ -24,6 +24,8 @@ import re
 from typing import Any, Callable, Sequence
 
 import jax
+# The client of `jax.distributed` (its barriers): JAX has no public accessor.
+from jax._src import distributed
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
@@ -256,6 +258,26 @@ def initialize_multihost(config) -> bool:
     kwargs["heartbeat_timeout_seconds"] = int(os.environ["JAX_HEARTBEAT_TIMEOUT"])
   jax.distributed.initialize(**kwargs)
   return True
+
+
+# How long `wait_for_processes` waits for the slowest process (JAX's initialization timeout).
+PROCESS_BARRIER_TIMEOUT_S = 300
+
+
+def wait_for_processes(name: str, timeout_s: float = PROCESS_BARRIER_TIMEOUT_S) -> None:
+  """Returns once every process has reached the barrier `name` (no-op on one process).
+
+  A barrier of the coordination service, not a device collective: CPU (Gloo) collectives
+  give a peer 30 s to join the first one, so processes that reach a run's first collective
+  further apart than that (one still importing or building its model on a loaded host)
+  would fail there. Meeting here first, they reach it together.
+
+  Raises:
+    jax.errors.JaxRuntimeError: a process did not arrive within `timeout_s`.
+  """
+  if jax.process_count() == 1:
+    return
+  distributed.global_state.client.wait_at_barrier(name, timeout_in_ms=int(timeout_s * 1000))
 
 
 def make_global_batch(local_batch: Any, mesh: Mesh,

@@ -261,6 +261,7 @@ def train(config: ml_collections.ConfigDict, workdir: str,
                local_batch)
 
   config_file = workdir / checkpointing.CONFIG_FILE
+  sharding.wait_for_processes("train_start")  # Before the first collective (Orbax's).
   ckpt = checkpointing.Checkpointer(workdir, save_every=config.ckpt_steps,
                                     keep=config.keep_checkpoints)
   resuming_from = ckpt.latest_step()

@@ -191,13 +191,12 @@ def _tails(results, chars=3000):
 @pytest.mark.slow
 def test_a_notice_to_one_of_two_processes_stops_both_at_one_step(tiny_config, tmp_path):
   config = _config(tiny_config)
-  config.total_steps = 8
   straight, workdir = tmp_path / "straight", tmp_path / "stopped"
   results = _finish(_two_processes(config, straight))
   assert [status for status, _ in results] == [0, 0], _tails(results)
-  # A notice (SIGTERM) to process 1 only, at its 3rd step: both stop after the same step,
+  # A notice (SIGTERM) to process 1 only, at its 2nd step: both stop after the same step,
   # save it, say so in one line and exit 75.
-  results = _finish(_two_processes(config, workdir, signals=(None, ("TERM", 3))))
+  results = _finish(_two_processes(config, workdir, signals=(None, ("TERM", 2))))
   assert [status for status, _ in results] == [preemption.PREEMPTED_EXIT_STATUS] * 2, \
       _tails(results)
   lines = [[line for line in err.splitlines() if "preempted at step" in line]
@@ -206,7 +205,7 @@ def test_a_notice_to_one_of_two_processes_stops_both_at_one_step(tiny_config, tm
   stopped = {int(found[0].split("preempted at step ")[1].split(",")[0]) for found in lines}
   assert len(stopped) == 1, lines
   stopped = stopped.pop()
-  assert 3 <= stopped < config.total_steps
+  assert 2 <= stopped < config.total_steps
   assert checkpointing.saved_steps(workdir)[-1] == stopped
   # The same command again ends as the uninterrupted run.
   results = _finish(_two_processes(config, workdir))
