@@ -13,7 +13,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -22,6 +21,7 @@ import tensorflow as tf
 from nocsformer_jax import checkpointing
 from nocsformer_jax import config_checks
 from nocsformer_jax import input_pipeline
+from nocsformer_jax import preemption
 from nocsformer_jax import train
 from nocsformer_jax import visualization
 from nocsformer_jax.input_pipeline import prepare
@@ -254,6 +254,19 @@ def test_a_dataset_build_prints_one_line_and_reports_its_error(tmp_path, capfd):
   log = pathlib.Path(str(failed.value).rsplit("its log: ", 1)[1])
   assert "Traceback" in log.read_text()  # The build's own log is kept for a failed build.
   log.unlink()
+
+
+def test_a_notice_during_a_dataset_build_ends_it_and_keeps_nothing(tmp_path):
+  # A build that would run a minute; SIGINT ends it (TFDS then removes its temporary folder).
+  marker, ended = tmp_path / "dataset_info.json", tmp_path / "ended"
+  script = ("import pathlib, time\ntry:\n  time.sleep(60)\nexcept KeyboardInterrupt:\n"
+            f"  pathlib.Path({str(ended)!r}).write_text('SIGINT')\n  raise")
+  polls = []
+  with pytest.raises(preemption.Preempted, match="preempted while building demo, nothing of "
+                     "it kept; rerun the same command"):
+    prepare._run_build("demo", [sys.executable, "-c", script], marker.exists, str(tmp_path),
+                       stop=lambda: polls.append(1) or len(polls) > 2)
+  assert ended.read_text() == "SIGINT" and not marker.exists()  # Ended, not waited for.
 
 
 @pytest.mark.slow

@@ -16,6 +16,7 @@ import tensorflow_datasets as tfds
 from etils import epath
 
 from nocsformer_jax import preemption
+from nocsformer_jax import sharding
 from nocsformer_jax.config_checks import SetupError
 
 
@@ -68,6 +69,9 @@ def _last_error_line(stderr: str) -> str:
 _STOP_POLL_SECS = 1.0
 # How long a build may take to end after its SIGINT: within the grace, with room to exit.
 _BUILD_EXIT_SECS = 10.0
+# How long the other processes wait for process 0's build: a day (build longer ones first,
+# with `tfds build`).
+_BUILD_BARRIER_TIMEOUT_S = 24 * 3600
 
 
 def _run_build(name: str, command: list[str], prepared: Callable[[], bool],
@@ -114,9 +118,9 @@ def _run_build(name: str, command: list[str], prepared: Callable[[], bool],
       raise SetupError(f"`{' '.join(command)}` did not prepare {name} in {data_dir} (the "
                        f"builder {BUILDER_MODULE} makes another version?)")
     logging.info("Built %s in %.0f s at %s", name, time.time() - start, data_dir)
-  if jax.process_count() > 1:
-    from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
-    multihost_utils.sync_global_devices("dataset_built")
+  # The others wait for process 0's build at a coordination-service barrier (a device
+  # collective would give up on a build longer than its timeout).
+  sharding.wait_for_processes("dataset_built", timeout_s=_BUILD_BARRIER_TIMEOUT_S)
 
 
 def _wait(process: subprocess.Popen, seconds: float) -> int | None:

@@ -67,6 +67,53 @@ def test_auto_takes_the_record_and_explicit_values_must_agree(recorded):
     conventions.resolve(other, record, "omninocs/kitti")
 
 
+def _alignment(subsets):
+  tallies = {}
+  for name in subsets:
+    tallies[name] = conventions.AlignmentTally(name)
+    tallies[name].add_frame(f"{name}/0", 1.0, validation.AlignmentOffset(0.0, 0.0, 100))
+  return conventions.dataset_record(tallies)
+
+
+def test_subsets_of_both_normalisations_each_keep_theirs():
+  norms = conventions.dataset_record({"waymo": _tally([("a", ["per_axis"])]),
+                                      "nuscenes": _tally([("b", ["diagonal"])])})
+  align = _alignment(["waymo", "nuscenes"])
+  run_norm, run_align, subsets = conventions.resolve_subsets("auto", "auto", "", norms, align,
+                                                             "omninocs/all")
+  # The run predicts in paper eq. 1's normalisation when its subsets differ.
+  assert (run_norm, run_align) == ("diagonal", "block")
+  assert conventions.format_subset_conventions(subsets) == (
+      "nuscenes:diagonal:block,waymo:per_axis:block")
+  # An explicit run value: the run's, and checked against each subset not named.
+  with pytest.raises(conventions.ConventionError, match="contradicts.*subset 'nuscenes'.*"
+                     "subset_conventions=nuscenes:<value>"):
+    conventions.resolve_subsets("per_axis", "auto", "", norms, align, "omninocs/all")
+  run_norm, _, subsets = conventions.resolve_subsets(
+      "per_axis", "auto", "nuscenes:diagonal", norms, align, "omninocs/all")
+  assert run_norm == "per_axis" and subsets["nuscenes"].nocs_normalization == "diagonal"
+  # A named override applies to its subset only, and the subset must exist.
+  _, _, subsets = conventions.resolve_subsets("auto", "auto", "waymo:diagonal:subsample", norms,
+                                              align, "omninocs/all")
+  assert subsets["waymo"] == conventions.SubsetConventions("diagonal", "subsample")
+  assert subsets["nuscenes"] == conventions.SubsetConventions("diagonal", "block")
+  with pytest.raises(conventions.ConventionError, match=r"names \['kitti'\].*does not have"):
+    conventions.resolve_subsets("auto", "auto", "kitti:diagonal", norms, align, "omninocs/all")
+
+
+@pytest.mark.parametrize("text", ["waymo", "waymo:cube", ":diagonal", "waymo:diagonal:per_axis",
+                                  "waymo:block:subsample"])
+def test_subset_conventions_text_is_checked(text):
+  with pytest.raises(conventions.ConventionError, match="subset:value"):
+    conventions.parse_subset_conventions(text)
+
+
+def test_subset_conventions_text_takes_either_value_in_any_order():
+  assert conventions.parse_subset_conventions(" waymo:block:per_axis , kitti:diagonal,") == {
+      "waymo": ("per_axis", "block"), "kitti": ("diagonal", None)}
+  assert conventions.parse_subset_conventions("") == {}
+
+
 def test_auto_without_a_usable_record_says_how_to_fix_it():
   with pytest.raises(conventions.ConventionError, match="records no NOCS convention.*rebuild"):
     conventions.resolve("auto", None, "omninocs/old")
