@@ -377,9 +377,8 @@ def read_depth(value: str, image: pathlib.Path, single: bool, shape: tuple[int, 
 def _category(query: BoxQuery, default: str) -> tuple[str, bool]:
   """(category name, whether the box file's category was used); any non-empty name is
   kept (`categories.category_name`)."""
-  if query.category is not None and categories.category_name(query.category):
-    return categories.category_name(query.category), True
-  return default, False
+  name = "" if query.category is None else categories.category_name(query.category)
+  return (name, True) if name else (default, False)
 
 
 def _warn(message: str) -> None:

@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-from nocsformer_jax import geometry
 from nocsformer_jax.data import categories
 from nocsformer_jax.data import conventions
 from nocsformer_jax.data import release
@@ -260,7 +259,7 @@ def test_lidar_point_instance_maps_get_no_mask_and_are_recorded(tmp_path, caplog
         kinds[fill.kind] += 1
         assert objs["has_mask"][k] == fill.has_mask
         if not fill.has_mask:
-          np.testing.assert_allclose(objs["box2d"][k], ob.projected_box(
+          np.testing.assert_allclose(objs["box2d"][k], validation.projected_box(
               obj.rotation, obj.translation, obj.size, frame.intrinsics, (64, 80)), rtol=1e-6)
   with_pixels = kinds["point_like"] + kinds["mask"]
   assert kinds["point_like"] >= 0.9 * with_pixels and kinds["point_like"] > 10, kinds
@@ -344,26 +343,6 @@ def test_missing_manual_dir_explains_the_layout(tmp_path):
   # TFDS itself refuses a missing manual_dir (AssertionError with our instructions).
   with pytest.raises((AssertionError, release.ReleaseError), match=r"images/<subset>/<image_name>"):
     _prepare("kitti", tmp_path / "data", manual_dir=tmp_path / "nothing")
-
-
-def test_projected_box_hand_values():
-  k = np.array([100.0, 100.0, 50.0, 50.0])
-  # Unit cube 5 m ahead: nearest face at z = 4.5 spans x = +-0.5 -> u = 50 +- 100 * 0.5 / 4.5.
-  box = ob.projected_box(np.eye(3), [0.0, 0.0, 5.0], [1.0, 1.0, 1.0], k, (100, 100))
-  np.testing.assert_allclose(box, [50 - 100 / 9, 50 - 100 / 9, 50 + 100 / 9, 50 + 100 / 9],
-                             rtol=1e-6)
-  # A box reaching behind the camera is clipped at the near plane: covers the image.
-  box = ob.projected_box(np.eye(3), [0.0, 0.0, 0.5], [2.0, 2.0, 2.0], k, (100, 120))
-  np.testing.assert_allclose(box, [0, 0, 120, 100])
-  # Entirely behind the camera: degenerate.
-  box = ob.projected_box(np.eye(3), [0.0, 0.0, -3.0], [1.0, 1.0, 1.0], k, (100, 100))
-  assert box[2] - box[0] == 0 or box[3] - box[1] == 0
-  # Consistent with geometry.project for a rotated box fully in view.
-  r = geometry.axis_angle_to_matrix([0.3, 1.0, 0.2], 0.7)
-  corners = geometry.box_corners(r, [0.2, -0.1, 4.0], [0.5, 0.8, 0.3])
-  uv = geometry.project(corners, k)
-  box = ob.projected_box(r, [0.2, -0.1, 4.0], [0.5, 0.8, 0.3], k, (100, 100))
-  np.testing.assert_allclose(box, np.concatenate([uv.min(0), uv.max(0)]), rtol=1e-5)
 
 
 def test_synthetic_config_generates_in_process(tmp_path):

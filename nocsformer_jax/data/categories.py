@@ -124,20 +124,25 @@ def normalize_name(name: str) -> str:
   return re.sub(r"\s+", " ", re.sub(r"[_\-]", " ", str(name))).strip().lower()
 
 
+def _row(name: str) -> Category | None:
+  """The table's row of `name` (normalised, aliases applied), None for a name it does not
+  know."""
+  key = normalize_name(name)
+  return _BY_NAME.get(ALIASES.get(key, key))
+
+
 def lookup(name: str) -> Category:
   """The vocabulary row of `name` (case-insensitive; aliases accepted).
 
   Raises:
     UnknownCategoryError: naming the unknown category.
   """
-  key = normalize_name(name)
-  key = ALIASES.get(key, key)
-  try:
-    return _BY_NAME[key]
-  except KeyError:
+  row = _row(name)
+  if row is None:
     raise UnknownCategoryError(
         f"unknown category {name!r}: not in the vocabulary of {NUM_CATEGORIES} classes "
-        "(nocsformer_jax.data.categories; extend it there)") from None
+        "(nocsformer_jax.data.categories; extend it there)")
+  return row
 
 
 def category_index(name: str) -> int:
@@ -148,9 +153,8 @@ def category_index(name: str) -> int:
 def category_name(name: str) -> str:
   """The name a dataset stores: the table's spelling of a known name (aliases applied),
   else `normalize_name(name)` (kept, never an error)."""
-  key = normalize_name(name)
-  row = _BY_NAME.get(ALIASES.get(key, key))
-  return key if row is None else row.name
+  row = _row(name)
+  return normalize_name(name) if row is None else row.name
 
 
 def stored_name(value) -> str:
@@ -161,8 +165,7 @@ def stored_name(value) -> str:
 def category_id(name: str) -> int:
   """The batch id of `name`: its index in `CATEGORIES`, or `OTHER_ID` for a name the
   table does not know."""
-  key = normalize_name(name)
-  row = _BY_NAME.get(ALIASES.get(key, key))
+  row = _row(name)
   return OTHER_ID if row is None else row.index
 
 
@@ -173,17 +176,14 @@ def canonical_category(name: str) -> str:
 
 def is_known(name: str) -> bool:
   """Whether `name` (or an alias) is in the vocabulary."""
-  try:
-    lookup(name)
-    return True
-  except UnknownCategoryError:
-    return False
+  return _row(name) is not None
 
 
 def symmetry(name: str) -> str:
   """`"none"`, `"z"` (any rotation about +Z) or `"z180"` (180 deg about +Z); `"none"`
   for a name the table does not know."""
-  return "none" if not is_known(name) else lookup(name).symmetry
+  row = _row(name)
+  return "none" if row is None else row.symmetry
 
 
 def is_z_symmetric(name: str) -> bool:

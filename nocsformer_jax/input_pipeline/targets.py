@@ -190,10 +190,10 @@ def compute_targets_tf(*, intrinsics, downscale, nocs_raw, instances, category, 
   # The data's normalisation -> the run's (geometry.convert_nocs, spelled in TF).
   obj_size = tf.gather(tf.reshape(tf.cast(size, f64), [n, 3]), kept)
   diagonal = tf.broadcast_to(tf.norm(obj_size, axis=-1, keepdims=True), tf.shape(obj_size))
-  run_scale = obj_size if params.nocs_normalization == "per_axis" else diagonal
+  run_per_axis = params.nocs_normalization == "per_axis"
+  run_scale = obj_size if run_per_axis else diagonal
   ratio = tf.cast(tf.where(data_per_axis, obj_size, diagonal) / run_scale, tf.float32)
   converted = (nocs - 0.5) * ratio[:, None, None, :] + 0.5
-  run_per_axis = params.nocs_normalization == "per_axis"
   nocs = tf.where(tf.equal(data_per_axis, run_per_axis), nocs, converted)
   nocs = tf.where(nocs_valid[..., None], nocs, 0.0)
   mask_valid = inside & (inst != UNKNOWN_ID) & mask_ok[:, None, None]

@@ -341,3 +341,23 @@ def test_report_lists_each_subsets_names_and_marks_those_no_table_knows(tmp_path
   text = report.format()
   assert "categories: 3 (1 not in the category table" in text
   assert "  nuscenes: space ship* 1, traffic cone 1" in text and "  waymo: shoe 1" in text
+
+
+def test_projected_box_hand_values():
+  k = np.array([100.0, 100.0, 50.0, 50.0])
+  # Unit cube 5 m ahead: nearest face at z = 4.5 spans x = +-0.5 -> u = 50 +- 100 * 0.5 / 4.5.
+  box = validation.projected_box(np.eye(3), [0.0, 0.0, 5.0], [1.0, 1.0, 1.0], k, (100, 100))
+  np.testing.assert_allclose(box, [50 - 100 / 9, 50 - 100 / 9, 50 + 100 / 9, 50 + 100 / 9],
+                             rtol=1e-6)
+  # A box reaching behind the camera is clipped at the near plane: covers the image.
+  box = validation.projected_box(np.eye(3), [0.0, 0.0, 0.5], [2.0, 2.0, 2.0], k, (100, 120))
+  np.testing.assert_allclose(box, [0, 0, 120, 100])
+  # Entirely behind the camera: degenerate.
+  box = validation.projected_box(np.eye(3), [0.0, 0.0, -3.0], [1.0, 1.0, 1.0], k, (100, 100))
+  assert box[2] - box[0] == 0 or box[3] - box[1] == 0
+  # Consistent with geometry.project for a rotated box fully in view.
+  r = geometry.axis_angle_to_matrix([0.3, 1.0, 0.2], 0.7)
+  corners = geometry.box_corners(r, [0.2, -0.1, 4.0], [0.5, 0.8, 0.3])
+  uv = geometry.project(corners, k)
+  box = validation.projected_box(r, [0.2, -0.1, 4.0], [0.5, 0.8, 0.3], k, (100, 100))
+  np.testing.assert_allclose(box, np.concatenate([uv.min(0), uv.max(0)]), rtol=1e-5)

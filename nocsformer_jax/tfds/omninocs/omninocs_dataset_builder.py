@@ -229,10 +229,6 @@ def _features() -> tfds.features.FeaturesDict:
 # -- Per-frame processing (module level so Beam can pickle it) ---------------
 
 
-# The one definition, shared with the mask measurement (`validation.object_mask_fill`).
-projected_box = validation.projected_box
-
-
 def mask_box(instances: np.ndarray, object_id: int, downscale: float,
              image_hw: tuple[int, int]) -> np.ndarray | None:
   """Box covering the object's instance-map pixels (image pixels), or None if absent.
@@ -284,7 +280,8 @@ def process_frame(entry: dict, subset: str, split: str, release_root: str,
     has_mask = fill.has_mask
     box = mask_box(instances, obj.object_id, d, image_hw) if has_mask else None
     if box is None:
-      box = projected_box(obj.rotation, obj.translation, obj.size, frame.intrinsics, image_hw)
+      box = validation.projected_box(obj.rotation, obj.translation, obj.size, frame.intrinsics,
+                                     image_hw)
     objects.append({
         "category": categories.category_name(obj.category),
         "object_id": int(obj.object_id),
